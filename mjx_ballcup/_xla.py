@@ -1,0 +1,64 @@
+"""XLA flags that MJX needs on the CPU, appended to (never replacing) the user's own ``XLA_FLAGS``.
+
+With XLA's default CPU pipeline (jax >= 0.7) a batched MJX step runs hundreds of times slower than
+with the fusion emitters disabled (jax issue 33761); measured here: a batch-16 scan at 32 env-steps/s
+with the defaults, about 11,000 with ``--xla_cpu_use_fusion_emitters=false``. The concurrency-optimised
+scheduler was seen to deadlock batches above 256 per device, so it is disabled too.
+
+The flags must be in the environment before jax initialises its CPU backend, which is why
+``mjx_ballcup/__init__.py`` calls :func:`configure` before anything imports jax. Set
+``MJX_BALLCUP_XLA_DEFAULTS=1`` to leave ``XLA_FLAGS`` untouched (the benchmarks use it to show what
+the flags do).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import warnings
+
+CPU_FLAGS = (
+    "--xla_cpu_use_fusion_emitters=false",
+    "--xla_cpu_enable_concurrency_optimized_scheduler=false",
+)
+
+
+def merged_flags(existing: str, wanted=CPU_FLAGS) -> str:
+    """Return ``existing`` with each flag of ``wanted`` appended unless the user already set it."""
+    parts = existing.split()
+    names = {p.split("=", 1)[0] for p in parts}
+    for flag in wanted:
+        if flag.split("=", 1)[0] not in names:
+            parts.append(flag)
+    return " ".join(parts)
+
+
+def configure() -> None:
+    """Append :data:`CPU_FLAGS` to ``XLA_FLAGS`` (idempotent); warn if jax is already initialised."""
+    if os.environ.get("MJX_BALLCUP_XLA_DEFAULTS", "") == "1":
+        return
+    new = merged_flags(os.environ.get("XLA_FLAGS", ""))
+    if new == os.environ.get("XLA_FLAGS", ""):
+        return
+    if "jax" in sys.modules:
+        try:
+            from jax._src import xla_bridge
+
+            initialised = bool(xla_bridge._backends)  # noqa: SLF001
+        except Exception:  # pragma: no cover - private API moved
+            initialised = True
+        if initialised:
+            warnings.warn(
+                "jax was initialised before mjx_ballcup could set XLA_FLAGS; MJX may run very slowly on "
+                f"the CPU. Import mjx_ballcup first, or export XLA_FLAGS='{new}'.",
+                RuntimeWarning,
+                stacklevel=3,
+            )
+    os.environ["XLA_FLAGS"] = new
+
+
+def set_host_device_count(n: int) -> None:
+    """Ask XLA for ``n`` CPU devices (must run before jax initialises); for sharding over host cores."""
+    flags = [p for p in os.environ.get("XLA_FLAGS", "").split() if not p.startswith("--xla_force_host_platform_device_count")]
+    flags.append(f"--xla_force_host_platform_device_count={int(n)}")
+    os.environ["XLA_FLAGS"] = " ".join(flags)

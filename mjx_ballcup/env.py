@@ -1,0 +1,245 @@
+"""The Ball-in-a-Cup task (paper §IV-A): model loading, initial conditions, reward and success.
+
+Notation (world frame, metres): the cup frame sits at the centre of the cup's inner bottom face, its z
+axis along the cup's opening; the rim plane is ``z_cup = depth``. The ball hangs from the string anchor
+under the cup on a string of length ``L`` (a spatial tendon, slack below ``L``).
+
+Reward (paper §IV-A): ``r_t = exp(-alpha ((x_c - x_b)^2 + (y_c - y_b)^2))`` at the control step where the
+ball centre crosses the rim plane moving downward, 0 at all other steps; the return is the mean reward
+over the episode, ``R = (1/T) sum_t r_t``. Success: at the end of the episode the ball centre is inside the
+cup (between the bottom and the rim plane, within the inner radius, in the cup's frame).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from importlib import resources
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+NUM_ARM_DOFS = 7
+DEFAULT_XML = "ballcup.xml"
+
+
+class TaskParams(NamedTuple):
+    """Traced numbers of the task (a sweep over them never recompiles)."""
+
+    alpha: jax.Array | float = 10000.0  # () reward sharpness, 1/m^2
+    pos_std: jax.Array | float = 0.01  # () std of the ball's initial x, y offset, m
+    vel_std: jax.Array | float = 0.1  # () std of the ball's initial x, y velocity, m/s
+
+
+@dataclasses.dataclass(frozen=True)
+class Geometry:
+    """Cup and string dimensions read from the model (so a modified MJCF stays consistent)."""
+
+    cup_inner_radius: float  # distance from the cup axis to the inner wall faces
+    cup_wall_thickness: float
+    cup_depth: float  # height of the rim plane above the inner bottom
+    ball_radius: float
+    string_length: float  # the tendon's upper limit L
+    rest_length: float  # the string's length with the ball hanging at rest (L plus the sag of the soft limit)
+
+
+class BallCup:
+    """The compiled MuJoCo model, its MJX twin, ids, geometry and the nominal start state.
+
+    Static (hashable by identity): build it once and close jitted functions over it.
+
+    Args:
+      xml_path: an MJCF file; the shipped ``assets/ballcup.xml`` by default.
+      solver_iterations, ls_iterations: override the MJCF's Newton iterations (for benchmarks and
+        agreement studies); None keeps the file's.
+    """
+
+    def __init__(self, xml_path: str | None = None, *, solver_iterations: int | None = None,
+                 ls_iterations: int | None = None):
+        if xml_path is None:
+            xml_path = str(resources.files("mjx_ballcup") / "assets" / DEFAULT_XML)
+        try:
+            self.mj_model = mujoco.MjModel.from_xml_path(xml_path)
+        except ValueError as exc:
+            raise ValueError(f"could not load the Ball-in-a-Cup model {xml_path!r}: {exc}") from exc
+        m = self.mj_model
+        if solver_iterations is not None:
+            m.opt.iterations = int(solver_iterations)
+        if ls_iterations is not None:
+            m.opt.ls_iterations = int(ls_iterations)
+        self.xml_path = xml_path
+        for kind, name in [("site", "cup"), ("site", "rim"), ("site", "string_anchor"), ("site", "ball"),
+                           ("body", "cup"), ("body", "ball"), ("tendon", "string"), ("key", "home")]:
+            if mujoco.mj_name2id(m, getattr(mujoco.mjtObj, f"mjOBJ_{kind.upper()}"), name) < 0:
+                raise ValueError(f"{xml_path!r} has no {kind} named {name!r}, which the task needs")
+        if m.nu != NUM_ARM_DOFS or m.nv != NUM_ARM_DOFS + 6:
+            raise ValueError(f"expected a 7-DOF torque-driven arm and a free ball (nv=13, nu=7); got nv={m.nv}, nu={m.nu}")
+        self.cup_site = m.site("cup").id
+        self.rim_site = m.site("rim").id
+        self.anchor_site = m.site("string_anchor").id
+        self.ball_site = m.site("ball").id
+        self.cup_body = m.body("cup").id
+        self.ball_body = m.body("ball").id
+        self.ball_qpos = m.jnt_qposadr[m.body("ball").jntadr[0]]  # first of 7 (pos, quat)
+        self.ball_dof = m.jnt_dofadr[m.body("ball").jntadr[0]]  # first of 6 (lin vel, ang vel)
+        self.torque_limit = np.asarray(m.actuator_ctrlrange[:, 1], np.float32)
+        self.joint_range = np.asarray(m.jnt_range[:NUM_ARM_DOFS], np.float32)
+        self.timestep = float(m.opt.timestep)
+
+        data = mujoco.MjData(m)
+        mujoco.mj_resetDataKeyframe(m, data, m.key("home").id)
+        mujoco.mj_forward(m, data)
+        self.geometry = self._read_geometry(data)
+        self._settle_ball(data)
+        self.nominal_qpos = data.qpos.copy()
+        self.nominal_qvel = data.qvel.copy()
+        self.arm_home = data.qpos[:NUM_ARM_DOFS].astype(np.float32).copy()
+        self.cup_home_pos = data.site_xpos[self.cup_site].astype(np.float32).copy()
+        self.cup_home_rot = data.site_xmat[self.cup_site].reshape(3, 3).astype(np.float32).copy()
+        self.anchor_home = data.site_xpos[self.anchor_site].astype(np.float32).copy()
+        self.mjx_model = mjx.put_model(m)
+        self.mjx_data0 = mjx.put_data(m, data)
+
+    def _read_geometry(self, data) -> Geometry:
+        m = self.mj_model
+        walls = [g for g in range(m.ngeom) if m.geom(g).name.startswith("cup_wall")]
+        if not walls:
+            raise ValueError("the cup has no geoms named cup_wall*")
+        radial = [np.linalg.norm(m.geom_pos[g][:2]) for g in walls]
+        thick = float(2 * m.geom_size[walls[0]][0])
+        r_in = float(np.mean(radial) - thick / 2)
+        ball_geom = [g for g in range(m.ngeom) if m.geom_bodyid[g] == self.ball_body][0]
+        rim_local = m.site_pos[self.rim_site]
+        return Geometry(cup_inner_radius=r_in, cup_wall_thickness=thick, cup_depth=float(rim_local[2]),
+                        ball_radius=float(m.geom_size[ball_geom][0]),
+                        string_length=float(m.tendon_range[m.tendon("string").id][1]), rest_length=float("nan"))
+
+    def _settle_ball(self, data) -> None:
+        """Hang the ball straight below the anchor and let the soft string limit settle, arm held fixed."""
+        m = self.mj_model
+        arm_q = data.qpos[:NUM_ARM_DOFS].copy()
+        anchor = data.site_xpos[self.anchor_site].copy()
+        data.qpos[self.ball_qpos:self.ball_qpos + 3] = anchor - np.array([0, 0, self.geometry.string_length])
+        data.qpos[self.ball_qpos + 3:self.ball_qpos + 7] = [1, 0, 0, 0]
+        data.qvel[:] = 0
+        for _ in range(1500):
+            mujoco.mj_step(m, data)
+            data.qpos[:NUM_ARM_DOFS] = arm_q
+            data.qvel[:NUM_ARM_DOFS] = 0
+        data.qvel[:] = 0
+        data.qpos[self.ball_qpos:self.ball_qpos + 2] = anchor[:2]
+        mujoco.mj_forward(m, data)
+        rest = float(np.linalg.norm(data.site_xpos[self.ball_site] - anchor))
+        self.geometry = dataclasses.replace(self.geometry, rest_length=rest)
+
+    def __repr__(self) -> str:
+        g = self.geometry
+        return (f"BallCup(nq={self.mj_model.nq}, nv={self.mj_model.nv}, dt={self.timestep}, "
+                f"cup r={g.cup_inner_radius:.3f} depth={g.cup_depth:.3f}, string L={g.string_length:.3f})")
+
+
+@functools.lru_cache(maxsize=4)
+def load(xml_path: str | None = None, solver_iterations: int | None = None,
+         ls_iterations: int | None = None) -> BallCup:
+    """Load (and cache) the task; the same arguments give the same object, so jit caches are shared."""
+    return BallCup(xml_path, solver_iterations=solver_iterations, ls_iterations=ls_iterations)
+
+
+def ball_offsets(key: jax.Array, params: TaskParams) -> tuple[jax.Array, jax.Array]:
+    """Gaussian x, y offsets of the ball's initial position (m) and velocity (m/s); each of shape (2,)."""
+    kp, kv = jax.random.split(key)
+    dpos = params.pos_std * jax.random.normal(kp, (2,))
+    dvel = params.vel_std * jax.random.normal(kv, (2,))
+    return dpos, dvel
+
+
+def place_ball(env: BallCup, dpos: jax.Array, dvel: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Ball position and velocity for given x, y offsets, consistent with the string.
+
+    The ball stays on the sphere of the rest length around the anchor (so the string is never longer than
+    at rest, never beyond ``L``), below the anchor; its vertical velocity is chosen so that the string's
+    length does not change (velocity tangent to that sphere). Offsets beyond 0.9 of the rest length are
+    scaled back onto that radius (a 45-sigma event at the paper's stds).
+
+    Args:
+      dpos: (2,) x, y offset from straight below the anchor, m.
+      dvel: (2,) x, y velocity, m/s.
+    Returns:
+      pos (3,), vel (3,) of the ball in world coordinates.
+    """
+    rest = env.geometry.rest_length
+    rho = jnp.linalg.norm(dpos)
+    dpos = dpos * jnp.minimum(1.0, 0.9 * rest / jnp.maximum(rho, 1e-12))
+    dz = -jnp.sqrt(rest**2 - jnp.sum(dpos**2))  # below the anchor
+    rel = jnp.concatenate([dpos, dz[None]])
+    vz = -jnp.dot(dvel, dpos) / dz
+    pos = jnp.asarray(env.anchor_home) + rel
+    vel = jnp.concatenate([dvel, vz[None]])
+    return pos, vel
+
+
+def reset(key: jax.Array, env: BallCup, params: TaskParams = TaskParams()) -> mjx.Data:
+    """The nominal start state (arm at home, ball at rest below the cup) with a perturbed ball; vmappable."""
+    dpos, dvel = ball_offsets(key, params)
+    return reset_from_offsets(env, dpos, dvel)
+
+
+def reset_from_offsets(env: BallCup, dpos: jax.Array, dvel: jax.Array) -> mjx.Data:
+    """The start state for given ball offsets, see :func:`place_ball`."""
+    pos, vel = place_ball(env, dpos, dvel)
+    d = env.mjx_data0
+    qpos = d.qpos.at[env.ball_qpos:env.ball_qpos + 3].set(pos)
+    qvel = d.qvel.at[env.ball_dof:env.ball_dof + 3].set(vel)
+    return d.replace(qpos=qpos, qvel=qvel)
+
+
+class TaskSignals(NamedTuple):
+    """Per-rollout task outcome."""
+
+    rewards: jax.Array  # (T,) r_t, non-zero only where the ball crossed the rim plane downward
+    ret: jax.Array  # () mean reward over the episode (0 for a diverged rollout)
+    success: jax.Array  # () bool, the ball ends inside the cup (False for a diverged rollout)
+    diverged: jax.Array  # () bool, non-finite state, absurd speed, or the ball centre inside a wall
+
+
+def ball_in_cup_frame(cup_pos: jax.Array, cup_rot: jax.Array, ball_pos: jax.Array) -> jax.Array:
+    """Ball centre in the cup's frame. cup_pos (..., 3), cup_rot (..., 3, 3), ball_pos (..., 3) -> (..., 3)."""
+    return jnp.einsum("...ji,...j->...i", cup_rot, ball_pos - cup_pos)
+
+
+def task_signals(env: BallCup, cup_pos, cup_rot, ball_pos, ball_vel, alpha=10000.0) -> TaskSignals:
+    """Reward, return, success and divergence of one rollout; NaN-safe.
+
+    Args:
+      cup_pos: (T, 3) cup frame origin (inner bottom centre), world.
+      cup_rot: (T, 3, 3) cup frame rotation (columns = cup axes in world).
+      ball_pos, ball_vel: (T, 3) ball centre position and velocity, world.
+      alpha: reward sharpness (1/m^2).
+    """
+    g = env.geometry
+    finite = (jnp.all(jnp.isfinite(cup_pos)) & jnp.all(jnp.isfinite(cup_rot))
+              & jnp.all(jnp.isfinite(ball_pos)) & jnp.all(jnp.isfinite(ball_vel)))
+    cup_pos = jnp.nan_to_num(cup_pos)
+    cup_rot = jnp.nan_to_num(cup_rot)
+    ball_pos = jnp.nan_to_num(ball_pos)
+    ball_vel = jnp.nan_to_num(ball_vel)
+    local = ball_in_cup_frame(cup_pos, cup_rot, ball_pos)  # (T, 3)
+    height = local[:, 2] - g.cup_depth  # above the rim plane > 0
+    radial = jnp.linalg.norm(local[:, :2], axis=-1)
+    crossed = (height[:-1] > 0) & (height[1:] <= 0)
+    crossed = jnp.concatenate([jnp.zeros((1,), bool), crossed])
+    dist2 = jnp.sum((cup_pos[:, :2] - ball_pos[:, :2]) ** 2, axis=-1)
+    rewards = jnp.where(crossed, jnp.exp(-alpha * dist2), 0.0)
+    in_wall = (radial > g.cup_inner_radius) & (radial < g.cup_inner_radius + g.cup_wall_thickness) & (
+        local[:, 2] > 0) & (height < 0)
+    too_fast = jnp.any(jnp.linalg.norm(ball_vel, axis=-1) > 50.0)
+    diverged = (~finite) | jnp.any(in_wall) | too_fast
+    final = local[-1]
+    inside = (final[2] > 0) & (final[2] < g.cup_depth) & (jnp.linalg.norm(final[:2]) < g.cup_inner_radius)
+    rewards = jnp.where(diverged, 0.0, rewards)
+    ret = jnp.mean(rewards)
+    return TaskSignals(rewards=rewards, ret=ret, success=inside & ~diverged, diverged=diverged)

@@ -1,0 +1,84 @@
+"""The split physics step, the OSC law in closed loop, and batched rollouts."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from mujoco import mjx
+
+from mjx_ballcup import env as env_lib
+from mjx_ballcup import osc
+from mjx_ballcup import rollout as rollout_lib
+
+HORIZON = 100  # 1 s at 100 Hz
+
+
+@pytest.fixture(scope="session")
+def circle_batch(env):
+    """A batch of 3 closed-loop rollouts of a 10 cm (diameter) vertical circle in 1 s."""
+    cfg = rollout_lib.RolloutConfig(horizon=HORIZON)
+    ro = rollout_lib.make_rollout(env, rollout_lib.circle_policy(env, radius=0.05, period=1.0), cfg)
+    fn = jax.jit(lambda p, d: rollout_lib.batch_rollout(ro, p, d))
+    keys = jax.random.split(jax.random.key(3), 3)
+    data = jax.vmap(lambda k: env_lib.reset(k, env))(keys)
+    data = data.replace(qpos=data.qpos.at[0].set(env.mjx_data0.qpos), qvel=data.qvel.at[0].set(env.mjx_data0.qvel))
+    radii = jnp.array([1.0, 1.0, 0.5])
+    return fn, radii, data
+
+
+def test_split_step_equals_mjx_step(env):
+    m = env.mjx_model
+    d0 = env_lib.reset(jax.random.key(0), env, env_lib.TaskParams(pos_std=0.05, vel_std=0.5))
+    d0 = d0.replace(ctrl=jnp.array([3.0, -2.0, 1.0, 4.0, 0.5, -0.5, 0.2]))
+    a = jax.jit(lambda d: mjx.step(m, d))(d0)
+    b = jax.jit(lambda d: rollout_lib.finish_step(m, rollout_lib.position_velocity_stage(m, d)))(d0)
+    np.testing.assert_array_equal(np.asarray(a.qpos), np.asarray(b.qpos))
+    np.testing.assert_array_equal(np.asarray(a.qvel), np.asarray(b.qvel))
+
+
+def test_osc_tracks_a_circle_with_the_cup_upright(env, circle_batch):
+    fn, radii, data = circle_batch
+    traj, _ = fn(radii, data)
+    target = np.asarray(traj.target_pos[0])
+    cup = np.asarray(traj.cup_pos[0])
+    err = np.linalg.norm(target - cup, axis=1)
+    tilt = np.degrees(np.arccos(np.clip(np.asarray(traj.cup_rot[0])[:, 2, 2], -1, 1)))
+    print(f"10 cm circle in 1 s: tracking error RMS {1e3 * np.sqrt(np.mean(err**2)):.2f} mm, "
+          f"max {1e3 * err.max():.2f} mm; cup tilt max {tilt.max():.2f} deg")
+    # the path really is a circle of 5 cm radius
+    assert np.ptp(cup[:, 0]) > 0.09 and np.ptp(cup[:, 2]) > 0.09
+    assert np.sqrt(np.mean(err**2)) < 2e-3 and err.max() < 5e-3
+    assert tilt.max() < 2.0
+    tau = np.asarray(traj.torque[0])
+    assert np.all(np.abs(tau) <= env.torque_limit + 1e-5)
+
+
+def test_nan_member_does_not_contaminate_the_batch(env, circle_batch):
+    fn, radii, data = circle_batch
+    clean, _ = fn(radii, data)
+    bad_data = data.replace(qvel=data.qvel.at[1, 8].set(jnp.nan))
+    dirty, _ = fn(radii, bad_data)
+    for field in ("cup_pos", "ball_pos", "torque"):
+        a, b = np.asarray(getattr(clean, field)), np.asarray(getattr(dirty, field))
+        np.testing.assert_array_equal(a[[0, 2]], b[[0, 2]])
+    sig = jax.vmap(lambda t: rollout_lib.signals(env, t))(dirty)
+    assert bool(sig.diverged[1]) and float(sig.ret[1]) == 0.0 and not bool(sig.success[1])
+    assert not bool(sig.diverged[0]) and not bool(sig.diverged[2])
+    # different parameters and initial conditions give different rollouts
+    assert not np.allclose(np.asarray(clean.cup_pos[0]), np.asarray(clean.cup_pos[2]))
+
+
+def test_rollout_config_validation(env):
+    with pytest.raises(ValueError, match="multiple of the model's timestep"):
+        rollout_lib.RolloutConfig(control_dt=0.003).substeps(env)
+    with pytest.raises(ValueError, match="horizon"):
+        rollout_lib.RolloutConfig(horizon=1).substeps(env)
+
+
+def test_orientation_error_is_zero_when_aligned_and_signed(env):
+    r = jnp.eye(3)
+    np.testing.assert_allclose(osc.orientation_error(r, r), 0.0, atol=1e-7)
+    a = 0.1  # rotate by a about x: the error points back along -x
+    rx = jnp.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+    e = np.asarray(osc.orientation_error(rx, r))
+    assert e[0] < 0 and abs(e[0] + np.sin(a)) < 1e-6 and abs(e[1]) < 1e-7 and abs(e[2]) < 1e-7
