@@ -1,0 +1,168 @@
+"""Perceptually coupled motor primitives (paper §II-B, the coupled forcing term after eq. 9).
+
+    fhat_k(z, y, ybar) = sum_i psi_i(z) what_ik z
+                       + sum_j psihat_j(z) ( kappa_jk . (y - ybar) + delta_jk . (ydot - ybardot) )
+
+y is the external variable, here the ball's position relative to the cup (``ball - cup``, the paper uses
+hand - ball), observed every control step; ybar, ybardot its expected course, produced by a second
+primitive gbar on the same phase z (eq. 5), fitted to a nominal trajectory. psihat are M <= N normalised
+Gaussian kernels of their own. (The paper prints ``delta (ybar - ybar)``; it is the velocity error.)
+With kappa = delta = 0, or y = ybar, the coupled primitive is exactly the uncoupled one.
+
+The learnable parameters are ``v = (what, kappa, delta)`` (:class:`CoupledWeights`); the rest of a
+primitive (start, goal, amplitude, tau, and gbar) is fixed during learning (:class:`Primitive`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.flatten_util
+import jax.numpy as jnp
+import numpy as np
+
+from mjx_ballcup import dmp
+from mjx_ballcup.osc import CupTarget
+from mjx_ballcup.rollout import Observation, Policy
+
+GROUPS = ("w", "kappa", "delta")
+
+
+@dataclasses.dataclass(frozen=True)
+class CoupledConfig:
+    """Static structure of a coupled primitive."""
+
+    dmp: dmp.DMPConfig = dmp.DMPConfig()
+    num_coupling_kernels: int = 11  # M
+    external_dims: int = 3  # dimension of y
+    control_dt: float = 0.01
+    substeps: int = 1
+
+    def __post_init__(self):
+        if not 1 <= self.num_coupling_kernels <= self.dmp.num_kernels:
+            raise ValueError(f"need 1 <= M <= N, got M={self.num_coupling_kernels}, N={self.dmp.num_kernels}")
+
+    @property
+    def coupling_dmp(self) -> dmp.DMPConfig:
+        """The kernel layout of the coupling kernels psihat (same phase, M kernels)."""
+        return dataclasses.replace(self.dmp, num_kernels=max(2, self.num_coupling_kernels))
+
+    def coupling_kernels(self, z):
+        if self.num_coupling_kernels == 1:
+            return jnp.ones((1,), jnp.float32)
+        return dmp.kernels(self.coupling_dmp, z)
+
+
+class CoupledWeights(NamedTuple):
+    """The learnable vector v = [what, kappa, delta] as a pytree with named groups."""
+
+    w: jax.Array  # (N, K)
+    kappa: jax.Array  # (M, K, Dy) position coupling
+    delta: jax.Array  # (M, K, Dy) velocity coupling
+
+
+class Primitive(NamedTuple):
+    """Everything of a coupled primitive that is not learned by PoWER."""
+
+    cup: dmp.DMPParams  # start, goal, amp, tau of the cup primitive (its w is replaced by CoupledWeights.w)
+    ybar: dmp.DMPParams  # gbar: the expected course of y (eq. 5)
+
+
+class PolicyParams(NamedTuple):
+    weights: CoupledWeights
+    primitive: Primitive
+
+
+class CoupledState(NamedTuple):
+    cup: dmp.DMPState
+    ybar: dmp.DMPState
+
+
+def zero_coupling(config: CoupledConfig, w) -> CoupledWeights:
+    shape = (config.num_coupling_kernels, config.dmp.num_dofs, config.external_dims)
+    return CoupledWeights(w=jnp.asarray(w, jnp.float32), kappa=jnp.zeros(shape, jnp.float32),
+                          delta=jnp.zeros(shape, jnp.float32))
+
+
+def coupling_term(config: CoupledConfig, weights: CoupledWeights, z, y, ybar, ydot, ybardot):
+    """sum_j psihat_j(z) (kappa_jk . (y - ybar) + delta_jk . (ydot - ybardot)), shape (K,)."""
+    psi = config.coupling_kernels(z)  # (M,)
+    gain_p = jnp.einsum("j,jkd->kd", psi, weights.kappa)
+    gain_d = jnp.einsum("j,jkd->kd", psi, weights.delta)
+    return gain_p @ (y - ybar) + gain_d @ (ydot - ybardot)
+
+
+def coupled_forcing(config: CoupledConfig, weights: CoupledWeights, z, y, ybar, ydot, ybardot):
+    """fhat(z, y, ybar), shape (K,)."""
+    return dmp.forcing(config.dmp, weights.w, z) + coupling_term(config, weights, z, y, ybar, ydot, ybardot)
+
+
+def init_state(primitive: Primitive) -> CoupledState:
+    return CoupledState(cup=dmp.init_state(primitive.cup), ybar=dmp.init_state(primitive.ybar))
+
+
+def step(config: CoupledConfig, params: PolicyParams, state: CoupledState, y, ydot):
+    """One control step of the coupled primitive given the observed y, ydot (Dy,) each.
+
+    Returns (new state, CupTarget at the start of the step).
+    """
+    prim = params.primitive
+    cup_params = prim.cup._replace(w=params.weights.w)
+    z = dmp.phase(config.dmp, cup_params.tau, state.cup.t)
+    ybar, ybardot = state.ybar.x, prim.ybar.tau * state.ybar.v
+    extra = coupling_term(config, params.weights, z, y, ybar, ydot, ybardot)
+    cup, (pos, vel, acc) = dmp.step(config.dmp, cup_params, state.cup, config.control_dt, extra, config.substeps)
+    ybar_state, _ = dmp.step(config.dmp, prim.ybar, state.ybar, config.control_dt, 0.0, config.substeps)
+    return CoupledState(cup=cup, ybar=ybar_state), CupTarget(pos, vel, acc)
+
+
+def external_variable(obs: Observation):
+    """y = ball - cup and its velocity, from an observation."""
+    return obs.ball_pos - obs.cup_pos, obs.ball_vel - obs.cup_vel
+
+
+def make_policy(config: CoupledConfig) -> Policy:
+    """The coupled primitive as a rollout policy; params: :class:`PolicyParams`."""
+
+    def init_fn(params: PolicyParams, obs: Observation):
+        return init_state(params.primitive)
+
+    def step_fn(state, obs: Observation, params: PolicyParams):
+        y, ydot = external_variable(obs)
+        return step(config, params, state, y, ydot)
+
+    return Policy(init_fn=init_fn, step_fn=step_fn)
+
+
+def hand_tuned(config: CoupledConfig, primitive: Primitive, w, *, kp: float = 20.0, kd: float = 4.0,
+               t_on: float = 0.0) -> CoupledWeights:
+    """The hand-tuned baseline: a PD-like correction of the ball's horizontal deviation.
+
+    The cup's x (y) acceleration is corrected by ``kp (y_x - ybar_x) + kd (ydot_x - ybardot_x)`` (likewise
+    for y) in m/s^2 per m and per m/s, active on the coupling kernels whose centres lie after ``t_on``
+    seconds (the normalised kernels keep the last one active after the movement). z is not coupled. The
+    gains are converted through eq. 6: the coupling term enters the cup's acceleration as
+    ``tau^2 ((g - x0) + a) fhat``.
+    """
+    weights = zero_coupling(config, w)
+    cdmp = config.coupling_dmp
+    centers, _ = cdmp.centers_widths()
+    tau = float(primitive.cup.tau)
+    center_times = -np.log(centers[: config.num_coupling_kernels]) / (cdmp.alpha_h * tau)
+    active = (center_times >= t_on).astype(np.float32)
+    scale = np.asarray(tau**2 * ((primitive.cup.goal - primitive.cup.start) + primitive.cup.amp))
+    kappa = np.zeros(weights.kappa.shape, np.float32)
+    delta = np.zeros(weights.delta.shape, np.float32)
+    for k in range(min(2, config.dmp.num_dofs, config.external_dims)):
+        kappa[:, k, k] = active * kp / scale[k]
+        delta[:, k, k] = active * kd / scale[k]
+    return weights._replace(kappa=jnp.asarray(kappa), delta=jnp.asarray(delta))
+
+
+def flatten(weights: CoupledWeights):
+    """Flat-vector view: (vector (D,), unflatten function, group index per entry (D,) int)."""
+    vec, unravel = jax.flatten_util.ravel_pytree(weights)
+    group = np.concatenate([np.full(np.size(getattr(weights, g)), i) for i, g in enumerate(GROUPS)])
+    return vec, unravel, group
