@@ -202,6 +202,7 @@ class TaskSignals(NamedTuple):
 
     rewards: jax.Array  # (T,) r_t, non-zero only where the ball crossed the rim plane downward
     ret: jax.Array  # () mean reward over the episode (0 for a diverged rollout)
+    log_ret: jax.Array  # () log of ret computed without underflow (-inf when ret is exactly 0)
     success: jax.Array  # () bool, the ball ends inside the cup (False for a diverged rollout)
     diverged: jax.Array  # () bool, non-finite state, absurd speed, or the ball centre inside a wall
 
@@ -242,4 +243,7 @@ def task_signals(env: BallCup, cup_pos, cup_rot, ball_pos, ball_vel, alpha=10000
     inside = (final[2] > 0) & (final[2] < g.cup_depth) & (jnp.linalg.norm(final[:2]) < g.cup_inner_radius)
     rewards = jnp.where(diverged, 0.0, rewards)
     ret = jnp.mean(rewards)
-    return TaskSignals(rewards=rewards, ret=ret, success=inside & ~diverged, diverged=diverged)
+    log_r = jnp.where(crossed & ~diverged, -alpha * dist2, -jnp.inf)
+    log_ret = jax.nn.logsumexp(log_r) - jnp.log(rewards.shape[0])
+    log_ret = jnp.where(jnp.any(crossed) & ~diverged, log_ret, -jnp.inf)
+    return TaskSignals(rewards=rewards, ret=ret, log_ret=log_ret, success=inside & ~diverged, diverged=diverged)

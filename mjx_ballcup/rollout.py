@@ -22,6 +22,7 @@ from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from mujoco import mjx
 from mujoco.mjx._src.types import IntegratorType
 
@@ -146,6 +147,49 @@ def make_rollout(env: env_lib.BallCup, policy: Policy, config: RolloutConfig = R
 def batch_rollout(rollout_fn, params, data0, gains=osc.OSCGains(), *, params_axis=0, data_axis=0):
     """vmap ``rollout_fn`` over a batch of parameters and/or initial states (axis None = shared)."""
     return jax.vmap(lambda p, d: rollout_fn(p, d, gains), in_axes=(params_axis, data_axis))(params, data0)
+
+
+def map_batch(single_fn, *args, sharding: jax.sharding.NamedSharding | None = None, chunk_size: int = 256):
+    """Apply ``single_fn`` (written for one instance) over the leading axis of ``args``.
+
+    The batch is split over the devices of ``sharding`` with ``shard_map`` (one shard per device), and
+    each device runs its shard as a ``vmap`` if it holds at most ``chunk_size`` instances, else as a
+    ``lax.map`` over vmapped chunks of ``chunk_size``. Measured on this 2-core CPU: a vmap of 512 per
+    device on 2 host devices never finished (all threads idle), while chunks of 256 run; one device
+    ran 1024 in one vmap. Results equal the plain vmap (chunking changes no arithmetic per instance).
+    """
+    def local(*xs):
+        b = jax.tree.leaves(xs)[0].shape[0]
+        if b <= chunk_size:
+            return jax.vmap(single_fn)(*xs)
+        if b % chunk_size:
+            raise ValueError(f"a per-device batch of {b} is not a multiple of chunk_size={chunk_size}")
+        return jax.lax.map(lambda x: single_fn(*x), xs, batch_size=chunk_size)
+
+    if sharding is None or sharding.mesh.size == 1:
+        return local(*args)
+    n = sharding.mesh.size
+    b = jax.tree.leaves(args)[0].shape[0]
+    if b % n:
+        raise ValueError(f"batch {b} does not split over {n} devices")
+    spec = jax.sharding.PartitionSpec(*sharding.mesh.axis_names)
+    # check_vma=False: MJX's solver scans start from unvarying constants
+    return jax.shard_map(local, mesh=sharding.mesh, in_specs=spec, out_specs=spec, check_vma=False)(*args)
+
+
+def batch_sharding(num_devices: int | None = None) -> jax.sharding.NamedSharding:
+    """A sharding that splits the leading (batch) axis over the first ``num_devices`` JAX devices.
+
+    On the CPU, one XLA device keeps about one core busy: ask for several host devices first
+    (:func:`mjx_ballcup._xla.set_host_device_count`, before jax initialises), then ``jax.device_put`` the
+    batch with this sharding; a jitted vmapped rollout then runs one shard per device.
+    """
+    devices = jax.devices()
+    n = len(devices) if num_devices is None else int(num_devices)
+    if not 1 <= n <= len(devices):
+        raise ValueError(f"asked for {n} devices, {len(devices)} available")
+    mesh = jax.sharding.Mesh(np.array(devices[:n]), ("batch",))
+    return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
 
 
 def signals(env: env_lib.BallCup, traj: Trajectory, alpha=10000.0) -> env_lib.TaskSignals:

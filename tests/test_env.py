@@ -173,11 +173,17 @@ def test_reward_fires_once_on_a_downward_pass(env):
     assert np.count_nonzero(r) == 1
     np.testing.assert_allclose(r.max(), np.exp(-10000 * 0.01**2), rtol=1e-5)
     np.testing.assert_allclose(float(sig.ret), r.max() / len(heights), rtol=1e-6)
+    np.testing.assert_allclose(float(sig.log_ret), np.log(r.max() / len(heights)), rtol=1e-5)
+    # a 20 cm miss: the reward underflows float32, the log-return does not
+    far = env_lib.task_signals(env, *_scripted(env, heights, offset=(0.2, 0.0)))
+    assert float(far.ret) == 0.0
+    np.testing.assert_allclose(float(far.log_ret), -10000 * 0.2**2 - np.log(len(heights)), rtol=1e-5)
     assert bool(sig.success) and not bool(sig.diverged)
     # the upward pass alone gives nothing, and a ball that stays below gives nothing
     up = env_lib.task_signals(env, *_scripted(env, np.linspace(-0.2, depth + 0.1, 30)))
     below = env_lib.task_signals(env, *_scripted(env, np.full(40, -0.3)))
     assert float(up.ret) == 0.0 and float(below.ret) == 0.0
+    assert float(up.log_ret) == -np.inf and float(below.log_ret) == -np.inf
     assert not bool(up.success) and not bool(below.success)
 
 
@@ -199,6 +205,7 @@ def test_diverged_rollouts_are_flagged(env):
     assert float(ok.ret) > 0 and not bool(ok.diverged)
     bad = env_lib.task_signals(env, cup, rot, ball.at[5, 0].set(jnp.nan), vel)
     assert bool(bad.diverged) and float(bad.ret) == 0.0 and not bool(bad.success)
+    assert float(bad.log_ret) == -np.inf
     g = env.geometry
     wall = env_lib.task_signals(env, *_scripted(env, np.full(5, 0.04), offset=(g.cup_inner_radius + 0.003, 0)))
     assert bool(wall.diverged)

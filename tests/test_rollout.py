@@ -82,3 +82,21 @@ def test_orientation_error_is_zero_when_aligned_and_signed(env):
     rx = jnp.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
     e = np.asarray(osc.orientation_error(rx, r))
     assert e[0] < 0 and abs(e[0] + np.sin(a)) < 1e-6 and abs(e[1]) < 1e-7 and abs(e[2]) < 1e-7
+
+
+def test_sharded_and_chunked_batch_equals_the_plain_vmap(env):
+    assert len(jax.devices()) >= 2  # conftest asks XLA for two host devices
+    cfg = rollout_lib.RolloutConfig(horizon=30)
+    ro = rollout_lib.make_rollout(env, rollout_lib.circle_policy(env, radius=0.05, period=1.0), cfg)
+    keys = jax.random.split(jax.random.key(9), 4)
+    data = jax.vmap(lambda k: env_lib.reset(k, env))(keys)
+    radii = jnp.array([1.0, 0.5, 0.8, 1.2])
+    single = lambda p, d: ro(p, d)[0].ball_pos
+    plain = jax.jit(lambda p, d: jax.vmap(single)(p, d))(radii, data)
+    shard = rollout_lib.batch_sharding(2)
+    sharded = jax.jit(lambda p, d: rollout_lib.map_batch(single, p, d, sharding=shard, chunk_size=1))(
+        *jax.device_put((radii, data), shard))
+    assert len(sharded.sharding.device_set) == 2
+    np.testing.assert_allclose(np.asarray(sharded), np.asarray(plain), atol=1e-6)
+    with pytest.raises(ValueError, match="does not split"):
+        rollout_lib.map_batch(single, radii[:3], jax.tree.map(lambda a: a[:3], data), sharding=shard)
