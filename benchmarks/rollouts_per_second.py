@@ -172,7 +172,7 @@ def main():
 
         if args.defaults_batch > 0:
             cmd = [sys.executable, __file__, "--out", os.path.join(args.out, "xla_defaults"), "--only-mjx",
-                   "--physics-only-batches", "--host-devices", str(args.host_devices),
+                   "--physics-only-batches", "--host-devices", "1",
                    "--batch-sizes", str(args.defaults_batch), "--horizon", str(args.defaults_horizon), "--repeats", "1"]
             envv = dict(os.environ, MJX_BALLCUP_XLA_DEFAULTS="1")
             envv["XLA_FLAGS"] = " ".join(p for p in envv.get("XLA_FLAGS", "").split()

@@ -34,3 +34,39 @@ def test_bad_arguments_get_a_clear_message(argv, message, capsys):
         cli.main(argv)
     assert exc.value.code == 2
     assert message in capsys.readouterr().err
+
+
+def test_learn_evaluate_plot_end_to_end_with_tiny_sizes(tmp_path, capsys):
+    out = tmp_path / "learn"
+    common = ["--out", str(out), "--iterations-a", "2", "--samples-a", "1", "--iterations-b", "2",
+              "--samples-b", "1", "--conditions-b", "2", "--checkpoint-every", "1"]
+    assert cli.main(["learn", "--phase", "both"] + common) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["phase_a"]["trials"] == 2 and summary["phase_b"]["trials"] == 4
+    for f in ("config.json", "phase_a/policy.npz", "phase_a/metrics.csv", "phase_b/policy.npz", "phase_b/metrics.csv"):
+        assert (out / f).exists(), f
+    printed = capsys.readouterr().out
+    assert "rollouts/s" in printed and "iter    2/2" in printed
+    # resuming a finished run changes nothing; resuming with other settings is refused
+    assert cli.main(["learn", "--phase", "b", "--resume"] + common) == 0
+    assert cli.main(["learn", "--phase", "b", "--resume", "--seed", "5"] + common) == 2
+    assert "differ" in capsys.readouterr().err
+    ev = tmp_path / "eval"
+    assert cli.main(["evaluate", "--policy", str(out / "phase_b" / "policy.npz"), "--out", str(ev), "--num", "4",
+                     "--noise-scale", "1", "--coupling", "none", "learned"]) == 0
+    rows = json.loads((ev / "eval.json").read_text())["rows"]
+    assert [r["coupling"] for r in rows] == ["none", "learned"] and all(r["n"] == 4 for r in rows)
+    assert cli.main(["plot", "--run", str(out)]) == 0
+    assert (out / "learning_curve_a.png").exists() and (out / "learning_curve_b.png").exists()
+
+
+def test_learn_and_evaluate_errors(tmp_path, capsys):
+    assert cli.main(["learn", "--out", str(tmp_path / "r"), "--kernels", "5", "--coupling-kernels", "6"]) == 2
+    assert "must not exceed" in capsys.readouterr().err
+    assert cli.main(["learn", "--out", str(tmp_path / "r2"), "--resume"]) == 2
+    assert "no run to resume" in capsys.readouterr().err
+    assert cli.main(["evaluate", "--policy", str(tmp_path / "nope.npz"), "--out", str(tmp_path / "e")]) == 2
+    assert "no policy file" in capsys.readouterr().err
+    assert cli.main(["learn", "--out", str(tmp_path / "r3"), "--demo", str(tmp_path / "nodemo.npz")]) == 2
+    assert "no demonstration file" in capsys.readouterr().err
+    assert cli.main(["plot", "--run", str(tmp_path)]) == 2
