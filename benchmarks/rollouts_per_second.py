@@ -204,7 +204,7 @@ def print_table(meta, rows):
     crol = next((r for r in rows if r["kind"] == "c_rollout"), None)
     print(f"\n{meta.get('cpu_model', meta['machine'])}, {meta['cpu_count']} cores, devices {meta['devices']}, "
           f"jax {meta['jax']}, mujoco {meta['mujoco']}, horizon {meta['horizon']} x {meta['control_dt']} s\n")
-    print("| engine | batch | devices | compile s | env-steps/s | rollouts/s | x Python loop | x mujoco.rollout | memory MB |")
+    print("| engine | batch | devices | compile s | env-steps/s | rollouts/s | x Python loop | x mujoco.rollout | XLA buffers MB |")
     print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         ratio = f"{r['env_steps_per_s'] / base['env_steps_per_s']:.1f}" if base else ""

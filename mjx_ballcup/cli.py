@@ -54,9 +54,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="XLA CPU devices to shard the batch over (default: the number of cores, at most 8)")
     d = sub.add_parser("make-demo", help="make the teacher demonstration")
     d.add_argument("--out", required=True, help="the .npz to write")
-    d.add_argument("--iterations", type=_positive_int, default=20)
+    d.add_argument("--iterations", type=_positive_int, default=15)
     d.add_argument("--population", type=_positive_int, default=400)
     d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--miss-range", type=_nonneg_float, nargs=2, default=[0.06, 0.10], metavar=("MIN", "MAX"),
+                   help="how far (m) from the cup's centre the teacher's ball comes down (a near miss)")
 
     learn = sub.add_parser("learn", help="imitation then PoWER (phase a, b or both)")
     learn.add_argument("--out", required=True, help="run folder")
@@ -66,18 +68,21 @@ def build_parser() -> argparse.ArgumentParser:
     learn.add_argument("--kernels", type=_positive_int, default=91)
     learn.add_argument("--coupling-kernels", type=_positive_int, default=11)
     learn.add_argument("--horizon", type=_positive_int, default=200)
-    learn.add_argument("--iterations-a", type=_positive_int, default=60)
-    learn.add_argument("--samples-a", type=_positive_int, default=7)
-    learn.add_argument("--sigma-w-a", type=_nonneg_float, default=20.0)
-    learn.add_argument("--iterations-b", type=_positive_int, default=60)
+    learn.add_argument("--iterations-a", type=_positive_int, default=40)
+    learn.add_argument("--samples-a", type=_positive_int, default=1, help="1: the paper's protocol")
+    learn.add_argument("--sigma-w-a", type=_nonneg_float, default=5.0)
+    learn.add_argument("--iterations-b", type=_positive_int, default=40)
     learn.add_argument("--samples-b", type=_positive_int, default=15)
     learn.add_argument("--conditions-b", type=_positive_int, default=16)
     learn.add_argument("--sigma-w-b", type=_nonneg_float, default=2.0)
-    learn.add_argument("--sigma-kappa", type=_nonneg_float, default=5.0)
-    learn.add_argument("--sigma-delta", type=_nonneg_float, default=1.0)
+    learn.add_argument("--sigma-kappa", type=_nonneg_float, default=20.0)
+    learn.add_argument("--sigma-delta", type=_nonneg_float, default=4.0)
     learn.add_argument("--noise-scale", type=_nonneg_float, default=1.0,
                        help="phase b's perturbation as a multiple of the paper's stds (0.01 m, 0.1 m/s)")
     learn.add_argument("--coupling-init", choices=["hand", "zero"], default="hand")
+    learn.add_argument("--reuse-history-b", action="store_true",
+                       help="phase b: importance sampling over the whole history (default: this iteration's rollouts "
+                            "only; under perturbed starts old rollouts that were lucky on their draw dominate)")
     learn.add_argument("--checkpoint-every", type=_positive_int, default=10)
     learn.add_argument("--resume", action="store_true", help="continue from the run folder's checkpoints")
     learn.add_argument("--host-devices", type=_positive_int, default=None)
@@ -120,18 +125,10 @@ def main(argv=None) -> int:
 
 
 def cmd_make_demo(args) -> int:
-    import mjx_ballcup  # noqa: F401
-    sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "experiments"))
     from mjx_ballcup import demonstration as demo_lib
-    from mjx_ballcup import env as env_lib
 
-    env = env_lib.load()
-    params, history = demo_lib.search(env, iterations=args.iterations, population=args.population, seed=args.seed)
-    demo = demo_lib.record(env, params, seed=args.seed)
-    demo.meta.update(search=dict(iterations=args.iterations, population=args.population, seed=args.seed,
-                                 history=history))
-    os.makedirs(os.path.dirname(os.path.abspath(args.out)) or ".", exist_ok=True)
-    demo_lib.save(args.out, demo)
+    demo = demo_lib.make(args.out, iterations=args.iterations, population=args.population, seed=args.seed,
+                         miss_range=tuple(args.miss_range), command="mjx-ballcup " + " ".join(sys.argv[1:]))
     print(f"wrote {args.out}; ball in cup with the kinematic cup: {demo.meta['ball_in_cup']}")
     return 0
 
@@ -187,21 +184,21 @@ def cmd_learn(args) -> int:
         demo = demo_lib.load(args.demo)
         weights, prim = pipeline.imitate(coupled, demo)
         traj, sig = learn.nominal_rollout(env, coupled, coupling.PolicyParams(weights, prim), args.horizon)
-        print(f"imitation: first nominal attempt return {float(sig.ret):.3g}, ball in cup: {bool(sig.success)}")
+        imitation_success = bool(sig.success)
+        print(f"imitation: first nominal attempt return {float(sig.ret):.3g}, ball in cup: {imitation_success}")
         s = learn.PhaseSettings(args.iterations_a, args.samples_a, 1, args.sigma_w_a, 0.0, 0.0, 0.0, 0.0)
         params_a, info = learn.run_phase("a", args.out, env, coupled, weights, prim, s,
                                          sharding=_sharding(args.samples_a + 1), **common)
         traj, sig = learn.nominal_rollout(env, coupled, params_a, args.horizon)
         np.savez(os.path.join(args.out, "phase_a", "nominal.npz"),
                  **{k: np.asarray(v) for k, v in traj._asdict().items() if v is not None})
-        info.update(imitation_success=bool(sig.success), final_nominal_success=bool(sig.success),
+        info.update(imitation_success=imitation_success, final_nominal_success=bool(sig.success),
                     final_nominal_return=float(sig.ret))
         summary["phase_a"] = info
         print(f"phase (a): nominal success {bool(sig.success)} after {info['trials']} trials")
     if args.phase in ("b", "both"):
         path = os.path.join(args.out, "phase_a", "policy.npz")
         coupled_a, params_a, _ = pipeline.load_policy(path)
-        nominal = os.path.join(args.out, "phase_a", "nominal.npz")
         traj, sig = learn.nominal_rollout(env, coupled_a, params_a, args.horizon)
         if not bool(sig.success):
             print("warning: phase (a)'s policy does not catch the ball on the nominal start; ybar is fitted to a "
@@ -209,11 +206,11 @@ def cmd_learn(args) -> int:
         prim = pipeline.refit_ybar(coupled_a, params_a.primitive, traj)
         weights = pipeline.coupling_variant(coupled_a, prim, params_a.weights, args.coupling_init)
         s = learn.PhaseSettings(args.iterations_b, args.samples_b, args.conditions_b, args.sigma_w_b,
-                                args.sigma_kappa, args.sigma_delta, 0.01 * args.noise_scale, 0.1 * args.noise_scale)
+                                args.sigma_kappa, args.sigma_delta, 0.01 * args.noise_scale, 0.1 * args.noise_scale,
+                                reuse_history=args.reuse_history_b)
         params_b, info = learn.run_phase("b", args.out, env, coupled_a, weights, prim, s,
                                          sharding=_sharding((args.samples_b + 1) * args.conditions_b), **common)
         summary["phase_b"] = info
-        del nominal
     with open(sum_path, "w") as f:
         json.dump(summary, f, indent=1)
     print(f"wrote {args.out}/summary.json")

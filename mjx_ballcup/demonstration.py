@@ -8,7 +8,7 @@ cup's home through 4 via points at 0.4, 0.8, 1.2 and 1.6 s, then held; its 8 off
 are searched by a cross-entropy method (C MuJoCo, ``mujoco.rollout`` on all cores) that scores the
 ball's passage through the rim plane (the task's reward), its ending inside the cup, and keeps the cup
 within the arm's comfortable reach. The shipped demonstration is the best *near miss* the search met
-(the ball comes down 3-6 cm from the cup's centre, "next to the cup"), see :func:`search`. It is
+(the ball comes down 6-10 cm from the cup's centre, "next to the cup"), see :func:`search`. It is
 recorded as a motion-capture system would: the cup's actual (not commanded) position and the ball's,
 at 120 Hz, with 0.3 mm Gaussian marker noise.
 
@@ -179,12 +179,12 @@ def score(env: env_lib.BallCup, cup, ball):
 
 
 def search(env: env_lib.BallCup, *, iterations: int = 20, population: int = 400, elite: int = 40, seed: int = 0,
-           limit: float = 0.25, select: str = "near_miss", log=print):
+           limit: float = 0.25, select: str = "near_miss", miss_range=(0.06, 0.10), log=print):
     """Cross-entropy search for the 8 spline numbers. Returns (params (8,), history list of dicts).
 
     ``select="best"`` returns the best path found (the ball lands in the cup). ``select="near_miss"``
     (the default, the shipped demonstration) returns, among all candidates of the search, the best one
-    whose ball passes the rim plane downward 3 to 6 cm from the cup's centre and does not end inside:
+    whose ball passes the rim plane downward ``miss_range`` (m) from the cup's centre and does not end inside:
     a teacher who swings the ball up well and just misses, like the first attempts the paper's robot
     made after imitation. Imitation then gives a primitive that misses, and learning has to fix it.
     """
@@ -213,7 +213,7 @@ def search(env: env_lib.BallCup, *, iterations: int = 20, population: int = 400,
             dist = np.sqrt(np.sum((cup[:, 1:, :2] - ball[:, 1:, :2]) ** 2, axis=-1))
             first = np.where(crossed.any(1), np.argmax(crossed, axis=1), 0)
             miss = dist[np.arange(len(cand)), first]
-            ok = crossed.any(1) & ~inside & (miss > 0.03) & (miss < 0.06)
+            ok = crossed.any(1) & ~inside & (miss > miss_range[0]) & (miss < miss_range[1])
             for i in np.flatnonzero(ok):
                 if s[i] > near_score:
                     near_score, near_params = float(s[i]), cand[i].copy()
@@ -229,7 +229,7 @@ def search(env: env_lib.BallCup, *, iterations: int = 20, population: int = 400,
             f"in cup {100 * row['success_rate']:5.1f} % of candidates, {row['seconds']:.1f} s")
     if select == "near_miss":
         if near_params is None:
-            raise RuntimeError("the search found no near miss (3-6 cm); run more iterations or another seed")
+            raise RuntimeError(f"the search found no near miss in {miss_range} m; run more iterations or another seed")
         return near_params, history
     return best_params, history
 
@@ -276,3 +276,44 @@ def load(path: str | None = None) -> DemoData:
     validate(time_, cup, num_dofs=3, name=f"{path} (cup)")
     validate(time_, ball, num_dofs=3, name=f"{path} (ball)")
     return DemoData(time=time_, cup=cup, ball=ball, meta=meta)
+
+
+def make(out: str, *, iterations: int = 15, population: int = 400, elite: int = 40, seed: int = 0,
+         select: str = "near_miss", miss_range=(0.06, 0.10), command: str = "", log=print) -> DemoData:
+    """Search, record and write a demonstration: ``out`` (.npz), a markdown note and a figure beside it."""
+    env = env_lib.load()
+    params, history = search(env, iterations=iterations, population=population, elite=elite, seed=seed,
+                             select=select, miss_range=miss_range, log=log)
+    demo = record(env, params, seed=seed)
+    demo.meta.update(search=dict(iterations=iterations, population=population, elite=elite, seed=seed,
+                                 select=select, miss_range=list(miss_range), history=history))
+    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+    save(out, demo)
+    stem = os.path.splitext(out)[0]
+    with open(stem + ".md", "w") as f:
+        shown = {k: v for k, v in demo.meta.items() if k != "search"}
+        f.write(__doc__.strip() + "\n\n## This file\n\n```\n" + json.dumps(shown, indent=1) + "\n```\n\n"
+                + (f"Made with: `{command}`; " if command else "") + "the search history is in the .npz meta.\n")
+    plot(stem + ".png", demo)
+    return demo
+
+
+def plot(path: str, demo: DemoData) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 4, figsize=(16, 3.6))
+    ax[0].plot(demo.cup[:, 0], demo.cup[:, 2], label="cup")
+    ax[0].plot(demo.ball[:, 0], demo.ball[:, 2], label="ball")
+    ax[0].set(xlabel="x (m)", ylabel="z (m)", title="demonstration, x-z plane")
+    ax[0].set_aspect("equal", adjustable="datalim")
+    ax[0].legend()
+    for k, n in enumerate("xyz"):
+        ax[k + 1].plot(demo.time, demo.cup[:, k], label="cup")
+        ax[k + 1].plot(demo.time, demo.ball[:, k], label="ball")
+        ax[k + 1].set(xlabel="time (s)", ylabel=f"{n} (m)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

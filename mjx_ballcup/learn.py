@@ -35,6 +35,7 @@ class PhaseSettings:
     sigma_delta: float
     pos_std: float
     vel_std: float
+    reuse_history: bool = True
 
 
 def write_metrics_csv(path, metrics: dict, rollouts_per_iteration: int):
@@ -51,7 +52,8 @@ def run_phase(name, out, env, coupled, weights, primitive, settings: PhaseSettin
               checkpoint_every, resume, sharding, log=print):
     folder = os.path.join(out, f"phase_{name}")
     os.makedirs(folder, exist_ok=True)
-    lcfg = train.LearnConfig(num_samples=settings.samples, num_conditions=settings.conditions, horizon=horizon)
+    lcfg = train.LearnConfig(num_samples=settings.samples, num_conditions=settings.conditions, horizon=horizon,
+                             reuse_history=settings.reuse_history)
     problem, theta0 = train.make_problem(env, coupled, primitive, weights, lcfg)
     iteration, pcfg = train.make_iteration(problem, lcfg, sharding=sharding)
     hp = train.hyper_params(settings.sigma_w, settings.sigma_kappa, settings.sigma_delta, settings.pos_std,

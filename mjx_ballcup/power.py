@@ -34,6 +34,7 @@ class PowerConfig:
     num_dims: int  # D, length of the flat parameter vector
     num_samples: int  # rollouts (exploration samples) per iteration
     buffer_size: int = 10  # K, best rollouts kept for importance sampling
+    reuse_history: bool = True  # False: the buffer holds only this iteration's best K (no importance sampling)
 
     def __post_init__(self):
         if self.num_dims < 1 or self.num_samples < 1 or self.buffer_size < 1:
@@ -98,8 +99,9 @@ def tell(config: PowerConfig, state: PowerState, samples: jax.Array, log_ret: ja
       log_ret: (num_samples,) their log-returns (-inf for a zero return; NaN is treated as -inf).
     """
     log_ret = jnp.where(jnp.isnan(log_ret), -jnp.inf, log_ret)
+    old_lr = state.buffer_log_ret if config.reuse_history else jnp.full_like(state.buffer_log_ret, -jnp.inf)
     theta = jnp.concatenate([state.buffer_theta, samples])
-    lr = jnp.concatenate([state.buffer_log_ret, log_ret])
+    lr = jnp.concatenate([old_lr, log_ret])
     best, idx = jax.lax.top_k(lr, config.buffer_size)
     best_theta = theta[idx]
     any_valid = jnp.isfinite(best[0])

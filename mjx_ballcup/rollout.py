@@ -154,7 +154,7 @@ def map_batch(single_fn, *args, sharding: jax.sharding.NamedSharding | None = No
 
     The batch is split over the devices of ``sharding`` with ``shard_map`` (one shard per device), and
     each device runs its shard as a ``vmap`` if it holds at most ``chunk_size`` instances, else as a
-    ``lax.map`` over vmapped chunks of ``chunk_size``. Measured on this 2-core CPU: a vmap of 512 per
+    ``lax.map`` over equal vmapped chunks of at most ``chunk_size``. Measured on this 2-core CPU: a vmap of 512 per
     device on 2 host devices never finished (all threads idle), while chunks of 256 run; one device
     ran 1024 in one vmap. Results equal the plain vmap (chunking changes no arithmetic per instance).
     """
@@ -162,9 +162,8 @@ def map_batch(single_fn, *args, sharding: jax.sharding.NamedSharding | None = No
         b = jax.tree.leaves(xs)[0].shape[0]
         if b <= chunk_size:
             return jax.vmap(single_fn)(*xs)
-        if b % chunk_size:
-            raise ValueError(f"a per-device batch of {b} is not a multiple of chunk_size={chunk_size}")
-        return jax.lax.map(lambda x: single_fn(*x), xs, batch_size=chunk_size)
+        chunk = max(c for c in range(1, chunk_size + 1) if b % c == 0)  # equal chunks, at most chunk_size
+        return jax.lax.map(lambda x: single_fn(*x), xs, batch_size=chunk)
 
     if sharding is None or sharding.mesh.size == 1:
         return local(*args)

@@ -38,6 +38,7 @@ class LearnConfig:
     buffer_size: int = 10  # K best rollouts of the history reused by importance sampling
     horizon: int = 200  # control steps (2 s at 100 Hz)
     chunk_size: int = 256  # per-device rollouts vmapped at once (see rollout.map_batch)
+    reuse_history: bool = True  # importance sampling over the whole history (False: this iteration only)
 
     def __post_init__(self):
         for name in ("num_samples", "num_conditions", "buffer_size", "horizon", "chunk_size"):
@@ -115,7 +116,7 @@ def evaluate_fn(problem: Problem, sharding=None, chunk_size: int = 256):
 def make_iteration(problem: Problem, config: LearnConfig, sharding=None):
     """Return ``iteration(state, hp) -> (state, IterationMetrics)``, pure; jit it (or scan it)."""
     pcfg = power.PowerConfig(num_dims=problem.group.size, num_samples=config.num_samples,
-                             buffer_size=config.buffer_size)
+                             buffer_size=config.buffer_size, reuse_history=config.reuse_history)
     evaluate = evaluate_fn(problem, sharding, config.chunk_size)
     s, p = config.num_samples, config.num_conditions
     group = jnp.asarray(problem.group)

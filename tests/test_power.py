@@ -103,3 +103,12 @@ def test_config_and_shape_errors():
         power.PowerConfig(num_dims=0, num_samples=1)
     with pytest.raises(ValueError, match="shape"):
         power.init(CFG, jnp.zeros(4))
+
+
+def test_without_history_only_this_iteration_counts():
+    cfg = power.PowerConfig(num_dims=3, num_samples=4, buffer_size=3, reuse_history=False)
+    state = power.init(cfg, jnp.zeros(3))
+    state, _ = power.tell(cfg, state, jnp.ones((4, 3)), jnp.log(jnp.array([0.9, 0.9, 0.9, 0.9])))
+    samples = jnp.array([[2.0, 0, 0], [0, 2.0, 0], [0, 0, 2.0], [1.0, 1.0, 1.0]])
+    new, _ = power.tell(cfg, state, samples, jnp.log(jnp.array([0.0, 0.01, 0.0, 0.0])))
+    np.testing.assert_allclose(np.asarray(new.mean), [0.0, 2.0, 0.0])  # the old 0.9s are forgotten
