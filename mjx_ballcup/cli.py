@@ -143,9 +143,7 @@ def _sharding(batch):
 
 
 def cmd_learn(args) -> int:
-    import dataclasses
 
-    import jax
     import numpy as np
 
     from mjx_ballcup import coupling, dmp, learn, pipeline
@@ -361,7 +359,7 @@ def plot_paths(path, traj, env, title="", max_lines=16):
     for b in range(min(max_lines, cup.shape[0])):
         axes[0].plot(cup[b, :, 0], cup[b, :, 2], "C0", lw=1, alpha=0.7)
         axes[0].plot(ball[b, :, 0], ball[b, :, 2], "C1", lw=0.8, alpha=0.6)
-        for k, name in enumerate("xyz"):
+        for k in range(3):
             axes[k + 1].plot(t, cup[b, :, k], "C0", lw=1, alpha=0.7)
             axes[k + 1].plot(t, ball[b, :, k], "C1", lw=0.8, alpha=0.6)
     axes[0].set(xlabel="x (m)", ylabel="z (m)", title="paths in the x-z plane (cup blue, ball orange)")

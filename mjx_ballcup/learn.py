@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import json
 import os
 import time
 
@@ -19,9 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_ballcup import coupling, dmp, pipeline, train
-from mjx_ballcup import demonstration as demo_lib
-from mjx_ballcup import env as env_lib
+from mjx_ballcup import coupling, pipeline, train
 from mjx_ballcup import rollout as rollout_lib
 
 
