@@ -91,9 +91,6 @@ class KinematicCup:
         xml = kinematic_cup_xml().replace("CUP_HOME", " ".join(f"{v:.6f}" for v in env.cup_home_pos))
         m = mujoco.MjModel.from_xml_string(xml)
         self.model = m
-        self.cup_site = m.site("cup").id
-        self.rim_site = m.site("rim").id
-        self.ball_site = m.site("ball").id
         self.ball_qpos = m.jnt_qposadr[m.body("ball").jntadr[0]]
         d = mujoco.MjData(m)
         d.qpos[self.ball_qpos:self.ball_qpos + 3] = env.nominal_qpos[env.ball_qpos:env.ball_qpos + 3]

@@ -212,7 +212,7 @@ def circle_policy(env: env_lib.BallCup, radius: float = 0.05, period: float = 1.
     def step_fn(s, obs, params):
         r = radius * params
         t = obs.time
-        # starts at home with zero velocity? no: a circle centred at home - (r, 0, 0), started at home
+        # a circle centred at home - (r, 0, 0), through home at t = 0
         pos = home + r * jnp.array([jnp.cos(w * t) - 1.0, 0.0, jnp.sin(w * t)])
         vel = r * w * jnp.array([-jnp.sin(w * t), 0.0, jnp.cos(w * t)])
         acc = -r * w**2 * jnp.array([jnp.cos(w * t), 0.0, jnp.sin(w * t)])

@@ -15,7 +15,6 @@ checkpoints); both give identical results for the same key, because iteration k 
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import time
 from typing import Callable, NamedTuple
@@ -260,15 +259,3 @@ def run_loop(iteration_jit, state: LearnerState, hp: HyperParams, num_iterations
         if checkpoint_dir and checkpoint_every and ((it + 1) % checkpoint_every == 0 or it + 1 == num_iterations):
             save_checkpoint(checkpoint_dir, it + 1, state, {k: np.stack(v) for k, v in history.items()})
     return state, {k: np.stack(v) if v else np.zeros((0,)) for k, v in history.items()}
-
-
-def config_dict(**parts) -> dict:
-    out = {}
-    for name, part in parts.items():
-        if dataclasses.is_dataclass(part):
-            out[name] = json.loads(json.dumps(dataclasses.asdict(part), default=float))
-        elif isinstance(part, tuple) and hasattr(part, "_asdict"):
-            out[name] = {k: np.asarray(v).tolist() for k, v in part._asdict().items()}
-        else:
-            out[name] = part
-    return out
