@@ -161,6 +161,29 @@ def hand_tuned(config: CoupledConfig, primitive: Primitive, w, *, kp: float = 20
     return weights._replace(kappa=jnp.asarray(kappa), delta=jnp.asarray(delta))
 
 
+def parameter_log_basis(config: CoupledConfig, primitive: Primitive, horizon: int) -> jax.Array:
+    """log W_j(t) (horizon, D) for the time-varying PoWER update, in the order of :func:`flatten`.
+
+    Each weight w_ik acts through the forcing kernel psi_i, each kappa_jkd and delta_jkd through the coupling
+    kernel psihat_j; W is the diagonal of phi phi^T / phi^T phi of those kernels at control step t
+    (phase z(t) of the cup primitive's tau), see :func:`mjx_ballcup.power.kernel_log_basis`.
+    """
+    from mjx_ballcup import power
+
+    t = jnp.arange(horizon, dtype=jnp.float32) * config.control_dt
+    z = dmp.phase(config.dmp, primitive.cup.tau, t)
+    lw = power.kernel_log_basis(jax.vmap(lambda zz: dmp.log_kernels(config.dmp, zz))(z))  # (T, N)
+    if config.num_coupling_kernels == 1:
+        lc = jnp.zeros((horizon, 1), jnp.float32)
+    else:
+        lc = power.kernel_log_basis(jax.vmap(lambda zz: dmp.log_kernels(config.coupling_dmp, zz))(z))
+    k, dy = config.dmp.num_dofs, config.external_dims
+    w_part = jnp.broadcast_to(lw[:, :, None], (horizon, config.dmp.num_kernels, k))
+    c_part = jnp.broadcast_to(lc[:, :, None, None], (horizon, config.num_coupling_kernels, k, dy))
+    return jnp.concatenate([w_part.reshape(horizon, -1), c_part.reshape(horizon, -1),
+                            c_part.reshape(horizon, -1)], axis=1)
+
+
 def flatten(weights: CoupledWeights):
     """Flat-vector view: (vector (D,), unflatten function, group index per entry (D,) int)."""
     vec, unravel = jax.flatten_util.ravel_pytree(weights)

@@ -100,6 +100,12 @@ def kernels(config: DMPConfig, z, centers=None, widths=None):
     return jax.nn.softmax(logits)
 
 
+def log_kernels(config: DMPConfig, z):
+    """log psi(z) of :func:`kernels`, finite also where psi underflows."""
+    centers, widths = config.centers_widths()
+    return jax.nn.log_softmax(-jnp.asarray(widths) * (z - jnp.asarray(centers)) ** 2)
+
+
 def forcing(config: DMPConfig, w, z):
     """f(z) = sum_i psi_i(z) w_i z, shape (K,) (eq. 8)."""
     return (kernels(config, z) @ w) * z

@@ -203,6 +203,7 @@ class TaskSignals(NamedTuple):
     rewards: jax.Array  # (T,) r_t, non-zero only where the ball crossed the rim plane downward
     ret: jax.Array  # () mean reward over the episode (0 for a diverged rollout)
     log_ret: jax.Array  # () log of ret computed without underflow (-inf when ret is exactly 0)
+    log_rewards: jax.Array  # (T,) log(r_t / T) without underflow (-inf where r_t = 0): sums to log_ret
     success: jax.Array  # () bool, the ball ends inside the cup (False for a diverged rollout)
     diverged: jax.Array  # () bool, non-finite state, absurd speed, or the ball centre inside a wall
 
@@ -244,6 +245,8 @@ def task_signals(env: BallCup, cup_pos, cup_rot, ball_pos, ball_vel, alpha=10000
     rewards = jnp.where(diverged, 0.0, rewards)
     ret = jnp.mean(rewards)
     log_r = jnp.where(crossed & ~diverged, -alpha * dist2, -jnp.inf)
-    log_ret = jax.nn.logsumexp(log_r) - jnp.log(rewards.shape[0])
+    log_r = log_r - jnp.log(rewards.shape[0])
+    log_ret = jax.nn.logsumexp(log_r)
     log_ret = jnp.where(jnp.any(crossed) & ~diverged, log_ret, -jnp.inf)
-    return TaskSignals(rewards=rewards, ret=ret, log_ret=log_ret, success=inside & ~diverged, diverged=diverged)
+    return TaskSignals(rewards=rewards, ret=ret, log_ret=log_ret, log_rewards=log_r, success=inside & ~diverged,
+                       diverged=diverged)

@@ -112,3 +112,117 @@ def test_without_history_only_this_iteration_counts():
     samples = jnp.array([[2.0, 0, 0], [0, 2.0, 0], [0, 0, 2.0], [1.0, 1.0, 1.0]])
     new, _ = power.tell(cfg, state, samples, jnp.log(jnp.array([0.0, 0.01, 0.0, 0.0])))
     np.testing.assert_allclose(np.asarray(new.mean), [0.0, 2.0, 0.0])  # the old 0.9s are forgotten
+
+
+# ------------------------------------------------------------------------------- time-varying update
+
+
+def _numpy_time_varying(mean, samples, rewards, basis):
+    """theta_j + sum_i eps_ij sum_t W_j(t) Q_i(t) / sum_i sum_t W_j(t) Q_i(t), Q_i(t) = sum_{s>=t} r_i(s)."""
+    q = np.cumsum(rewards[:, ::-1], axis=1)[:, ::-1]  # (S, T)
+    a = q @ basis  # (S, D)
+    eps = samples - mean
+    return mean + (a * eps).sum(0) / a.sum(0)
+
+
+def test_time_varying_update_equals_the_formula():
+    rng = np.random.default_rng(0)
+    cfg = power.PowerConfig(num_dims=4, num_samples=5, buffer_size=5)
+    mean = rng.normal(size=4).astype(np.float32)
+    samples = (mean + rng.normal(size=(5, 4))).astype(np.float32)
+    rewards = rng.uniform(size=(5, 6)) * (rng.uniform(size=(5, 6)) < 0.5)
+    rewards[:, 0] += 0.01  # every rollout earns something
+    basis = rng.uniform(0.05, 1.0, size=(6, 4))
+    log_q = power.time_varying_log_q(jnp.log(jnp.asarray(rewards, jnp.float32)), jnp.log(jnp.asarray(basis)))
+    new, _ = power.tell(cfg, power.init(cfg, mean), jnp.asarray(samples), jnp.log(jnp.asarray(rewards.sum(1))),
+                        log_q)
+    np.testing.assert_allclose(np.asarray(new.mean), _numpy_time_varying(mean, samples, rewards, basis),
+                               rtol=1e-5, atol=1e-6)
+
+
+def test_time_varying_gives_no_credit_for_rewards_before_a_parameter_acted():
+    cfg = power.PowerConfig(num_dims=2, num_samples=2, buffer_size=2)
+    basis = jnp.log(jnp.array([[1.0, 0.0], [0.0, 1.0]]))  # parameter 0 acts at t=0, parameter 1 at t=1
+    samples = jnp.array([[1.0, 1.0], [-1.0, -1.0]])
+    log_r = jnp.log(jnp.array([[0.5, 0.0], [0.0, 0.2]]))  # rollout 0 earns at t=0, rollout 1 at t=1
+    log_q = power.time_varying_log_q(log_r, basis)
+    new, _ = power.tell(cfg, power.init(cfg, jnp.zeros(2)), samples, jax.nn.logsumexp(log_r, axis=1), log_q)
+    # parameter 0 acted before both rewards: weights 0.5, 0.2; parameter 1 only before rollout 1's reward
+    np.testing.assert_allclose(np.asarray(new.mean), [(0.5 - 0.2) / 0.7, -1.0], rtol=1e-6)
+
+
+def test_time_varying_with_a_final_reward_and_flat_basis_is_the_episodic_update():
+    cfg = power.PowerConfig(num_dims=3, num_samples=4, buffer_size=6)
+    state = power.init(cfg, jnp.zeros(3))
+    samples = power.ask(jax.random.key(1), cfg, state, power.PowerParams(sigma=jnp.ones(3)))
+    log_ret = jnp.array([-300.0, -120.0, -150.0, -np.inf])  # underflows in linear space
+    log_r = jnp.full((4, 7), -jnp.inf).at[:, -1].set(log_ret)
+    log_q = power.time_varying_log_q(log_r, jnp.zeros((7, 3)))
+    a, _ = power.tell(cfg, state, samples, log_ret)
+    b, _ = power.tell(cfg, state, samples, log_ret, log_q)
+    np.testing.assert_allclose(np.asarray(b.mean), np.asarray(a.mean), rtol=1e-5, atol=1e-6)
+    # P initial conditions per sample: Q(t) is their mean
+    log_q_p = power.time_varying_log_q(jnp.stack([log_r, log_r - 2.0], axis=1), jnp.zeros((7, 3)))
+    np.testing.assert_allclose(np.asarray(log_q_p - log_q)[1:3], np.log((1 + np.exp(-2.0)) / 2), rtol=1e-5)
+
+
+def test_time_varying_shape_errors():
+    with pytest.raises(ValueError, match="same T"):
+        power.time_varying_log_q(jnp.zeros((2, 5)), jnp.zeros((4, 3)))
+    cfg = power.PowerConfig(num_dims=3, num_samples=2, buffer_size=2)
+    with pytest.raises(ValueError, match="log_q must have shape"):
+        power.tell(cfg, power.init(cfg, jnp.zeros(3)), jnp.zeros((2, 3)), jnp.zeros(2), jnp.zeros((2, 4)))
+
+
+def test_kernel_log_basis_is_the_diagonal_of_the_projection():
+    phi = jnp.array([[0.7, 0.2, 0.1], [0.1, 0.1, 0.8]]) * 0.3  # a common factor (the phase z) cancels
+    w = np.exp(np.asarray(power.kernel_log_basis(jnp.log(phi))))
+    p = np.asarray(phi)
+    expected = np.stack([np.diag(np.outer(r, r) / (r @ r)) for r in p])
+    np.testing.assert_allclose(w, expected, rtol=1e-5)
+
+
+# ------------------------------------------------------------------------------- variance adaptation
+
+
+def test_variance_adaptation_on_hand_made_numbers():
+    cfg = power.PowerConfig(num_dims=3, num_samples=3, buffer_size=3, adapt_variance=True)
+    params = power.PowerParams(sigma=jnp.array([1.0, 0.0, 1.0]), sigma_floor=jnp.float32(0.25),
+                               sigma_rate=jnp.float32(0.5))
+    samples = jnp.array([[0.4, 5.0, 0.01], [-0.2, 5.0, -0.01], [0.1, 5.0, 0.0]])
+    r = np.array([0.5, 0.25, 0.25])
+    state = power.init(cfg, jnp.zeros(3))._replace(sigma_scale=jnp.array([0.5, 1.0, 0.3]))
+    new, m = power.tell(cfg, state, samples, jnp.log(jnp.asarray(r)), params=params)
+    spread2 = r @ np.asarray(samples) ** 2
+    expected0 = np.sqrt(0.5 * 0.5**2 + 0.5 * spread2[0])
+    expected2 = max(np.sqrt(0.5 * 0.3**2 + 0.5 * spread2[2]), 0.25)  # the floor holds
+    # dimension 1 has sigma 0 (frozen): its scale stays
+    np.testing.assert_allclose(np.asarray(new.sigma_scale), [expected0, 1.0, expected2], rtol=1e-5)
+    draws = power.ask(jax.random.key(0), cfg, new, params)
+    assert np.all(np.asarray(draws[:, 1]) == np.asarray(new.mean[1]))
+    with pytest.raises(ValueError, match="needs the PowerParams"):
+        power.tell(cfg, new, samples, jnp.log(jnp.asarray(r)))
+    with pytest.raises(ValueError, match="num_samples >= 2"):
+        power.PowerConfig(num_dims=3, num_samples=1, adapt_variance=True)
+
+
+def _quadratic_error(adapt, seed, iterations=150):
+    cfg = power.PowerConfig(num_dims=5, num_samples=8, buffer_size=10, adapt_variance=adapt)
+    target = jnp.array([0.5, -1.0, 2.0, 0.0, 1.5])
+    params = power.PowerParams(sigma=jnp.full(5, 0.5), sigma_floor=jnp.float32(0.01))
+
+    def iteration(state, key):
+        samples = power.ask(key, cfg, state, params)
+        return power.tell(cfg, state, samples, -jnp.sum((samples - target) ** 2, axis=1), params=params)
+
+    state, m = jax.lax.scan(iteration, power.init(cfg, jnp.zeros(5)),
+                            jax.random.split(jax.random.key(seed), iterations))
+    return float(jnp.linalg.norm(state.mean - target)), np.asarray(m.mean_sigma_scale)
+
+
+def test_variance_adaptation_shrinks_sigma_and_converges_closer():
+    fixed = [_quadratic_error(False, s)[0] for s in range(4)]
+    adapted = [_quadratic_error(True, s) for s in range(4)]
+    assert all(scale[-1] < 0.5 for _, scale in adapted)  # sigma shrank as the policy converged
+    assert all(np.all(scale <= 1.0) and np.all(scale >= 0.01) for _, scale in adapted)
+    assert np.mean([e for e, _ in adapted]) < 0.5 * np.mean(fixed)  # measured: 0.029 vs 0.099
