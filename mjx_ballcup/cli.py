@@ -83,6 +83,12 @@ def build_parser() -> argparse.ArgumentParser:
     learn.add_argument("--reuse-history-b", action="store_true",
                        help="phase b: importance sampling over the whole history (default: this iteration's rollouts "
                             "only; under perturbed starts old rollouts that were lucky on their draw dominate)")
+    learn.add_argument("--time-varying", action="store_true",
+                       help="PoWER's time-varying update in both phases (reward-to-go weighted by kernel activation)")
+    learn.add_argument("--adapt-variance-b", action="store_true",
+                       help="phase b: exploration std follows the return-weighted spread (needs --samples-b >= 2)")
+    learn.add_argument("--sigma-floor", type=_nonneg_float, default=0.1,
+                       help="with --adapt-variance-b: the lowest std, as a fraction of the given one")
     learn.add_argument("--checkpoint-every", type=_positive_int, default=10)
     learn.add_argument("--resume", action="store_true", help="continue from the run folder's checkpoints")
     learn.add_argument("--host-devices", type=_positive_int, default=None)
@@ -154,6 +160,10 @@ def cmd_learn(args) -> int:
         print(f"error: --coupling-kernels ({args.coupling_kernels}) must not exceed --kernels ({args.kernels})",
               file=sys.stderr)
         return 2
+    if args.adapt_variance_b and args.samples_b < 2:
+        print("error: --adapt-variance-b needs --samples-b >= 2 (with one rollout per iteration the adapted std is a "
+              "random walk)", file=sys.stderr)
+        return 2
     os.makedirs(args.out, exist_ok=True)
     settings = {k: v for k, v in vars(args).items() if k not in ("resume", "out", "host_devices")}
     cfg_path = os.path.join(args.out, "config.json")
@@ -184,7 +194,8 @@ def cmd_learn(args) -> int:
         traj, sig = learn.nominal_rollout(env, coupled, coupling.PolicyParams(weights, prim), args.horizon)
         imitation_success = bool(sig.success)
         print(f"imitation: first nominal attempt return {float(sig.ret):.3g}, ball in cup: {imitation_success}")
-        s = learn.PhaseSettings(args.iterations_a, args.samples_a, 1, args.sigma_w_a, 0.0, 0.0, 0.0, 0.0)
+        s = learn.PhaseSettings(args.iterations_a, args.samples_a, 1, args.sigma_w_a, 0.0, 0.0, 0.0, 0.0,
+                                time_varying=args.time_varying)
         params_a, info = learn.run_phase("a", args.out, env, coupled, weights, prim, s,
                                          sharding=_sharding(args.samples_a + 1), **common)
         traj, sig = learn.nominal_rollout(env, coupled, params_a, args.horizon)
@@ -205,7 +216,8 @@ def cmd_learn(args) -> int:
         weights = pipeline.coupling_variant(coupled_a, prim, params_a.weights, args.coupling_init)
         s = learn.PhaseSettings(args.iterations_b, args.samples_b, args.conditions_b, args.sigma_w_b,
                                 args.sigma_kappa, args.sigma_delta, 0.01 * args.noise_scale, 0.1 * args.noise_scale,
-                                reuse_history=args.reuse_history_b)
+                                reuse_history=args.reuse_history_b, time_varying=args.time_varying,
+                                adapt_variance=args.adapt_variance_b, sigma_floor=args.sigma_floor)
         params_b, info = learn.run_phase("b", args.out, env, coupled_a, weights, prim, s,
                                          sharding=_sharding((args.samples_b + 1) * args.conditions_b), **common)
         summary["phase_b"] = info

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import functools
 import os
 import time
 
@@ -33,6 +34,9 @@ class PhaseSettings:
     pos_std: float
     vel_std: float
     reuse_history: bool = True
+    time_varying: bool = False
+    adapt_variance: bool = False
+    sigma_floor: float = 0.1
 
 
 def write_metrics_csv(path, metrics: dict, rollouts_per_iteration: int):
@@ -50,11 +54,12 @@ def run_phase(name, out, env, coupled, weights, primitive, settings: PhaseSettin
     folder = os.path.join(out, f"phase_{name}")
     os.makedirs(folder, exist_ok=True)
     lcfg = train.LearnConfig(num_samples=settings.samples, num_conditions=settings.conditions, horizon=horizon,
-                             reuse_history=settings.reuse_history)
+                             reuse_history=settings.reuse_history, time_varying=settings.time_varying,
+                             adapt_variance=settings.adapt_variance)
     problem, theta0 = train.make_problem(env, coupled, primitive, weights, lcfg)
     iteration, pcfg = train.make_iteration(problem, lcfg, sharding=sharding)
     hp = train.hyper_params(settings.sigma_w, settings.sigma_kappa, settings.sigma_delta, settings.pos_std,
-                            settings.vel_std)
+                            settings.vel_std, sigma_floor=settings.sigma_floor)
     state = train.init_learner(pcfg, theta0, jax.random.fold_in(jax.random.key(seed), ord(name)))
     if sharding is not None:  # the learner state is replicated over the devices the rollouts use
         rep = jax.sharding.NamedSharding(sharding.mesh, jax.sharding.PartitionSpec())
@@ -84,8 +89,14 @@ def run_phase(name, out, env, coupled, weights, primitive, settings: PhaseSettin
                         final_mean_policy_success=float(succ[-1]) if len(succ) else None)
 
 
-def nominal_rollout(env, coupled, params, horizon):
+@functools.lru_cache(maxsize=8)
+def _single_rollout(env, coupled, horizon):
+    """One jitted single rollout per (task, primitive structure, horizon): compiled once, reused."""
     rcfg = rollout_lib.RolloutConfig(control_dt=coupled.control_dt, horizon=horizon)
-    ro = jax.jit(rollout_lib.make_rollout(env, coupling.make_policy(coupled), rcfg))
-    traj, _ = ro(params, env.mjx_data0)
+    return jax.jit(rollout_lib.make_rollout(env, coupling.make_policy(coupled), rcfg))
+
+
+def nominal_rollout(env, coupled, params, horizon, data0=None):
+    """One rollout of ``params`` from the nominal start (or ``data0``); returns (Trajectory, TaskSignals)."""
+    traj, _ = _single_rollout(env, coupled, horizon)(params, env.mjx_data0 if data0 is None else data0)
     return traj, rollout_lib.signals(env, traj)

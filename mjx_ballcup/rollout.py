@@ -18,7 +18,8 @@ CupTarget)``. One rollout is written for one instance; batches are a ``vmap`` at
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable, NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -54,11 +55,15 @@ class RolloutConfig:
     control_dt: float = 0.01  # s, policy and OSC rate (100 Hz)
     horizon: int = 200  # control steps (2 s at 100 Hz)
     record_qpos: bool = False  # also return qpos per control step (for rendering)
+    unroll: int = 1  # lax.scan unroll of the control loop (benchmarks/NOTES.md: no gain on this CPU)
+    reuse_kinematics: bool = True  # False: a full mjx.step after the OSC's kinematics (benchmark baseline)
 
     def substeps(self, env: env_lib.BallCup) -> int:
         n = self.control_dt / env.timestep
         if self.horizon < 2:
             raise ValueError(f"horizon must be at least 2 control steps, got {self.horizon}")
+        if self.unroll < 1:
+            raise ValueError(f"unroll must be >= 1, got {self.unroll}")
         if round(n) < 1 or abs(n - round(n)) > 1e-6:
             raise ValueError(f"control_dt={self.control_dt} must be a positive multiple of the model's "
                              f"timestep {env.timestep}")
@@ -120,12 +125,15 @@ def make_rollout(env: env_lib.BallCup, policy: Policy, config: RolloutConfig = R
 
     def control_step(carry, _, params, gains):
         d, pstate = carry
-        d = position_velocity_stage(m, d)
-        kin = osc.cup_kinematics(env, m, d)
-        obs = observe(env, d, kin)
+        dk = position_velocity_stage(m, d)
+        kin = osc.cup_kinematics(env, m, dk)
+        obs = observe(env, dk, kin)
         pstate, target = policy.step_fn(pstate, obs, params)
-        tau = osc.osc_torque(env, kin, d.qpos[:n], d.qvel[:n], target, gains)
-        d = finish_step(m, d.replace(ctrl=tau))
+        tau = osc.osc_torque(env, kin, dk.qpos[:n], dk.qvel[:n], target, gains)
+        if config.reuse_kinematics:  # the step continues from the stage the OSC already computed
+            d = finish_step(m, dk.replace(ctrl=tau))
+        else:
+            d = mjx.step(m, d.replace(ctrl=tau))
         if substeps > 1:
             d = jax.lax.fori_loop(0, substeps - 1, lambda _, x: mjx.step(m, x), d)
         rec = Trajectory(time=obs.time, cup_pos=obs.cup_pos, cup_vel=obs.cup_vel, cup_rot=kin.rot,
@@ -138,7 +146,7 @@ def make_rollout(env: env_lib.BallCup, policy: Policy, config: RolloutConfig = R
         obs0 = observe(env, d, osc.cup_kinematics(env, m, d))
         pstate = policy.init_fn(params, obs0)
         (d, _), traj = jax.lax.scan(lambda c, x: control_step(c, x, params, gains), (data0, pstate), None,
-                                    length=config.horizon)
+                                    length=config.horizon, unroll=config.unroll)
         return traj, d
 
     return rollout

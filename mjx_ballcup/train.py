@@ -17,7 +17,8 @@ from __future__ import annotations
 import dataclasses
 import os
 import time
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -38,15 +39,26 @@ class LearnConfig:
     horizon: int = 200  # control steps (2 s at 100 Hz)
     chunk_size: int = 256  # per-device rollouts vmapped at once (see rollout.map_batch)
     reuse_history: bool = True  # importance sampling over the whole history (False: this iteration only)
+    eval_conditions: int = 0  # E > 0: the mean policy runs on E fresh perturbed starts (0: on the P above)
+    time_varying: bool = False  # PoWER's time-varying update: reward-to-go weighted by kernel activation
+    adapt_variance: bool = False  # exploration std follows the return-weighted spread (power module doc)
 
     def __post_init__(self):
         for name in ("num_samples", "num_conditions", "buffer_size", "horizon", "chunk_size"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.eval_conditions < 0:
+            raise ValueError(f"eval_conditions must be >= 0, got {self.eval_conditions}")
 
     @property
     def rollouts_per_iteration(self) -> int:
+        """Trials (exploration rollouts) per iteration; the mean policy's rollouts are not counted."""
         return self.num_samples * self.num_conditions
+
+    @property
+    def batch_size(self) -> int:
+        """All rollouts of one iteration: the trials plus the mean policy's."""
+        return self.rollouts_per_iteration + (self.eval_conditions or self.num_conditions)
 
 
 class HyperParams(NamedTuple):
@@ -56,11 +68,14 @@ class HyperParams(NamedTuple):
     pos_std: jax.Array  # () std of the ball's initial x, y offset, m
     vel_std: jax.Array  # () std of the ball's initial x, y velocity, m/s
     alpha: jax.Array = jnp.float32(10000.0)  # () reward sharpness
+    sigma_floor: jax.Array = jnp.float32(0.1)  # () with adapt_variance: lowest sigma, as a fraction of sigma
 
 
-def hyper_params(sigma_w=1.0, sigma_kappa=0.0, sigma_delta=0.0, pos_std=0.0, vel_std=0.0, alpha=1e4):
+def hyper_params(sigma_w=1.0, sigma_kappa=0.0, sigma_delta=0.0, pos_std=0.0, vel_std=0.0, alpha=1e4,
+                 sigma_floor=0.1):
     return HyperParams(sigma=jnp.array([sigma_w, sigma_kappa, sigma_delta], jnp.float32),
-                       pos_std=jnp.float32(pos_std), vel_std=jnp.float32(vel_std), alpha=jnp.float32(alpha))
+                       pos_std=jnp.float32(pos_std), vel_std=jnp.float32(vel_std), alpha=jnp.float32(alpha),
+                       sigma_floor=jnp.float32(sigma_floor))
 
 
 class LearnerState(NamedTuple):
@@ -77,6 +92,7 @@ class IterationMetrics(NamedTuple):
     diverged: jax.Array  # () number of diverged rollouts
     all_zero: jax.Array  # () bool: no positive return in the buffer, theta did not move
     best_log_return: jax.Array  # () best log-return in the buffer
+    sigma_scale: jax.Array  # () mean exploration std relative to the given one (1 without adapt_variance)
 
 
 class Problem(NamedTuple):
@@ -88,6 +104,7 @@ class Problem(NamedTuple):
     unravel: Callable
     group: np.ndarray  # (D,) group index per parameter (0 w, 1 kappa, 2 delta)
     rollout_fn: Callable
+    log_basis: jax.Array  # (horizon, D) kernel activation per parameter, for the time-varying update
 
 
 def make_problem(env, coupled: coupling.CoupledConfig, primitive: coupling.Primitive,
@@ -95,7 +112,8 @@ def make_problem(env, coupled: coupling.CoupledConfig, primitive: coupling.Primi
     vec, unravel, group = coupling.flatten(weights)
     rcfg = rollout_lib.RolloutConfig(control_dt=coupled.control_dt, horizon=config.horizon)
     ro = rollout_lib.make_rollout(env, coupling.make_policy(coupled), rcfg)
-    return Problem(env, coupled, primitive, unravel, group, ro), vec
+    log_basis = coupling.parameter_log_basis(coupled, primitive, config.horizon)
+    return Problem(env, coupled, primitive, unravel, group, ro, log_basis), vec
 
 
 def evaluate_fn(problem: Problem, sharding=None, chunk_size: int = 256):
@@ -115,31 +133,40 @@ def evaluate_fn(problem: Problem, sharding=None, chunk_size: int = 256):
 def make_iteration(problem: Problem, config: LearnConfig, sharding=None):
     """Return ``iteration(state, hp) -> (state, IterationMetrics)``, pure; jit it (or scan it)."""
     pcfg = power.PowerConfig(num_dims=problem.group.size, num_samples=config.num_samples,
-                             buffer_size=config.buffer_size, reuse_history=config.reuse_history)
+                             buffer_size=config.buffer_size, reuse_history=config.reuse_history,
+                             adapt_variance=config.adapt_variance)
     evaluate = evaluate_fn(problem, sharding, config.chunk_size)
     s, p = config.num_samples, config.num_conditions
     group = jnp.asarray(problem.group)
 
     def iteration(state: LearnerState, hp: HyperParams):
         key = jax.random.fold_in(state.key, state.power.iteration)
-        k_explore, k_init = jax.random.split(key)
-        sigma = hp.sigma[group]
-        samples = power.ask(k_explore, pcfg, state.power, power.PowerParams(sigma=sigma))  # (S, D)
+        k_explore, k_init, k_eval = jax.random.split(key, 3)
+        pparams = power.PowerParams(sigma=hp.sigma[group], sigma_floor=hp.sigma_floor)
+        samples = power.ask(k_explore, pcfg, state.power, pparams)  # (S, D)
         task = env_lib.TaskParams(alpha=hp.alpha, pos_std=hp.pos_std, vel_std=hp.vel_std)
-        data = jax.vmap(lambda k: env_lib.reset(k, problem.env, task))(jax.random.split(k_init, p))
-        thetas = jnp.concatenate([samples, state.power.mean[None]])  # (S + 1, D)
-        th = jnp.repeat(thetas, p, axis=0)  # (S + 1) * P, sample-major
-        dd = jax.tree.map(lambda a: jnp.tile(a, (s + 1,) + (1,) * (a.ndim - 1)), data)
+        starts = lambda k, n: jax.vmap(lambda kk: env_lib.reset(kk, problem.env, task))(jax.random.split(k, n))
+        data = starts(k_init, p)
+        th = jnp.repeat(samples, p, axis=0)  # S * P, sample-major
+        dd = jax.tree.map(lambda a: jnp.tile(a, (s,) + (1,) * (a.ndim - 1)), data)
+        e = config.eval_conditions or p
+        de = starts(k_eval, e) if config.eval_conditions else data  # the mean policy's starts
+        th = jnp.concatenate([th, jnp.broadcast_to(state.power.mean, (e,) + state.power.mean.shape)])
+        dd = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), dd, de)
         sig = evaluate(th, dd, hp.alpha)
-        log_ret = sig.log_ret.reshape(s + 1, p)
-        sample_log_ret = jax.nn.logsumexp(log_ret[:s], axis=1) - jnp.log(p)  # log of the mean over P
-        new_power, pm = power.tell(pcfg, state.power, samples, sample_log_ret)
-        ret = sig.ret.reshape(s + 1, p)
-        succ = sig.success.reshape(s + 1, p)
+        mean_sig = jax.tree.map(lambda a: a[s * p:], sig)
+        sig = jax.tree.map(lambda a: a[: s * p], sig)
+        sample_log_ret = jax.nn.logsumexp(sig.log_ret.reshape(s, p), axis=1) - jnp.log(p)  # log mean over P
+        log_q = None
+        if config.time_varying:
+            log_r = sig.log_rewards.reshape(s, p, -1)
+            log_q = power.time_varying_log_q(log_r, problem.log_basis)
+        new_power, pm = power.tell(pcfg, state.power, samples, sample_log_ret, log_q, pparams)
         metrics = IterationMetrics(
-            mean_return=ret[:s].mean(), max_return=ret[:s].max(), success_rate=succ[:s].mean(),
-            mean_policy_return=ret[s].mean(), mean_policy_success=succ[s].mean(),
-            diverged=jnp.sum(sig.diverged), all_zero=pm.all_zero, best_log_return=pm.best_log_ret)
+            mean_return=sig.ret.mean(), max_return=sig.ret.max(), success_rate=sig.success.mean(),
+            mean_policy_return=mean_sig.ret.mean(), mean_policy_success=mean_sig.success.mean(),
+            diverged=jnp.sum(sig.diverged) + jnp.sum(mean_sig.diverged), all_zero=pm.all_zero,
+            best_log_return=pm.best_log_ret, sigma_scale=pm.mean_sigma_scale)
         new_state = LearnerState(power=new_power, key=state.key)
         if sharding is not None:  # the learner state stays replicated, so the step's signature is stable
             rep = jax.sharding.NamedSharding(sharding.mesh, jax.sharding.PartitionSpec())
@@ -147,6 +174,29 @@ def make_iteration(problem: Problem, config: LearnConfig, sharding=None):
         return new_state, metrics
 
     return iteration, pcfg
+
+
+def run_seeds(iteration, states: LearnerState, hp: HyperParams, num_iterations: int, *, sharding=None,
+              batched_hp: bool = False):
+    """Independent runs (seeds, and hyper-parameters when ``batched_hp``) as ONE program: a vmap of
+    :func:`run_scan` over the leading axis of ``states`` (and ``hp``).
+
+    With ``sharding`` (a :func:`mjx_ballcup.rollout.batch_sharding`) the runs are split over its devices
+    with ``shard_map``, each device running its share as a vmap; the number of runs must divide evenly.
+    Build ``iteration`` without a sharding of its own, and with a ``chunk_size`` such that runs per device
+    x chunk_size stays within what one device vmaps well (see :func:`mjx_ballcup.rollout.map_batch`).
+    """
+    fn = jax.vmap(lambda st, h: run_scan(iteration, st, h, num_iterations), in_axes=(0, 0 if batched_hp else None))
+    n = 1 if sharding is None else sharding.mesh.size
+    if n == 1:
+        return fn(states, hp)
+    runs = jax.tree.leaves(states)[0].shape[0]
+    if runs % n:
+        raise ValueError(f"{runs} runs do not split over {n} devices")
+    spec = jax.sharding.PartitionSpec(*sharding.mesh.axis_names)
+    rep = jax.sharding.PartitionSpec()
+    return jax.shard_map(fn, mesh=sharding.mesh, in_specs=(spec, spec if batched_hp else rep), out_specs=spec,
+                         check_vma=False)(states, hp)
 
 
 def init_learner(pcfg: power.PowerConfig, theta0, key) -> LearnerState:

@@ -39,10 +39,17 @@ def test_bad_arguments_get_a_clear_message(argv, message, capsys):
 def test_learn_evaluate_plot_end_to_end_with_tiny_sizes(tmp_path, capsys):
     out = tmp_path / "learn"
     common = ["--out", str(out), "--iterations-a", "2", "--samples-a", "1", "--iterations-b", "2",
-              "--samples-b", "1", "--conditions-b", "2", "--checkpoint-every", "1"]
+              "--samples-b", "2", "--conditions-b", "2", "--checkpoint-every", "1", "--time-varying",
+              "--adapt-variance-b", "--sigma-floor", "0.3"]
     assert cli.main(["learn", "--phase", "both"] + common) == 0
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["phase_a"]["trials"] == 2 and summary["phase_b"]["trials"] == 4
+    assert summary["phase_a"]["trials"] == 2 and summary["phase_b"]["trials"] == 8
+    # the time-varying update and variance adaptation ran in phase b: sigma shrank, never below the floor
+    import csv
+
+    with open(out / "phase_b" / "metrics.csv") as f:
+        scale = [float(r["sigma_scale"]) for r in csv.DictReader(f)]
+    assert len(scale) == 2 and all(0.3 - 1e-6 <= x <= 1.0 for x in scale) and min(scale) < 1.0
     for f in ("config.json", "phase_a/policy.npz", "phase_a/metrics.csv", "phase_b/policy.npz", "phase_b/metrics.csv"):
         assert (out / f).exists(), f
     printed = capsys.readouterr().out
@@ -70,3 +77,5 @@ def test_learn_and_evaluate_errors(tmp_path, capsys):
     assert cli.main(["learn", "--out", str(tmp_path / "r3"), "--demo", str(tmp_path / "nodemo.npz")]) == 2
     assert "no demonstration file" in capsys.readouterr().err
     assert cli.main(["plot", "--run", str(tmp_path)]) == 2
+    assert cli.main(["learn", "--out", str(tmp_path / "r4"), "--adapt-variance-b", "--samples-b", "1"]) == 2
+    assert "--samples-b >= 2" in capsys.readouterr().err

@@ -131,3 +131,24 @@ def test_wilson_interval():
     lo, hi = pipeline.wilson_interval(50, 100)
     assert lo < 0.5 < hi and abs((hi - lo) - 0.192) < 0.01
     assert pipeline.wilson_interval(0, 10)[0] == 0.0 and pipeline.wilson_interval(10, 10)[1] == 1.0
+
+
+def test_kernel_activation_basis_of_the_problem(setup, env):
+    s = setup
+    lcfg = train.LearnConfig(num_samples=3, num_conditions=2, horizon=HORIZON, time_varying=True, adapt_variance=True)
+    problem, theta0 = train.make_problem(env, s["problem"].coupled, s["problem"].primitive,
+                                         s["problem"].unravel(s["theta0"]), lcfg)
+    assert problem.log_basis.shape == (HORIZON, theta0.size)
+    n = s["problem"].coupled.dmp.num_kernels
+    m = s["problem"].coupled.num_coupling_kernels
+    basis = np.exp(np.asarray(problem.log_basis))
+    # within a group, W sums to at most 1 over the kernels at every step (the diagonal of a projection)
+    w_block = basis[:, : n * 3].reshape(HORIZON, n, 3)
+    assert np.all(w_block.sum(1) <= 1.0 + 1e-5) and np.all(w_block.sum(1) > 0.2)
+    # early kernels act early, late ones late: the activation peaks move forward in time
+    peaks = w_block[:, :, 0].argmax(0)
+    assert np.all(np.diff(peaks) >= 0) and peaks[0] == 0
+    kappa = basis[:, n * 3 : n * 3 + m * 9].reshape(HORIZON, m, 3, 3)
+    np.testing.assert_array_equal(kappa[:, :, 0, 0], kappa[:, :, 2, 1])  # the same kernel for every k, d
+    iteration, pcfg = train.make_iteration(problem, lcfg)
+    assert pcfg.adapt_variance  # (the compiled iteration with both options runs in tests/test_cli.py)
