@@ -1,5 +1,11 @@
 """The plain reference a user would write without this project: C MuJoCo stepped from Python, with the
-same operational-space law in NumPy (mj_step1 -> OSC -> mj_step2, then the remaining substeps)."""
+same coupled motor primitive and operational-space law in NumPy (float64), one rollout at a time.
+
+Per control step (100 Hz): mj_step1 (kinematics, velocities) -> observe the cup and ball -> coupled DMP
+step -> OSC torque on C MuJoCo's own Jacobians, Jdot, mass matrix and bias -> mj_step2, then the
+remaining physics substeps with mj_step. The equations are those of mjx_ballcup.dmp / coupling / osc,
+written again here from their docstrings (not by calling the package's JAX code).
+"""
 
 from __future__ import annotations
 
@@ -48,6 +54,95 @@ def closed_loop_rollout(env, qpos, qvel, target_fn, horizon, substeps, gains):
         cup[k] = d.site_xpos[env.cup_site]
         ball[k] = d.site_xpos[env.ball_site]
         d.ctrl[:] = osc_numpy(env, m, d, *target_fn(d.time), gains)
+        mujoco.mj_step2(m, d)
+        for _ in range(substeps - 1):
+            mujoco.mj_step(m, d)
+    return cup, ball
+
+
+class CoupledPrimitiveNP:
+    """The perceptually coupled DMP of mjx_ballcup.coupling in NumPy (semi-implicit Euler, float64).
+
+    Built from a :class:`mjx_ballcup.coupling.CoupledConfig` and ``PolicyParams`` (converted once).
+    """
+
+    def __init__(self, coupled, params):
+        f = lambda a: np.asarray(a, np.float64)  # noqa: E731
+        cfg = coupled.dmp
+        self.alpha_h, self.alpha_g, self.beta_g = cfg.alpha_h, cfg.alpha_g, cfg.beta_g
+        self.c, self.h = (f(a) for a in cfg.centers_widths())
+        self.m = coupled.num_coupling_kernels
+        self.cc, self.ch = (f(a) for a in coupled.coupling_dmp.centers_widths())
+        self.dt, self.substeps = coupled.control_dt, coupled.substeps
+        wts, prim = params.weights, params.primitive
+        self.w, self.kappa, self.delta = f(wts.w), f(wts.kappa), f(wts.delta)
+        self.cup = dict(start=f(prim.cup.start), goal=f(prim.cup.goal), amp=f(prim.cup.amp), tau=float(prim.cup.tau))
+        self.ybar = dict(
+            start=f(prim.ybar.start),
+            goal=f(prim.ybar.goal),
+            amp=f(prim.ybar.amp),
+            tau=float(prim.ybar.tau),
+            w=f(prim.ybar.w),
+        )
+
+    @staticmethod
+    def _kernels(z, c, h):
+        logits = -h * (z - c) ** 2
+        e = np.exp(logits - logits.max())
+        return e / e.sum()
+
+    def _step(self, p, w, x, v, t, extra):
+        h = self.dt / self.substeps
+        vdot0 = None
+        for _ in range(self.substeps):
+            z = np.exp(-p["tau"] * self.alpha_h * t)
+            fz = (self._kernels(z, self.c, self.h) @ w) * z + extra
+            vdot = (
+                p["tau"] * self.alpha_g * (self.beta_g * (p["goal"] - x) - v)
+                + p["tau"] * ((p["goal"] - p["start"]) + p["amp"]) * fz
+            )
+            vdot0 = vdot if vdot0 is None else vdot0
+            v = v + h * vdot
+            x = x + h * p["tau"] * v
+            t = t + h
+        return x, v, t, vdot0
+
+    def reset(self):
+        self.x, self.v, self.t = self.cup["start"].copy(), np.zeros(3), 0.0
+        self.yx, self.yv, self.yt = self.ybar["start"].copy(), np.zeros(self.ybar["start"].shape), 0.0
+
+    def step(self, y, ydot):
+        """Target (pos, vel, acc) at the start of this control step, given y = ball - cup and its velocity."""
+        z = np.exp(-self.cup["tau"] * self.alpha_h * self.t)
+        psi = np.ones(1) if self.m == 1 else self._kernels(z, self.cc, self.ch)
+        ybar, ybardot = self.yx, self.ybar["tau"] * self.yv
+        extra = np.einsum("j,jkd->kd", psi, self.kappa) @ (y - ybar) + np.einsum("j,jkd->kd", psi, self.delta) @ (
+            ydot - ybardot
+        )
+        pos, vel = self.x.copy(), self.cup["tau"] * self.v
+        self.x, self.v, self.t, vdot = self._step(self.cup, self.w, self.x, self.v, self.t, extra)
+        self.yx, self.yv, self.yt, _ = self._step(self.ybar, self.ybar["w"], self.yx, self.yv, self.yt, 0.0)
+        return pos, vel, self.cup["tau"] * vdot
+
+
+def coupled_rollout(env, primitive: CoupledPrimitiveNP, qpos, qvel, horizon, substeps, gains):
+    """One closed-loop rollout of the coupled primitive. Returns cup and ball positions (T, 3)."""
+    m = env.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:] = qpos
+    d.qvel[:] = qvel
+    primitive.reset()
+    cup, ball = np.zeros((horizon, 3)), np.zeros((horizon, 3))
+    jp = np.zeros((3, m.nv))
+    b = env.ball_dof
+    for k in range(horizon):
+        mujoco.mj_step1(m, d)
+        cup[k] = d.site_xpos[env.cup_site]
+        ball[k] = d.site_xpos[env.ball_site]
+        mujoco.mj_jacSite(m, d, jp, None, env.cup_site)
+        cup_vel = jp[:, :7] @ d.qvel[:7]
+        target = primitive.step(ball[k] - cup[k], d.qvel[b : b + 3] - cup_vel)
+        d.ctrl[:] = osc_numpy(env, m, d, *target, gains)
         mujoco.mj_step2(m, d)
         for _ in range(substeps - 1):
             mujoco.mj_step(m, d)
