@@ -8,33 +8,65 @@ import sys
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SCRIPTS = ["experiments/make_demonstration.py", "experiments/reproduce.py", "benchmarks/rollouts_per_second.py",
-           "benchmarks/make_table.py"]
+SCRIPTS = [
+    "experiments/make_demonstration.py",
+    "experiments/reproduce.py",
+    "experiments/render_video.py",
+    "benchmarks/rollouts_per_second.py",
+    "benchmarks/power_iteration.py",
+    "benchmarks/optimisations.py",
+    "benchmarks/run_all.py",
+]
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
 def test_help(script):
-    out = subprocess.run([sys.executable, os.path.join(ROOT, script), "--help"], capture_output=True, text=True,
-                         timeout=120)
+    out = subprocess.run(
+        [sys.executable, os.path.join(ROOT, script), "--help"], capture_output=True, text=True, timeout=120
+    )
     assert out.returncode == 0 and "usage" in out.stdout.lower()
 
 
-@pytest.mark.parametrize("script, args", [
-    ("experiments/reproduce.py", ["--out", "x", "--seeds-a", "0"]),
-    ("benchmarks/rollouts_per_second.py", ["--out", "x", "--batch-sizes", "0"]),
-    ("experiments/make_demonstration.py", ["--iterations", "0"]),
-])
+@pytest.mark.parametrize(
+    "script, args",
+    [
+        ("experiments/reproduce.py", ["--out", "x", "--seeds", "0"]),
+        ("experiments/reproduce.py", ["--out", "x", "--sweep", "-1"]),
+        ("experiments/render_video.py", ["--policy", "p.npz", "--out", "x", "--every", "0"]),
+        ("benchmarks/rollouts_per_second.py", ["--out", "x", "--batch-sizes", "0"]),
+        ("benchmarks/power_iteration.py", ["--out", "x", "--samples", "0"]),
+        ("benchmarks/optimisations.py", ["--out", "x", "--batch", "0"]),
+        ("experiments/make_demonstration.py", ["--iterations", "0"]),
+    ],
+)
 def test_bad_arguments(script, args):
-    out = subprocess.run([sys.executable, os.path.join(ROOT, script)] + args, capture_output=True, text=True,
-                         timeout=120)
+    out = subprocess.run(
+        [sys.executable, os.path.join(ROOT, script)] + args, capture_output=True, text=True, timeout=120
+    )
     assert out.returncode == 2 and "error" in out.stderr
 
 
 def test_make_demonstration_tiny(tmp_path):
     path = tmp_path / "demo.npz"
-    out = subprocess.run([sys.executable, os.path.join(ROOT, "experiments/make_demonstration.py"), "--out", str(path),
-                          "--iterations", "2", "--population", "16", "--elite", "4", "--select", "best"],
-                         capture_output=True, text=True, timeout=300)
+    out = subprocess.run(
+        [
+            sys.executable,
+            os.path.join(ROOT, "experiments/make_demonstration.py"),
+            "--out",
+            str(path),
+            "--iterations",
+            "2",
+            "--population",
+            "16",
+            "--elite",
+            "4",
+            "--select",
+            "best",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert out.returncode == 0, out.stderr[-2000:]
     from mjx_ballcup import demonstration as demo_lib
 
@@ -42,3 +74,126 @@ def test_make_demonstration_tiny(tmp_path):
     assert len(demo.time) == 240 and demo.meta["search"]["population"] == 16
     assert (tmp_path / "demo.md").exists() and (tmp_path / "demo.png").exists()
     assert json.loads(json.dumps(demo.meta))["rate_hz"] == 120.0
+
+
+def test_reproduce_tiny_with_video(tmp_path):
+    out = tmp_path / "r"
+    args = [
+        "--out",
+        str(out),
+        "--seeds",
+        "2",
+        "--iterations-a",
+        "2",
+        "--iterations-a-batched",
+        "1",
+        "--samples-a-batched",
+        "2",
+        "--iterations-b",
+        "1",
+        "--samples-b",
+        "2",
+        "--conditions-b",
+        "2",
+        "--iterations-b-paper",
+        "1",
+        "--samples-b-paper",
+        "2",
+        "--monitor-b",
+        "2",
+        "--robust-seeds",
+        "0",
+        "--eval-num",
+        "4",
+        "--per-seed-num",
+        "4",
+        "--sweep",
+        "0",
+        "2",
+    ]
+    res = subprocess.run(
+        [sys.executable, os.path.join(ROOT, "experiments/reproduce.py")] + args,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    assert res.returncode == 0, res.stderr[-3000:]
+    for f in (
+        "phase_a.csv",
+        "phase_b.csv",
+        "eval.json",
+        "per_seed.json",
+        "summary.json",
+        "report.md",
+        "learning_curves_a.png",
+        "learning_curves_b.png",
+        "trajectories.png",
+        "trajectories.npz",
+        "robustness.png",
+        "policy_b_best.npz",
+    ):
+        assert (out / f).exists(), f
+    summary = json.loads((out / "summary.json").read_text())
+    assert (
+        set(summary["phase_a"]) == {"paper", "batched"}
+        and len(summary["phase_a"]["paper"]["trials_to_first_success"]) == 2
+    )
+    rows = json.loads((out / "eval.json").read_text())["rows"]
+    assert {(r["coupling"], r["noise_scale"]) for r in rows} == {
+        (c, s) for c in ("none", "hand", "learned") for s in (0, 2)
+    }
+    assert all(r["n"] == 4 and 0 <= r["ci95"][0] <= r["success_rate"] <= r["ci95"][1] <= 1 for r in rows)
+    report = (out / "report.md").read_text()
+    assert "Against the paper" in report and "Bar of issue 5" not in report  # x1 is not in this sweep
+    # the video: made where OpenGL exists, else a clean skip that says why
+    assert (out / "catch.gif").exists() or "no OpenGL" in (out / "catch_skipped.txt").read_text()
+
+
+def test_render_video_skips_cleanly_without_opengl(tmp_path):
+    env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}
+    env["MJX_BALLCUP_GL_BACKENDS"] = "none-such"
+    res = subprocess.run(
+        [
+            sys.executable,
+            os.path.join(ROOT, "experiments/render_video.py"),
+            "--policy",
+            "nope.npz",
+            "--out",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=env,
+    )
+    assert res.returncode == 0 and "no OpenGL platform" in res.stdout
+    assert "none-such" in (tmp_path / "catch_skipped.txt").read_text()
+
+
+def test_benchmarks_run_all_quick(tmp_path):
+    res = subprocess.run(
+        [sys.executable, os.path.join(ROOT, "benchmarks/run_all.py"), "--out", str(tmp_path), "--quick"],
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    assert res.returncode == 0, res.stderr[-3000:]
+    rps = json.loads((tmp_path / "rollouts_per_second.json").read_text())
+    kinds = {r["kind"] for r in rps["rows"]}
+    assert {"mjx_physics", "c_rollout", "mjx_closed_loop", "numpy_closed_loop", "mjx_horizon"} <= kinds
+    agree = next(r for r in rps["rows"] if r["kind"] == "numpy_closed_loop")["agreement"]
+    assert agree["max_cup_diff_m"] < 1e-3  # the NumPy/C reference runs the same closed loop
+    assert "cpu_model" in rps["meta"] or rps["meta"]["machine"]
+    pw = json.loads((tmp_path / "power_iteration.json").read_text())["rows"]
+    assert pw[0]["batch"] == 4 and pw[0]["seconds_median"] > 0
+    op = json.loads((tmp_path / "optimisations.json").read_text())["rows"]
+    assert [r["variant"] for r in op] == ["baseline"] and not op[0].get("failed")
+    assert op[0]["env_steps_per_s"] > 0 and op[0]["max_ball_diff_to_converged_c_m"] >= 0
+    for f in (
+        "rollouts_per_second.md",
+        "rollouts_per_second.png",
+        "power_iteration.md",
+        "optimisations.md",
+        "summary.md",
+    ):
+        assert (tmp_path / f).exists(), f
