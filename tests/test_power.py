@@ -225,4 +225,6 @@ def test_variance_adaptation_shrinks_sigma_and_converges_closer():
     adapted = [_quadratic_error(True, s) for s in range(4)]
     assert all(scale[-1] < 0.5 for _, scale in adapted)  # sigma shrank as the policy converged
     assert all(np.all(scale <= 1.0) and np.all(scale >= 0.01) for _, scale in adapted)
-    assert np.mean([e for e, _ in adapted]) < 0.5 * np.mean(fixed)  # measured: 0.029 vs 0.099
+    print(f"mean final distance to the optimum: adapted {np.mean([e for e, _ in adapted]):.3f}, "
+          f"fixed sigma {np.mean(fixed):.3f}")
+    assert np.mean([e for e, _ in adapted]) < 0.5 * np.mean(fixed)

@@ -183,7 +183,8 @@ def test_benchmarks_run_all_quick(tmp_path):
     assert {"mjx_physics", "c_rollout", "mjx_closed_loop", "numpy_closed_loop", "mjx_horizon"} <= kinds
     agree = next(r for r in rps["rows"] if r["kind"] == "numpy_closed_loop")["agreement"]
     assert agree["max_cup_diff_m"] < 1e-3  # the NumPy/C reference runs the same closed loop
-    assert "cpu_model" in rps["meta"] or rps["meta"]["machine"]
+    meta = rps["meta"]  # every row comes with the machine, versions and settings
+    assert meta["devices"] and meta["jax"] and meta["mujoco"] and meta["settings"]["horizon"] == 10
     pw = json.loads((tmp_path / "power_iteration.json").read_text())["rows"]
     assert pw[0]["batch"] == 4 and pw[0]["seconds_median"] > 0
     op = json.loads((tmp_path / "optimisations.json").read_text())["rows"]
