@@ -74,7 +74,7 @@ def contact_agreement(mujoco, np, jax, env, steps=500):
     iterations, tolerance 1e-10). Returns (max |ball_MJX - ball_C converged|, max |ball_C at the env's
     solver settings - ball_C converged|): the second says how much of the first is the solver setting
     itself rather than MJX."""
-    from mujoco import mjx
+    from mjx_ballcup.physics.mjx import mjx
 
     qpos, qvel = env.nominal_qpos.copy(), env.nominal_qvel.copy()
     qpos[env.ball_qpos : env.ball_qpos + 3] = env.cup_home_pos + np.array([0.012, -0.008, 0.05])
@@ -124,7 +124,7 @@ def run_variant(name, args):
     import mujoco
     import numpy as np
 
-    from mjx_ballcup import coupling, dmp, pipeline
+    from mjx_ballcup import coupling, dmp, experiment
     from mjx_ballcup import demonstration as demo_lib
     from mjx_ballcup import env as env_lib
     from mjx_ballcup import rollout as rollout_lib
@@ -132,25 +132,25 @@ def run_variant(name, args):
     solver = dict(newton_1_4=(1, 4), newton_2_4=(2, 4), newton_8_16=(8, 16)).get(name)
     env = env_lib.load(solver_iterations=solver[0], ls_iterations=solver[1]) if solver else env_lib.load()
     coupled = coupling.CoupledConfig(dmp=dmp.DMPConfig(num_kernels=91), num_coupling_kernels=11)
-    weights, prim = pipeline.imitate(coupled, demo_lib.load())
+    weights, prim = experiment.imitate(coupled, demo_lib.load())
     params = coupling.PolicyParams(coupling.hand_tuned(coupled, prim, weights.w), prim)
     rcfg = rollout_lib.RolloutConfig(
         control_dt=coupled.control_dt,
         horizon=args.horizon,
         unroll={"unroll_2": 2, "unroll_4": 4}.get(name, 1),
-        reuse_kinematics=name != "kinematics_twice",
     )
-    ro = rollout_lib.make_rollout(env, coupling.make_policy(coupled), rcfg)
+    ro = env_lib.make_rollout(env, coupling.make_policy(coupled, env_lib.external_variable), rcfg,
+                              reuse_kinematics=name != "kinematics_twice")
 
     def single(d):
         traj, _ = ro(params, d)
-        return rollout_lib.signals(env, traj).ret + traj.cup_pos[-1].sum()
+        return env_lib.signals(env, traj).ret + traj.cup_pos[-1].sum()
 
     b = args.batch
     n = min(args.host_devices, len(jax.devices()))
     n = n if b % n == 0 else 1
     shard = rollout_lib.batch_sharding(n)
-    task = env_lib.TaskParams(pos_std=0.01, vel_std=0.1)
+    task = env_lib.noise(1.0)
     make = jax.jit(
         lambda k: jax.vmap(lambda kk: env_lib.reset(kk, env, task))(jax.random.split(k, b)), out_shardings=shard
     )
@@ -178,7 +178,7 @@ def run_variant(name, args):
         devices=n,
         compile_s=compile_s,
         seconds=sec,
-        env_steps_per_s=b * args.horizon * rcfg.substeps(env) / sec,
+        env_steps_per_s=b * args.horizon * round(rcfg.control_dt / env.timestep) / sec,
         rollouts_per_s=b / sec,
         checksum=float(value),
         x64=bool(jax.config.jax_enable_x64),
@@ -273,8 +273,7 @@ def main(argv=None):
                 flush=True,
             )
     os.makedirs(args.out, exist_ok=True)
-    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-    from rollouts_per_second import write_markdown
+    from mjx_ballcup.bench import write_markdown
 
     model = dict(
         collision_pairs="ball x (cup bottom + 8 walls) = 9; arm, torso, floor collide with nothing",

@@ -51,10 +51,10 @@ def main(argv=None):
     import mujoco
     import numpy as np
 
-    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-    from rollouts_per_second import machine_meta, write_markdown
-
-    from mjx_ballcup import coupling, dmp, pipeline, train
+    from mjx_ballcup import config as config_lib
+    from mjx_ballcup import coupling, dmp, experiment, train
+    from mjx_ballcup.bench import machine_meta, write_markdown
+    from mjx_ballcup.strategies import power
     from mjx_ballcup import demonstration as demo_lib
     from mjx_ballcup import env as env_lib
     from mjx_ballcup import rollout as rollout_lib
@@ -62,20 +62,23 @@ def main(argv=None):
     env = env_lib.load()
     meta = machine_meta(jax, mujoco, args)
     coupled = coupling.CoupledConfig(dmp=dmp.DMPConfig(num_kernels=91), num_coupling_kernels=11)
-    weights, prim = pipeline.imitate(coupled, demo_lib.load())
+    weights, prim = experiment.imitate(coupled, demo_lib.load())
     w0 = coupling.hand_tuned(coupled, prim, weights.w)
-    hp = train.hyper_params(2.0, 20.0, 4.0, 0.01, 0.1)
+    strategy_cfg = power.Config(sigma=(2.0, 20.0, 4.0), reuse_history=False)
     ndev = min(args.host_devices, len(jax.devices()))
     rows = []
     for s in args.samples:
-        lcfg = train.LearnConfig(
-            num_samples=s, num_conditions=args.conditions, horizon=args.horizon, reuse_history=False
-        )
-        b = lcfg.batch_size
+        phase = config_lib.PhaseConfig(iterations=1, samples=s, conditions=args.conditions, noise_scale=1.0,
+                                       strategy=strategy_cfg)
+        sizes = experiment.sizes(phase)
+        b = sizes.batch_size
         shard = rollout_lib.batch_sharding(ndev) if ndev > 1 and b % ndev == 0 else None
-        problem, theta0 = train.make_problem(env, coupled, prim, w0, lcfg)
-        iteration, pcfg = train.make_iteration(problem, lcfg, sharding=shard)
-        state = train.init_learner(pcfg, theta0, jax.random.key(0))
+        problem, theta0, _ = experiment.make_problem(env, coupled, prim, w0, rollout_lib.RolloutConfig(
+            horizon=args.horizon))
+        strategy = experiment.make_strategy(phase, problem, theta0.size)
+        hp = experiment.hyper_params(strategy, phase, env_lib.ALPHA)
+        iteration = train.make_iteration(problem, sizes, strategy, sharding=shard)
+        state = train.init_learner(strategy, theta0, jax.random.key(0))
         h = hp
         if shard is not None:
             rep = jax.sharding.NamedSharding(shard.mesh, jax.sharding.PartitionSpec())

@@ -6,7 +6,7 @@ Rows, all for the shipped model (every row records its batch, horizon and device
   c_rollout           C MuJoCo ``mujoco.rollout`` on all cores, the same model, torques, batch and steps
   mjx_closed_loop     the coupled DMP (91 kernels, 11 coupling kernels, hand-tuned gains, from the shipped
                       demonstration) + OSC + physics, perturbed starts, batch 1 .. 1024
-  numpy_closed_loop   the plain reference (benchmarks/numpy_reference.py): a Python loop over C MuJoCo with the
+  numpy_closed_loop   the plain reference (benchmarks/reference.py): a Python loop over C MuJoCo with the
                       same coupled DMP and OSC in NumPy, one rollout at a time; its cup and ball paths are
                       compared with MJX's on the same starts (``agreement`` in the JSON)
   mjx_horizon         the closed loop at one batch for several horizons (how time grows with the horizon)
@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import resource
 import subprocess
 import sys
@@ -72,52 +71,6 @@ def parse(argv=None):
     return args
 
 
-def machine_meta(jax, mujoco, args):
-    meta = dict(
-        machine=platform.processor() or platform.machine(),
-        cpu_count=os.cpu_count(),
-        devices=[str(d) for d in jax.devices()],
-        jax=jax.__version__,
-        mujoco=mujoco.__version__,
-        python=platform.python_version(),
-        xla_flags=os.environ.get("XLA_FLAGS", ""),
-        settings={k: v for k, v in vars(args).items() if k != "out"},
-    )
-    try:
-        with open("/proc/cpuinfo") as f:
-            meta["cpu_model"] = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    return meta
-
-
-def write_markdown(out, name, lines) -> None:
-    """``<out>/<name>.md`` from table lines, also printed."""
-    with open(os.path.join(out, f"{name}.md"), "w") as f:
-        f.write("\n".join(lines) + "\n")
-    print("\n".join(lines))
-
-
-def time_compiled(jax, fn, inputs, repeats):
-    """(compile s, best run s, output, XLA buffer bytes) of jit(fn) on inputs, ahead-of-time compiled."""
-    t0 = time.perf_counter()
-    compiled = jax.jit(fn).lower(*inputs).compile()
-    compile_s = time.perf_counter() - t0
-    out = jax.block_until_ready(compiled(*inputs))
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = jax.block_until_ready(compiled(*inputs))
-        times.append(time.perf_counter() - t0)
-    mem = None
-    try:
-        ma = compiled.memory_analysis()
-        mem = int(ma.temp_size_in_bytes + ma.argument_size_in_bytes + ma.output_size_in_bytes)
-    except Exception:  # noqa: BLE001 - not every backend reports it
-        pass
-    return compile_s, min(times), out, mem
-
-
 def main(argv=None):
     args = parse(argv)
     if args.from_json:
@@ -137,19 +90,17 @@ def main(argv=None):
     import jax.numpy as jnp
     import mujoco
     import numpy as np
-    from mujoco import mjx
+    from mjx_ballcup.physics.mjx import mjx
 
     import mjx_ballcup  # noqa: F401  (XLA flags before jax)
-    from mjx_ballcup import coupling, dmp, osc, pipeline
+    from mjx_ballcup import bench, coupling, dmp, experiment, osc, reference
     from mjx_ballcup import demonstration as demo_lib
     from mjx_ballcup import env as env_lib
     from mjx_ballcup import rollout as rollout_lib
 
-    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-    import numpy_reference
 
     env = env_lib.load()
-    meta = machine_meta(jax, mujoco, args)
+    meta = bench.machine_meta(jax, mujoco, args)
     meta.update(
         solver=dict(iterations=int(env.mj_model.opt.iterations), ls_iterations=int(env.mj_model.opt.ls_iterations)),
         sim_dt=env.timestep,
@@ -170,7 +121,7 @@ def main(argv=None):
             flush=True,
         )
 
-    sub = rollout_lib.RolloutConfig().substeps(env)
+    sub = round(rollout_lib.RolloutConfig().control_dt / env.timestep)
     m_c = env.mj_model
     d_hold = mujoco.MjData(m_c)
     d_hold.qpos[:] = env.nominal_qpos
@@ -196,7 +147,7 @@ def main(argv=None):
         n, shard = shard_for(b)
         data = jax.device_put(jax.vmap(lambda k: env_lib.reset(k, env))(jax.random.split(jax.random.key(0), b)), shard)
         fn = lambda d, shard=shard: rollout_lib.map_batch(physics_single, d, sharding=shard)  # noqa: E731
-        c_s, sec, qpos_mjx, mem = time_compiled(jax, fn, (data,), args.repeats)
+        c_s, sec, qpos_mjx, mem = bench.time_compiled(jax, fn, (data,), args.repeats)
         add(
             dict(
                 kind="mjx_physics",
@@ -241,9 +192,9 @@ def main(argv=None):
 
     # ---- the closed loop with the coupled DMP
     coupled = coupling.CoupledConfig(dmp=dmp.DMPConfig(num_kernels=91), num_coupling_kernels=11)
-    weights, prim = pipeline.imitate(coupled, demo_lib.load())
+    weights, prim = experiment.imitate(coupled, demo_lib.load())
     params = coupling.PolicyParams(coupling.hand_tuned(coupled, prim, weights.w), prim)
-    task = env_lib.TaskParams(pos_std=0.01, vel_std=0.1)
+    task = env_lib.noise(1.0)
 
     measured = {}
 
@@ -251,17 +202,17 @@ def main(argv=None):
         if (b, horizon) in measured:  # the same program was timed already in this run
             return measured[(b, horizon)]
         rcfg = rollout_lib.RolloutConfig(control_dt=coupled.control_dt, horizon=horizon)
-        ro = rollout_lib.make_rollout(env, coupling.make_policy(coupled), rcfg)
+        ro = experiment.policy_rollout(env, coupled, rcfg)
 
         def single(d):
             traj, _ = ro(params, d)
-            return traj.cup_pos, traj.ball_pos, rollout_lib.signals(env, traj).success
+            return traj.cup_pos, traj.ball_pos, env_lib.signals(env, traj).success
 
         n, shard = shard_for(b)
         data = jax.vmap(lambda k: env_lib.reset(k, env, task))(jax.random.split(jax.random.key(1), b))
         data = jax.device_put(data, shard)
         fn = lambda d, shard=shard: rollout_lib.map_batch(single, d, sharding=shard)  # noqa: E731
-        c_s, sec, out, mem = time_compiled(jax, fn, (data,), args.repeats)
+        c_s, sec, out, mem = bench.time_compiled(jax, fn, (data,), args.repeats)
         row = dict(
             batch=b,
             horizon=horizon,
@@ -284,13 +235,13 @@ def main(argv=None):
 
     if not args.only_mjx and args.python_loop_rollouts > 0 and first_big is not None:
         data, (cup_m, ball_m, succ_m) = first_big
-        ref = numpy_reference.CoupledPrimitiveNP(coupled, params)
+        ref = reference.CoupledPrimitiveNP(coupled, params)
         gains = osc.OSCGains()
         k = args.python_loop_rollouts
         qpos0, qvel0 = np.asarray(data.qpos, np.float64), np.asarray(data.qvel, np.float64)
         t0 = time.perf_counter()
         results = [
-            numpy_reference.coupled_rollout(env, ref, qpos0[i], qvel0[i], args.horizon, sub, gains) for i in range(k)
+            reference.coupled_rollout(env, ref, qpos0[i], qvel0[i], args.horizon, sub, gains) for i in range(k)
         ]
         sec = time.perf_counter() - t0
         cup_diff = max(float(np.max(np.abs(c - cup_m[i]))) for i, (c, _) in enumerate(results))

@@ -64,24 +64,23 @@ def main(argv=None) -> int:
     import jax
     import numpy as np
 
-    from mjx_ballcup import coupling, pipeline
+    from mjx_ballcup import coupling, experiment
     from mjx_ballcup import env as env_lib
     from mjx_ballcup import rollout as rollout_lib
 
     try:
-        coupled, params, _ = pipeline.load_policy(args.policy)
-    except pipeline.PolicyFileError as exc:
+        coupled, params, _ = experiment.load_policy(args.policy)
+    except experiment.PolicyFileError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     env = env_lib.load()
-    weights = pipeline.coupling_variant(coupled, params.primitive, params.weights, args.coupling)
+    weights = experiment.coupling_variant(coupled, params.primitive, params.weights, args.coupling)
     params = coupling.PolicyParams(weights, params.primitive)
     key = jax.random.split(jax.random.key(args.seed), args.start_index + 1)[args.start_index]
-    task = env_lib.TaskParams(pos_std=0.01 * args.noise_scale, vel_std=0.1 * args.noise_scale)
-    data0 = env_lib.reset(key, env, task)
-    rcfg = rollout_lib.RolloutConfig(control_dt=coupled.control_dt, horizon=args.horizon, record_qpos=True)
-    traj, _ = jax.jit(rollout_lib.make_rollout(env, coupling.make_policy(coupled), rcfg))(params, data0)
-    sig = rollout_lib.signals(env, traj)
+    data0 = env_lib.reset(key, env, env_lib.noise(args.noise_scale))
+    rcfg = rollout_lib.RolloutConfig(control_dt=coupled.control_dt, horizon=args.horizon)
+    traj, _ = experiment.single_rollout(env, coupled, rcfg)(params, data0)  # the nominal rollouts' program
+    sig = env_lib.signals(env, traj)
     qpos = np.asarray(traj.qpos)[:: args.every]
     frames = render.render_qpos(env.mj_model, qpos, width=args.width, height=args.height)
     fps = 1.0 / (coupled.control_dt * args.every)
@@ -89,7 +88,7 @@ def main(argv=None) -> int:
     times = [f"t={t:.2f}s" for t in np.asarray(traj.time)[:: args.every]]
     render.write_strip(frames, os.path.join(args.out, f"{args.name}_strip.png"), count=8, labels=times)
     info = dict(
-        policy=os.path.abspath(args.policy),
+        policy=os.path.relpath(os.path.abspath(args.policy), os.path.abspath(args.out)),
         coupling=args.coupling,
         noise_scale=args.noise_scale,
         seed=args.seed,

@@ -22,7 +22,11 @@
      wall-clock), Fig. 5 trajectories, success against noise scale, a table against the paper;
   6. the video (experiments/render_video.py in a subprocess; skipped cleanly without OpenGL).
 
-Writes into --out: phase_a.csv, phase_b.csv (protocol, seed, iteration, trials, wall_s, metrics),
+Every learning program is a run folder of its own under --out (a_paper/, a_batched/, b_paper/, b_batched/,
+b_robust/: config.json, meta.json, status.json, phase_x/metrics.csv, policies), run by
+mjx_ballcup.experiment.run_phase; a rerun with the same --out skips the programs that finished and says so.
+Seed s of every program draws from the key of `mjx-ballcup learn --seed s` for its phase.
+Writes into --out: meta.json, phase_a.csv, phase_b.csv (protocol, seed, iteration, trials, wall_s, metrics),
 eval.json, per_seed.json, summary.json, report.md, learning_curves_a.png, learning_curves_b.png,
 trajectories.png/.npz, robustness.png, policy_a_hand.npz (phase b's start), policy_b_best.npz,
 policy_b_robust.npz, catch.gif, catch_strip.png, catch.json.
@@ -37,15 +41,16 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
-import json
 import os
 import subprocess
 import sys
 import time
 
+from mjx_ballcup.paper import TRIALS_PHASE_A, TRIALS_PHASE_B  # noqa: E402  (no jax: light module)
+
 PAPER = dict(
-    trials_a="60-80",
-    trials_b="600-800",
+    trials_a=TRIALS_PHASE_A,
+    trials_b=TRIALS_PHASE_B,
     success_x1="not reported as a rate (robust)",
     success_x2="not reported as a rate",
 )
@@ -97,148 +102,111 @@ def parse(argv):
 
 def main(argv=None):
     args = parse(argv)
-    from mjx_ballcup import _xla
+    import mjx_ballcup
 
-    _xla.set_host_device_count(os.cpu_count() or 1)
+    mjx_ballcup.setup_host_devices()
+
     import jax
-    import jax.numpy as jnp
     import numpy as np
 
-    from mjx_ballcup import coupling, dmp, learn, pipeline, train
+    from mjx_ballcup import config as config_lib
+    from mjx_ballcup import coupling, experiment
     from mjx_ballcup import demonstration as demo_lib
     from mjx_ballcup import env as env_lib
     from mjx_ballcup import rollout as rollout_lib
+    from mjx_ballcup.strategies import power
 
     os.makedirs(args.out, exist_ok=True)
+    experiment.write_meta(args.out, args=vars(args))
     t_all = time.perf_counter()
     ndev = len(jax.devices())
-
-    def seed_sharding(seeds):
-        return rollout_lib.batch_sharding(ndev) if ndev > 1 and seeds % ndev == 0 else None
-
-    def chunk(batch, seeds):  # runs per device x chunk stays within one device's good vmap size (map_batch)
-        sh = seed_sharding(seeds)
-        return max(1, min(batch, 256 // (seeds // (sh.mesh.size if sh else 1))))
-
-    env = env_lib.load()
-    coupled = coupling.CoupledConfig(dmp=dmp.DMPConfig(num_kernels=91), num_coupling_kernels=11)
-    weights, prim = pipeline.imitate(coupled, demo_lib.load())
-    _, sig0 = learn.nominal_rollout(env, coupled, coupling.PolicyParams(weights, prim), 200)
+    base = config_lib.default_config()
+    env = experiment.load_env(base)
+    coupled = experiment.coupled_config(base)
+    weights, prim = experiment.imitate(coupled, demo_lib.load())
+    _, sig0 = experiment.nominal_rollout(env, coupled, coupling.PolicyParams(weights, prim))
     print(f"imitation: nominal attempt ball in cup {bool(sig0.success)}, return {float(sig0.ret):.3g}", flush=True)
     timings = {}
 
-    def seeds_run(problem, lcfg, theta0, hp, iterations, name, seeds):
-        iteration, pcfg = train.make_iteration(problem, lcfg, sharding=None)
-        tag = sum(map(ord, name))  # each program its own seeds
-        keys = jax.vmap(lambda s: jax.random.fold_in(jax.random.key(s), tag))(jnp.arange(seeds))
-        states = jax.vmap(lambda k: train.init_learner(pcfg, theta0, k))(keys)
-        fn = jax.jit(lambda st, h: train.run_seeds(iteration, st, h, iterations, sharding=seed_sharding(seeds)))
-        t0 = time.perf_counter()
-        compiled = fn.lower(states, hp).compile()
-        t_c = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        out, metrics = jax.block_until_ready(compiled(states, hp))
-        t_r = time.perf_counter() - t0
-        rollouts = seeds * iterations * lcfg.batch_size
-        print(
-            f"{name}: {seeds} seeds x {iterations} iterations x {lcfg.rollouts_per_iteration} trials "
-            f"(+{lcfg.batch_size - lcfg.rollouts_per_iteration} mean-policy rollouts): compile {t_c:.1f} s, run "
-            f"{t_r:.1f} s, {rollouts / t_r:.1f} rollouts/s",
-            flush=True,
-        )
-        timings[name] = dict(
-            compile_s=t_c,
-            run_s=t_r,
-            rollouts=rollouts,
-            seeds=seeds,
-            iterations=iterations,
-            trials_per_iteration=lcfg.rollouts_per_iteration,
-            batch_per_iteration=lcfg.batch_size,
-        )
-        return out, jax.device_get(metrics), t_r / iterations
+    def chunk(batch, seeds):  # runs per device x chunk stays within one device's good vmap size (map_batch)
+        per_dev = seeds // ndev if seeds % ndev == 0 else seeds
+        return max(1, min(batch, 256 // max(1, per_dev)))
+
+    def program(name, phase_name, phase_cfg, seeds, weights_, prim_):
+        """One learning program (all seeds as one vmapped program) in its own run folder; skipped if finished."""
+        folder = os.path.join(args.out, name)
+        cfg = dataclasses.replace(base, seeds=seeds, **{f"phase_{phase_name}": phase_cfg})
+        status = experiment.read_json(os.path.join(folder, "status.json"), {}) or {}
+        if status.get("state") == "finished" and experiment.read_json(os.path.join(folder, "config.json")) == \
+                config_lib.to_dict(cfg):
+            print(f"{name}: finished earlier, skipped (delete {folder} to run it again)", flush=True)
+            res = experiment.load_phase_result(folder, phase_name, seeds)
+        else:
+            os.makedirs(folder, exist_ok=True)
+            config_lib.save(cfg, os.path.join(folder, "config.json"))
+            experiment.write_meta(folder)
+            experiment.set_status(folder, "running")
+            res = experiment.run_phase(phase_name, folder, cfg, phase_cfg, env, coupled, weights_, prim_,
+                                       checkpoint_every=0,
+                                       log=lambda m: print(f"{name}: {m}", flush=True))
+            experiment.set_status(folder, "finished", info={phase_name: res.info})
+        m = {k: np.asarray(v).reshape(np.shape(v)[0], -1).T for k, v in res.metrics.items()}  # (seeds, iterations)
+        timings[name] = dict(compile_s=res.info.get("compile_s", 0.0), run_s=float(m["wall_s"][0].sum()),
+                             rollouts=seeds * phase_cfg.iterations * (phase_cfg.samples * phase_cfg.conditions
+                                                                      + (phase_cfg.eval_conditions or
+                                                                         phase_cfg.conditions)),
+                             seeds=seeds, iterations=phase_cfg.iterations)
+        return res, m
 
     rows_csv = {"a": [], "b": []}
+    fields = None
 
-    def record(phase, protocol, metrics, per_iter, sec_per_iter):
-        m = metrics
-        seeds, iters = np.asarray(m.mean_return).shape
-        for s in range(seeds):
+    def record(phase, protocol, m, per_iter):
+        nonlocal fields
+        fields = [k for k in m if k != "wall_s"]
+        seeds, iters = m["mean_return"].shape
+        wall = np.cumsum(m["wall_s"][0])  # measured, per iteration (all seeds together)
+        for s_ in range(seeds):
             for i in range(iters):
-                rows_csv[phase].append(
-                    [protocol, s, i + 1, (i + 1) * per_iter, (i + 1) * sec_per_iter]
-                    + [float(np.asarray(v)[s, i]) for v in m]
-                )
+                rows_csv[phase].append([protocol, s_, i + 1, (i + 1) * per_iter, float(wall[i])]
+                                       + [float(m[k][s_, i]) for k in fields])
 
-    # ---- phase (a), both protocols
     runs = {}
-    for protocol, s, iters, reuse in (
-        ("paper", 1, args.iterations_a, True),
-        ("batched", args.samples_a_batched, args.iterations_a_batched, False),
-    ):
-        lcfg = train.LearnConfig(
-            num_samples=s,
-            num_conditions=1,
-            horizon=200,
-            reuse_history=reuse,
-            time_varying=args.time_varying,
-            chunk_size=chunk(s + 1, args.seeds),
-        )
-        problem_a, theta_a = train.make_problem(env, coupled, prim, weights, lcfg)
-        hp_a = train.hyper_params(sigma_w=args.sigma_w_a)
-        out, m, spi = seeds_run(problem_a, lcfg, theta_a, hp_a, iters, f"a_{protocol}", args.seeds)
-        record("a", protocol, m, s, spi)
-        succ = np.asarray(m.mean_policy_success)  # (seeds, iterations), the deterministic nominal rollout
+    # ---- phase (a), both protocols
+    for protocol, s_, iters, reuse in (("paper", 1, args.iterations_a, True),
+                                       ("batched", args.samples_a_batched, args.iterations_a_batched, False)):
+        ph = config_lib.PhaseConfig(iterations=iters, samples=s_, chunk_size=chunk(s_ + 1, args.seeds),
+                                    strategy=power.Config(sigma=(args.sigma_w_a, 0.0, 0.0), reuse_history=reuse,
+                                                          time_varying=args.time_varying))
+        res, m = program(f"a_{protocol}", "a", ph, args.seeds, weights, prim)
+        record("a", protocol, m, s_)
+        succ = m["mean_policy_success"]  # (seeds, iterations), the deterministic nominal rollout
         first = [int(np.argmax(r >= 1)) + 1 if np.any(r >= 1) else None for r in succ]
-        stays = [bool(np.all(r[f - 1 :] >= 1)) if f else False for r, f in zip(succ, first)]
-        trials = [None if f is None else f * s for f in first]
-        runs[f"a_{protocol}"] = dict(
-            out=out,
-            metrics=m,
-            per_iter=s,
-            sec_per_iter=spi,
-            trials_to_success=trials,
-            stays=stays,
-            unravel=problem_a.unravel,
-        )
-        print(
-            f"phase (a) {protocol}: trials to the first nominal success per seed {trials}; successful ever "
-            f"after {stays}",
-            flush=True,
-        )
+        stays = [bool(np.all(r[f - 1:] >= 1)) if f else False for r, f in zip(succ, first)]
+        trials = [None if f is None else f * s_ for f in first]
+        runs[f"a_{protocol}"] = dict(res=res, metrics=m, per_iter=s_, trials_to_success=trials, stays=stays)
+        print(f"phase (a) {protocol}: trials to the first nominal success per seed {trials}; successful ever "
+              f"after {stays}", flush=True)
 
     # ---- phase (b) from seed 0's paper-protocol phase-(a) policy
-    ra = runs["a_paper"]
-    params_a = coupling.PolicyParams(ra["unravel"](jnp.asarray(np.asarray(ra["out"].power.mean[0]))), prim)
-    traj_a, sig_a = learn.nominal_rollout(env, coupled, params_a, 200)
-    prim_b = pipeline.refit_ybar(coupled, prim, traj_a)
-    w_hand = pipeline.coupling_variant(coupled, prim_b, params_a.weights, "hand")
-    hp_b = train.hyper_params(args.sigma_w_b, args.sigma_kappa, args.sigma_delta, 0.01, 0.1)
-    hp_robust = train.hyper_params(
-        args.sigma_w_b, args.sigma_kappa, args.sigma_delta, 0.01 * args.robust_noise, 0.1 * args.robust_noise
-    )
-    jobs = [
-        ("paper", args.samples_b_paper, 1, args.iterations_b_paper, True, args.monitor_b, args.seeds, hp_b),
-        ("batched", args.samples_b, args.conditions_b, args.iterations_b, False, 0, args.seeds, hp_b),
-    ]
+    params_a = runs["a_paper"]["res"].all_params[0]
+    traj_a, sig_a = experiment.nominal_rollout(env, coupled, params_a)
+    prim_b = experiment.refit_ybar(coupled, prim, traj_a)
+    w_hand = experiment.coupling_variant(coupled, prim_b, params_a.weights, "hand", **experiment.hand_gains(base))
+    sig_b = (args.sigma_w_b, args.sigma_kappa, args.sigma_delta)
+    jobs = [("paper", args.samples_b_paper, 1, args.iterations_b_paper, True, args.monitor_b, args.seeds, 1.0),
+            ("batched", args.samples_b, args.conditions_b, args.iterations_b, False, 0, args.seeds, 1.0)]
     if args.robust_seeds:
-        jobs.append(
-            ("robust", args.samples_b, args.conditions_b, args.iterations_b, False, 0, args.robust_seeds, hp_robust)
-        )
-    for protocol, s, c, iters, reuse, mon, seeds, hp in jobs:
-        lcfg = train.LearnConfig(
-            num_samples=s,
-            num_conditions=c,
-            horizon=200,
-            reuse_history=reuse,
-            eval_conditions=mon,
-            time_varying=args.time_varying,
-        )
-        lcfg = dataclasses.replace(lcfg, chunk_size=chunk(lcfg.batch_size, seeds))
-        problem_b, theta_b = train.make_problem(env, coupled, prim_b, w_hand, lcfg)
-        out, m, spi = seeds_run(problem_b, lcfg, theta_b, hp, iters, f"b_{protocol}", seeds)
-        record("b", protocol, m, s * c, spi)
-        runs[f"b_{protocol}"] = dict(out=out, metrics=m, per_iter=s * c, sec_per_iter=spi, unravel=problem_b.unravel)
-    fields = list(train.IterationMetrics._fields)
+        jobs.append(("robust", args.samples_b, args.conditions_b, args.iterations_b, False, 0, args.robust_seeds,
+                     args.robust_noise))
+    for protocol, s_, c, iters, reuse, mon, seeds, noise in jobs:
+        ph = config_lib.PhaseConfig(iterations=iters, samples=s_, conditions=c, eval_conditions=mon, noise_scale=noise,
+                                    chunk_size=chunk(s_ * c + (mon or c), seeds),
+                                    strategy=power.Config(sigma=sig_b, reuse_history=reuse,
+                                                          time_varying=args.time_varying))
+        res, m = program(f"b_{protocol}", "b", ph, seeds, w_hand, prim_b)
+        record("b", protocol, m, s_ * c)
+        runs[f"b_{protocol}"] = dict(res=res, metrics=m, per_iter=s_ * c)
     for phase in ("a", "b"):
         with open(os.path.join(args.out, f"phase_{phase}.csv"), "w", newline="") as f:
             w = csv.writer(f)
@@ -247,43 +215,31 @@ def main(argv=None):
 
     # ---- held-out evaluation
     t0 = time.perf_counter()
-    shard = rollout_lib.batch_sharding(ndev) if ndev > 1 else None
-    evaluate = pipeline.make_evaluator(env, coupled, 200, sharding=shard)
+    n_pad = args.eval_num + (-args.eval_num) % ndev
+    evaluate = experiment.make_evaluator(env, coupled, sharding=rollout_lib.sharding_for(n_pad))
 
     def success(weights_, scale, n):
-        n_ = n + (-n) % ndev  # whole shards; the extra starts are dropped below
-        keys = jax.random.split(jax.random.key(args.eval_seed), n_)
-        task = env_lib.TaskParams(pos_std=0.01 * scale, vel_std=0.1 * scale)
-        sg = jax.device_get(evaluate(coupling.PolicyParams(weights_, prim_b), keys, task))
-        k = int(np.sum(sg.success[:n]))
-        lo, hi = pipeline.wilson_interval(k, n)
-        return dict(
-            n=n,
-            successes=k,
-            success_rate=k / n,
-            ci95=[lo, hi],
-            mean_return=float(np.mean(sg.ret[:n])),
-            diverged=int(np.sum(sg.diverged[:n])),
-        )
+        params = {"x": coupling.PolicyParams(weights_, prim_b)}
+        ev = evaluate if n + (-n) % ndev == n_pad else experiment.make_evaluator(
+            env, coupled, sharding=rollout_lib.sharding_for(n + (-n) % ndev))
+        r = experiment.success_rows(ev, params, [scale], n, args.eval_seed, log=None)[0]
+        return {k: v for k, v in r.items() if k not in ("coupling", "noise_scale")}
 
-    def learned(run, s):
-        return runs[run]["unravel"](jnp.asarray(np.asarray(runs[run]["out"].power.mean[s])))
+    def learned(run, s_):
+        return runs[run]["res"].all_params[s_].weights
 
     def select(run, filename, **meta):
         """The run's seed with the best mean-policy training success over its last 5 iterations, saved."""
-        tail = np.asarray(runs[run]["metrics"].mean_policy_success)[:, -5:].mean(1)
+        tail = runs[run]["metrics"]["mean_policy_success"][:, -5:].mean(1)
         seed = int(np.argmax(tail))
         w = learned(run, seed)
-        pipeline.save_policy(os.path.join(args.out, filename), coupled, coupling.PolicyParams(w, prim_b),
-                             dict(phase="b", seed=seed, selected_by="training success, last 5 iterations", **meta))
+        experiment.save_policy(os.path.join(args.out, filename), coupled, coupling.PolicyParams(w, prim_b),
+                               dict(phase="b", seed=seed, selected_by="training success, last 5 iterations", **meta))
         return seed, w
 
     best, w_best = select("b_batched", "policy_b_best.npz", protocol="batched")
-    variants = [
-        ("none", pipeline.coupling_variant(coupled, prim_b, params_a.weights, "none")),
-        ("hand", w_hand),
-        ("learned", w_best),
-    ]
+    variants = [("none", experiment.coupling_variant(coupled, prim_b, params_a.weights, "none")), ("hand", w_hand),
+                ("learned", w_best)]
     robust_seed = None
     if args.robust_seeds:
         robust_seed, w_robust = select("b_robust", "policy_b_robust.npz", protocol="batched",
@@ -294,31 +250,26 @@ def main(argv=None):
         for scale in args.sweep:
             r = dict(coupling=name, noise_scale=scale, **success(w_, scale, args.eval_num))
             rows.append(r)
-            print(
-                f"  {name:8s} x{scale:<4g}: success {100 * r['success_rate']:5.1f} % "
-                f"[{100 * r['ci95'][0]:.1f}, {100 * r['ci95'][1]:.1f}]",
-                flush=True,
-            )
+            print(f"  {name:8s} x{scale:<4g}: success {100 * r['success_rate']:5.1f} % "
+                  f"[{100 * r['ci95'][0]:.1f}, {100 * r['ci95'][1]:.1f}]", flush=True)
     per_seed = []
     for run in ("b_batched", "b_paper"):
-        for s in range(args.seeds):
-            w_ = learned(run, s)
+        for s_ in range(args.seeds):
+            w_ = learned(run, s_)
             for scale in (1.0, 2.0):
-                per_seed.append(
-                    dict(protocol=run[2:], seed=s, noise_scale=scale, **success(w_, scale, args.per_seed_num))
-                )
+                per_seed.append(dict(protocol=run[2:], seed=s_, noise_scale=scale,
+                                     **success(w_, scale, args.per_seed_num)))
     timings["evaluation"] = dict(run_s=time.perf_counter() - t0)
-    with open(os.path.join(args.out, "eval.json"), "w") as f:
-        json.dump(dict(eval_seed=args.eval_seed, learned_seed=best, rows=rows), f, indent=1)
-    with open(os.path.join(args.out, "per_seed.json"), "w") as f:
-        json.dump(dict(eval_seed=args.eval_seed, rows=per_seed), f, indent=1)
+    experiment.write_json(os.path.join(args.out, "eval.json"), dict(eval_seed=args.eval_seed, learned_seed=best,
+                                                                    rows=rows))
+    experiment.write_json(os.path.join(args.out, "per_seed.json"), dict(eval_seed=args.eval_seed, rows=per_seed))
 
     # ---- Fig. 5: one perturbed start at x1, the first held-out one on which the uncoupled primitive misses and
     # the learned coupling catches (the rule is fixed here; the rates above say how typical that is)
     def ro(params_, d0_):  # the same compiled single rollout as the nominal ones above
-        return learn.nominal_rollout(env, coupled, params_, 200, d0_)
+        return experiment.nominal_rollout(env, coupled, params_, data0=d0_)
 
-    task1 = env_lib.TaskParams(pos_std=0.01, vel_std=0.1)
+    task1 = env_lib.noise(1.0)
     keys = jax.random.split(jax.random.key(args.eval_seed), 64)
     pick, first_miss, trajs = None, None, {}
     for i in range(len(keys)):
@@ -338,74 +289,34 @@ def main(argv=None):
     for name, w_ in variants:
         tr, sg = ro(coupling.PolicyParams(w_, prim_b), d0)
         trajs[name] = (jax.device_get(tr), bool(sg.success))
-    np.savez(
-        os.path.join(args.out, "trajectories.npz"),
-        start_index=pick,
-        **{
-            f"{n}_{k}": np.asarray(getattr(t, k))
-            for n, (t, _) in trajs.items()
-            for k in ("time", "cup_pos", "ball_pos")
-        },
-    )
+    np.savez(os.path.join(args.out, "trajectories.npz"), start_index=pick,
+             **{f"{n}_{k}": np.asarray(getattr(t, k)) for n, (t, _) in trajs.items()
+                for k in ("time", "cup_pos", "ball_pos")})
     plot_trajectories(args.out, trajs, pick)
-    pipeline.save_policy(
-        os.path.join(args.out, "policy_a_hand.npz"),
-        coupled,
-        coupling.PolicyParams(w_hand, prim_b),
-        dict(phase="a", seed=0, coupling="hand-tuned: the start of phase (b)"),
-    )
+    experiment.save_policy(os.path.join(args.out, "policy_a_hand.npz"), coupled, coupling.PolicyParams(w_hand, prim_b),
+                           dict(phase="a", seed=0, coupling="hand-tuned: the start of phase (b)"))
 
     hand1 = next(r for r in rows if r["coupling"] == "hand" and r["noise_scale"] == 1.0) if 1.0 in args.sweep else None
     summary = dict(
         imitation_nominal_success=bool(sig0.success),
         phase_a_policy_nominal_success=bool(sig_a.success),
-        phase_a={
-            p: dict(
-                trials_to_first_success=runs[f"a_{p}"]["trials_to_success"],
-                successful_ever_after=runs[f"a_{p}"]["stays"],
-            )
-            for p in ("paper", "batched")
-        },
-        phase_b={
-            p: dict(
-                trials=int(np.asarray(runs[f"b_{p}"]["metrics"].mean_return).shape[1] * runs[f"b_{p}"]["per_iter"]),
-                final_training_success=np.asarray(runs[f"b_{p}"]["metrics"].mean_policy_success)[:, -5:]
-                .mean(1)
-                .tolist(),
-            )
-            for p in ("paper", "batched")
-        },
-        learned_seed=best,
-        robust_seed=robust_seed,
-        figure5=dict(start_index=pick, rule=rule),
-        timings=timings,
-        args=vars(args),
-    )
+        phase_a={p: dict(trials_to_first_success=runs[f"a_{p}"]["trials_to_success"],
+                         successful_ever_after=runs[f"a_{p}"]["stays"]) for p in ("paper", "batched")},
+        phase_b={p: dict(trials=int(runs[f"b_{p}"]["metrics"]["mean_return"].shape[1] * runs[f"b_{p}"]["per_iter"]),
+                         final_training_success=runs[f"b_{p}"]["metrics"]["mean_policy_success"][:, -5:].mean(1)
+                         .tolist()) for p in ("paper", "batched")},
+        learned_seed=best, robust_seed=robust_seed, figure5=dict(start_index=pick, rule=rule), timings=timings,
+        args=vars(args))
     plot_curves(args.out, runs, hand1)
     plot_robustness(args.out, rows)
     if not args.no_video:
         t0 = time.perf_counter()
-        subprocess.run(
-            [
-                sys.executable,
-                os.path.join(os.path.dirname(os.path.abspath(__file__)), "render_video.py"),
-                "--policy",
-                os.path.join(args.out, "policy_b_best.npz"),
-                "--out",
-                args.out,
-                "--seed",
-                str(args.eval_seed),
-                "--start-index",
-                str(pick),
-                "--noise-scale",
-                "1",
-            ],
-            check=True,
-        )
+        subprocess.run([sys.executable, os.path.join(os.path.dirname(os.path.abspath(__file__)), "render_video.py"),
+                        "--policy", os.path.join(args.out, "policy_b_best.npz"), "--out", args.out, "--seed",
+                        str(args.eval_seed), "--start-index", str(pick), "--noise-scale", "1"], check=True)
         timings["video"] = dict(run_s=time.perf_counter() - t0)
     summary["total_s"] = time.perf_counter() - t_all
-    with open(os.path.join(args.out, "summary.json"), "w") as f:
-        json.dump(summary, f, indent=1)
+    experiment.write_json(os.path.join(args.out, "summary.json"), summary)
     report(args.out, summary, rows, per_seed, trajs, pick)
     print(f"wrote {args.out} in {summary['total_s']:.0f} s")
     return 0
@@ -436,15 +347,15 @@ def plot_curves(out, runs, hand1):
                 continue
             r = runs[f"{phase}_{protocol}"]
             m = r["metrics"]
-            ret = np.asarray(m.mean_policy_return)
-            succ = np.asarray(m.mean_policy_success)
+            ret = m["mean_policy_return"]
+            succ = m["mean_policy_success"]
             it = np.arange(1, ret.shape[1] + 1)
             name = "batched, trained and measured at x2" if protocol == "robust" else protocol
             lab = f"{name} ({r['per_iter']} trials/it), median, 10-90 % of {ret.shape[0]} seeds"
             _band(ax[0], it * r["per_iter"], ret, color, lab, log=True)
             _band(ax[1], it * r["per_iter"], succ, color, lab)
             ax[1].plot(it * r["per_iter"], succ.mean(0), color=color, ls=":", lw=1)
-            _band(ax[2], it * r["sec_per_iter"], succ, color, lab)
+            _band(ax[2], np.cumsum(m["wall_s"][0]), succ, color, lab)
         ax[0].set(
             xscale="log",
             yscale="log",
@@ -454,7 +365,7 @@ def plot_curves(out, runs, hand1):
         )
         ax[1].set(xlabel="trials (rollouts)", ylabel=ylabel, ylim=(-0.05, 1.05), title="success (dotted: mean)")
         ax[2].set(
-            xlabel="wall-clock s (all seeds in one program)",
+            xlabel="wall-clock s (all seeds in one program, measured per iteration)",
             ylabel=ylabel,
             ylim=(-0.05, 1.05),
             title="success against wall-clock",
@@ -504,6 +415,8 @@ def plot_trajectories(out, trajs, pick):
 def plot_robustness(out, rows):
     import matplotlib
 
+    from mjx_ballcup import env as env_lib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
@@ -520,7 +433,7 @@ def plot_robustness(out, rows):
         hi = np.array([r["ci95"][1] for r in rr]) - y
         ax.errorbar(x, y, yerr=[lo, hi], color=c, marker="o", capsize=3, label=labels.get(name, f"{name} coupling"))
     ax.set(
-        xlabel="perturbation, x the training stds (0.01 m, 0.1 m/s)",
+        xlabel=f"perturbation, x the training stds ({env_lib.PAPER_POS_STD} m, {env_lib.PAPER_VEL_STD} m/s)",
         ylabel="success (held-out, 95 % CI)",
         ylim=(-0.02, 1.02),
     )

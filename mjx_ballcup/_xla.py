@@ -9,6 +9,11 @@ The flags must be in the environment before jax initialises its CPU backend, whi
 ``mjx_ballcup/__init__.py`` calls :func:`configure` before anything imports jax. Set
 ``MJX_BALLCUP_XLA_DEFAULTS=1`` to leave ``XLA_FLAGS`` untouched (the benchmarks use it to show what
 the flags do).
+
+:func:`configure` also turns on JAX's persistent compilation cache in a user cache folder
+(``$XDG_CACHE_HOME/mjx_ballcup/jax`` or ``~/.cache/mjx_ballcup/jax``), so a second run of the same program
+loads it instead of compiling again; ``JAX_COMPILATION_CACHE_DIR`` set by the user wins, and
+``MJX_BALLCUP_NO_CACHE=1`` turns the cache off.
 """
 
 from __future__ import annotations
@@ -33,21 +38,46 @@ def merged_flags(existing: str, wanted=CPU_FLAGS) -> str:
     return " ".join(parts)
 
 
+def cache_dir() -> str:
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "mjx_ballcup", "jax")
+
+
+def configure_cache() -> None:
+    """JAX's persistent compilation cache on (read by jax from the environment when it is imported)."""
+    if os.environ.get("MJX_BALLCUP_NO_CACHE", "") == "1":
+        return
+    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", cache_dir())
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
+    if "jax" in sys.modules:  # jax read its environment already: set the options directly
+        import jax
+
+        if not jax.config.jax_compilation_cache_dir:
+            jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+
+
+def backend_initialised() -> bool:
+    if "jax" not in sys.modules:
+        return False
+    try:
+        from jax._src import xla_bridge
+
+        return bool(xla_bridge._backends)  # noqa: SLF001
+    except Exception:  # pragma: no cover - private API moved
+        return True
+
+
 def configure() -> None:
-    """Append :data:`CPU_FLAGS` to ``XLA_FLAGS`` (idempotent); warn if jax is already initialised."""
+    """Append :data:`CPU_FLAGS` to ``XLA_FLAGS`` (idempotent), turn the compilation cache on; warn if jax is
+    already initialised."""
+    configure_cache()
     if os.environ.get("MJX_BALLCUP_XLA_DEFAULTS", "") == "1":
         return
     new = merged_flags(os.environ.get("XLA_FLAGS", ""))
     if new == os.environ.get("XLA_FLAGS", ""):
         return
     if "jax" in sys.modules:
-        try:
-            from jax._src import xla_bridge
-
-            initialised = bool(xla_bridge._backends)  # noqa: SLF001
-        except Exception:  # pragma: no cover - private API moved
-            initialised = True
-        if initialised:
+        if backend_initialised():
             warnings.warn(
                 "jax was initialised before mjx_ballcup could set XLA_FLAGS; MJX may run very slowly on "
                 f"the CPU. Import mjx_ballcup first, or export XLA_FLAGS='{new}'.",

@@ -1,18 +1,20 @@
 """Command line: ``mjx-ballcup <command> ...`` or ``python -m mjx_ballcup <command> ...``.
 
 Commands:
-  rollout     a batched closed-loop rollout of a fixed policy (OSC + MJX) over perturbed initial
-              conditions; prints what it did and writes summary.json, trajectories.npz and paths.png
+  learn       the paper's pipeline (imitation, phase a, phase b, held-out evaluation) into a run folder;
+              every setting of the configuration is a flag (--phase-b.samples 8), --config FILE and
+              --preset NAME give the starting point
+  evaluate    success rates of a saved policy over held-out perturbed starts, with 95 % intervals
+  plot        learning curves of every metrics.csv in a run folder
+  rollout     a batched closed-loop rollout of a fixed policy (OSC + physics) over perturbed starts
   make-demo   make the teacher demonstration (kinematic cup, cross-entropy search, 120 Hz capture)
-  learn       imitation, then PoWER: phase a (w, nominal start), phase b (coupling, perturbed starts)
-  evaluate    success rates of a saved policy over perturbed initial conditions, with 95 % intervals
-  plot        learning curves of a run folder
+
+Bad input (flags, files, configs) gives one line on stderr and exit status 2.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -38,96 +40,171 @@ def _nonneg_float(text):
     return v
 
 
+def _int(text):
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+
+
+def _float(text):
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if v != v or v in (float("inf"), float("-inf")):
+        raise argparse.ArgumentTypeError(f"must be finite, got {text}")
+    return v
+
+
+def _none_or_str(text):
+    return None if text in ("", "none", "None") else text
+
+
+def flag_name(path: str) -> str:
+    return "--" + path.replace("_", "-")
+
+
+def _add_config_flags(p: argparse.ArgumentParser) -> dict:
+    """One flag per setting of the Config tree (default None: not given), help showing the default."""
+    import types
+    import typing
+
+    from mjx_ballcup import config as config_lib
+
+    flags = {}
+    group = p.add_argument_group("configuration (defaults of the default preset; --config/--preset change them)")
+    for path, (value, hint) in config_lib.leaves(config_lib.default_config()).items():
+        origin = typing.get_origin(hint)
+        kw = {}
+        if hint is bool:
+            kw["action"] = argparse.BooleanOptionalAction
+        elif origin is tuple:
+            item = typing.get_args(hint)[0]
+            kw.update(nargs="+", type=_float if item is float else (_int if item is int else str))
+        elif origin in (typing.Union, types.UnionType):
+            kw.update(type=_none_or_str, metavar="STR|none")
+        else:
+            kw["type"] = {int: _int, float: _float, str: str}[hint]
+        owner = ""
+        if ".strategy." in path and not path.endswith(".name"):
+            from mjx_ballcup import strategies
+
+            owners = [n for n, m in strategies.REGISTRY.items() if path.rsplit(".", 1)[1] in
+                      {f for f in m.Config.__dataclass_fields__}]
+            owner = f" [{'/'.join(owners)}]"
+        shown = list(value) if isinstance(value, tuple) else value
+        dest = "cfg__" + path.replace(".", "__")
+        group.add_argument(flag_name(path), dest=dest, default=None, help=f"default: {shown}{owner}", **kw)
+        flags[dest] = path
+    return flags
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="mjx-ballcup", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="command", required=True)
-    r = sub.add_parser("rollout", help="batched closed-loop rollout of a fixed policy")
+
+    learn = sub.add_parser("learn", help="the paper's pipeline into a run folder",
+                           formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    learn.add_argument("--out", required=True, help="run folder")
+    learn.add_argument("--config", default=None, help="a config.json to start from (e.g. a run folder's)")
+    learn.add_argument("--preset", default=None, help="named configuration: default, paper or batched")
+    learn.add_argument("--phase", choices=["a", "b", "both"], default="both")
+    learn.add_argument("--resume", action="store_true", help="continue from the run folder's checkpoints")
+    learn.add_argument("--checkpoint-every", type=_positive_int, default=10)
+    learn.add_argument("--host-devices", type=_positive_int, default=None,
+                       help="XLA CPU devices to shard over (default: one per core, at most 8)")
+    learn.set_defaults(config_flags=_add_config_flags(learn))
+
+    ev = sub.add_parser("evaluate", help="success rates of a saved policy",
+                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ev.add_argument("--policy", required=True, help="a policy.npz written by learn")
+    ev.add_argument("--out", required=True, help="folder for eval.json and meta.json")
+    ev.add_argument("--num", type=_positive_int, default=1000, help="held-out starts per row")
+    ev.add_argument("--noise-scale", type=_nonneg_float, nargs="+", default=[1.0, 2.0],
+                    help="multiples of the paper's training stds")
+    ev.add_argument("--coupling", choices=["none", "hand", "learned"], nargs="+", default=["none", "hand", "learned"])
+    ev.add_argument("--seed", type=int, default=1_000_003, help="held-out seed (never used in training)")
+    ev.add_argument("--horizon", type=_positive_int, default=200)
+    ev.add_argument("--hand-kp", type=_float, default=20.0, help="the PD coupling's position gain (hand rows)")
+    ev.add_argument("--hand-kd", type=_float, default=4.0, help="its velocity gain")
+    ev.add_argument("--hand-t-on", type=_nonneg_float, default=0.0, help="its onset, s")
+    ev.add_argument("--host-devices", type=_positive_int, default=None)
+
+    pl = sub.add_parser("plot", help="learning curves of every metrics.csv in a run folder")
+    pl.add_argument("--run", required=True)
+
+    r = sub.add_parser("rollout", help="batched closed-loop rollout of a fixed policy",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     r.add_argument("--out", required=True, help="run folder (created)")
     r.add_argument("--batch", type=_positive_int, default=64, help="number of perturbed initial conditions")
     r.add_argument("--horizon", type=_positive_int, default=200, help="control steps at 100 Hz (200 = 2 s)")
-    r.add_argument("--noise-scale", type=_nonneg_float, default=1.0,
-                   help="multiple of the paper's training stds (0.01 m, 0.1 m/s)")
+    r.add_argument("--noise-scale", type=_nonneg_float, default=1.0, help="multiple of the paper's training stds")
     r.add_argument("--policy", choices=["circle", "hold"], default="circle")
     r.add_argument("--seed", type=int, default=0)
-    r.add_argument("--host-devices", type=_positive_int, default=None,
-                   help="XLA CPU devices to shard the batch over (default: the number of cores, at most 8)")
-    d = sub.add_parser("make-demo", help="make the teacher demonstration")
+    r.add_argument("--host-devices", type=_positive_int, default=None)
+
+    d = sub.add_parser("make-demo", help="make the teacher demonstration",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     d.add_argument("--out", required=True, help="the .npz to write")
     d.add_argument("--iterations", type=_positive_int, default=15)
     d.add_argument("--population", type=_positive_int, default=400)
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--miss-range", type=_nonneg_float, nargs=2, default=[0.06, 0.10], metavar=("MIN", "MAX"),
                    help="how far (m) from the cup's centre the teacher's ball comes down (a near miss)")
-
-    learn = sub.add_parser("learn", help="imitation then PoWER (phase a, b or both)")
-    learn.add_argument("--out", required=True, help="run folder")
-    learn.add_argument("--phase", choices=["a", "b", "both"], default="both")
-    learn.add_argument("--demo", default=None, help="demonstration .npz (default: the shipped one)")
-    learn.add_argument("--seed", type=int, default=0)
-    learn.add_argument("--kernels", type=_positive_int, default=91)
-    learn.add_argument("--coupling-kernels", type=_positive_int, default=11)
-    learn.add_argument("--horizon", type=_positive_int, default=200)
-    learn.add_argument("--iterations-a", type=_positive_int, default=40)
-    learn.add_argument("--samples-a", type=_positive_int, default=1, help="1: the paper's protocol")
-    learn.add_argument("--sigma-w-a", type=_nonneg_float, default=5.0)
-    learn.add_argument("--iterations-b", type=_positive_int, default=40)
-    learn.add_argument("--samples-b", type=_positive_int, default=15)
-    learn.add_argument("--conditions-b", type=_positive_int, default=16)
-    learn.add_argument("--sigma-w-b", type=_nonneg_float, default=2.0)
-    learn.add_argument("--sigma-kappa", type=_nonneg_float, default=20.0)
-    learn.add_argument("--sigma-delta", type=_nonneg_float, default=4.0)
-    learn.add_argument("--noise-scale", type=_nonneg_float, default=1.0,
-                       help="phase b's perturbation as a multiple of the paper's stds (0.01 m, 0.1 m/s)")
-    learn.add_argument("--coupling-init", choices=["hand", "zero"], default="hand")
-    learn.add_argument("--reuse-history-b", action="store_true",
-                       help="phase b: importance sampling over the whole history (default: this iteration's rollouts "
-                            "only; under perturbed starts old rollouts that were lucky on their draw dominate)")
-    learn.add_argument("--time-varying", action="store_true",
-                       help="PoWER's time-varying update in both phases (reward-to-go weighted by kernel activation)")
-    learn.add_argument("--adapt-variance-b", action="store_true",
-                       help="phase b: exploration std follows the return-weighted spread (needs --samples-b >= 2)")
-    learn.add_argument("--sigma-floor", type=_nonneg_float, default=0.1,
-                       help="with --adapt-variance-b: the lowest std, as a fraction of the given one")
-    learn.add_argument("--checkpoint-every", type=_positive_int, default=10)
-    learn.add_argument("--resume", action="store_true", help="continue from the run folder's checkpoints")
-    learn.add_argument("--host-devices", type=_positive_int, default=None)
-
-    ev = sub.add_parser("evaluate", help="success rates of a saved policy")
-    ev.add_argument("--policy", required=True, help="a policy.npz written by learn")
-    ev.add_argument("--out", required=True, help="run folder for eval.json")
-    ev.add_argument("--num", type=_positive_int, default=1000, help="initial conditions per setting")
-    ev.add_argument("--noise-scale", type=_nonneg_float, nargs="+", default=[1.0, 2.0])
-    ev.add_argument("--coupling", choices=["none", "hand", "learned"], nargs="+", default=["none", "hand", "learned"])
-    ev.add_argument("--seed", type=int, default=1_000_003, help="held-out seed (never used in training)")
-    ev.add_argument("--horizon", type=_positive_int, default=200)
-    ev.add_argument("--host-devices", type=_positive_int, default=None)
-
-    pl = sub.add_parser("plot", help="learning curves of a run folder")
-    pl.add_argument("--run", required=True)
     return p
+
+
+def config_from_args(args):
+    """The Config of a ``learn`` command line: --config or --preset, then every given flag."""
+    from mjx_ballcup import config as config_lib
+
+    if args.config and args.preset:
+        raise config_lib.ConfigError("give --config or --preset, not both")
+    cfg = config_lib.load(args.config) if args.config else config_lib.preset(args.preset or "default")
+    changes = {path: getattr(args, dest) for dest, path in args.config_flags.items() if getattr(args, dest) is not None}
+    return config_lib.override(cfg, changes) if changes else cfg
 
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    from mjx_ballcup import _xla
+    import mjx_ballcup
 
-    wanted = getattr(args, "host_devices", None)
-    if wanted or "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
-        _xla.set_host_device_count(wanted or max(1, min(8, os.cpu_count() or 1)))
+    if args.command in ("learn", "evaluate", "rollout"):
+        try:
+            mjx_ballcup.setup_host_devices(args.host_devices)
+        except RuntimeError:
+            if args.host_devices:  # asked for explicitly: it must hold
+                raise
     handlers = {"rollout": cmd_rollout, "make-demo": cmd_make_demo, "learn": cmd_learn, "evaluate": cmd_evaluate,
                 "plot": cmd_plot}
     try:
         return handlers[args.command](args)
     except (ValueError, RuntimeError, OSError) as exc:
+        from mjx_ballcup.config import ConfigError
+        from mjx_ballcup.experiment import PolicyFileError, RunFolderError
         from mjx_ballcup.imitation import DemonstrationError
-        from mjx_ballcup.pipeline import PolicyFileError
         from mjx_ballcup.train import CheckpointError
 
-        if isinstance(exc, (DemonstrationError, PolicyFileError, CheckpointError, FileNotFoundError)):
+        if isinstance(exc, (DemonstrationError, PolicyFileError, CheckpointError, ConfigError, RunFolderError,
+                            FileNotFoundError, NotADirectoryError, FileExistsError)):
             print(f"error: {exc}", file=sys.stderr)
             return 2
         raise
+
+
+def cmd_learn(args) -> int:
+    from mjx_ballcup import experiment
+
+    cfg = config_from_args(args)
+    result = experiment.run(cfg, args.out, phases=args.phase, resume=args.resume,
+                            checkpoint_every=args.checkpoint_every, log=lambda s: print(s, flush=True),
+                            command=["mjx-ballcup"] + (sys.argv[1:] if sys.argv[0].endswith("mjx-ballcup") else []))
+    ev = result.summary.get("evaluation", {}).get("learned")
+    if ev:
+        print("learned coupling, held-out success: " + ", ".join(f"{k} {100 * v:.1f} %" for k, v in ev.items()))
+    return 0
 
 
 def cmd_make_demo(args) -> int:
@@ -139,121 +216,20 @@ def cmd_make_demo(args) -> int:
     return 0
 
 
-def _sharding(batch):
-    import jax
-
-    from mjx_ballcup import rollout as rollout_lib
-
-    n = len(jax.devices())
-    return rollout_lib.batch_sharding(n) if n > 1 and batch % n == 0 else None
-
-
-def cmd_learn(args) -> int:
-
-    import numpy as np
-
-    from mjx_ballcup import coupling, dmp, learn, pipeline
-    from mjx_ballcup import demonstration as demo_lib
-    from mjx_ballcup import env as env_lib
-
-    if args.coupling_kernels > args.kernels:
-        print(f"error: --coupling-kernels ({args.coupling_kernels}) must not exceed --kernels ({args.kernels})",
-              file=sys.stderr)
-        return 2
-    if args.adapt_variance_b and args.samples_b < 2:
-        print("error: --adapt-variance-b needs --samples-b >= 2 (with one rollout per iteration the adapted std is a "
-              "random walk)", file=sys.stderr)
-        return 2
-    os.makedirs(args.out, exist_ok=True)
-    settings = {k: v for k, v in vars(args).items() if k not in ("resume", "out", "host_devices")}
-    cfg_path = os.path.join(args.out, "config.json")
-    if args.resume:
-        if not os.path.exists(cfg_path):
-            print(f"error: --resume: {cfg_path} does not exist (no run to resume)", file=sys.stderr)
-            return 2
-        with open(cfg_path) as f:
-            old = json.load(f)
-        diff = {k: (old.get(k), v) for k, v in settings.items() if old.get(k) != v and k != "phase"}
-        if diff:
-            print(f"error: --resume with settings that differ from the run's config.json: {diff}", file=sys.stderr)
-            return 2
-    with open(cfg_path, "w") as f:
-        json.dump(settings, f, indent=1)
-    env = env_lib.load()
-    coupled = coupling.CoupledConfig(dmp=dmp.DMPConfig(num_kernels=args.kernels),
-                                     num_coupling_kernels=args.coupling_kernels)
-    summary = {}
-    sum_path = os.path.join(args.out, "summary.json")
-    if os.path.exists(sum_path):
-        with open(sum_path) as f:
-            summary = json.load(f)
-    common = dict(horizon=args.horizon, seed=args.seed, checkpoint_every=args.checkpoint_every, resume=args.resume)
-    if args.phase in ("a", "both"):
-        demo = demo_lib.load(args.demo)
-        weights, prim = pipeline.imitate(coupled, demo)
-        traj, sig = learn.nominal_rollout(env, coupled, coupling.PolicyParams(weights, prim), args.horizon)
-        imitation_success = bool(sig.success)
-        print(f"imitation: first nominal attempt return {float(sig.ret):.3g}, ball in cup: {imitation_success}")
-        s = learn.PhaseSettings(args.iterations_a, args.samples_a, 1, args.sigma_w_a, 0.0, 0.0, 0.0, 0.0,
-                                time_varying=args.time_varying)
-        params_a, info = learn.run_phase("a", args.out, env, coupled, weights, prim, s,
-                                         sharding=_sharding(args.samples_a + 1), **common)
-        traj, sig = learn.nominal_rollout(env, coupled, params_a, args.horizon)
-        np.savez(os.path.join(args.out, "phase_a", "nominal.npz"),
-                 **{k: np.asarray(v) for k, v in traj._asdict().items() if v is not None})
-        info.update(imitation_success=imitation_success, final_nominal_success=bool(sig.success),
-                    final_nominal_return=float(sig.ret))
-        summary["phase_a"] = info
-        print(f"phase (a): nominal success {bool(sig.success)} after {info['trials']} trials")
-    if args.phase in ("b", "both"):
-        path = os.path.join(args.out, "phase_a", "policy.npz")
-        coupled_a, params_a, _ = pipeline.load_policy(path)
-        traj, sig = learn.nominal_rollout(env, coupled_a, params_a, args.horizon)
-        if not bool(sig.success):
-            print("warning: phase (a)'s policy does not catch the ball on the nominal start; ybar is fitted to a "
-                  "failed trajectory", file=sys.stderr)
-        prim = pipeline.refit_ybar(coupled_a, params_a.primitive, traj)
-        weights = pipeline.coupling_variant(coupled_a, prim, params_a.weights, args.coupling_init)
-        s = learn.PhaseSettings(args.iterations_b, args.samples_b, args.conditions_b, args.sigma_w_b,
-                                args.sigma_kappa, args.sigma_delta, 0.01 * args.noise_scale, 0.1 * args.noise_scale,
-                                reuse_history=args.reuse_history_b, time_varying=args.time_varying,
-                                adapt_variance=args.adapt_variance_b, sigma_floor=args.sigma_floor)
-        params_b, info = learn.run_phase("b", args.out, env, coupled_a, weights, prim, s,
-                                         sharding=_sharding((args.samples_b + 1) * args.conditions_b), **common)
-        summary["phase_b"] = info
-    with open(sum_path, "w") as f:
-        json.dump(summary, f, indent=1)
-    print(f"wrote {args.out}/summary.json")
-    return 0
-
-
 def cmd_evaluate(args) -> int:
-    import jax
-    import numpy as np
+    from mjx_ballcup import experiment
 
-    from mjx_ballcup import coupling, pipeline
-    from mjx_ballcup import env as env_lib
-
-    coupled, params, meta = pipeline.load_policy(args.policy)
-    env = env_lib.load()
-    evaluate = pipeline.make_evaluator(env, coupled, args.horizon, sharding=_sharding(args.num))
-    keys = jax.random.split(jax.random.key(args.seed), args.num)
-    rows = []
-    for which in args.coupling:
-        weights = pipeline.coupling_variant(coupled, params.primitive, params.weights, which)
-        p = coupling.PolicyParams(weights, params.primitive)
-        for scale in args.noise_scale:
-            task = env_lib.TaskParams(pos_std=0.01 * scale, vel_std=0.1 * scale)
-            sig = jax.device_get(evaluate(p, keys, task))
-            k = int(np.sum(sig.success))
-            lo, hi = pipeline.wilson_interval(k, args.num)
-            rows.append(dict(coupling=which, noise_scale=scale, n=args.num, successes=k, success_rate=k / args.num,
-                             ci95=[lo, hi], mean_return=float(np.mean(sig.ret)), diverged=int(np.sum(sig.diverged))))
-            print(f"{which:8s} noise x{scale:<4g}: success {100 * k / args.num:5.1f} % "
-                  f"[{100 * lo:.1f}, {100 * hi:.1f}] of {args.num}, mean return {rows[-1]['mean_return']:.3g}")
+    if os.path.exists(args.out) and not os.path.isdir(args.out):
+        print(f"error: --out {args.out!r} is a file, not a folder", file=sys.stderr)
+        return 2
+    rows = experiment.evaluate(args.policy, noise_scales=args.noise_scale, num=args.num, seed=args.seed,
+                               couplings=args.coupling, horizon=args.horizon,
+                               gains=dict(kp=args.hand_kp, kd=args.hand_kd, t_on=args.hand_t_on))
     os.makedirs(args.out, exist_ok=True)
-    with open(os.path.join(args.out, "eval.json"), "w") as f:
-        json.dump(dict(policy=os.path.abspath(args.policy), seed=args.seed, rows=rows), f, indent=1)
+    experiment.write_json(os.path.join(args.out, "eval.json"),
+                          dict(policy=os.path.relpath(os.path.abspath(args.policy), os.path.abspath(args.out)),
+                               seed=args.seed, rows=rows))
+    experiment.write_meta(args.out)
     return 0
 
 
@@ -265,77 +241,88 @@ def cmd_plot(args) -> int:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    if not os.path.isdir(args.run):
+        print(f"error: no run folder at {args.run!r}", file=sys.stderr)
+        return 2
     made = []
-    for phase in ("a", "b"):
-        path = os.path.join(args.run, f"phase_{phase}", "metrics.csv")
-        if not os.path.exists(path):
+    for root, _, files in sorted(os.walk(args.run)):
+        if "metrics.csv" not in files or "checkpoints" in root.split(os.sep):
             continue
-        with open(path) as f:
+        with open(os.path.join(root, "metrics.csv")) as f:
             rows = list(csv.DictReader(f))
         if not rows:
             continue
-        trials = [int(r["trials"]) for r in rows]
+        seeds = sorted({int(r.get("seed", 0) or 0) for r in rows})
         fig, ax = plt.subplots(1, 2, figsize=(10, 3.8))
-        ax[0].loglog(trials, [max(float(r["mean_return"]), 1e-12) for r in rows], label="exploration rollouts")
-        ax[0].loglog(trials, [max(float(r["mean_policy_return"]), 1e-12) for r in rows], label="mean policy")
-        ax[0].set(xlabel="trials (rollouts)", ylabel="return", title=f"phase ({phase})")
-        ax[0].legend()
-        ax[1].plot(trials, [float(r["success_rate"]) for r in rows], label="exploration rollouts")
-        ax[1].plot(trials, [float(r["mean_policy_success"]) for r in rows], label="mean policy")
+        for s in seeds:
+            rr = [r for r in rows if int(r.get("seed", 0) or 0) == s]
+            trials = [int(r["trials"]) for r in rr]
+            lab = "" if len(seeds) == 1 else f" (seed {s})"
+            ax[0].loglog(trials, [max(float(r["mean_policy_return"]), 1e-12) for r in rr], label=f"mean policy{lab}")
+            ax[1].plot(trials, [float(r["mean_policy_success"]) for r in rr], label=f"mean policy{lab}")
+            if len(seeds) == 1:
+                ax[0].loglog(trials, [max(float(r["mean_return"]), 1e-12) for r in rr], label="exploration rollouts")
+                ax[1].plot(trials, [float(r["success_rate"]) for r in rr], label="exploration rollouts")
+        name = os.path.relpath(root, args.run)
+        ax[0].set(xlabel="trials (rollouts)", ylabel="return", title=name)
         ax[1].set(xlabel="trials (rollouts)", ylabel="success rate", ylim=(-0.05, 1.05))
-        ax[1].legend()
+        for a in ax:
+            a.legend(fontsize=7)
         fig.tight_layout()
-        out = os.path.join(args.run, f"learning_curve_{phase}.png")
+        out = os.path.join(root, "learning_curve.png")
         fig.savefig(out, dpi=110)
         plt.close(fig)
         made.append(out)
     if not made:
-        print(f"error: no phase_a/metrics.csv or phase_b/metrics.csv under {args.run!r}", file=sys.stderr)
+        print(f"error: no metrics.csv under {args.run!r}", file=sys.stderr)
         return 2
     print("wrote " + ", ".join(made))
     return 0
 
 
-def cmd_rollout(args) -> int:  # noqa: C901
+def cmd_rollout(args) -> int:
     import jax
     import jax.numpy as jnp
     import numpy as np
 
     from mjx_ballcup import env as env_lib
+    from mjx_ballcup import experiment
     from mjx_ballcup import rollout as rollout_lib
 
+    if os.path.exists(args.out) and not os.path.isdir(args.out):
+        print(f"error: --out {args.out!r} is a file, not a folder", file=sys.stderr)
+        return 2
     if args.horizon < 2:
         print("error: --horizon must be at least 2", file=sys.stderr)
         return 2
     os.makedirs(args.out, exist_ok=True)
     env = env_lib.load()
     cfg = rollout_lib.RolloutConfig(horizon=args.horizon)
-    policy = (rollout_lib.circle_policy(env, 0.05, 1.0) if args.policy == "circle" else rollout_lib.hold_policy(env))
+    policy = env_lib.circle_policy(env, 0.05, 1.0) if args.policy == "circle" else env_lib.hold_policy(env)
     params = jnp.ones((args.batch,)) if args.policy == "circle" else jnp.zeros((args.batch, 3))
-    task = env_lib.TaskParams(pos_std=0.01 * args.noise_scale, vel_std=0.1 * args.noise_scale)
     keys = jax.random.split(jax.random.key(args.seed), args.batch)
-    data = jax.vmap(lambda k: env_lib.reset(k, env, task))(keys)
+    data = jax.vmap(lambda k: env_lib.reset(k, env, env_lib.noise(args.noise_scale)))(keys)
     ndev = len(jax.devices())
     ndev = ndev if args.batch % ndev == 0 else 1
     data, params = jax.device_put((data, params), rollout_lib.batch_sharding(ndev))
-    ro = rollout_lib.make_rollout(env, policy, cfg)
+    ro = env_lib.make_rollout(env, policy, cfg)
 
     def single(p, d):
         traj, _ = ro(p, d)
-        return traj, rollout_lib.signals(env, traj)
+        return traj, env_lib.signals(env, traj)
 
     def run(p, d):
         return rollout_lib.map_batch(single, p, d, sharding=rollout_lib.batch_sharding(ndev))
 
-    print(f"{env}\nrollout: {args.batch} x {cfg.duration:.2f} s, policy {args.policy}, noise x{args.noise_scale}, "
-          f"{ndev} device(s)", flush=True)
+    print(f"{env}\nrollout: {args.batch} x {cfg.duration:.2f} s, policy {args.policy}, noise "
+          f"{env_lib.describe_noise(args.noise_scale)}, {ndev} device(s)", flush=True)
     t0 = time.perf_counter()
     compiled = jax.jit(run).lower(params, data).compile()
     t_compile = time.perf_counter() - t0
     t0 = time.perf_counter()
     traj, sig = jax.block_until_ready(compiled(params, data))
     t_run = time.perf_counter() - t0
-    steps = args.batch * args.horizon * cfg.substeps(env)
+    steps = args.batch * args.horizon * round(cfg.control_dt / env.timestep)
     err = np.linalg.norm(np.asarray(traj.target_pos) - np.asarray(traj.cup_pos), axis=-1)
     tilt = np.degrees(np.arccos(np.clip(np.asarray(traj.cup_rot)[..., 2, 2], -1, 1)))
     summary = dict(command="rollout", batch=args.batch, horizon=args.horizon, duration_s=cfg.duration,
@@ -349,17 +336,17 @@ def cmd_rollout(args) -> int:  # noqa: C901
     print(f"mean return {summary['mean_return']:.3g}, success {100 * summary['success_rate']:.1f} %, "
           f"diverged {summary['diverged']}, cup tracking RMS {1e3 * summary['tracking_error_rms_m']:.2f} mm, "
           f"max tilt {summary['cup_tilt_max_deg']:.2f} deg")
-    with open(os.path.join(args.out, "summary.json"), "w") as f:
-        json.dump(summary, f, indent=1)
+    experiment.write_json(os.path.join(args.out, "summary.json"), summary)
+    experiment.write_meta(args.out)
     np.savez_compressed(os.path.join(args.out, "trajectories.npz"),
                         **{k: np.asarray(v) for k, v in traj._asdict().items() if v is not None},
                         ret=np.asarray(sig.ret), success=np.asarray(sig.success))
-    plot_paths(os.path.join(args.out, "paths.png"), traj, env, title=f"{args.batch} rollouts, policy {args.policy}")
-    print(f"wrote {args.out}/summary.json, trajectories.npz, paths.png")
+    plot_paths(os.path.join(args.out, "paths.png"), traj, title=f"{args.batch} rollouts, policy {args.policy}")
+    print(f"wrote {args.out}/summary.json, meta.json, trajectories.npz, paths.png")
     return 0
 
 
-def plot_paths(path, traj, env, title="", max_lines=16):
+def plot_paths(path, traj, title="", max_lines=16):
     import matplotlib
 
     matplotlib.use("Agg")

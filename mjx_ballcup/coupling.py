@@ -24,8 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjx_ballcup import dmp
-from mjx_ballcup.osc import CupTarget
-from mjx_ballcup.rollout import Observation, Policy
+from mjx_ballcup.types import EffectorTarget, Policy
 
 GROUPS = ("w", "kappa", "delta")
 
@@ -115,22 +114,21 @@ def step(config: CoupledConfig, params: PolicyParams, state: CoupledState, y, yd
     extra = coupling_term(config, params.weights, z, y, ybar, ydot, ybardot)
     cup, (pos, vel, acc) = dmp.step(config.dmp, cup_params, state.cup, config.control_dt, extra, config.substeps)
     ybar_state, _ = dmp.step(config.dmp, prim.ybar, state.ybar, config.control_dt, 0.0, config.substeps)
-    return CoupledState(cup=cup, ybar=ybar_state), CupTarget(pos, vel, acc)
+    return CoupledState(cup=cup, ybar=ybar_state), EffectorTarget(pos, vel, acc)
 
 
-def external_variable(obs: Observation):
-    """y = ball - cup and its velocity, from an observation."""
-    return obs.ball_pos - obs.cup_pos, obs.ball_vel - obs.cup_vel
+def make_policy(config: CoupledConfig, external_fn) -> Policy:
+    """The coupled primitive as a rollout policy; params: :class:`PolicyParams`.
 
+    ``external_fn(obs) -> (y, ydot)`` reads the external variable from the task's observation (for
+    Ball-in-a-Cup :func:`mjx_ballcup.env.external_variable`, ball - cup).
+    """
 
-def make_policy(config: CoupledConfig) -> Policy:
-    """The coupled primitive as a rollout policy; params: :class:`PolicyParams`."""
-
-    def init_fn(params: PolicyParams, obs: Observation):
+    def init_fn(params: PolicyParams, obs):
         return init_state(params.primitive)
 
-    def step_fn(state, obs: Observation, params: PolicyParams):
-        y, ydot = external_variable(obs)
+    def step_fn(state, obs, params: PolicyParams):
+        y, ydot = external_fn(obs)
         return step(config, params, state, y, ydot)
 
     return Policy(init_fn=init_fn, step_fn=step_fn)
@@ -166,17 +164,15 @@ def parameter_log_basis(config: CoupledConfig, primitive: Primitive, horizon: in
 
     Each weight w_ik acts through the forcing kernel psi_i, each kappa_jkd and delta_jkd through the coupling
     kernel psihat_j; W is the diagonal of phi phi^T / phi^T phi of those kernels at control step t
-    (phase z(t) of the cup primitive's tau), see :func:`mjx_ballcup.power.kernel_log_basis`.
+    (phase z(t) of the cup primitive's tau), see :func:`mjx_ballcup.dmp.kernel_log_basis`.
     """
-    from mjx_ballcup import power
-
     t = jnp.arange(horizon, dtype=jnp.float32) * config.control_dt
     z = dmp.phase(config.dmp, primitive.cup.tau, t)
-    lw = power.kernel_log_basis(jax.vmap(lambda zz: dmp.log_kernels(config.dmp, zz))(z))  # (T, N)
+    lw = dmp.kernel_log_basis(jax.vmap(lambda zz: dmp.log_kernels(config.dmp, zz))(z))  # (T, N)
     if config.num_coupling_kernels == 1:
         lc = jnp.zeros((horizon, 1), jnp.float32)
     else:
-        lc = power.kernel_log_basis(jax.vmap(lambda zz: dmp.log_kernels(config.coupling_dmp, zz))(z))
+        lc = dmp.kernel_log_basis(jax.vmap(lambda zz: dmp.log_kernels(config.coupling_dmp, zz))(z))
     k, dy = config.dmp.num_dofs, config.external_dims
     w_part = jnp.broadcast_to(lw[:, :, None], (horizon, config.dmp.num_kernels, k))
     c_part = jnp.broadcast_to(lc[:, :, None, None], (horizon, config.num_coupling_kernels, k, dy))

@@ -7,7 +7,8 @@ gravity-compensated. The path is planar (x-z), a clamped cubic spline (at rest a
 cup's home through 4 via points at 0.4, 0.8, 1.2 and 1.6 s, then held; its 8 offsets (within 0.25 m)
 are searched by a cross-entropy method (C MuJoCo, ``mujoco.rollout`` on all cores) that scores the
 ball's passage through the rim plane (the task's reward), its ending inside the cup, and keeps the cup
-within the arm's comfortable reach. The shipped demonstration is the best *near miss* the search met
+within the arm's comfortable reach (the search is the package's cross-entropy strategy,
+:mod:`mjx_ballcup.strategies.cem`, driven from here over C MuJoCo rollouts). The shipped demonstration is the best *near miss* the search met
 (the ball comes down 6-10 cm from the cup's centre, "next to the cup"), see :func:`search`. It is
 recorded as a motion-capture system would: the cup's actual (not commanded) position and the ball's,
 at 120 Hz, with 0.3 mm Gaussian marker noise.
@@ -187,19 +188,31 @@ def search(env: env_lib.BallCup, *, iterations: int = 20, population: int = 400,
     """
     if select not in ("best", "near_miss"):
         raise ValueError(f"select must be 'best' or 'near_miss', got {select!r}")
+    import jax
+    import jax.numpy as jnp
+
+    from mjx_ballcup.strategies import cem
+    from mjx_ballcup.types import Evaluation
+
     kin = KinematicCup(env)
     sim_dt = kin.model.opt.timestep
     steps = int(round(DURATION / sim_dt))
     t = np.arange(steps) * sim_dt
-    rng = np.random.default_rng(seed)
+    key = jax.random.key(seed)
     mean = np.array([-0.1, 0.0, 0.1, 0.1, 0.1, 0.2, 0.0, 0.1])
-    std = np.full(8, 0.1)
+    init_std = 0.1
+    # elite std + 0.005 m: the search never collapses onto one path
+    strategy = cem.make(cem.Config(sigma=(init_std,), elite_fraction=elite / population, std_add=0.005 / init_std),
+                        8, population)
+    params = strategy.default_params()
+    state = strategy.init(key, jnp.asarray(mean, jnp.float32), params)
     history = []
     best_params, best_score = mean.copy(), -np.inf
     near_params, near_score = None, -np.inf
     for it in range(iterations):
         t0 = time.perf_counter()
-        cand = np.clip(mean + std * rng.normal(size=(population, 8)), -limit, limit)
+        cand, state = strategy.ask(jax.random.fold_in(key, it), state, params)
+        cand = np.clip(np.asarray(cand, np.float64), -limit, limit)
         cmds = np.stack([cup_path(c, t)[0] for c in cand])
         cup, ball = kin.simulate(cmds)
         s, inside = score(env, cup, ball)
@@ -215,8 +228,9 @@ def search(env: env_lib.BallCup, *, iterations: int = 20, population: int = 400,
                 if s[i] > near_score:
                     near_score, near_params = float(s[i]), cand[i].copy()
         order = np.argsort(-s)
-        el = cand[order[:elite]]
-        mean, std = el.mean(0), el.std(0) + 0.005
+        state, _ = strategy.tell(state, jnp.asarray(cand, jnp.float32),
+                                 Evaluation(log_ret=jnp.asarray(s, jnp.float32), log_rewards=jnp.zeros((population, 1, 1))),
+                                 params)
         if s[order[0]] > best_score:
             best_score, best_params = float(s[order[0]]), cand[order[0]].copy()
         row = dict(iteration=it, best=float(s[order[0]]), elite_mean=float(s[order[:elite]].mean()),

@@ -151,3 +151,11 @@ def integrate(config: DMPConfig, params: DMPParams, dt: float, num_steps: int, s
 
     _, (x, xd, xdd) = jax.lax.scan(body, init_state(params), None, length=num_steps)
     return x, xd, xdd
+
+
+def kernel_log_basis(log_phi) -> jax.Array:
+    """log W_j(t) = log(phi_j(t)^2 / sum_k phi_k(t)^2), the diagonal of phi phi^T / phi^T phi, from the log
+    of the kernel activations phi (T, N) (any common factor of phi, such as the phase z, cancels): how much
+    parameter j acts at step t, for PoWER's time-varying update."""
+    log_phi = jnp.asarray(log_phi, jnp.float32)
+    return 2.0 * log_phi - jax.nn.logsumexp(2.0 * log_phi, axis=-1, keepdims=True)

@@ -21,18 +21,33 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
+
+from mjx_ballcup.physics import mjx as mjx_physics
+from mjx_ballcup.types import Arm, ArmKinematics, EffectorTarget, Policy, Task
 
 NUM_ARM_DOFS = 7
 DEFAULT_XML = "ballcup.xml"
+
+from mjx_ballcup.paper import ALPHA, PAPER_POS_STD, PAPER_VEL_STD  # noqa: E402  (re-exported: the task's numbers)
 
 
 class TaskParams(NamedTuple):
     """Traced numbers of the task (a sweep over them never recompiles)."""
 
-    alpha: jax.Array | float = 10000.0  # () reward sharpness, 1/m^2
-    pos_std: jax.Array | float = 0.01  # () std of the ball's initial x, y offset, m
-    vel_std: jax.Array | float = 0.1  # () std of the ball's initial x, y velocity, m/s
+    alpha: jax.Array | float = ALPHA  # () reward sharpness, 1/m^2
+    pos_std: jax.Array | float = PAPER_POS_STD  # () std of the ball's initial x, y offset, m
+    vel_std: jax.Array | float = PAPER_VEL_STD  # () std of the ball's initial x, y velocity, m/s
+
+
+def noise(scale, alpha=ALPHA) -> TaskParams:
+    """The task's numbers with the ball's start perturbed at ``scale`` times the paper's training stds."""
+    return TaskParams(alpha=jnp.float32(alpha), pos_std=jnp.float32(PAPER_POS_STD * scale),
+                      vel_std=jnp.float32(PAPER_VEL_STD * scale))
+
+
+def describe_noise(scale) -> str:
+    """Human-readable std of a noise scale, e.g. 'x2 (0.02 m, 0.2 m/s)'."""
+    return f"x{scale:g} ({PAPER_POS_STD * scale:g} m, {PAPER_VEL_STD * scale:g} m/s)"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -101,8 +116,10 @@ class BallCup:
         self.cup_home_pos = data.site_xpos[self.cup_site].astype(np.float32).copy()
         self.cup_home_rot = data.site_xmat[self.cup_site].reshape(3, 3).astype(np.float32).copy()
         self.anchor_home = data.site_xpos[self.anchor_site].astype(np.float32).copy()
-        self.mjx_model = mjx.put_model(m)
-        self.mjx_data0 = mjx.put_data(m, data)
+        self.num_arm_dofs = NUM_ARM_DOFS
+        self.arm = Arm(home_q=self.arm_home, home_rot=self.cup_home_rot, torque_limit=self.torque_limit)
+        self.mjx_model = mjx_physics.put_model(m)
+        self.mjx_data0 = mjx_physics.put_data(m, data)
 
     def _read_geometry(self, data) -> Geometry:
         m = self.mj_model
@@ -182,13 +199,13 @@ def place_ball(env: BallCup, dpos: jax.Array, dvel: jax.Array) -> tuple[jax.Arra
     return pos, vel
 
 
-def reset(key: jax.Array, env: BallCup, params: TaskParams = TaskParams()) -> mjx.Data:
+def reset(key: jax.Array, env: BallCup, params: TaskParams = TaskParams()) :
     """The nominal start state (arm at home, ball at rest below the cup) with a perturbed ball; vmappable."""
     dpos, dvel = ball_offsets(key, params)
     return reset_from_offsets(env, dpos, dvel)
 
 
-def reset_from_offsets(env: BallCup, dpos: jax.Array, dvel: jax.Array) -> mjx.Data:
+def reset_from_offsets(env: BallCup, dpos: jax.Array, dvel: jax.Array) :
     """The start state for given ball offsets, see :func:`place_ball`."""
     pos, vel = place_ball(env, dpos, dvel)
     d = env.mjx_data0
@@ -213,7 +230,7 @@ def ball_in_cup_frame(cup_pos: jax.Array, cup_rot: jax.Array, ball_pos: jax.Arra
     return jnp.einsum("...ji,...j->...i", cup_rot, ball_pos - cup_pos)
 
 
-def task_signals(env: BallCup, cup_pos, cup_rot, ball_pos, ball_vel, alpha=10000.0) -> TaskSignals:
+def task_signals(env: BallCup, cup_pos, cup_rot, ball_pos, ball_vel, alpha=ALPHA) -> TaskSignals:
     """Reward, return, success and divergence of one rollout; NaN-safe.
 
     Args:
@@ -250,3 +267,91 @@ def task_signals(env: BallCup, cup_pos, cup_rot, ball_pos, ball_vel, alpha=10000
     log_ret = jnp.where(jnp.any(crossed) & ~diverged, log_ret, -jnp.inf)
     return TaskSignals(rewards=rewards, ret=ret, log_ret=log_ret, log_rewards=log_r, success=inside & ~diverged,
                        diverged=diverged)
+
+
+# ------------------------------------------------------------------------------ what the rollout engine sees
+
+
+class Observation(NamedTuple):
+    """What a policy sees at each control step (world frame)."""
+
+    time: jax.Array  # () seconds since the start of the rollout
+    cup_pos: jax.Array  # (3,)
+    cup_vel: jax.Array  # (3,)
+    ball_pos: jax.Array  # (3,)
+    ball_vel: jax.Array  # (3,)
+
+
+class Trajectory(NamedTuple):
+    """Per-control-step record of one rollout (state at the start of each control step)."""
+
+    time: jax.Array  # (T,)
+    cup_pos: jax.Array  # (T, 3)
+    cup_vel: jax.Array  # (T, 3)
+    cup_rot: jax.Array  # (T, 3, 3)
+    ball_pos: jax.Array  # (T, 3)
+    ball_vel: jax.Array  # (T, 3)
+    target_pos: jax.Array  # (T, 3) the policy's desired cup position
+    torque: jax.Array  # (T, 7) applied joint torques
+    qpos: jax.Array | None  # (T, nq) after the step, if the task was made with record_qpos
+
+
+def external_variable(obs: Observation):
+    """The coupling's external variable y = ball - cup and its velocity (the paper uses hand - ball)."""
+    return obs.ball_pos - obs.cup_pos, obs.ball_vel - obs.cup_vel
+
+
+def make_task(env: BallCup, *, record_qpos: bool = False) -> Task:
+    """Ball-in-a-Cup behind :class:`mjx_ballcup.types.Task`: the cup is the effector, the ball is observed."""
+    b = env.ball_dof
+
+    def observe(d, kin: ArmKinematics) -> Observation:
+        return Observation(time=d.time, cup_pos=kin.pos, cup_vel=kin.vel, ball_pos=d.site_xpos[env.ball_site],
+                           ball_vel=d.qvel[b:b + 3])
+
+    def record(obs: Observation, kin: ArmKinematics, target: EffectorTarget, tau, d_next) -> Trajectory:
+        return Trajectory(time=obs.time, cup_pos=obs.cup_pos, cup_vel=obs.cup_vel, cup_rot=kin.rot,
+                          ball_pos=obs.ball_pos, ball_vel=obs.ball_vel, target_pos=target.pos, torque=tau,
+                          qpos=d_next.qpos if record_qpos else None)
+
+    return Task(arm=env.arm, observe=observe, record=record)
+
+
+def signals(env: BallCup, traj: Trajectory, alpha=ALPHA) -> TaskSignals:
+    """Task signals of one trajectory (vmap for a batch)."""
+    return task_signals(env, traj.cup_pos, traj.cup_rot, traj.ball_pos, traj.ball_vel, alpha)
+
+
+def hold_policy(env: BallCup):
+    """Hold the cup at its home position (a fixed policy for tests and benchmarks); params: (3,) offset."""
+    home = jnp.asarray(env.cup_home_pos)
+    zero = jnp.zeros(3)
+    return Policy(init_fn=lambda params, obs: (),
+                  step_fn=lambda s, obs, params: (s, EffectorTarget(home + params, zero, zero)))
+
+
+def circle_policy(env: BallCup, radius: float = 0.05, period: float = 1.0):
+    """The cup on a vertical circle (x-z plane) through its home position; params: () radius scale."""
+    home = jnp.asarray(env.cup_home_pos)
+    w = 2 * jnp.pi / period
+
+    def step_fn(s, obs, params):
+        r = radius * params
+        t = obs.time
+        # a circle centred at home - (r, 0, 0), through home at t = 0
+        pos = home + r * jnp.array([jnp.cos(w * t) - 1.0, 0.0, jnp.sin(w * t)])
+        vel = r * w * jnp.array([-jnp.sin(w * t), 0.0, jnp.cos(w * t)])
+        acc = -r * w**2 * jnp.array([jnp.cos(w * t), 0.0, jnp.sin(w * t)])
+        return s, EffectorTarget(pos, vel, acc)
+
+    return Policy(init_fn=lambda params, obs: (), step_fn=step_fn)
+
+
+def make_rollout(env: BallCup, policy, config=None, *, backend: str = "mjx", record_qpos: bool = False,
+                 reuse_kinematics: bool = True):
+    """The closed-loop rollout of ``policy`` on this task with the chosen physics backend (one instance)."""
+    from mjx_ballcup import physics, rollout
+
+    config = rollout.RolloutConfig() if config is None else config
+    phys = physics.make(backend, env, config.control_dt, reuse_kinematics=reuse_kinematics)
+    return rollout.make_rollout(phys, make_task(env, record_qpos=record_qpos), policy, config)

@@ -1,15 +1,16 @@
-"""The compiled PoWER iteration, runs (lax.scan or a Python loop), seeds and sweeps, checkpoints.
+"""The compiled iteration of a policy-search strategy, runs (lax.scan or a Python loop), seeds, checkpoints.
 
 One iteration (paper §III-B, DESIGN §4) is ONE jitted function:
-  ask (S exploration samples of the learned groups) -> batched rollouts over S samples x P perturbed
-  initial conditions (plus the current mean on the same conditions, for its success rate) -> returns
-  (per sample, the mean over its P conditions, computed in log space) -> tell (importance buffer +
-  return-weighted update).
-The paper's protocol is S = P = 1 with importance sampling over the best K rollouts of the history;
-the batched protocol uses hundreds of rollouts per iteration. A run is a ``lax.scan`` of the iteration
-(:func:`run_scan`) or a Python loop over the same compiled step (:func:`run_loop`, with progress and
-checkpoints); both give identical results for the same key, because iteration k always draws from
-``fold_in(key, k)``. Seeds and numeric hyper-parameters are a ``vmap`` of :func:`run_scan`.
+  ask (S samples of the strategy) -> batched rollouts over S samples x P perturbed initial conditions
+  (plus the strategy's mean on the same conditions or on E fresh ones, for its success rate) -> returns (per
+  sample, the mean over its P conditions, computed in log space) -> tell.
+It knows the strategy only through :class:`mjx_ballcup.types.Strategy` and the task only through a
+:class:`Problem` (reset, rollout, signals). The paper's protocol is S = P = 1 with importance sampling over
+the best K rollouts of the history; the batched protocol uses hundreds of rollouts per iteration. A run is a
+``lax.scan`` of the iteration (:func:`run_scan`) or a Python loop over the same compiled step
+(:func:`run_loop`, with progress and checkpoints); both give identical results for the same key, because
+iteration k always draws from ``fold_in(key, k)``. Seeds and numeric hyper-parameters are a ``vmap`` of
+:func:`run_scan` (:func:`run_seeds`).
 """
 
 from __future__ import annotations
@@ -18,33 +19,27 @@ import dataclasses
 import os
 import time
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_ballcup import coupling, power
-from mjx_ballcup import env as env_lib
 from mjx_ballcup import rollout as rollout_lib
+from mjx_ballcup.types import Evaluation, Strategy
 
 
 @dataclasses.dataclass(frozen=True)
-class LearnConfig:
-    """Static sizes of a learning phase."""
+class IterationSizes:
+    """Static sizes of one iteration (hashable; a change recompiles)."""
 
-    num_samples: int = 15  # S exploration samples per iteration
-    num_conditions: int = 1  # P initial conditions per sample (perturbed when pos_std/vel_std > 0)
-    buffer_size: int = 10  # K best rollouts of the history reused by importance sampling
-    horizon: int = 200  # control steps (2 s at 100 Hz)
+    num_samples: int  # S strategy samples per iteration
+    num_conditions: int = 1  # P initial conditions per sample (perturbed when the task's stds are > 0)
+    eval_conditions: int = 0  # E > 0: the mean runs on E fresh perturbed starts (0: on the P above)
     chunk_size: int = 256  # per-device rollouts vmapped at once (see rollout.map_batch)
-    reuse_history: bool = True  # importance sampling over the whole history (False: this iteration only)
-    eval_conditions: int = 0  # E > 0: the mean policy runs on E fresh perturbed starts (0: on the P above)
-    time_varying: bool = False  # PoWER's time-varying update: reward-to-go weighted by kernel activation
-    adapt_variance: bool = False  # exploration std follows the return-weighted spread (power module doc)
 
     def __post_init__(self):
-        for name in ("num_samples", "num_conditions", "buffer_size", "horizon", "chunk_size"):
+        for name in ("num_samples", "num_conditions", "chunk_size"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.eval_conditions < 0:
@@ -64,116 +59,96 @@ class LearnConfig:
 class HyperParams(NamedTuple):
     """Traced numbers of a phase: a sweep over them is a vmap and never recompiles."""
 
-    sigma: jax.Array  # (3,) exploration std for the groups w, kappa, delta (0 freezes a group)
-    pos_std: jax.Array  # () std of the ball's initial x, y offset, m
-    vel_std: jax.Array  # () std of the ball's initial x, y velocity, m/s
-    alpha: jax.Array = jnp.float32(10000.0)  # () reward sharpness
-    sigma_floor: jax.Array = jnp.float32(0.1)  # () with adapt_variance: lowest sigma, as a fraction of sigma
-
-
-def hyper_params(sigma_w=1.0, sigma_kappa=0.0, sigma_delta=0.0, pos_std=0.0, vel_std=0.0, alpha=1e4,
-                 sigma_floor=0.1):
-    return HyperParams(sigma=jnp.array([sigma_w, sigma_kappa, sigma_delta], jnp.float32),
-                       pos_std=jnp.float32(pos_std), vel_std=jnp.float32(vel_std), alpha=jnp.float32(alpha),
-                       sigma_floor=jnp.float32(sigma_floor))
+    strategy: Any  # the strategy's params pytree (e.g. PowerParams: sigma per group, ...)
+    task: Any  # the task's params (for Ball-in-a-Cup env.TaskParams: alpha, pos_std, vel_std)
 
 
 class LearnerState(NamedTuple):
-    power: power.PowerState
+    strategy: Any  # the strategy's state pytree
     key: jax.Array  # () typed PRNG key of the run (iteration k uses fold_in(key, k))
+    iteration: jax.Array  # () int32, iterations done
 
 
 class IterationMetrics(NamedTuple):
     mean_return: jax.Array  # () mean return of this iteration's exploration rollouts
     max_return: jax.Array  # ()
     success_rate: jax.Array  # () of the exploration rollouts
-    mean_policy_return: jax.Array  # () the current mean parameters on the same initial conditions
-    mean_policy_success: jax.Array  # () their success rate
+    mean_policy_return: jax.Array  # () the strategy's mean on its starts
+    mean_policy_success: jax.Array  # () its success rate
     diverged: jax.Array  # () number of diverged rollouts
-    all_zero: jax.Array  # () bool: no positive return in the buffer, theta did not move
-    best_log_return: jax.Array  # () best log-return in the buffer
-    sigma_scale: jax.Array  # () mean exploration std relative to the given one (1 without adapt_variance)
+    strategy: Any  # the strategy's metrics NamedTuple (e.g. PowerMetrics)
+
+
+def flat_metrics(m: IterationMetrics) -> dict:
+    """One flat dict of named metrics (the task's, then the strategy's), as written to metrics.csv."""
+    out = {k: v for k, v in m._asdict().items() if k != "strategy"}
+    for k, v in m.strategy._asdict().items():
+        if k in out:
+            raise ValueError(f"strategy metric {k!r} collides with a task metric")
+        out[k] = v
+    return out
 
 
 class Problem(NamedTuple):
-    """Everything fixed during a phase: the primitive, the flat view of its weights, the rollout."""
+    """Everything fixed during a phase, as functions of one instance (the task is behind them)."""
 
-    env: env_lib.BallCup
-    coupled: coupling.CoupledConfig
-    primitive: coupling.Primitive
-    unravel: Callable
-    group: np.ndarray  # (D,) group index per parameter (0 w, 1 kappa, 2 delta)
-    rollout_fn: Callable
+    reset: Callable  # (key, task_params) -> initial physics data
+    rollout: Callable  # (theta (D,), data0) -> (trajectory, final data)
+    signals: Callable  # (trajectory, task_params) -> task signals (ret, log_ret, log_rewards, success, diverged)
+    group: np.ndarray  # (D,) group index per parameter
     log_basis: jax.Array  # (horizon, D) kernel activation per parameter, for the time-varying update
 
 
-def make_problem(env, coupled: coupling.CoupledConfig, primitive: coupling.Primitive,
-                 weights: coupling.CoupledWeights, config: LearnConfig):
-    vec, unravel, group = coupling.flatten(weights)
-    rcfg = rollout_lib.RolloutConfig(control_dt=coupled.control_dt, horizon=config.horizon)
-    ro = rollout_lib.make_rollout(env, coupling.make_policy(coupled), rcfg)
-    log_basis = coupling.parameter_log_basis(coupled, primitive, config.horizon)
-    return Problem(env, coupled, primitive, unravel, group, ro, log_basis), vec
-
-
 def evaluate_fn(problem: Problem, sharding=None, chunk_size: int = 256):
-    """(thetas (B, D), data0 (B, ...), alpha) -> TaskSignals (B,): one rollout per pair."""
-    def single(theta, d, alpha):
-        params = coupling.PolicyParams(problem.unravel(theta), problem.primitive)
-        traj, _ = problem.rollout_fn(params, d)
-        return rollout_lib.signals(problem.env, traj, alpha)
+    """(thetas (B, D), data0 (B, ...), task params) -> task signals (B,): one rollout per pair."""
+    def single(theta, d, task):
+        traj, _ = problem.rollout(theta, d)
+        return problem.signals(traj, task)
 
-    def fn(thetas, data, alpha):
-        alphas = jnp.broadcast_to(alpha, thetas.shape[:1])
-        return rollout_lib.map_batch(single, thetas, data, alphas, sharding=sharding, chunk_size=chunk_size)
+    def fn(thetas, data, task):
+        tasks = jax.tree.map(lambda a: jnp.broadcast_to(a, thetas.shape[:1]), task)
+        return rollout_lib.map_batch(single, thetas, data, tasks, sharding=sharding, chunk_size=chunk_size)
 
     return fn
 
 
-def make_iteration(problem: Problem, config: LearnConfig, sharding=None):
+def make_iteration(problem: Problem, sizes: IterationSizes, strategy: Strategy, sharding=None):
     """Return ``iteration(state, hp) -> (state, IterationMetrics)``, pure; jit it (or scan it)."""
-    pcfg = power.PowerConfig(num_dims=problem.group.size, num_samples=config.num_samples,
-                             buffer_size=config.buffer_size, reuse_history=config.reuse_history,
-                             adapt_variance=config.adapt_variance)
-    evaluate = evaluate_fn(problem, sharding, config.chunk_size)
-    s, p = config.num_samples, config.num_conditions
-    group = jnp.asarray(problem.group)
+    if strategy.num_samples != sizes.num_samples:
+        raise ValueError(f"the strategy makes {strategy.num_samples} samples, the iteration runs {sizes.num_samples}")
+    evaluate = evaluate_fn(problem, sharding, sizes.chunk_size)
+    s, p = sizes.num_samples, sizes.num_conditions
 
     def iteration(state: LearnerState, hp: HyperParams):
-        key = jax.random.fold_in(state.key, state.power.iteration)
+        key = jax.random.fold_in(state.key, state.iteration)
         k_explore, k_init, k_eval = jax.random.split(key, 3)
-        pparams = power.PowerParams(sigma=hp.sigma[group], sigma_floor=hp.sigma_floor)
-        samples = power.ask(k_explore, pcfg, state.power, pparams)  # (S, D)
-        task = env_lib.TaskParams(alpha=hp.alpha, pos_std=hp.pos_std, vel_std=hp.vel_std)
-        starts = lambda k, n: jax.vmap(lambda kk: env_lib.reset(kk, problem.env, task))(jax.random.split(k, n))
+        samples, sstate = strategy.ask(k_explore, state.strategy, hp.strategy)  # (S, D)
+        starts = lambda k, n: jax.vmap(lambda kk: problem.reset(kk, hp.task))(jax.random.split(k, n))
         data = starts(k_init, p)
-        th = jnp.repeat(samples, p, axis=0)  # S * P, sample-major
-        dd = jax.tree.map(lambda a: jnp.tile(a, (s,) + (1,) * (a.ndim - 1)), data)
-        e = config.eval_conditions or p
-        de = starts(k_eval, e) if config.eval_conditions else data  # the mean policy's starts
-        th = jnp.concatenate([th, jnp.broadcast_to(state.power.mean, (e,) + state.power.mean.shape)])
+        th = jnp.repeat(samples, p, axis=0)  # S * P, sample-major: rows i*P .. i*P+P-1 are sample i
+        dd = jax.tree.map(lambda a: jnp.tile(a, (s,) + (1,) * (a.ndim - 1)), data)  # start j at row i*P + j
+        e = sizes.eval_conditions or p
+        de = starts(k_eval, e) if sizes.eval_conditions else data  # the mean's starts
+        mean = strategy.mean(state.strategy)
+        th = jnp.concatenate([th, jnp.broadcast_to(mean, (e,) + mean.shape)])
         dd = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), dd, de)
-        sig = evaluate(th, dd, hp.alpha)
+        sig = evaluate(th, dd, hp.task)
         mean_sig = jax.tree.map(lambda a: a[s * p:], sig)
         sig = jax.tree.map(lambda a: a[: s * p], sig)
         sample_log_ret = jax.nn.logsumexp(sig.log_ret.reshape(s, p), axis=1) - jnp.log(p)  # log mean over P
-        log_q = None
-        if config.time_varying:
-            log_r = sig.log_rewards.reshape(s, p, -1)
-            log_q = power.time_varying_log_q(log_r, problem.log_basis)
-        new_power, pm = power.tell(pcfg, state.power, samples, sample_log_ret, log_q, pparams)
+        evaluation = Evaluation(log_ret=sample_log_ret, log_rewards=sig.log_rewards.reshape(s, p, -1))
+        new_sstate, sm = strategy.tell(sstate, samples, evaluation, hp.strategy)
         metrics = IterationMetrics(
             mean_return=sig.ret.mean(), max_return=sig.ret.max(), success_rate=sig.success.mean(),
             mean_policy_return=mean_sig.ret.mean(), mean_policy_success=mean_sig.success.mean(),
-            diverged=jnp.sum(sig.diverged) + jnp.sum(mean_sig.diverged), all_zero=pm.all_zero,
-            best_log_return=pm.best_log_ret, sigma_scale=pm.mean_sigma_scale)
-        new_state = LearnerState(power=new_power, key=state.key)
+            diverged=jnp.sum(sig.diverged) + jnp.sum(mean_sig.diverged), strategy=sm)
+        new_state = LearnerState(strategy=new_sstate, key=state.key, iteration=state.iteration + 1)
         if sharding is not None:  # the learner state stays replicated, so the step's signature is stable
             rep = jax.sharding.NamedSharding(sharding.mesh, jax.sharding.PartitionSpec())
             new_state, metrics = jax.lax.with_sharding_constraint((new_state, metrics), rep)
         return new_state, metrics
 
-    return iteration, pcfg
+    return iteration
 
 
 def run_seeds(iteration, states: LearnerState, hp: HyperParams, num_iterations: int, *, sharding=None,
@@ -199,8 +174,11 @@ def run_seeds(iteration, states: LearnerState, hp: HyperParams, num_iterations: 
                          check_vma=False)(states, hp)
 
 
-def init_learner(pcfg: power.PowerConfig, theta0, key) -> LearnerState:
-    return LearnerState(power=power.init(pcfg, theta0), key=key)
+def init_learner(strategy: Strategy, theta0, key, params=None) -> LearnerState:
+    params = strategy.default_params() if params is None else params
+    k_init = jax.random.fold_in(key, 2**31 - 1)  # never an iteration's index
+    return LearnerState(strategy=strategy.init(k_init, jnp.asarray(theta0, jnp.float32), params), key=key,
+                        iteration=jnp.zeros((), jnp.int32))
 
 
 def run_scan(iteration, state: LearnerState, hp: HyperParams, num_iterations: int):
@@ -216,7 +194,11 @@ class CheckpointError(RuntimeError):
 
 
 def _to_tree(state: LearnerState, metrics_so_far: dict) -> dict:
-    return dict(power=state.power._asdict(), key=jax.random.key_data(state.key),
+    """Host (NumPy) arrays only, so a checkpoint carries no device layout and restores on any device count."""
+    leaves = jax.tree_util.tree_flatten_with_path(jax.device_get(state.strategy))[0]
+    return dict(strategy={jax.tree_util.keystr(path) or "root": np.asarray(v) for path, v in leaves},
+                key=np.asarray(jax.device_get(jax.random.key_data(state.key))),
+                iteration=np.asarray(jax.device_get(state.iteration)),
                 metrics={k: np.asarray(v) for k, v in metrics_so_far.items()})
 
 
@@ -229,8 +211,9 @@ def save_checkpoint(directory: str, step: int, state: LearnerState, metrics_so_f
         mgr.wait_until_finished()
 
 
-def load_checkpoint(directory: str, template: LearnerState, num_metrics_rows: int | None = None):
-    """Restore the newest checkpoint in ``directory``; returns (step, state, metrics dict)."""
+def load_checkpoint(directory: str, template: LearnerState):
+    """Restore the newest checkpoint in ``directory`` into the structure of ``template``; returns (step, state,
+    metrics dict)."""
     import orbax.checkpoint as ocp
 
     directory = os.path.abspath(directory)
@@ -250,41 +233,61 @@ def load_checkpoint(directory: str, template: LearnerState, num_metrics_rows: in
     finally:
         mgr.close()
     try:
-        ptree = raw["power"]
-        got = power.PowerState(**{k: jnp.asarray(ptree[k]) for k in power.PowerState._fields})
-        for name, a, b in zip(power.PowerState._fields, got, template.power):
-            if a.shape != b.shape or a.dtype != b.dtype:
+        stored = raw["strategy"]
+        paths, treedef = jax.tree_util.tree_flatten_with_path(template.strategy)
+        leaves = []
+        for path, want in paths:
+            name = jax.tree_util.keystr(path) or "root"
+            if name not in stored:
+                raise CheckpointError(f"checkpoint {step} in {directory!r} does not fit this run: it has no {name}")
+            got = np.asarray(stored[name])
+            if got.shape != np.shape(want) or got.dtype != np.asarray(want).dtype:
                 raise CheckpointError(f"checkpoint {step} in {directory!r} does not fit this run: {name} has "
-                                      f"shape {a.shape} {a.dtype}, the run needs {b.shape} {b.dtype}")
+                                      f"shape {got.shape} {got.dtype}, the run needs {np.shape(want)} "
+                                      f"{np.asarray(want).dtype}")
+            leaves.append(jnp.asarray(got))
+        extra = set(stored) - {jax.tree_util.keystr(p) or "root" for p, _ in paths}
+        if extra:
+            raise CheckpointError(f"checkpoint {step} in {directory!r} does not fit this run: it holds "
+                                  f"{sorted(extra)} the run's strategy does not have")
         key = jax.random.wrap_key_data(jnp.asarray(raw["key"]))
+        iteration = jnp.asarray(raw["iteration"], jnp.int32)
         metrics = {k: np.asarray(v) for k, v in raw.get("metrics", {}).items()}
     except CheckpointError:
         raise
     except Exception as exc:  # noqa: BLE001
         raise CheckpointError(f"checkpoint {step} in {directory!r} lacks the learner state: {exc}") from exc
-    if int(got.iteration) != step:
-        raise CheckpointError(f"checkpoint {step} in {directory!r} holds iteration {int(got.iteration)}")
-    return step, LearnerState(power=got, key=key), metrics
+    if iteration.shape != np.shape(template.iteration) or not bool(np.all(np.asarray(iteration) == step)):
+        raise CheckpointError(f"checkpoint {step} in {directory!r} holds iteration {np.asarray(iteration).tolist()}, "
+                              f"the run needs shape {np.shape(template.iteration)}")
+    state = LearnerState(strategy=jax.tree_util.tree_unflatten(treedef, leaves), key=key, iteration=iteration)
+    return step, state, metrics
 
 
 def run_loop(iteration_jit, state: LearnerState, hp: HyperParams, num_iterations: int, *,
              rollouts_per_iteration: int, checkpoint_dir: str | None = None, checkpoint_every: int = 0,
-             resume: bool = False, log: Callable[[str], None] | None = print, max_iterations: int | None = None):
+             resume: bool = False, log: Callable[[str], None] | None = print, max_iterations: int | None = None,
+             on_iteration: Callable[[int, dict], None] | None = None, place: Callable | None = None):
     """The same iterations as :func:`run_scan`, one compiled call each, with progress and checkpoints.
 
-    ``max_iterations`` stops early after that many iterations of this call (to test interruption).
+    ``max_iterations`` stops early after that many iterations of this call (to test interruption);
+    ``on_iteration(i, metrics_row)`` is called after each iteration (e.g. to append to metrics.csv); the
+    metrics include ``wall_s``, the measured seconds of that iteration;
+    ``place(state)`` puts a restored state where the compiled step expects it (its devices).
     Returns (final state, metrics dict of arrays over all iterations so far).
     """
-    history: dict[str, list] = {f: [] for f in IterationMetrics._fields}
+    history: dict[str, list] = {}
     start = 0
     if resume:
         if checkpoint_dir is None:
             raise CheckpointError("--resume needs a checkpoint folder")
         start, state, old = load_checkpoint(checkpoint_dir, state)
-        for k in history:
-            if k not in old or len(old[k]) != start:
+        if place is not None:
+            state = place(state)
+        for k, v in old.items():
+            if len(v) != start:
                 raise CheckpointError(f"checkpoint {start} in {checkpoint_dir!r} has no complete metric {k!r}")
-            history[k] = list(old[k])
+            history[k] = list(v)
         if log:
             log(f"resumed from iteration {start} in {checkpoint_dir}")
     t_start = time.perf_counter()
@@ -294,18 +297,22 @@ def run_loop(iteration_jit, state: LearnerState, hp: HyperParams, num_iterations
             break
         t0 = time.perf_counter()
         state, m = iteration_jit(state, hp)
-        m = jax.device_get(m)
+        row = {k: np.asarray(v) for k, v in flat_metrics(jax.device_get(m)).items()}
         dt = time.perf_counter() - t0
         done += 1
-        for k, v in m._asdict().items():
-            history[k].append(np.asarray(v))
+        row["wall_s"] = np.asarray(dt)  # measured per iteration (all seeds of a vmapped run together)
+        for k, v in row.items():
+            history.setdefault(k, []).append(v)
+        if on_iteration is not None:
+            on_iteration(it, row)
         if log:
             left = (time.perf_counter() - t_start) / done * (num_iterations - it - 1)
-            warn = "  [all returns zero: theta unchanged]" if bool(m.all_zero) else ""
-            log(f"iter {it + 1:4d}/{num_iterations}: return mean {float(m.mean_return):.3g} max "
-                f"{float(m.max_return):.3g}, success {100 * float(m.success_rate):5.1f} % (mean policy "
-                f"{100 * float(m.mean_policy_success):5.1f} %), {rollouts_per_iteration / dt:7.1f} rollouts/s, "
+            f = lambda k: float(np.mean(row[k]))  # noqa: E731 - the mean over seeds of a vmapped run
+            warn = "  [all returns zero: theta unchanged]" if np.all(row.get("all_zero", False)) else ""
+            log(f"iter {it + 1:4d}/{num_iterations}: return mean {f('mean_return'):.3g} max "
+                f"{float(np.max(row['max_return'])):.3g}, success {100 * f('success_rate'):5.1f} % (mean policy "
+                f"{100 * f('mean_policy_success'):5.1f} %), {rollouts_per_iteration / dt:7.1f} rollouts/s, "
                 f"{left:6.0f} s left{warn}")
         if checkpoint_dir and checkpoint_every and ((it + 1) % checkpoint_every == 0 or it + 1 == num_iterations):
             save_checkpoint(checkpoint_dir, it + 1, state, {k: np.stack(v) for k, v in history.items()})
-    return state, {k: np.stack(v) if v else np.zeros((0,)) for k, v in history.items()}
+    return state, {k: np.stack(v) for k, v in history.items()}

@@ -1,7 +1,15 @@
-"""Shared fixtures. Importing mjx_ballcup first sets the XLA CPU flags MJX needs; two host devices let
-the sharding tests run on one CPU."""
+"""Shared fixtures. Two host devices let the sharding tests run on one CPU. The suite shares compiled programs
+through JAX's persistent compilation cache in a folder of its own, new for each test session (so a run's time
+includes its compilation) and inherited by the scripts the tests start as subprocesses."""
 
-from mjx_ballcup import _xla
+import os
+import tempfile
+
+if "MJX_BALLCUP_TEST_CACHE" not in os.environ:  # one folder per session, shared by xdist workers and subprocesses
+    os.environ["MJX_BALLCUP_TEST_CACHE"] = tempfile.mkdtemp(prefix="mjx_ballcup_test_cache_")
+os.environ["JAX_COMPILATION_CACHE_DIR"] = os.environ["MJX_BALLCUP_TEST_CACHE"]
+
+from mjx_ballcup import _xla  # noqa: E402
 
 _xla.set_host_device_count(2)
 import mjx_ballcup  # noqa: E402,F401  (appends the MJX CPU flags before jax loads)
@@ -20,7 +28,7 @@ def env():
 @pytest.fixture(scope="session")
 def mjx_scan(env):
     """A jitted open-loop replay of a torque sequence with mjx.step: (data0, ctrls (T, 7)) -> positions."""
-    from mujoco import mjx
+    from mjx_ballcup.physics.mjx import mjx
 
     m = env.mjx_model
 

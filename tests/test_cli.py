@@ -1,11 +1,108 @@
-"""The command line end to end with tiny sizes, and its argument errors."""
+"""The command line end to end with tiny sizes (the same programs as the README's Python example, so they
+compile once per test session), resume through the CLI bit for bit, config round trips, argument errors."""
 
+import csv
 import json
+import os
+import shutil
 
 import numpy as np
 import pytest
 
 from mjx_ballcup import cli
+from mjx_ballcup import config as config_lib
+
+# one worker runs these files in order, so the README example reuses the programs the CLI test compiled
+pytestmark = pytest.mark.xdist_group("pipeline")
+
+
+# tiny sizes shared with tests/test_front_door.py (the same compiled programs)
+TINY = ["--seeds", "2", "--phase-a.iterations", "2", "--phase-b.iterations", "2", "--phase-b.samples", "2",
+        "--phase-b.conditions", "2", "--evaluation.num", "4", "--evaluation.noise-scales", "1", "2"]
+
+
+@pytest.fixture(scope="module")
+def learned(tmp_path_factory):
+    out = tmp_path_factory.mktemp("cli") / "run"
+    assert cli.main(["learn", "--out", str(out), "--checkpoint-every", "1"] + TINY) == 0
+    return out
+
+
+def test_learn_writes_a_complete_run_folder(learned, capsys):
+    out = learned
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["phase_a"]["trials"] == 2 and summary["phase_b"]["trials"] == 8
+    for f in ("config.json", "meta.json", "status.json", "imitation.json", "eval.json", "phase_a/policy.npz",
+              "phase_a/policy_seed1.npz", "phase_b/policy_seed1.npz",
+              "phase_a/metrics.csv", "phase_a/nominal.npz", "phase_b/policy.npz", "phase_b/metrics.csv"):
+        assert (out / f).exists(), f
+    status = json.loads((out / "status.json").read_text())
+    assert status["state"] == "finished" and status["finished_phases"] == ["a", "b", "eval"]
+    meta = json.loads((out / "meta.json").read_text())
+    for k in ("version", "git_commit", "jax", "mujoco", "mujoco_mjx", "xla_flags", "devices", "date", "command"):
+        assert k in meta, k
+    assert "xla_cpu_use_fusion_emitters=false" in meta["xla_flags"] and len(meta["devices"]) == 2
+    # no absolute paths inside the run folder's JSON files
+    for f in ("config.json", "summary.json", "eval.json", "status.json"):
+        assert str(out) not in (out / f).read_text(), f
+    # the config reloads into exactly the config the flags asked for
+    cfg = config_lib.load(str(out / "config.json"))
+    assert cfg.phase_b.samples == 2 and cfg.evaluation.noise_scales == (1.0, 2.0)
+    assert cfg == config_lib.override(config_lib.default_config(), {
+        "seeds": 2, "phase_a.iterations": 2, "phase_b.iterations": 2, "phase_b.samples": 2, "phase_b.conditions": 2,
+        "evaluation.num": 4, "evaluation.noise_scales": (1.0, 2.0)})
+    rows = json.loads((out / "eval.json").read_text())["rows"]
+    assert {(r["coupling"], r["noise_scale"]) for r in rows} == {(c, s) for c in ("none", "hand", "learned")
+                                                                  for s in (1.0, 2.0)}
+    with open(out / "phase_b" / "metrics.csv") as f:
+        m = list(csv.DictReader(f))
+    assert [(int(r["trials"]), int(r["seed"])) for r in m] == [(4, 0), (4, 1), (8, 0), (8, 1)]
+    assert "all_zero" in m[0] and "wall_s" in m[0]
+    # seeds are a vmap: seed 1 differs from seed 0, and seed 0 is what a one-seed run of seed 0 gives
+    a0, a1 = np.load(out / "phase_b" / "policy.npz"), np.load(out / "phase_b" / "policy_seed1.npz")
+    assert not np.array_equal(a0["weights.w"], a1["weights.w"])
+
+
+def test_resume_through_the_cli_is_bit_identical(learned, tmp_path, capsys):
+    """Cut a finished run back to its phase-(b) checkpoint after iteration 1, as if killed there, and resume."""
+    out = tmp_path / "cut"
+    shutil.copytree(learned, out)
+    shutil.rmtree(out / "phase_b" / "checkpoints" / "2")
+    os.remove(out / "phase_b" / "policy.npz")
+    status = json.loads((out / "status.json").read_text())
+    (out / "status.json").write_text(json.dumps(status | dict(state="running", finished_phases=["a"])))
+    assert cli.main(["learn", "--out", str(out), "--checkpoint-every", "1", "--resume"] + TINY) == 0
+    printed = capsys.readouterr().out
+    assert "phase (a): finished earlier, skipped" in printed and "resumed from iteration 1" in printed
+    a, b = np.load(learned / "phase_b" / "policy.npz"), np.load(out / "phase_b" / "policy.npz")
+    for k in a.files:
+        if "." in k:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    assert (out / "phase_b" / "metrics.csv").read_text().count("\n") == 5  # header + 2 iterations x 2 seeds
+    # resuming with other settings is refused, naming the difference
+    assert cli.main(["learn", "--out", str(out), "--resume", "--seed", "5"] + TINY) == 2
+    assert "seed: 0 -> 5" in capsys.readouterr().err
+
+
+def test_evaluate_plot_and_config_file(learned, tmp_path, capsys):
+    ev = tmp_path / "eval"
+    assert cli.main(["evaluate", "--policy", str(learned / "phase_b" / "policy.npz"), "--out", str(ev), "--num", "4",
+                     "--noise-scale", "1", "2", "--coupling", "none", "learned"]) == 0
+    got = json.loads((ev / "eval.json").read_text())["rows"]
+    assert [r["coupling"] for r in got] == ["none", "none", "learned", "learned"] and all(r["n"] == 4 for r in got)
+    # the same starts as the run's own evaluation of the learned coupling
+    run_rows = {(r["coupling"], r["noise_scale"]): r["successes"] for r in
+                json.loads((learned / "eval.json").read_text())["rows"]}
+    assert all(run_rows[("learned", r["noise_scale"])] == r["successes"] for r in got if r["coupling"] == "learned")
+    assert (ev / "meta.json").exists()
+    assert cli.main(["plot", "--run", str(learned)]) == 0
+    assert (learned / "phase_a" / "learning_curve.png").exists() and (learned / "phase_b" / "learning_curve.png").exists()
+    # --config FILE plus overrides
+    args = cli.build_parser().parse_args(["learn", "--out", "x", "--config", str(learned / "config.json"),
+                                          "--phase-b.strategy.name", "cem", "--phase-b.strategy.elite-fraction", "0.2"])
+    cfg = cli.config_from_args(args)
+    assert cfg.phase_b.strategy.name == "cem" and cfg.phase_b.strategy.elite_fraction == 0.2
+    assert cfg.phase_b.strategy.sigma == (2.0, 20.0, 4.0) and cfg.phase_b.samples == 2 and cfg.seeds == 2
 
 
 def test_rollout_command_writes_its_run_folder(tmp_path, capsys):
@@ -16,8 +113,17 @@ def test_rollout_command_writes_its_run_folder(tmp_path, capsys):
     assert summary["env_steps_per_s"] > 0 and summary["cup_tilt_max_deg"] < 5
     data = np.load(out / "trajectories.npz")
     assert data["cup_pos"].shape == (2, 10, 3) and data["ball_pos"].shape == (2, 10, 3)
-    assert (out / "paths.png").stat().st_size > 1000
+    assert (out / "paths.png").stat().st_size > 1000 and (out / "meta.json").exists()
     assert "env-steps/s" in capsys.readouterr().out
+
+
+def test_learn_help_shows_every_default(capsys):
+    with pytest.raises(SystemExit):
+        cli.main(["learn", "--help"])
+    text = capsys.readouterr().out
+    for path, (value, _) in config_lib.leaves(config_lib.default_config()).items():
+        assert cli.flag_name(path) in text, path
+    assert "--phase-b.samples" in text and "default: 15" in text and "[cem]" in text
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -26,6 +132,8 @@ def test_rollout_command_writes_its_run_folder(tmp_path, capsys):
     (["rollout", "--out", "x", "--noise-scale", "-1"], ">= 0"),
     (["rollout", "--out", "x", "--noise-scale", "nan"], ">= 0"),
     (["rollout", "--out", "x", "--policy", "dance"], "invalid choice"),
+    (["learn", "--out", "x", "--phase-b.samples", "many"], "whole number"),
+    (["learn", "--out", "x", "--task.alpha", "inf"], "finite"),
     (["rollout"], "--out"),
     ([], "command"),
 ])
@@ -36,46 +144,35 @@ def test_bad_arguments_get_a_clear_message(argv, message, capsys):
     assert message in capsys.readouterr().err
 
 
-def test_learn_evaluate_plot_end_to_end_with_tiny_sizes(tmp_path, capsys):
-    out = tmp_path / "learn"
-    common = ["--out", str(out), "--iterations-a", "2", "--samples-a", "1", "--iterations-b", "2",
-              "--samples-b", "2", "--conditions-b", "2", "--checkpoint-every", "1", "--time-varying",
-              "--adapt-variance-b", "--sigma-floor", "0.3"]
-    assert cli.main(["learn", "--phase", "both"] + common) == 0
-    summary = json.loads((out / "summary.json").read_text())
-    assert summary["phase_a"]["trials"] == 2 and summary["phase_b"]["trials"] == 8
-    # the time-varying update and variance adaptation ran in phase b: sigma shrank, never below the floor
-    import csv
-
-    with open(out / "phase_b" / "metrics.csv") as f:
-        scale = [float(r["sigma_scale"]) for r in csv.DictReader(f)]
-    assert len(scale) == 2 and all(0.3 - 1e-6 <= x <= 1.0 for x in scale) and min(scale) < 1.0
-    for f in ("config.json", "phase_a/policy.npz", "phase_a/metrics.csv", "phase_b/policy.npz", "phase_b/metrics.csv"):
-        assert (out / f).exists(), f
-    printed = capsys.readouterr().out
-    assert "rollouts/s" in printed and "iter    2/2" in printed
-    # resuming a finished run changes nothing; resuming with other settings is refused
-    assert cli.main(["learn", "--phase", "b", "--resume"] + common) == 0
-    assert cli.main(["learn", "--phase", "b", "--resume", "--seed", "5"] + common) == 2
-    assert "differ" in capsys.readouterr().err
-    ev = tmp_path / "eval"
-    assert cli.main(["evaluate", "--policy", str(out / "phase_b" / "policy.npz"), "--out", str(ev), "--num", "4",
-                     "--noise-scale", "1", "--coupling", "none", "learned"]) == 0
-    rows = json.loads((ev / "eval.json").read_text())["rows"]
-    assert [r["coupling"] for r in rows] == ["none", "learned"] and all(r["n"] == 4 for r in rows)
-    assert cli.main(["plot", "--run", str(out)]) == 0
-    assert (out / "learning_curve_a.png").exists() and (out / "learning_curve_b.png").exists()
+@pytest.mark.parametrize("extra, message", [
+    (["--primitive.num-kernels", "5", "--primitive.num-coupling-kernels", "6"], "num_coupling_kernels"),
+    (["--phase-b.strategy.adapt-variance", "--phase-b.samples", "1"], "samples >= 2"),
+    (["--phase-b.strategy.name", "nope"], "unknown strategy"),
+    (["--phase-a.strategy.elite-fraction", "0.2"], "for strategy 'power'"),
+    (["--rollout.horizon", "1"], "horizon must be at least 2"),
+    (["--preset", "nope"], "unknown preset"),
+    (["--resume"], "no run to resume"),
+    (["--task.demonstration", "/nonexistent/demo.npz"], "no demonstration file"),
+])
+def test_learn_errors_are_one_line(extra, message, tmp_path, capsys):
+    assert cli.main(["learn", "--out", str(tmp_path / "r")] + extra) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1 and "Traceback" not in err
 
 
-def test_learn_and_evaluate_errors(tmp_path, capsys):
-    assert cli.main(["learn", "--out", str(tmp_path / "r"), "--kernels", "5", "--coupling-kernels", "6"]) == 2
-    assert "must not exceed" in capsys.readouterr().err
-    assert cli.main(["learn", "--out", str(tmp_path / "r2"), "--resume"]) == 2
-    assert "no run to resume" in capsys.readouterr().err
+def test_other_errors_are_one_line(tmp_path, capsys):
     assert cli.main(["evaluate", "--policy", str(tmp_path / "nope.npz"), "--out", str(tmp_path / "e")]) == 2
     assert "no policy file" in capsys.readouterr().err
-    assert cli.main(["learn", "--out", str(tmp_path / "r3"), "--demo", str(tmp_path / "nodemo.npz")]) == 2
-    assert "no demonstration file" in capsys.readouterr().err
+    truncated = tmp_path / "cut.npz"
+    truncated.write_bytes(b"PK\x03\x04" + b"\x00" * 40)
+    assert cli.main(["evaluate", "--policy", str(truncated), "--out", str(tmp_path / "e")]) == 2
+    assert "not a readable policy file" in capsys.readouterr().err
     assert cli.main(["plot", "--run", str(tmp_path)]) == 2
-    assert cli.main(["learn", "--out", str(tmp_path / "r4"), "--adapt-variance-b", "--samples-b", "1"]) == 2
-    assert "--samples-b >= 2" in capsys.readouterr().err
+    a_file = tmp_path / "file"
+    a_file.write_text("x")
+    assert cli.main(["learn", "--out", str(a_file)]) == 2
+    assert "is a file" in capsys.readouterr().err
+    bad_cfg = tmp_path / "bad.json"
+    bad_cfg.write_text('{"phase_b": {"samples": "many"}}')
+    assert cli.main(["learn", "--out", str(tmp_path / "r"), "--config", str(bad_cfg)]) == 2
+    assert "phase_b.samples must be a whole number" in capsys.readouterr().err

@@ -1,5 +1,6 @@
 """Motor primitives against a NumPy loop of the same equations, invariances, and the coupling."""
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -157,14 +158,12 @@ def test_flat_view_round_trips_with_groups():
 
 
 def test_policy_vmapped_over_256_parameter_sets_compiles_once():
-    from mjx_ballcup.rollout import Observation
+    from mjx_ballcup.env import Observation, external_variable
 
     cfg, prim, w, rng = _coupled_setup(num_kernels=91, m=11)
-    policy = coupling.make_policy(cfg)
-    traces = []
-
+    policy = coupling.make_policy(cfg, external_variable)
+    @chex.assert_max_traces(n=1)
     def run(weights, obs_seq):
-        traces.append(1)
         params = coupling.PolicyParams(weights, prim)
         state = policy.init_fn(params, jax.tree.map(lambda a: a[0], obs_seq))
         return jax.lax.scan(lambda s, o: policy.step_fn(s, o, params), state, obs_seq)[1].pos
@@ -176,8 +175,7 @@ def test_policy_vmapped_over_256_parameter_sets_compiles_once():
                       ball_pos=jnp.asarray(rng.normal(0, 0.1, (50, 3)), jnp.float32), ball_vel=jnp.zeros((50, 3)))
     out1 = fn(batch, obs)
     out2 = fn(jax.tree.map(lambda a: a * 1.1, batch), obs)
-    assert out1.shape == (256, 50, 3) and np.all(np.isfinite(np.asarray(out2)))
-    assert len(traces) == 1
+    assert out1.shape == (256, 50, 3) and np.all(np.isfinite(np.asarray(out2)))  # the second call: no trace
 
 
 def test_config_validation():

@@ -5,9 +5,15 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
-from mujoco import mjx
 
 from mjx_ballcup import env as env_lib
+from mjx_ballcup.physics import mjx as mjx_physics
+
+# with the CLI tests on one worker (the suite is balanced over two; the reference test reuses their programs)
+pytestmark = pytest.mark.xdist_group("pipeline")
+
+
+mjx = mjx_physics.mjx
 
 STEPS = 500
 
@@ -83,11 +89,7 @@ def test_jacobians_and_mass_matrix_match_c(env):
 
     @jax.jit
     def quantities(d):
-        from mujoco.mjx._src import support
-
-        d = mjx.fwd_velocity(mx, mjx.fwd_position(mx, d))
-        p = d.site_xpos[env.cup_site]
-        return mjx.jac(mx, d, p, env.cup_body), support.jac_dot(mx, d, p, env.cup_body), mjx.full_m(mx, d)
+        return mjx_physics.jacobians(mx, d, env.cup_site, env.cup_body)
 
     for _ in range(3):
         d = mujoco.MjData(m)
@@ -118,8 +120,8 @@ def test_model_structure(env):
     assert np.all(m.dof_damping[:7] > 0) and np.all(m.dof_armature[:7] > 0)
     # only ball-cup pairs collide
     mx = env.mjx_model
-    d = mjx.fwd_position(mx, env.mjx_data0)
-    g1, g2 = np.asarray(d._impl.contact.geom1), np.asarray(d._impl.contact.geom2)
+    d = jax.jit(lambda d: mjx.fwd_position(mx, d))(env.mjx_data0)
+    g1, g2 = np.asarray(d._impl.contact.geom1), np.asarray(d._impl.contact.geom2)  # noqa: SLF001
     ball_geom = [g for g in range(m.ngeom) if m.geom_bodyid[g] == env.ball_body][0]
     assert len(g1) > 0 and np.all((g1 == ball_geom) | (g2 == ball_geom))
     cup_geoms = {g for g in range(m.ngeom) if m.geom_bodyid[g] == env.cup_body}

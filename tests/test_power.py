@@ -5,7 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_ballcup import power
+from mjx_ballcup import dmp
+from mjx_ballcup.strategies import power
 
 CFG = power.PowerConfig(num_dims=3, num_samples=4, buffer_size=3)
 
@@ -176,7 +177,7 @@ def test_time_varying_shape_errors():
 
 def test_kernel_log_basis_is_the_diagonal_of_the_projection():
     phi = jnp.array([[0.7, 0.2, 0.1], [0.1, 0.1, 0.8]]) * 0.3  # a common factor (the phase z) cancels
-    w = np.exp(np.asarray(power.kernel_log_basis(jnp.log(phi))))
+    w = np.exp(np.asarray(dmp.kernel_log_basis(jnp.log(phi))))
     p = np.asarray(phi)
     expected = np.stack([np.diag(np.outer(r, r) / (r @ r)) for r in p])
     np.testing.assert_allclose(w, expected, rtol=1e-5)

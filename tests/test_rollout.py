@@ -1,29 +1,32 @@
 """The split physics step, the OSC law in closed loop, and batched rollouts."""
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from mujoco import mjx
 
 from mjx_ballcup import env as env_lib
 from mjx_ballcup import osc
 from mjx_ballcup import rollout as rollout_lib
+from mjx_ballcup.physics import mjx as mjx_physics
+
+mjx = mjx_physics.mjx
 
 HORIZON = 100  # 1 s at 100 Hz
 
 
 @pytest.fixture(scope="session")
 def circle_batch(env):
-    """A batch of 3 closed-loop rollouts of a 10 cm (diameter) vertical circle in 1 s."""
+    """A batch of 4 closed-loop rollouts of a 10 cm (diameter) vertical circle in 1 s (and smaller ones)."""
     cfg = rollout_lib.RolloutConfig(horizon=HORIZON)
-    ro = rollout_lib.make_rollout(env, rollout_lib.circle_policy(env, radius=0.05, period=1.0), cfg)
+    ro = env_lib.make_rollout(env, env_lib.circle_policy(env, radius=0.05, period=1.0), cfg)
     fn = jax.jit(lambda p, d: rollout_lib.batch_rollout(ro, p, d))
-    keys = jax.random.split(jax.random.key(3), 3)
+    keys = jax.random.split(jax.random.key(3), 4)
     data = jax.vmap(lambda k: env_lib.reset(k, env))(keys)
     data = data.replace(qpos=data.qpos.at[0].set(env.mjx_data0.qpos), qvel=data.qvel.at[0].set(env.mjx_data0.qvel))
-    radii = jnp.array([1.0, 1.0, 0.5])
-    return fn, radii, data
+    radii = jnp.array([1.0, 1.0, 0.5, 1.2])
+    return fn, radii, data, ro
 
 
 def test_split_step_equals_mjx_step(env):
@@ -31,13 +34,13 @@ def test_split_step_equals_mjx_step(env):
     d0 = env_lib.reset(jax.random.key(0), env, env_lib.TaskParams(pos_std=0.05, vel_std=0.5))
     d0 = d0.replace(ctrl=jnp.array([3.0, -2.0, 1.0, 4.0, 0.5, -0.5, 0.2]))
     a = jax.jit(lambda d: mjx.step(m, d))(d0)
-    b = jax.jit(lambda d: rollout_lib.finish_step(m, rollout_lib.position_velocity_stage(m, d)))(d0)
+    b = jax.jit(lambda d: mjx_physics.finish_step(m, mjx_physics.position_velocity_stage(m, d)))(d0)
     np.testing.assert_array_equal(np.asarray(a.qpos), np.asarray(b.qpos))
     np.testing.assert_array_equal(np.asarray(a.qvel), np.asarray(b.qvel))
 
 
 def test_osc_tracks_a_circle_with_the_cup_upright(env, circle_batch):
-    fn, radii, data = circle_batch
+    fn, radii, data, _ = circle_batch
     traj, _ = fn(radii, data)
     target = np.asarray(traj.target_pos[0])
     cup = np.asarray(traj.cup_pos[0])
@@ -54,25 +57,25 @@ def test_osc_tracks_a_circle_with_the_cup_upright(env, circle_batch):
 
 
 def test_nan_member_does_not_contaminate_the_batch(env, circle_batch):
-    fn, radii, data = circle_batch
+    fn, radii, data, _ = circle_batch
     clean, _ = fn(radii, data)
     bad_data = data.replace(qvel=data.qvel.at[1, 8].set(jnp.nan))
     dirty, _ = fn(radii, bad_data)
     for field in ("cup_pos", "ball_pos", "torque"):
         a, b = np.asarray(getattr(clean, field)), np.asarray(getattr(dirty, field))
-        np.testing.assert_array_equal(a[[0, 2]], b[[0, 2]])
-    sig = jax.vmap(lambda t: rollout_lib.signals(env, t))(dirty)
+        np.testing.assert_array_equal(a[[0, 2, 3]], b[[0, 2, 3]])
+    sig = jax.vmap(lambda t: env_lib.signals(env, t))(dirty)
     assert bool(sig.diverged[1]) and float(sig.ret[1]) == 0.0 and not bool(sig.success[1])
-    assert not bool(sig.diverged[0]) and not bool(sig.diverged[2])
+    assert not bool(sig.diverged[0]) and not bool(sig.diverged[2]) and not bool(sig.diverged[3])
     # different parameters and initial conditions give different rollouts
     assert not np.allclose(np.asarray(clean.cup_pos[0]), np.asarray(clean.cup_pos[2]))
 
 
 def test_rollout_config_validation(env):
     with pytest.raises(ValueError, match="multiple of the model's timestep"):
-        rollout_lib.RolloutConfig(control_dt=0.003).substeps(env)
+        env_lib.make_rollout(env, env_lib.hold_policy(env), rollout_lib.RolloutConfig(control_dt=0.003))
     with pytest.raises(ValueError, match="horizon"):
-        rollout_lib.RolloutConfig(horizon=1).substeps(env)
+        rollout_lib.RolloutConfig(horizon=1)
 
 
 def test_orientation_error_is_zero_when_aligned_and_signed(env):
@@ -84,19 +87,40 @@ def test_orientation_error_is_zero_when_aligned_and_signed(env):
     assert e[0] < 0 and abs(e[0] + np.sin(a)) < 1e-6 and abs(e[1]) < 1e-7 and abs(e[2]) < 1e-7
 
 
-def test_sharded_and_chunked_batch_equals_the_plain_vmap(env):
+def test_sharded_and_chunked_batch_equals_the_plain_vmap(env, circle_batch):
     assert len(jax.devices()) >= 2  # conftest asks XLA for two host devices
-    cfg = rollout_lib.RolloutConfig(horizon=30)
-    ro = rollout_lib.make_rollout(env, rollout_lib.circle_policy(env, radius=0.05, period=1.0), cfg)
-    keys = jax.random.split(jax.random.key(9), 4)
-    data = jax.vmap(lambda k: env_lib.reset(k, env))(keys)
-    radii = jnp.array([1.0, 0.5, 0.8, 1.2])
+    fn, radii, data, ro = circle_batch
+    plain, _ = fn(radii, data)  # the plain vmap
     single = lambda p, d: ro(p, d)[0].ball_pos
-    plain = jax.jit(lambda p, d: jax.vmap(single)(p, d))(radii, data)
     shard = rollout_lib.batch_sharding(2)
     sharded = jax.jit(lambda p, d: rollout_lib.map_batch(single, p, d, sharding=shard, chunk_size=1))(
-        *jax.device_put((radii, data), shard))
+        *jax.device_put((radii, data), shard))  # 2 per device, as a lax.map over chunks of 1
     assert len(sharded.sharding.device_set) == 2
-    np.testing.assert_allclose(np.asarray(sharded), np.asarray(plain), atol=1e-6)
+    chex.assert_trees_all_close(np.asarray(sharded), np.asarray(plain.ball_pos), atol=1e-6)
     with pytest.raises(ValueError, match="does not split"):
         rollout_lib.map_batch(single, radii[:3], jax.tree.map(lambda a: a[:3], data), sharding=shard)
+
+
+def test_the_rollout_engine_knows_no_task_and_only_the_physics_module_touches_mjx_internals():
+    import ast
+    import pathlib
+
+    root = pathlib.Path(env_lib.__file__).parent
+
+    def imports(path):
+        tree = ast.parse(path.read_text())
+        names = set()
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Import):
+                names |= {a.name for a in node.names}
+            elif isinstance(node, ast.ImportFrom):
+                names.add(node.module or "")
+                names |= {f"{node.module}.{a.name}" for a in node.names}
+        return names
+
+    ro = imports(root / "rollout.py")
+    assert not any(n.startswith(("mjx_ballcup.env", "mjx_ballcup.coupling", "mjx_ballcup.dmp", "mujoco")) for n in ro)
+    private = {p.relative_to(root).as_posix() for p in root.rglob("*.py") if any(
+        n.startswith("mujoco.mjx._src") for n in imports(p))}
+    assert private == {"physics/mjx.py"}
+    assert not any(n.startswith("mjx_ballcup.rollout") for n in imports(root / "coupling.py"))

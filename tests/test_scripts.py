@@ -76,77 +76,51 @@ def test_make_demonstration_tiny(tmp_path):
     assert json.loads(json.dumps(demo.meta))["rate_hz"] == 120.0
 
 
-def test_reproduce_tiny_with_video(tmp_path):
+REPRODUCE_TINY = ["--seeds", "2", "--iterations-a", "2", "--iterations-a-batched", "1", "--samples-a-batched", "2",
+                  "--iterations-b", "1", "--samples-b", "2", "--conditions-b", "2", "--iterations-b-paper", "1",
+                  "--samples-b-paper", "2", "--monitor-b", "2", "--robust-seeds", "0", "--eval-num", "4",
+                  "--per-seed-num", "4", "--sweep", "0", "2"]
+
+
+@pytest.mark.slow
+def test_reproduce_tiny_with_video_and_a_rerun_that_skips_finished_programs(tmp_path):
     out = tmp_path / "r"
-    args = [
-        "--out",
-        str(out),
-        "--seeds",
-        "2",
-        "--iterations-a",
-        "2",
-        "--iterations-a-batched",
-        "1",
-        "--samples-a-batched",
-        "2",
-        "--iterations-b",
-        "1",
-        "--samples-b",
-        "2",
-        "--conditions-b",
-        "2",
-        "--iterations-b-paper",
-        "1",
-        "--samples-b-paper",
-        "2",
-        "--monitor-b",
-        "2",
-        "--robust-seeds",
-        "0",
-        "--eval-num",
-        "4",
-        "--per-seed-num",
-        "4",
-        "--sweep",
-        "0",
-        "2",
-    ]
-    res = subprocess.run(
-        [sys.executable, os.path.join(ROOT, "experiments/reproduce.py")] + args,
-        capture_output=True,
-        text=True,
-        timeout=900,
-    )
+    cmd = [sys.executable, os.path.join(ROOT, "experiments/reproduce.py"), "--out", str(out)] + REPRODUCE_TINY
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
     assert res.returncode == 0, res.stderr[-3000:]
-    for f in (
-        "phase_a.csv",
-        "phase_b.csv",
-        "eval.json",
-        "per_seed.json",
-        "summary.json",
-        "report.md",
-        "learning_curves_a.png",
-        "learning_curves_b.png",
-        "trajectories.png",
-        "trajectories.npz",
-        "robustness.png",
-        "policy_b_best.npz",
-    ):
+    for f in ("meta.json", "phase_a.csv", "phase_b.csv", "eval.json", "per_seed.json", "summary.json", "report.md",
+              "learning_curves_a.png", "learning_curves_b.png", "trajectories.png", "trajectories.npz",
+              "robustness.png", "policy_b_best.npz", "a_paper/config.json", "a_paper/meta.json",
+              "a_paper/phase_a/metrics.csv", "b_batched/phase_b/policy_seed1.npz"):
         assert (out / f).exists(), f
+    meta = json.loads((out / "meta.json").read_text())
+    assert len(meta["devices"]) == min(8, os.cpu_count())  # the script set up one host device per core
     summary = json.loads((out / "summary.json").read_text())
-    assert (
-        set(summary["phase_a"]) == {"paper", "batched"}
-        and len(summary["phase_a"]["paper"]["trials_to_first_success"]) == 2
-    )
+    assert set(summary["phase_a"]) == {"paper", "batched"}
+    assert len(summary["phase_a"]["paper"]["trials_to_first_success"]) == 2
     rows = json.loads((out / "eval.json").read_text())["rows"]
     assert {(r["coupling"], r["noise_scale"]) for r in rows} == {
-        (c, s) for c in ("none", "hand", "learned") for s in (0, 2)
-    }
-    assert all(r["n"] == 4 and 0 <= r["ci95"][0] <= r["success_rate"] <= r["ci95"][1] <= 1 for r in rows)
+        (c, s) for c in ("none", "hand", "learned") for s in (0, 2)}
+    # the tables are the per-seed numbers of the programs' own metric files
+    import csv
+
+    with open(out / "phase_a.csv") as f:
+        table = [r for r in csv.DictReader(f) if r["protocol"] == "paper"]
+    with open(out / "a_paper" / "phase_a" / "metrics.csv") as f:
+        own = list(csv.DictReader(f))
+    assert [(r["seed"], r["iteration"], r["mean_return"]) for r in table] == sorted(
+        ((r["seed"], r["iteration"], r["mean_return"]) for r in own), key=lambda x: (int(x[0]), int(x[1])))
+    assert [float(r["wall_s"]) for r in table[:2]] == sorted(float(r["wall_s"]) for r in table[:2])  # cumulative
     report = (out / "report.md").read_text()
     assert "Against the paper" in report and "Bar of issue 5" not in report  # x1 is not in this sweep
     # the video: made where OpenGL exists, else a clean skip that says why
     assert (out / "catch.gif").exists() or "no OpenGL" in (out / "catch_skipped.txt").read_text()
+    # a rerun keeps the finished programs and gives the same tables
+    before = (out / "eval.json").read_text()
+    res = subprocess.run(cmd + ["--no-video"], capture_output=True, text=True, timeout=900)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert res.stdout.count("finished earlier, skipped") == 4
+    assert (out / "eval.json").read_text() == before
 
 
 def test_render_video_skips_cleanly_without_opengl(tmp_path):
@@ -181,8 +155,7 @@ def test_benchmarks_run_all_quick(tmp_path):
     rps = json.loads((tmp_path / "rollouts_per_second.json").read_text())
     kinds = {r["kind"] for r in rps["rows"]}
     assert {"mjx_physics", "c_rollout", "mjx_closed_loop", "numpy_closed_loop", "mjx_horizon"} <= kinds
-    agree = next(r for r in rps["rows"] if r["kind"] == "numpy_closed_loop")["agreement"]
-    assert agree["max_cup_diff_m"] < 1e-3  # the NumPy/C reference runs the same closed loop
+    assert next(r for r in rps["rows"] if r["kind"] == "numpy_closed_loop")["agreement"]  # (checked in test_reference)
     meta = rps["meta"]  # every row comes with the machine, versions and settings
     assert meta["devices"] and meta["jax"] and meta["mujoco"] and meta["settings"]["horizon"] == 10
     pw = json.loads((tmp_path / "power_iteration.json").read_text())["rows"]

@@ -1,100 +1,220 @@
-"""The compiled PoWER iteration: compiles once, scan == loop, seeds as a vmap, checkpoints and resume."""
+"""The compiled iteration against a plain reference of the same update, scan == loop, seeds as a vmap (also
+sharded), checkpoints and resume, strategies behind one interface."""
 
 import os
+from typing import NamedTuple
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_ballcup import coupling, dmp, pipeline, train
-from mjx_ballcup import demonstration as demo_lib
+from mjx_ballcup import rollout as rollout_lib
+from mjx_ballcup import strategies, train
+from mjx_ballcup.strategies import cem, power
+from mjx_ballcup.types import Evaluation
 
-HORIZON = 200  # the full 2 s: shorter rollouts never reach the rim, every return would be 0
-
-
-@pytest.fixture(scope="module")
-def setup(env):
-    coupled = coupling.CoupledConfig(dmp=dmp.DMPConfig(num_kernels=91), num_coupling_kernels=11)
-    weights, prim = pipeline.imitate(coupled, demo_lib.load())
-    weights = coupling.hand_tuned(coupled, prim, weights.w)
-    lcfg = train.LearnConfig(num_samples=3, num_conditions=2, horizon=HORIZON)
-    problem, theta0 = train.make_problem(env, coupled, prim, weights, lcfg)
-    traces = []
-    iteration, pcfg = train.make_iteration(problem, lcfg)
-
-    def counted(state, hp):
-        traces.append(1)
-        return iteration(state, hp)
-
-    hp = train.hyper_params(sigma_w=5.0, sigma_kappa=1.0, sigma_delta=0.5, pos_std=0.01, vel_std=0.1)
-    return dict(iteration=iteration, step=jax.jit(counted), traces=traces, pcfg=pcfg, theta0=theta0, hp=hp,
-                lcfg=lcfg, problem=problem)
+D, T = 3, 4  # a toy problem: parameters in R^3, "rollouts" of 4 steps
 
 
-def test_iteration_compiles_once_and_moves(setup):
-    s = setup
-    state = train.init_learner(s["pcfg"], s["theta0"], jax.random.key(0))
-    moved = []
-    for _ in range(3):
-        before = np.asarray(state.power.mean)
-        state, m = s["step"](state, s["hp"])
-        moved.append(not np.array_equal(before, np.asarray(state.power.mean)))
-        assert not (bool(m.all_zero) and moved[-1])  # all_zero means theta did not move
-    assert len(s["traces"]) == 1
-    assert any(moved)  # the rollouts reach the rim: returns are non-zero and theta moves
-    assert int(state.power.iteration) == 3
-    assert np.all(np.isfinite(np.asarray(state.power.mean)))
-    assert 0.0 <= float(m.success_rate) <= 1.0 and int(m.diverged) == 0
+class ToySignals(NamedTuple):
+    ret: jax.Array
+    log_ret: jax.Array
+    log_rewards: jax.Array
+    success: jax.Array
+    diverged: jax.Array
 
 
-def test_scan_equals_python_loop(setup):
-    s = setup
-    state0 = train.init_learner(s["pcfg"], s["theta0"], jax.random.key(1))
-    looped, hist = train.run_loop(s["step"], state0, s["hp"], 3, rollouts_per_iteration=6, log=None)
-    scanned, m = jax.jit(lambda st, hp: train.run_scan(s["iteration"], st, hp, 3))(state0, s["hp"])
-    np.testing.assert_array_equal(np.asarray(scanned.power.mean), np.asarray(looped.power.mean))
+class ToyTask(NamedTuple):
+    pos_std: jax.Array
+    alpha: jax.Array
+
+
+def toy_problem():
+    """A start is a point d = pos_std * N(0, I); a sample theta run from start d earns one reward
+    exp(-alpha |theta - d - c|^2) at the last step (c fixed): which start a sample ran from changes its return."""
+    c = jnp.array([0.3, -0.2, 0.1])
+
+    def reset(key, task):
+        return task.pos_std * jax.random.normal(key, (D,))
+
+    def rollout(theta, d):
+        return (theta, d), d
+
+    def signals(traj, task):
+        theta, d = traj
+        lr = -task.alpha * jnp.sum((theta - d - c) ** 2)
+        log_rewards = jnp.full((T,), -jnp.inf).at[-1].set(lr - jnp.log(T))
+        ret = jnp.exp(lr) / T
+        return ToySignals(ret=ret, log_ret=lr - jnp.log(T), log_rewards=log_rewards, success=ret > 0.1 / T,
+                          diverged=jnp.zeros((), bool))
+
+    basis = jnp.zeros((T, D))  # log W = 0: every parameter acts at every step
+    return train.Problem(reset=reset, rollout=rollout, signals=signals, group=np.zeros(D, np.int32), log_basis=basis), c
+
+
+def reference_power_iteration(problem, state, hp, s, p, e):
+    """The iteration written out plainly in NumPy for PoWER with an empty buffer and reuse_history=False."""
+    key = jax.random.fold_in(state.key, state.iteration)
+    k_explore, k_init, k_eval = jax.random.split(key, 3)
+    sigma = np.asarray(hp.strategy.sigma)[problem.group]
+    eps = np.asarray(jax.random.normal(k_explore, (s, D))) * sigma
+    mean = np.asarray(state.strategy.mean, np.float64)
+    samples = mean + eps
+    starts = [np.asarray(problem.reset(k, hp.task)) for k in jax.random.split(k_init, p)]
+    mean_starts = [np.asarray(problem.reset(k, hp.task)) for k in jax.random.split(k_eval, e)] if e else starts
+    c = np.array([0.3, -0.2, 0.1])
+    alpha = float(hp.task.alpha)
+    r = np.array([[np.exp(-alpha * np.sum((samples[i] - starts[j] - c) ** 2)) / T for j in range(p)] for i in range(s)])
+    big_r = r.mean(1)  # each sample's return: the mean over ITS starts
+    new_mean = mean + (big_r[:, None] * eps).sum(0) / big_r.sum()  # theta + sum R eps / sum R
+    mean_r = np.array([np.exp(-alpha * np.sum((mean - d - c) ** 2)) / T for d in mean_starts])
+    return new_mean, r, mean_r
+
+
+@pytest.mark.parametrize("e", [0, 3])
+def test_iteration_equals_a_plain_reference_of_the_update(e):
+    problem, _ = toy_problem()
+    s, p = 4, 3
+    sizes = train.IterationSizes(num_samples=s, num_conditions=p, eval_conditions=e)
+    strategy = power.make(power.Config(sigma=(0.3,), buffer_size=s, reuse_history=False), D, s, group=problem.group)
+    hp = train.HyperParams(strategy.default_params(), ToyTask(pos_std=jnp.float32(0.2), alpha=jnp.float32(2.0)))
+    chex.clear_trace_counter()
+    step = jax.jit(chex.assert_max_traces(train.make_iteration(problem, sizes, strategy), n=1))
+    state = train.init_learner(strategy, jnp.zeros(D), jax.random.key(7))
+    for _ in range(3):  # three iterations; the second and third call do not trace again
+        want_mean, r, mean_r = reference_power_iteration(problem, state, hp, s, p, e)
+        state, m = step(state, hp)
+        np.testing.assert_allclose(np.asarray(state.strategy.mean), want_mean, rtol=2e-5, atol=2e-6)
+        np.testing.assert_allclose(float(m.mean_return), r.mean(), rtol=1e-5)
+        np.testing.assert_allclose(float(m.max_return), r.max(), rtol=1e-5)
+        np.testing.assert_allclose(float(m.mean_policy_return), mean_r.mean(), rtol=1e-5)
+        assert float(m.success_rate) == pytest.approx(np.mean(r > 0.1 / T))
+    assert int(state.iteration) == 3
+
+
+def test_scan_equals_python_loop_and_seeds_are_a_vmap_also_sharded():
+    problem, _ = toy_problem()
+    sizes = train.IterationSizes(num_samples=5, num_conditions=2)
+    strategy = power.make(power.Config(sigma=(0.3,)), D, 5, group=problem.group)
+    hp = train.HyperParams(strategy.default_params(), ToyTask(pos_std=jnp.float32(0.2), alpha=jnp.float32(2.0)))
+    iteration = train.make_iteration(problem, sizes, strategy)
+    state0 = train.init_learner(strategy, jnp.zeros(D), jax.random.key(1))
+    looped, hist = train.run_loop(jax.jit(iteration), state0, hp, 6, rollouts_per_iteration=10, log=None)
+    scanned, m = jax.jit(lambda st, h: train.run_scan(iteration, st, h, 6))(state0, hp)
+    chex.assert_trees_all_equal(scanned.strategy, looped.strategy)
     np.testing.assert_array_equal(np.asarray(m.mean_return), hist["mean_return"])
-
-
-def test_seeds_and_sigmas_are_a_vmap(setup):
-    s = setup
-    keys = jax.random.split(jax.random.key(2), 2)
-    states = jax.vmap(lambda k: train.init_learner(s["pcfg"], s["theta0"], k))(keys)
-    hps = jax.tree.map(lambda a: jnp.stack([a, a * 0.5]), s["hp"])
-    fn = jax.jit(jax.vmap(lambda st, hp: train.run_scan(s["iteration"], st, hp, 2)))
-    out, metrics = fn(states, hps)
-    assert metrics.mean_return.shape == (2, 2)
-    assert not np.allclose(np.asarray(out.power.mean[0]), np.asarray(out.power.mean[1]))
-    # each member equals its own single run
-    single, _ = jax.jit(lambda st, hp: train.run_scan(s["iteration"], st, hp, 2))(
+    # seeds (and a hyper-parameter) as one vmapped program: each member equals its own run
+    keys = jax.random.split(jax.random.key(2), 4)
+    states = jax.vmap(lambda k: train.init_learner(strategy, jnp.zeros(D), k))(keys)
+    hps = jax.tree.map(lambda a: jnp.stack([a, a * 0.5, a, a * 2.0]), hp)
+    plain, pm = jax.jit(lambda st, h: train.run_seeds(iteration, st, h, 6, batched_hp=True))(states, hps)
+    one, _ = jax.jit(lambda st, h: train.run_scan(iteration, st, h, 6))(
         jax.tree.map(lambda a: a[1], states), jax.tree.map(lambda a: a[1], hps))
-    np.testing.assert_allclose(np.asarray(out.power.mean[1]), np.asarray(single.power.mean), rtol=1e-5, atol=1e-5)
+    chex.assert_trees_all_close(jax.tree.map(lambda a: a[1], plain.strategy), one.strategy, rtol=1e-6, atol=1e-6)
+    assert not np.allclose(np.asarray(plain.strategy.mean[0]), np.asarray(plain.strategy.mean[1]))
+    # split over two host devices with shard_map: the same numbers as the plain vmap
+    shard = rollout_lib.batch_sharding(2)
+    sharded, sm = jax.jit(lambda st, h: train.run_seeds(iteration, st, h, 6, sharding=shard, batched_hp=True))(
+        *jax.device_put((states, hps), shard))
+    assert len(sharded.strategy.mean.sharding.device_set) == 2
+    chex.assert_trees_all_close(sharded.strategy, plain.strategy, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(np.asarray(sm.mean_return), np.asarray(pm.mean_return), rtol=1e-6)
 
 
-def test_resume_matches_an_uninterrupted_run_bit_for_bit(setup, tmp_path):
-    s = setup
-    state0 = train.init_learner(s["pcfg"], s["theta0"], jax.random.key(3))
-    full, hist_full = train.run_loop(s["step"], state0, s["hp"], 4, rollouts_per_iteration=6, log=None)
+TOY_SETTINGS = {"power": dict(sigma=(0.3,)), "cem": dict(sigma=(0.3,), elite_fraction=0.25, std_add=0.05)}
+
+
+@pytest.mark.parametrize("name", list(strategies.REGISTRY))
+def test_every_strategy_learns_the_toy_problem_through_the_same_iteration(name):
+    problem, c = toy_problem()
+    sizes = train.IterationSizes(num_samples=16, num_conditions=2)
+    cfg = strategies.config_class(name)(**TOY_SETTINGS[name])
+    strategy = strategies.make(cfg, D, 16, group=problem.group)
+    hp = train.HyperParams(strategy.default_params(), ToyTask(pos_std=jnp.float32(0.0), alpha=jnp.float32(2.0)))
+    state0 = train.init_learner(strategy, jnp.zeros(D), jax.random.key(3))
+    final, m = jax.jit(lambda st, h: train.run_scan(train.make_iteration(problem, sizes, strategy), st, h, 30))(
+        state0, hp)
+    err = float(jnp.linalg.norm(strategy.mean(final.strategy) - c))
+    print(f"{name}: |theta - optimum| after 30 iterations of 16 samples: {err:.4f} (start {float(jnp.linalg.norm(c)):.3f})")
+    assert err < 0.1
+    assert set(strategy.metrics_fields) <= set(train.flat_metrics(jax.tree.map(lambda a: a[-1], m)))
+
+
+def test_a_strategy_added_without_touching_the_iteration():
+    """A new strategy is a Config and a make(); the compiled iteration, checkpoints and metrics need nothing else."""
+    import dataclasses
+    from typing import ClassVar
+
+    @dataclasses.dataclass(frozen=True)
+    class RandomSearchConfig:
+        name: ClassVar[str] = "random_search"
+        sigma: tuple = (0.2,)
+
+    class RSState(NamedTuple):
+        mean: jax.Array
+        best: jax.Array
+
+    class RSMetrics(NamedTuple):
+        best_fitness: jax.Array
+
+    def make(config, num_dims, num_samples, *, group=None, log_basis=None):
+        def tell(state, samples, ev: Evaluation, params):
+            i = jnp.argmax(ev.log_ret)
+            better = ev.log_ret[i] > state.best
+            new = RSState(mean=jnp.where(better, samples[i], state.mean), best=jnp.maximum(state.best, ev.log_ret[i]))
+            return new, RSMetrics(new.best)
+
+        from mjx_ballcup.types import Strategy
+
+        return Strategy(name="random_search", num_dims=num_dims, num_samples=num_samples,
+                        default_params=lambda: jnp.float32(config.sigma[0]),
+                        init=lambda key, theta, params: RSState(theta, jnp.float32(-jnp.inf)),
+                        ask=lambda key, st, sigma: (st.mean + sigma * jax.random.normal(key, (num_samples, num_dims)),
+                                                    st),
+                        tell=tell, mean=lambda st: st.mean, metrics_fields=RSMetrics._fields)
+
+    import types
+
+    module = types.SimpleNamespace(Config=RandomSearchConfig, make=make)
+    strategies.REGISTRY["random_search"] = module  # the one registry line
+    try:
+        problem, c = toy_problem()
+        strategy = strategies.make(RandomSearchConfig(), D, 8, group=problem.group)
+        hp = train.HyperParams(strategy.default_params(), ToyTask(pos_std=jnp.float32(0.0), alpha=jnp.float32(2.0)))
+        state = train.init_learner(strategy, jnp.zeros(D), jax.random.key(0))
+        final, m = jax.jit(lambda st, h: train.run_scan(
+            train.make_iteration(problem, train.IterationSizes(num_samples=8), strategy), st, h, 20))(state, hp)
+        assert float(jnp.linalg.norm(final.strategy.mean - c)) < float(jnp.linalg.norm(c))
+        assert np.all(np.diff(np.asarray(m.strategy.best_fitness)) >= 0)
+    finally:
+        del strategies.REGISTRY["random_search"]
+
+
+@pytest.mark.parametrize("name", ["power", "cem"])
+def test_resume_matches_an_uninterrupted_run_bit_for_bit_and_checkpoint_errors(name, tmp_path):
+    problem, _ = toy_problem()
+    sizes = train.IterationSizes(num_samples=4, num_conditions=2)
+    strategy = strategies.make(strategies.config_class(name)(sigma=(0.3,)), D, 4, group=problem.group)
+    hp = train.HyperParams(strategy.default_params(), ToyTask(pos_std=jnp.float32(0.2), alpha=jnp.float32(2.0)))
+    step = jax.jit(train.make_iteration(problem, sizes, strategy))
+    state0 = train.init_learner(strategy, jnp.zeros(D), jax.random.key(3))
+    full, hist_full = train.run_loop(step, state0, hp, 4, rollouts_per_iteration=8, log=None)
     ck = str(tmp_path / "ck")
-    train.run_loop(s["step"], state0, s["hp"], 4, rollouts_per_iteration=6, checkpoint_dir=ck, checkpoint_every=2,
+    train.run_loop(step, state0, hp, 4, rollouts_per_iteration=8, checkpoint_dir=ck, checkpoint_every=2,
                    max_iterations=2, log=None)  # interrupted after 2
-    resumed, hist = train.run_loop(s["step"], state0, s["hp"], 4, rollouts_per_iteration=6, checkpoint_dir=ck,
+    resumed, hist = train.run_loop(step, state0, hp, 4, rollouts_per_iteration=8, checkpoint_dir=ck,
                                    checkpoint_every=2, resume=True, log=None)
-    for a, b in zip(jax.tree.leaves(resumed.power), jax.tree.leaves(full.power)):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    np.testing.assert_array_equal(hist["mean_return"], hist_full["mean_return"])
-
-
-def test_missing_incompatible_and_corrupt_checkpoints(setup, tmp_path):
-    s = setup
-    state0 = train.init_learner(s["pcfg"], s["theta0"], jax.random.key(4))
+    chex.assert_trees_all_equal(resumed.strategy, full.strategy)
+    for k in hist_full:
+        if k != "wall_s":  # measured seconds
+            np.testing.assert_array_equal(hist[k], hist_full[k])
+    # errors: nothing there, another shape, corrupt files
     with pytest.raises(train.CheckpointError, match="nothing to resume"):
         train.load_checkpoint(str(tmp_path / "none"), state0)
-    ck = str(tmp_path / "ck")
-    train.run_loop(s["step"], state0, s["hp"], 1, rollouts_per_iteration=6, checkpoint_dir=ck, checkpoint_every=1,
-                   log=None)
-    other = train.init_learner(train.power.PowerConfig(num_dims=5, num_samples=2), jnp.zeros(5), jax.random.key(0))
+    other = train.init_learner(strategies.make(strategies.config_class(name)(sigma=(0.3,)), 5, 4), jnp.zeros(5),
+                               jax.random.key(0))
     with pytest.raises(train.CheckpointError, match="does not fit"):
         train.load_checkpoint(ck, other)
     for root, _, files in os.walk(ck):  # corrupt every stored file
@@ -105,50 +225,28 @@ def test_missing_incompatible_and_corrupt_checkpoints(setup, tmp_path):
         train.load_checkpoint(ck, state0)
 
 
-def test_policy_file_round_trip_and_errors(setup, tmp_path):
-    s = setup
-    prim = s["problem"].primitive
-    params = coupling.PolicyParams(s["problem"].unravel(s["theta0"]), prim)
-    path = str(tmp_path / "policy.npz")
-    pipeline.save_policy(path, s["problem"].coupled, params, dict(note="test"))
-    coupled, back, meta = pipeline.load_policy(path)
-    assert coupled == s["problem"].coupled and meta == dict(note="test")
-    for a, b in zip(jax.tree.leaves(back), jax.tree.leaves(params)):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    with pytest.raises(pipeline.PolicyFileError, match="no policy file"):
-        pipeline.load_policy(str(tmp_path / "missing.npz"))
-    bad = tmp_path / "bad.npz"
-    bad.write_bytes(b"not a zip")
-    with pytest.raises(pipeline.PolicyFileError, match="not a readable"):
-        pipeline.load_policy(str(bad))
-    nan = params._replace(weights=params.weights._replace(w=params.weights.w.at[0, 0].set(jnp.nan)))
-    pipeline.save_policy(str(tmp_path / "nan.npz"), s["problem"].coupled, nan)
-    with pytest.raises(pipeline.PolicyFileError, match="NaN"):
-        pipeline.load_policy(str(tmp_path / "nan.npz"))
+def test_cem_update_on_hand_made_numbers():
+    strategy = cem.make(cem.Config(sigma=(1.0,), elite_fraction=0.5, smoothing=0.5, std_add=0.1), 2, 4)
+    params = strategy.default_params()
+    state = strategy.init(jax.random.key(0), jnp.array([1.0, -1.0]), params)
+    samples = jnp.array([[0.0, 0.0], [2.0, 2.0], [4.0, 0.0], [9.0, 9.0]])
+    fitness = jnp.array([3.0, 1.0, 2.0, -jnp.inf])  # elite: samples 0 and 2
+    new, m = strategy.tell(state, samples, Evaluation(fitness, jnp.zeros((4, 1, 1))), params)
+    elite = np.array([[0.0, 0.0], [4.0, 0.0]])
+    np.testing.assert_allclose(np.asarray(new.mean), 0.5 * np.array([1.0, -1.0]) + 0.5 * elite.mean(0), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(new.std), 0.5 * 1.0 + 0.5 * (elite.std(0) + 0.1), rtol=1e-6)
+    assert float(m.best_fitness) == 3.0 and np.allclose(np.asarray(new.best_theta), [0.0, 0.0])
+    assert float(m.elite_fitness) == pytest.approx(2.5)
+    # a group with std 0 stays frozen
+    frozen = cem.make(cem.Config(sigma=(1.0, 0.0)), 2, 4, group=np.array([0, 1]))
+    st = frozen.init(jax.random.key(0), jnp.zeros(2), frozen.default_params())
+    xs, _ = frozen.ask(jax.random.key(1), st, frozen.default_params())
+    assert np.all(np.asarray(xs)[:, 1] == 0)
 
 
-def test_wilson_interval():
-    lo, hi = pipeline.wilson_interval(50, 100)
-    assert lo < 0.5 < hi and abs((hi - lo) - 0.192) < 0.01
-    assert pipeline.wilson_interval(0, 10)[0] == 0.0 and pipeline.wilson_interval(10, 10)[1] == 1.0
-
-
-def test_kernel_activation_basis_of_the_problem(setup, env):
-    s = setup
-    lcfg = train.LearnConfig(num_samples=3, num_conditions=2, horizon=HORIZON, time_varying=True, adapt_variance=True)
-    problem, theta0 = train.make_problem(env, s["problem"].coupled, s["problem"].primitive,
-                                         s["problem"].unravel(s["theta0"]), lcfg)
-    assert problem.log_basis.shape == (HORIZON, theta0.size)
-    n = s["problem"].coupled.dmp.num_kernels
-    m = s["problem"].coupled.num_coupling_kernels
-    basis = np.exp(np.asarray(problem.log_basis))
-    # within a group, W sums to at most 1 over the kernels at every step (the diagonal of a projection)
-    w_block = basis[:, : n * 3].reshape(HORIZON, n, 3)
-    assert np.all(w_block.sum(1) <= 1.0 + 1e-5) and np.all(w_block.sum(1) > 0.2)
-    # early kernels act early, late ones late: the activation peaks move forward in time
-    peaks = w_block[:, :, 0].argmax(0)
-    assert np.all(np.diff(peaks) >= 0) and peaks[0] == 0
-    kappa = basis[:, n * 3 : n * 3 + m * 9].reshape(HORIZON, m, 3, 3)
-    np.testing.assert_array_equal(kappa[:, :, 0, 0], kappa[:, :, 2, 1])  # the same kernel for every k, d
-    iteration, pcfg = train.make_iteration(problem, lcfg)
-    assert pcfg.adapt_variance  # (the compiled iteration with both options runs in tests/test_cli.py)
+def test_iteration_sizes_validation():
+    with pytest.raises(ValueError, match="num_samples"):
+        train.IterationSizes(num_samples=0)
+    problem, _ = toy_problem()
+    with pytest.raises(ValueError, match="samples"):
+        train.make_iteration(problem, train.IterationSizes(num_samples=3), power.make(power.Config(), D, 4))

@@ -1,4 +1,4 @@
-"""The plain reference a user would write without this project: C MuJoCo stepped from Python, with the
+"""An independent reference, the plain loop a user would write without this project: C MuJoCo stepped from Python, with the
 same coupled motor primitive and operational-space law in NumPy (float64), one rollout at a time.
 
 Per control step (100 Hz): mj_step1 (kinematics, velocities) -> observe the cup and ball -> coupled DMP

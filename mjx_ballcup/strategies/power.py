@@ -35,17 +35,20 @@ Two options of the paper's PoWER (Kober & Peters 2009), both off by default:
   random-walks).
 
 The optimiser knows no physics: ``init / ask / tell`` over a :class:`PowerState` pytree, sizes static in
-:class:`PowerConfig`, numbers traced in :class:`PowerParams`.
+:class:`PowerConfig`, numbers traced in :class:`PowerParams`. :func:`make` wraps them behind the
+package's :class:`mjx_ballcup.types.Strategy` interface, with the settings of :class:`Config`.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from mjx_ballcup.types import Evaluation, Strategy
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,9 +68,9 @@ class PowerConfig:
 
 
 class PowerParams(NamedTuple):
-    sigma: jax.Array  # (D,) exploration std per parameter (0 freezes that parameter)
-    sigma_floor: jax.Array = jnp.float32(0.1)  # () with adapt_variance: sigma never below this x sigma
-    sigma_rate: jax.Array = jnp.float32(0.2)  # () with adapt_variance: eta, how fast sigma^2 follows the spread
+    sigma: jax.Array  # (D,) exploration std per parameter (0 freezes that parameter); (G,) per group in make()
+    sigma_floor: jax.Array = np.float32(0.1)  # () with adapt_variance: sigma never below this x sigma
+    sigma_rate: jax.Array = np.float32(0.2)  # () with adapt_variance: eta, how fast sigma^2 follows the spread
 
 
 class PowerState(NamedTuple):
@@ -127,7 +130,7 @@ def time_varying_log_q(log_rewards, log_basis) -> jax.Array:
     Args:
       log_rewards: (S, T) log of each rollout's reward per step (-inf where it is 0), or (S, P, T) for S
         samples each run from P initial conditions (their Q(t) is averaged over P).
-      log_basis: (T, D) log W_j(t), the activation of parameter j at step t (see :func:`kernel_log_basis`).
+      log_basis: (T, D) log W_j(t), the activation of parameter j at step t (see :func:`mjx_ballcup.dmp.kernel_log_basis`).
     Returns (S, D); a row is -inf where the rollout earned nothing while that parameter acted.
     """
     log_rewards = jnp.asarray(log_rewards, jnp.float32)
@@ -144,13 +147,6 @@ def time_varying_log_q(log_rewards, log_basis) -> jax.Array:
     top_safe = jnp.where(jnp.isfinite(top), top, 0.0)
     acc = jnp.exp(log_q_t - top_safe) @ jnp.exp(log_basis)  # (S, D), each Q scaled to max 1: no underflow
     return jnp.where(jnp.isfinite(top) & (acc > 0), jnp.log(acc) + top_safe, -jnp.inf)
-
-
-def kernel_log_basis(log_phi) -> jax.Array:
-    """log W_j(t) = log(phi_j(t)^2 / sum_k phi_k(t)^2), the diagonal of phi phi^T / phi^T phi, from the log
-    of the kernel activations phi (T, N) (any common factor of phi, such as the phase z, cancels)."""
-    log_phi = jnp.asarray(log_phi, jnp.float32)
-    return 2.0 * log_phi - jax.nn.logsumexp(2.0 * log_phi, axis=-1, keepdims=True)
 
 
 def tell(config: PowerConfig, state: PowerState, samples: jax.Array, log_ret: jax.Array,
@@ -212,3 +208,68 @@ def tell(config: PowerConfig, state: PowerState, samples: jax.Array, log_ret: ja
 def group_sigma(group_index: np.ndarray, sigmas) -> jax.Array:
     """Per-parameter sigma (D,) from one sigma per group (e.g. for w, kappa, delta)."""
     return jnp.asarray(np.asarray(sigmas, np.float32)[np.asarray(group_index)])
+
+
+# ------------------------------------------------------------------------------------ the Strategy interface
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """PoWER's settings in a learning phase (every default defined here once)."""
+
+    name: ClassVar[str] = "power"
+    sigma: tuple[float, ...] = (1.0, 0.0, 0.0)  # exploration std per parameter group (w, kappa, delta); 0 freezes
+    buffer_size: int = 10  # K best rollouts of the history reused by importance sampling
+    reuse_history: bool = True  # importance sampling over the whole history (False: this iteration only)
+    time_varying: bool = False  # reward-to-go weighted by kernel activation (module doc)
+    adapt_variance: bool = False  # exploration std follows the return-weighted spread (module doc)
+    sigma_floor: float = 0.1  # with adapt_variance: the lowest std, as a fraction of sigma
+    sigma_rate: float = 0.2  # with adapt_variance: eta, how fast sigma^2 follows the spread
+
+    def __post_init__(self):
+        if any(not (v >= 0 and np.isfinite(v)) for v in self.sigma):
+            raise ValueError(f"power: every sigma must be a finite number >= 0, got {self.sigma}")
+        if self.buffer_size < 1:
+            raise ValueError(f"power: buffer_size must be >= 1, got {self.buffer_size}")
+        if not 0 <= self.sigma_floor <= 1 or not 0 < self.sigma_rate <= 1:
+            raise ValueError(f"power: need 0 <= sigma_floor <= 1 and 0 < sigma_rate <= 1, got {self.sigma_floor}, "
+                             f"{self.sigma_rate}")
+
+
+def make(config: Config, num_dims: int, num_samples: int, *, group=None, log_basis=None) -> Strategy:
+    """PoWER behind :class:`mjx_ballcup.types.Strategy`.
+
+    Args:
+      group: (D,) int, the group of each parameter (indexes ``config.sigma``); default: all in group 0.
+      log_basis: (T, D) log kernel activation per parameter and step, needed with ``config.time_varying``.
+    Its params (:class:`PowerParams`) hold sigma per group, so a sweep over sigma is a vmap.
+    """
+    pcfg = PowerConfig(num_dims=num_dims, num_samples=num_samples, buffer_size=config.buffer_size,
+                       reuse_history=config.reuse_history, adapt_variance=config.adapt_variance)
+    group = jnp.zeros((num_dims,), jnp.int32) if group is None else jnp.asarray(group)
+    if group.shape != (num_dims,):
+        raise ValueError(f"power: group must have shape ({num_dims},), got {group.shape}")
+    if config.time_varying and log_basis is None:
+        raise ValueError("power: the time-varying update needs the kernel activations (log_basis)")
+
+    def per_parameter(params: PowerParams) -> PowerParams:
+        return params._replace(sigma=jnp.asarray(params.sigma, jnp.float32)[group])
+
+    def default_params() -> PowerParams:
+        return PowerParams(sigma=jnp.asarray(config.sigma, jnp.float32), sigma_floor=jnp.float32(config.sigma_floor),
+                           sigma_rate=jnp.float32(config.sigma_rate))
+
+    def init_fn(key, theta0, params):
+        del key, params
+        return init(pcfg, theta0)
+
+    def ask_fn(key, state, params):
+        return ask(key, pcfg, state, per_parameter(params)), state
+
+    def tell_fn(state, samples, evaluation: Evaluation, params):
+        log_q = time_varying_log_q(evaluation.log_rewards, log_basis) if config.time_varying else None
+        return tell(pcfg, state, samples, evaluation.log_ret, log_q, per_parameter(params))
+
+    return Strategy(name=Config.name, num_dims=num_dims, num_samples=num_samples, default_params=default_params,
+                    init=init_fn, ask=ask_fn, tell=tell_fn, mean=lambda state: state.mean,
+                    metrics_fields=PowerMetrics._fields)

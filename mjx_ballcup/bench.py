@@ -1,0 +1,46 @@
+"""Helpers the benchmark scripts share: provenance of a row, markdown tables, ahead-of-time timing."""
+
+from __future__ import annotations
+
+import os
+import time
+
+
+def machine_meta(jax, mujoco, args):
+    """Machine, versions, devices, XLA flags and the script's settings (with mjx_ballcup.experiment.meta)."""
+    from mjx_ballcup import experiment
+
+    meta = experiment.meta() | dict(settings={k: v for k, v in vars(args).items() if k != "out"})
+    try:
+        with open("/proc/cpuinfo") as f:
+            meta["cpu_model"] = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return meta
+
+
+def write_markdown(out, name, lines) -> None:
+    """``<out>/<name>.md`` from table lines, also printed."""
+    with open(os.path.join(out, f"{name}.md"), "w") as f:
+        f.write("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+def time_compiled(jax, fn, inputs, repeats):
+    """(compile s, best run s, output, XLA buffer bytes) of jit(fn) on inputs, ahead-of-time compiled."""
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn).lower(*inputs).compile()
+    compile_s = time.perf_counter() - t0
+    out = jax.block_until_ready(compiled(*inputs))
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(compiled(*inputs))
+        times.append(time.perf_counter() - t0)
+    mem = None
+    try:
+        ma = compiled.memory_analysis()
+        mem = int(ma.temp_size_in_bytes + ma.argument_size_in_bytes + ma.output_size_in_bytes)
+    except Exception:  # noqa: BLE001 - not every backend reports it
+        pass
+    return compile_s, min(times), out, mem

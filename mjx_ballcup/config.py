@@ -1,0 +1,352 @@
+"""One configuration: a tree of frozen dataclasses with every default defined once, presets, a JSON round trip.
+
+    Config
+      seed, seeds            the run's seed; seeds > 1 runs seeds seed, seed+1, ... as one vmapped program
+      task: TaskConfig       model, demonstration, reward sharpness, physics backend
+      primitive              kernels of the primitive and of the coupling, the PD coupling's gains, phase (b)'s start
+      rollout: RolloutConfig control rate, horizon (static: a change recompiles)
+      phase_a, phase_b       PhaseConfig: iterations, samples, starts per sample, noise, and the strategy
+      evaluation             held-out starts of the final policy: how many, which noise levels, which seed
+
+Noise levels are multiples of the paper's training stds (:data:`mjx_ballcup.paper.PAPER_POS_STD`,
+:data:`~mjx_ballcup.paper.PAPER_VEL_STD`); the reward sharpness is :data:`mjx_ballcup.paper.ALPHA`.
+``to_dict`` / ``from_dict`` (and ``save`` / ``load``) round-trip through JSON exactly; ``from_dict`` names
+any unknown or ill-typed field. Presets: :data:`PRESETS` (``default``, ``paper``, ``batched``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import types
+import typing
+from typing import Any
+
+from mjx_ballcup import paper, strategies
+from mjx_ballcup.rollout import RolloutConfig
+from mjx_ballcup.strategies import power
+
+
+class ConfigError(ValueError):
+    """A configuration (file, dict or override) that is malformed; the message names the field."""
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskConfig:
+    xml: str | None = None  # MJCF file; None: the shipped assets/ballcup.xml
+    demonstration: str | None = None  # demonstration .npz; None: the shipped data/demonstration.npz
+    alpha: float = paper.ALPHA  # reward sharpness, 1/m^2
+    backend: str = "mjx"  # physics backend (mjx_ballcup.physics.BACKENDS)
+
+    def __post_init__(self):
+        from mjx_ballcup import physics
+
+        if self.backend not in physics.BACKENDS:
+            raise ConfigError(f"task.backend must be one of {physics.BACKENDS}, got {self.backend!r}")
+        if not self.alpha > 0:
+            raise ConfigError(f"task.alpha must be > 0, got {self.alpha}")
+
+
+@dataclasses.dataclass(frozen=True)
+class PrimitiveConfig:
+    num_kernels: int = 91  # N forcing kernels per cup DOF (the paper's choice)
+    num_coupling_kernels: int = 11  # M <= N coupling kernels
+    coupling_init: str = "hand"  # phase (b) starts from the PD coupling ("hand") or from zero coupling ("zero")
+    hand_kp: float = 20.0  # the PD coupling's position gain, m/s^2 per m (coupling.hand_tuned)
+    hand_kd: float = 4.0  # its velocity gain, m/s^2 per m/s
+    hand_t_on: float = 0.0  # s, the coupling kernels centred before this are off
+
+    def __post_init__(self):
+        if self.num_kernels < 2:
+            raise ConfigError(f"primitive.num_kernels must be >= 2, got {self.num_kernels}")
+        if not 1 <= self.num_coupling_kernels <= self.num_kernels:
+            raise ConfigError(f"primitive.num_coupling_kernels must be in 1..num_kernels ({self.num_kernels}), got "
+                              f"{self.num_coupling_kernels}")
+        if self.coupling_init not in ("hand", "zero"):
+            raise ConfigError(f"primitive.coupling_init must be 'hand' or 'zero', got {self.coupling_init!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class PhaseConfig:
+    iterations: int = 40
+    samples: int = 1  # S strategy samples per iteration (1 with importance sampling: the paper's protocol)
+    conditions: int = 1  # P perturbed starts per sample
+    eval_conditions: int = 0  # E > 0: the mean policy runs on E fresh starts per iteration (not trials)
+    noise_scale: float = 0.0  # the ball's start perturbation, x the paper's training stds (0: the nominal start)
+    chunk_size: int = 256  # per-device rollouts vmapped at once
+    strategy: Any = power.Config()  # one of the registered strategies' Config (mjx_ballcup.strategies)
+
+    def __post_init__(self):
+        for name in ("iterations", "samples", "conditions", "chunk_size"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.eval_conditions < 0:
+            raise ConfigError(f"eval_conditions must be >= 0, got {self.eval_conditions}")
+        if not self.noise_scale >= 0:
+            raise ConfigError(f"noise_scale must be >= 0, got {self.noise_scale}")
+        if getattr(self.strategy, "adapt_variance", False) and self.samples < 2:
+            raise ConfigError("strategy.adapt_variance needs samples >= 2 (with one rollout per iteration the "
+                              "adapted std is a random walk)")
+
+    @property
+    def trials_per_iteration(self) -> int:
+        return self.samples * self.conditions
+
+
+@dataclasses.dataclass(frozen=True)
+class EvaluationConfig:
+    num: int = 200  # held-out starts per noise level and coupling
+    noise_scales: tuple[float, ...] = (1.0, 2.0, 3.0, 4.0, 5.0)
+    couplings: tuple[str, ...] = ("none", "hand", "learned")  # the final w with no / the PD / the learned coupling
+    seed: int = 1_000_003  # held-out starts (never used in training)
+
+    def __post_init__(self):
+        if self.num < 0:
+            raise ConfigError(f"evaluation.num must be >= 0 (0: no evaluation), got {self.num}")
+        if any(not s >= 0 for s in self.noise_scales):
+            raise ConfigError(f"evaluation.noise_scales must be >= 0, got {self.noise_scales}")
+        bad = [c for c in self.couplings if c not in ("none", "hand", "learned")]
+        if bad:
+            raise ConfigError(f"evaluation.couplings must be none, hand or learned, got {bad}")
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    seed: int = 0
+    seeds: int = 1  # > 1: seeds seed .. seed+seeds-1 as one vmapped program per phase (phase b from seed's phase a)
+    task: TaskConfig = TaskConfig()
+    primitive: PrimitiveConfig = PrimitiveConfig()
+    rollout: RolloutConfig = RolloutConfig()
+    phase_a: PhaseConfig = PhaseConfig(iterations=40, samples=1, strategy=power.Config(sigma=(5.0, 0.0, 0.0)))
+    phase_b: PhaseConfig = PhaseConfig(iterations=40, samples=15, conditions=16, noise_scale=1.0,
+                                       strategy=power.Config(sigma=(2.0, 20.0, 4.0), reuse_history=False))
+    evaluation: EvaluationConfig = EvaluationConfig()
+
+    def __post_init__(self):
+        if self.seeds < 1:
+            raise ConfigError(f"seeds must be >= 1, got {self.seeds}")
+
+
+def default_config() -> Config:
+    """The main job's configuration: imitation, phase (a) in the paper's protocol, phase (b) batched."""
+    return Config()
+
+
+def paper_config() -> Config:
+    """The paper's protocol in both phases: few rollouts per iteration, importance sampling over the history."""
+    return dataclasses.replace(
+        Config(), phase_b=PhaseConfig(iterations=100, samples=4, conditions=1, eval_conditions=8, noise_scale=1.0,
+                                      strategy=power.Config(sigma=(2.0, 20.0, 4.0), reuse_history=True)))
+
+
+def batched_config() -> Config:
+    """Hundreds of rollouts per iteration, this iteration's rollouts only, in both phases."""
+    return dataclasses.replace(
+        Config(), phase_a=PhaseConfig(iterations=10, samples=16, strategy=power.Config(sigma=(5.0, 0.0, 0.0),
+                                                                                       reuse_history=False)),
+        phase_b=PhaseConfig(iterations=40, samples=7, conditions=8, noise_scale=1.0,
+                            strategy=power.Config(sigma=(2.0, 20.0, 4.0), reuse_history=False)))
+
+
+PRESETS = {"default": default_config, "paper": paper_config, "batched": batched_config}
+
+
+def preset(name: str) -> Config:
+    try:
+        return PRESETS[name]()
+    except KeyError:
+        raise ConfigError(f"unknown preset {name!r}; known: {', '.join(PRESETS)}") from None
+
+
+# ------------------------------------------------------------------------------------------ JSON round trip
+
+
+def to_dict(cfg) -> dict:
+    """A JSON-able dict of the tree; a strategy section carries its ``name``."""
+    out = {}
+    if hasattr(type(cfg), "name") and isinstance(getattr(type(cfg), "name"), str) and cfg.__class__.__module__ \
+            .startswith("mjx_ballcup.strategies"):
+        out["name"] = cfg.name
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        out[f.name] = to_dict(v) if dataclasses.is_dataclass(v) else (list(v) if isinstance(v, tuple) else v)
+    return out
+
+
+def _coerce(where: str, hint, value):
+    """``value`` as the type ``hint`` (int, float, bool, str, None, tuple[X, ...]), or a ConfigError."""
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):
+        options = typing.get_args(hint)
+        if value is None and type(None) in options:
+            return None
+        errors = []
+        for opt in options:
+            if opt is type(None):
+                continue
+            try:
+                return _coerce(where, opt, value)
+            except ConfigError as exc:
+                errors.append(str(exc))
+        raise ConfigError(errors[0] if errors else f"{where}: bad value {value!r}")
+    if origin is tuple:
+        (item, *_) = typing.get_args(hint)
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where} must be a list, got {value!r}")
+        return tuple(_coerce(f"{where}[{i}]", item, v) for i, v in enumerate(value))
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where} must be true or false, got {value!r}")
+        return value
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where} must be a whole number, got {value!r}")
+        return value
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where} must be a number, got {value!r}")
+        if value != value or value in (float("inf"), float("-inf")):
+            raise ConfigError(f"{where} must be finite, got {value!r}")
+        return float(value)
+    if hint is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where} must be a string, got {value!r}")
+        return value
+    raise ConfigError(f"{where}: unsupported field type {hint}")  # pragma: no cover
+
+
+def from_dict(cls, data: dict, where: str = "config"):
+    """Build ``cls`` (a config dataclass) from a dict as written by :func:`to_dict`; missing fields keep their
+    defaults, unknown or ill-typed ones raise a :class:`ConfigError` naming them."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where} must be a JSON object, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ConfigError(f"{where}: unknown field(s) {', '.join(unknown)}; known: {', '.join(sorted(names))}")
+    kwargs = {}
+    defaults = cls()
+    for f in dataclasses.fields(cls):
+        if f.name not in data:
+            continue
+        sub = f"{where}.{f.name}"
+        default = getattr(defaults, f.name)
+        value = data[f.name]
+        if f.name == "strategy":
+            if not isinstance(value, dict):
+                raise ConfigError(f"{sub} must be a JSON object with a name, got {value!r}")
+            body = dict(value)
+            name = body.pop("name", getattr(default, "name", None))
+            try:
+                scls = strategies.config_class(name)
+            except ValueError as exc:
+                raise ConfigError(f"{sub}: {exc}") from None
+            kwargs[f.name] = from_dict(scls, body, sub)
+        elif dataclasses.is_dataclass(default):
+            kwargs[f.name] = from_dict(type(default), value, sub)
+        else:
+            kwargs[f.name] = _coerce(sub, hints[f.name], value)
+    try:
+        return cls(**kwargs)
+    except ConfigError:
+        raise
+    except ValueError as exc:
+        raise ConfigError(f"{where}: {exc}") from None
+
+
+def save(cfg: Config, path: str) -> None:
+    with open(path, "w") as f:
+        json.dump(to_dict(cfg), f, indent=1)
+        f.write("\n")
+
+
+def load(path: str) -> Config:
+    """A Config from a JSON file (as written by :func:`save` or found in a run folder's config.json)."""
+    try:
+        with open(path) as f:
+            data = json.load(f)
+    except FileNotFoundError:
+        raise ConfigError(f"no config file at {path!r}") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ConfigError(f"{path!r} is not a readable JSON config: {exc}") from None
+    return from_dict(Config, data, where=path)
+
+
+def diff(a, b, prefix: str = "") -> dict:
+    """{dotted field: (a's value, b's value)} where two configs differ."""
+    da, db = to_dict(a), to_dict(b)
+
+    def walk(x, y, p):
+        out = {}
+        for k in sorted(set(x) | set(y)):
+            xv, yv = x.get(k), y.get(k)
+            if isinstance(xv, dict) and isinstance(yv, dict):
+                out.update(walk(xv, yv, f"{p}{k}."))
+            elif xv != yv:
+                out[f"{p}{k}"] = (xv, yv)
+        return out
+
+    return walk(da, db, prefix)
+
+
+# ------------------------------------------------------------------------------------------ overrides
+
+
+def leaves(cfg, prefix: str = "") -> dict:
+    """{dotted path: (value, type hint)} of every settable field, strategy fields of every registered strategy
+    included (as ``phase_x.strategy.FIELD``)."""
+    out = {}
+    hints = typing.get_type_hints(type(cfg))
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        path = f"{prefix}{f.name}"
+        if f.name == "strategy":
+            out[f"{path}.name"] = (v.name, str)
+            for mod in strategies.REGISTRY.values():
+                shints = typing.get_type_hints(mod.Config)
+                for sf in dataclasses.fields(mod.Config):
+                    key = f"{path}.{sf.name}"
+                    if key in out and key != f"{path}.name":
+                        continue
+                    cur = getattr(v, sf.name) if hasattr(v, sf.name) and type(v) is mod.Config else \
+                        getattr(mod.Config(), sf.name)
+                    out[key] = (cur, shints[sf.name])
+        elif dataclasses.is_dataclass(v):
+            out.update(leaves(v, f"{path}."))
+        else:
+            out[path] = (v, hints[f.name])
+    return out
+
+
+def override(cfg: Config, changes: dict) -> Config:
+    """``cfg`` with dotted-path changes applied ({"phase_b.samples": 8, "phase_b.strategy.name": "cem"}).
+
+    A strategy's name change restarts that section from the new strategy's defaults (keeping ``sigma``),
+    then applies the section's other changes; a field the section's strategy does not have is an error.
+    """
+    data = to_dict(cfg)
+    for path, value in sorted(changes.items(), key=lambda kv: not kv[0].endswith(".strategy.name")):
+        parts = path.split(".")
+        node = data
+        for p in parts[:-1]:
+            if not isinstance(node.get(p), dict):
+                raise ConfigError(f"unknown setting {path!r}")
+            node = node[p]
+        last = parts[-1]
+        if last == "name" and parts[-2] == "strategy":
+            if value != node.get("name"):
+                try:
+                    new = to_dict(strategies.config_class(value)())
+                except ValueError as exc:
+                    raise ConfigError(f"{path}: {exc}") from None
+                if "sigma" in node and "sigma" in new:
+                    new["sigma"] = node["sigma"]
+                node.clear()
+                node.update(new)
+            continue
+        if last not in node:
+            raise ConfigError(f"unknown setting {path!r}" + (
+                f" for strategy {node.get('name')!r}" if parts[-2] == "strategy" else ""))
+        node[last] = list(value) if isinstance(value, tuple) else value
+    return from_dict(Config, data)

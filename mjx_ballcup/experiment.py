@@ -1,0 +1,637 @@
+"""The paper's pipeline, once (DESIGN §1): imitation -> phase (a) -> ybar -> phase (b) -> evaluation.
+
+:func:`run` takes a :class:`mjx_ballcup.config.Config` and a run folder; ``mjx-ballcup learn`` and
+``experiments/reproduce.py`` both call it (or its parts). Layout of a run folder (paths inside are relative):
+
+  config.json                 the Config (``config.load`` reads it back into an equal Config)
+  meta.json                   provenance: package version, git commit, jax / mujoco / mjx versions, XLA flags,
+                              devices, date, command line
+  status.json                 running / finished / failed, the phase and iteration reached (written atomically)
+  imitation.json              the imitated primitive's first nominal attempt
+  phase_a/, phase_b/          metrics.csv (appended every iteration; a seed column with seeds > 1),
+                              checkpoints/, policy.npz (policy_seedK.npz for every seed K with seeds > 1);
+                              phase_a/nominal.npz, the nominal rollout ybar is fitted to
+  eval.json                   held-out success of the final policy (none / PD / learned coupling) per noise level
+  summary.json                trials, success, timings
+
+Also here: the policy file (``policy.npz``), the evaluator of a policy over perturbed starts, Wilson intervals.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import datetime
+import functools
+import json
+import math
+import os
+import platform
+import subprocess
+import sys
+import time
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mjx_ballcup import config as config_lib
+from mjx_ballcup import coupling, dmp, imitation, strategies, train
+from mjx_ballcup import demonstration as demo_lib
+from mjx_ballcup import env as env_lib
+from mjx_ballcup import rollout as rollout_lib
+
+# ------------------------------------------------------------------------------------------------ provenance
+
+
+def _git_commit() -> str | None:
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    try:
+        out = subprocess.run(["git", "-C", root, "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10)
+        dirty = subprocess.run(["git", "-C", root, "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    if out.returncode != 0:
+        return None
+    return out.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
+
+
+def meta(command: list[str] | None = None) -> dict:
+    """Where and with what a result was made."""
+    import mujoco
+
+    import mjx_ballcup
+    from mjx_ballcup.physics import mjx as mjx_physics
+
+    try:
+        from importlib.metadata import version
+
+        mjx_version = version("mujoco-mjx")
+    except Exception:  # noqa: BLE001
+        mjx_version = getattr(mjx_physics.mjx, "__version__", None)
+    return dict(package="mjx_ballcup", version=mjx_ballcup.__version__, git_commit=_git_commit(),
+                jax=jax.__version__, mujoco=mujoco.__version__, mujoco_mjx=mjx_version,
+                python=platform.python_version(), machine=platform.machine(), processor=platform.processor(),
+                cpu_count=os.cpu_count(), devices=[str(d) for d in jax.devices()],
+                xla_flags=os.environ.get("XLA_FLAGS", ""),
+                date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+                command=list(sys.argv if command is None else command))
+
+
+def write_json(path: str, obj) -> None:
+    """Write JSON atomically (a reader never sees half a file)."""
+    tmp = f"{path}.tmp{os.getpid()}"
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=1)
+        f.write("\n")
+    os.replace(tmp, path)
+
+
+def read_json(path: str, default=None):
+    if not os.path.exists(path):
+        return default
+    with open(path) as f:
+        return json.load(f)
+
+
+def write_meta(folder: str, command: list[str] | None = None, **extra) -> dict:
+    os.makedirs(folder, exist_ok=True)
+    m = meta(command) | extra
+    write_json(os.path.join(folder, "meta.json"), m)
+    return m
+
+
+# --------------------------------------------------------------------------------------- primitive and task
+
+
+def coupled_config(cfg: config_lib.Config) -> coupling.CoupledConfig:
+    p = cfg.primitive
+    return coupling.CoupledConfig(dmp=dmp.DMPConfig(num_kernels=p.num_kernels), num_coupling_kernels=p.num_coupling_kernels,
+                                  control_dt=cfg.rollout.control_dt)
+
+
+def load_env(cfg: config_lib.Config) -> env_lib.BallCup:
+    return env_lib.load(cfg.task.xml)
+
+
+def imitate(coupled: coupling.CoupledConfig, demo: demo_lib.DemoData):
+    """Bootstrapped imitation of the demonstration (gbar on ball - cup first, then the cup primitive),
+    over the whole recording (movement and catch), so the primitive's phase spans the episode."""
+    return imitation.fit_coupled(coupled, demo.time, demo.cup, demo.ball)
+
+
+def refit_ybar(coupled: coupling.CoupledConfig, primitive: coupling.Primitive, traj: env_lib.Trajectory,
+               duration: float | None = None) -> coupling.Primitive:
+    """The expected course of y from a (successful) rollout: gbar fitted to its ball - cup path."""
+    t = np.asarray(traj.time, np.float64)
+    y = np.asarray(traj.ball_pos, np.float64) - np.asarray(traj.cup_pos, np.float64)
+    if duration is not None:
+        keep = t <= duration + 1e-9
+        t, y = t[keep], y[keep]
+    cfg = dataclasses.replace(coupled.dmp, num_dofs=coupled.external_dims)
+    ybar = imitation.fit(cfg, [(t, y)], control_dt=coupled.control_dt)
+    return primitive._replace(ybar=ybar._replace(tau=primitive.cup.tau))
+
+
+def hand_gains(cfg: config_lib.Config) -> dict:
+    return dict(kp=cfg.primitive.hand_kp, kd=cfg.primitive.hand_kd, t_on=cfg.primitive.hand_t_on)
+
+
+def coupling_variant(coupled, primitive, weights: coupling.CoupledWeights, which: str, **gains):
+    """The same w with no coupling ('none'), the PD coupling ('hand', gains as given), or as given ('learned')."""
+    if which == "none":
+        return coupling.zero_coupling(coupled, weights.w)
+    if which == "hand":
+        return coupling.hand_tuned(coupled, primitive, weights.w, **gains)
+    if which == "learned":
+        return weights
+    raise ValueError(f"coupling must be none, hand or learned, got {which!r}")
+
+
+def policy_rollout(env, coupled, rollout_cfg: rollout_lib.RolloutConfig, backend: str = "mjx", *,
+                   record_qpos: bool = False):
+    """The closed-loop rollout of the coupled primitive: (PolicyParams, data0) -> (Trajectory, final data)."""
+    return env_lib.make_rollout(env, coupling.make_policy(coupled, env_lib.external_variable), rollout_cfg,
+                                backend=backend, record_qpos=record_qpos)
+
+
+@functools.lru_cache(maxsize=8)
+def single_rollout(env, coupled, rollout_cfg=rollout_lib.RolloutConfig(), backend="mjx"):
+    """One jitted single rollout (recording qpos, for rendering) per (task, primitive structure, rollout config):
+    compiled once, reused (the nominal rollouts, Fig. 5 and the video share it)."""
+    return jax.jit(policy_rollout(env, coupled, rollout_cfg, backend, record_qpos=True))
+
+
+def nominal_rollout(env, coupled, params, rollout_cfg=rollout_lib.RolloutConfig(), data0=None, backend="mjx"):
+    """One rollout of ``params`` from the nominal start (or ``data0``); returns (Trajectory, TaskSignals)."""
+    traj, _ = single_rollout(env, coupled, rollout_cfg, backend)(params, env.mjx_data0 if data0 is None else data0)
+    return traj, env_lib.signals(env, traj)
+
+
+def make_problem(env, coupled: coupling.CoupledConfig, primitive: coupling.Primitive,
+                 weights: coupling.CoupledWeights, rollout_cfg: rollout_lib.RolloutConfig, backend: str = "mjx"):
+    """The learning problem over the flat vector of ``weights``: (train.Problem, theta0 (D,), unravel)."""
+    vec, unravel, group = coupling.flatten(weights)
+    ro = policy_rollout(env, coupled, rollout_cfg, backend)
+    problem = train.Problem(
+        reset=lambda key, task: env_lib.reset(key, env, task),
+        rollout=lambda theta, d: ro(coupling.PolicyParams(unravel(theta), primitive), d),
+        signals=lambda traj, task: env_lib.signals(env, traj, task.alpha),
+        group=group, log_basis=coupling.parameter_log_basis(coupled, primitive, rollout_cfg.horizon))
+    return problem, vec, unravel
+
+
+def sizes(phase: config_lib.PhaseConfig) -> train.IterationSizes:
+    return train.IterationSizes(num_samples=phase.samples, num_conditions=phase.conditions,
+                                eval_conditions=phase.eval_conditions, chunk_size=phase.chunk_size)
+
+
+def make_strategy(phase: config_lib.PhaseConfig, problem: train.Problem, num_dims: int):
+    return strategies.make(phase.strategy, num_dims, phase.samples, group=problem.group, log_basis=problem.log_basis)
+
+
+def hyper_params(strategy, phase: config_lib.PhaseConfig, alpha: float) -> train.HyperParams:
+    return train.HyperParams(strategy=strategy.default_params(), task=env_lib.noise(phase.noise_scale, alpha))
+
+
+def phase_key(seed: int, name: str, tag: int | None = None) -> jax.Array:
+    """The PRNG key of phase ``name`` of seed ``seed`` (``tag`` replaces the phase's default tag ord(name))."""
+    return jax.random.fold_in(jax.random.key(seed), ord(name) if tag is None else tag)
+
+
+# ------------------------------------------------------------------------------------------------ policy files
+
+
+class PolicyFileError(ValueError):
+    """A policy file that is missing, unreadable or inconsistent."""
+
+
+def save_policy(path: str, coupled: coupling.CoupledConfig, params: coupling.PolicyParams, meta: dict | None = None):
+    arrays = {}
+    for group, tree in (("weights", params.weights), ("cup", params.primitive.cup), ("ybar", params.primitive.ybar)):
+        for k, v in tree._asdict().items():
+            arrays[f"{group}.{k}"] = np.asarray(v)
+    config = dict(num_kernels=coupled.dmp.num_kernels, num_dofs=coupled.dmp.num_dofs,
+                  alpha_h=coupled.dmp.alpha_h, alpha_g=coupled.dmp.alpha_g, beta_g=coupled.dmp.beta_g,
+                  overlap=coupled.dmp.overlap, num_coupling_kernels=coupled.num_coupling_kernels,
+                  external_dims=coupled.external_dims, control_dt=coupled.control_dt, substeps=coupled.substeps)
+    np.savez(path, config=json.dumps(config), meta=json.dumps(meta or {}), **arrays)
+
+
+def load_policy(path: str):
+    """Returns (CoupledConfig, PolicyParams, meta)."""
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            config = json.loads(str(f["config"]))
+            meta_ = json.loads(str(f["meta"]))
+            arrays = {k: np.asarray(f[k]) for k in f.files if "." in k}
+    except FileNotFoundError:
+        raise PolicyFileError(f"no policy file at {path!r}") from None
+    except Exception as exc:  # noqa: BLE001 - zipfile, pickle refusal, JSON, ...: all one message
+        raise PolicyFileError(f"{path!r} is not a readable policy file ({type(exc).__name__}: {exc})") from None
+    try:
+        dcfg = dmp.DMPConfig(**{k: config[k] for k in ("num_kernels", "num_dofs", "alpha_h", "alpha_g", "beta_g",
+                                                           "overlap")})
+        coupled = coupling.CoupledConfig(dmp=dcfg, num_coupling_kernels=config["num_coupling_kernels"],
+                                         external_dims=config["external_dims"], control_dt=config["control_dt"],
+                                         substeps=config["substeps"])
+        get = lambda cls, group: cls(**{k: jnp.asarray(arrays[f"{group}.{k}"]) for k in cls._fields})
+        weights = get(coupling.CoupledWeights, "weights")
+        prim = coupling.Primitive(cup=get(dmp.DMPParams, "cup"), ybar=get(dmp.DMPParams, "ybar"))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise PolicyFileError(f"{path!r} lacks a field of a policy or has a bad config: {exc}") from None
+    n, k, m, dy = dcfg.num_kernels, dcfg.num_dofs, coupled.num_coupling_kernels, coupled.external_dims
+    expect = {"w": (n, k), "kappa": (m, k, dy), "delta": (m, k, dy)}
+    for name, shape in expect.items():
+        if getattr(weights, name).shape != shape:
+            raise PolicyFileError(f"{path!r}: {name} has shape {getattr(weights, name).shape}, expected {shape}")
+    for leaf in jax.tree.leaves((weights, prim)):
+        if not np.all(np.isfinite(np.asarray(leaf))):
+            raise PolicyFileError(f"{path!r} contains NaN or inf parameters")
+    return coupled, coupling.PolicyParams(weights, prim), meta_
+
+
+# ------------------------------------------------------------------------------------------------- evaluation
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95 % Wilson score interval of a success rate."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = successes / n
+    den = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+@functools.lru_cache(maxsize=16)
+def make_evaluator(env, coupled, rollout_cfg: rollout_lib.RolloutConfig = rollout_lib.RolloutConfig(),
+                   sharding=None, chunk_size: int = 256, backend: str = "mjx"):
+    """jitted (PolicyParams, keys (B,), TaskParams) -> TaskSignals (B,), the policy shared by the batch (one per
+    structure: the policy's numbers are arguments, so every policy of that structure reuses it)."""
+    ro = policy_rollout(env, coupled, rollout_cfg, backend)
+
+    @jax.jit
+    def evaluate(params, keys, task):
+        data = jax.vmap(lambda k: env_lib.reset(k, env, task))(keys)
+
+        def single(d):
+            traj, _ = ro(params, d)
+            return env_lib.signals(env, traj, task.alpha)
+
+        return rollout_lib.map_batch(single, data, sharding=sharding, chunk_size=chunk_size)
+
+    return evaluate
+
+
+def success_rows(evaluate, params_by_coupling: dict, noise_scales, num: int, seed: int, alpha: float = env_lib.ALPHA,
+                 log=print) -> list[dict]:
+    """Success with 95 % Wilson intervals for each coupling and noise level on ``num`` held-out starts of ``seed``.
+
+    The batch is padded to whole shards; the extra starts are dropped (the first ``num`` are the same starts for
+    every device count)."""
+    ndev = len(jax.devices())
+    n_ = num + (-num) % ndev
+    keys = jax.random.split(jax.random.key(seed), n_)
+    rows = []
+    for which, params in params_by_coupling.items():
+        for scale in noise_scales:
+            sig = jax.device_get(evaluate(params, keys, env_lib.noise(scale, alpha)))
+            k = int(np.sum(sig.success[:num]))
+            lo, hi = wilson_interval(k, num)
+            rows.append(dict(coupling=which, noise_scale=float(scale), n=num, successes=k, success_rate=k / num,
+                             ci95=[lo, hi], mean_return=float(np.mean(sig.ret[:num])),
+                             diverged=int(np.sum(sig.diverged[:num]))))
+            if log:
+                log(f"  {which:8s} noise {env_lib.describe_noise(scale):22s}: success {100 * k / num:5.1f} % "
+                    f"[{100 * lo:.1f}, {100 * hi:.1f}] of {num}")
+    return rows
+
+
+def evaluate(policy, *, noise_scales=(1.0, 2.0), num: int = 1000, seed: int = 1_000_003,
+             couplings=("learned",), gains: dict | None = None, horizon: int = 200, env=None, log=print) -> list[dict]:
+    """Held-out success of a policy (a policy.npz path, or (CoupledConfig, PolicyParams)) per coupling and noise.
+
+    ``gains`` are the PD coupling's (kp, kd, t_on) for the 'hand' rows (default: coupling.hand_tuned's)."""
+    coupled, params = load_policy(policy)[:2] if isinstance(policy, (str, os.PathLike)) else policy
+    env = env_lib.load() if env is None else env
+    rcfg = rollout_lib.RolloutConfig(control_dt=coupled.control_dt, horizon=horizon)
+    ev = make_evaluator(env, coupled, rcfg, sharding=rollout_lib.sharding_for(num + (-num) % len(jax.devices())))
+    variants = {c: coupling.PolicyParams(coupling_variant(coupled, params.primitive, params.weights, c,
+                                                          **(gains or {})), params.primitive) for c in couplings}
+    return success_rows(ev, variants, noise_scales, num, seed, log=log)
+
+
+# ------------------------------------------------------------------------------------------------- run folders
+
+
+class RunFolderError(ValueError):
+    """A run folder that cannot be used as asked (nothing to resume, another config)."""
+
+
+def set_status(out: str, state: str, **fields) -> None:
+    old = read_json(os.path.join(out, "status.json"), {}) or {}
+    write_json(os.path.join(out, "status.json"), old | dict(state=state, updated=time.time()) | fields)
+
+
+class MetricsWriter:
+    """metrics.csv of a phase, appended every iteration (one row per seed with seeds > 1)."""
+
+    def __init__(self, path: str, trials_per_iteration: int, seeds: int):
+        self.path, self.per, self.seeds = path, trials_per_iteration, seeds
+        self.fields = None
+
+    def _rows(self, it: int, row: dict):
+        keys = [k for k in row if k != "wall_s"]
+        for s in range(self.seeds):
+            vals = [float(np.asarray(row[k]).reshape(-1)[s]) for k in keys]
+            yield ([it + 1, (it + 1) * self.per] + ([s] if self.seeds > 1 else []) + vals
+                   + [float(row.get("wall_s", float("nan")))])
+
+    def header(self, row_keys) -> list[str]:
+        keys = [k for k in row_keys if k != "wall_s"]
+        return ["iteration", "trials"] + (["seed"] if self.seeds > 1 else []) + keys + ["wall_s"]
+
+    def rewrite(self, history: dict):
+        """The file anew from a history of metrics (as restored from a checkpoint)."""
+        n = len(next(iter(history.values()))) if history else 0
+        with open(self.path, "w", newline="") as f:
+            w = csv.writer(f)
+            if n:
+                w.writerow(self.header(history))
+            for i in range(n):
+                w.writerows(self._rows(i, {k: v[i] for k, v in history.items()}))
+        self.fields = list(history) if n else None
+
+    def append(self, it: int, row: dict):
+        new = self.fields is None
+        with open(self.path, "w" if new else "a", newline="") as f:
+            w = csv.writer(f)
+            if new:
+                w.writerow(self.header(row))
+                self.fields = list(row)
+            w.writerows(self._rows(it, row))
+
+
+_PROGRAMS: dict = {}  # compiled phase steps of this process, see run_phase
+
+
+def _digest(tree) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    for leaf in jax.tree.leaves(tree):
+        a = np.asarray(leaf)
+        h.update(str((a.shape, a.dtype)).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+class PhaseResult(NamedTuple):
+    params: coupling.PolicyParams  # the (first) seed's final policy
+    all_params: list  # every seed's PolicyParams
+    info: dict  # trials, wall-clock, success summary (JSON-able)
+    metrics: dict  # metric name -> (iterations,) or (iterations, seeds)
+
+
+def run_phase(name: str, out: str, cfg: config_lib.Config, phase: config_lib.PhaseConfig, env, coupled, weights,
+              primitive, *, checkpoint_every: int = 10, resume: bool = False, log=print, key_tag: int | None = None,
+              host_sharding: bool = True) -> PhaseResult:
+    """One learning phase into ``out/phase_NAME``: PoWER (or the configured strategy) over ``weights``.
+
+    With ``cfg.seeds`` > 1 the seeds run as one vmapped program (split over the host devices), stepped one
+    compiled iteration at a time (checkpoints, progress); with one seed the batch of rollouts is split instead.
+    """
+    folder = os.path.join(out, f"phase_{name}")
+    os.makedirs(folder, exist_ok=True)
+    ndev = len(jax.devices())
+    nseeds = cfg.seeds
+    # the compiled step closes over the primitive's numbers: one per (structure, numbers), reused in this process
+    program_key = (id(env), coupled, cfg.rollout, cfg.task.backend, cfg.task.alpha, dataclasses.replace(
+        phase, iterations=1), nseeds, ndev, host_sharding, _digest((weights, primitive)))
+    cached = _PROGRAMS.get(program_key)
+    if cached is None:
+        problem, theta0, unravel = make_problem(env, coupled, primitive, weights, cfg.rollout, cfg.task.backend)
+        strategy = make_strategy(phase, problem, theta0.size)
+    else:
+        problem, theta0, unravel, strategy, step = cached
+    sz = sizes(phase)
+    hp = hyper_params(strategy, phase, cfg.task.alpha)
+    if nseeds == 1:
+        sharding = rollout_lib.sharding_for(sz.batch_size) if host_sharding else None
+        iteration = train.make_iteration(problem, sz, strategy, sharding=sharding)
+        state = train.init_learner(strategy, theta0, phase_key(cfg.seed, name, key_tag))
+        if sharding is not None:  # the learner state is replicated over the devices the rollouts use
+            rep = jax.sharding.NamedSharding(sharding.mesh, jax.sharding.PartitionSpec())
+            state, hp = jax.device_put((state, hp), rep)
+            place = lambda st: jax.device_put(st, rep)
+        else:
+            place = None
+        step_fn = iteration
+    else:
+        iteration = train.make_iteration(problem, sz, strategy, sharding=None)
+        keys = jnp.stack([phase_key(cfg.seed + i, name, key_tag) for i in range(nseeds)])
+        state = jax.vmap(lambda k: train.init_learner(strategy, theta0, k))(keys)
+        step_fn = jax.vmap(iteration, in_axes=(0, None))
+        seed_sh = rollout_lib.batch_sharding(ndev) if host_sharding and ndev > 1 and nseeds % ndev == 0 else None
+        if seed_sh is not None:
+            spec, rep = jax.sharding.PartitionSpec("batch"), jax.sharding.PartitionSpec()
+            step_fn = jax.shard_map(step_fn, mesh=seed_sh.mesh, in_specs=(spec, rep), out_specs=spec, check_vma=False)
+            state = jax.device_put(state, seed_sh)
+            place = lambda st: jax.device_put(st, seed_sh)
+        else:
+            place = None
+    log(f"phase ({name}): {strategy.name}, {theta0.size} parameters, {sz.rollouts_per_iteration} rollouts per "
+        f"iteration (+{sz.batch_size - sz.rollouts_per_iteration} for the mean policy), {phase.iterations} "
+        f"iterations, {nseeds} seed(s), noise {env_lib.describe_noise(phase.noise_scale)}; compiling ...")
+    t0 = time.perf_counter()
+    if cached is None:
+        step = jax.jit(step_fn).lower(state, hp).compile()
+        _PROGRAMS[program_key] = (problem, theta0, unravel, strategy, step)
+    compile_s = time.perf_counter() - t0
+    log(f"compiled in {compile_s:.1f} s" if cached is None else "compiled earlier in this process, reused")
+    writer = MetricsWriter(os.path.join(folder, "metrics.csv"), sz.rollouts_per_iteration, nseeds)
+    if resume and os.path.isdir(os.path.join(folder, "checkpoints")):
+        _, _, hist = train.load_checkpoint(os.path.join(folder, "checkpoints"), state)
+        writer.rewrite(hist)
+    else:
+        resume = False
+        if os.path.exists(writer.path):
+            os.remove(writer.path)
+
+    def on_iteration(it, row):
+        writer.append(it, row)
+        set_status(out, "running", phase=name, iteration=it + 1, iterations=phase.iterations)
+
+    t0 = time.perf_counter()
+    state, metrics = train.run_loop(step, state, hp, phase.iterations, rollouts_per_iteration=sz.rollouts_per_iteration
+                                    * nseeds, checkpoint_dir=os.path.join(folder, "checkpoints"),
+                                    checkpoint_every=checkpoint_every, resume=resume, log=log,
+                                    on_iteration=on_iteration, place=place)
+    wall = time.perf_counter() - t0
+    means = np.asarray(jax.device_get(jax.vmap(strategy.mean)(state.strategy) if nseeds > 1
+                                      else strategy.mean(state.strategy)))
+    means = means.reshape(nseeds, -1)
+    all_params = [coupling.PolicyParams(unravel(jnp.asarray(m)), primitive) for m in means]
+    for i, p in enumerate(all_params):
+        fname = "policy.npz" if i == 0 else f"policy_seed{cfg.seed + i}.npz"
+        save_policy(os.path.join(folder, fname), coupled, p,
+                    dict(phase=name, iterations=phase.iterations, seed=cfg.seed + i, strategy=strategy.name))
+    succ = np.asarray(metrics["mean_policy_success"]).reshape(len(metrics["mean_policy_success"]), -1)  # (it, seeds)
+    firsts = [int(np.argmax(col >= 1.0)) + 1 if np.any(col >= 1.0) else None for col in succ.T]
+    per = sz.rollouts_per_iteration
+    info = dict(iterations=phase.iterations, rollouts_per_iteration=per, trials=phase.iterations * per,
+                compile_s=compile_s, wall_s=wall, seeds=nseeds,
+                first_iteration_mean_policy_all_success=firsts[0] if nseeds == 1 else firsts,
+                trials_to_first_all_success=(None if firsts[0] is None else firsts[0] * per) if nseeds == 1 else
+                [None if f is None else f * per for f in firsts],
+                final_mean_policy_success=(float(succ[-1, 0]) if nseeds == 1 else succ[-1].tolist()) if len(succ)
+                else None)
+    return PhaseResult(all_params[0], all_params, info, metrics)
+
+
+def load_phase_result(out: str, name: str, seeds: int, seed: int = 0) -> PhaseResult:
+    """A finished phase read back from its run folder (policies, metrics.csv, the info in status.json)."""
+    folder = os.path.join(out, f"phase_{name}")
+    all_params = [load_policy(os.path.join(folder, "policy.npz" if i == 0 else f"policy_seed{seed + i}.npz"))[1]
+                  for i in range(seeds)]
+    with open(os.path.join(folder, "metrics.csv")) as f:
+        rows = list(csv.DictReader(f))
+    keys = [k for k in rows[0] if k not in ("iteration", "trials", "seed")]
+    its = sorted({int(r["iteration"]) for r in rows})
+    metrics = {}
+    for k in keys:
+        a = np.zeros((len(its), seeds))
+        for r in rows:
+            a[int(r["iteration"]) - 1, int(r.get("seed", seed) or seed) - seed] = float(r[k])
+        metrics[k] = a if seeds > 1 else a[:, 0]
+    info = (read_json(os.path.join(out, "status.json"), {}) or {}).get("info", {}).get(name, {})
+    return PhaseResult(all_params[0], all_params, info, metrics)
+
+
+class RunResult(NamedTuple):
+    out: str
+    config: config_lib.Config
+    policy: str  # path of the final policy (phase b's, or phase a's when phase b is skipped)
+    summary: dict
+
+
+def _check_folder(out: str, cfg: config_lib.Config, resume: bool) -> None:
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise RunFolderError(f"--out {out!r} is a file, not a folder")
+    cfg_path = os.path.join(out, "config.json")
+    if resume:
+        if not os.path.exists(cfg_path):
+            raise RunFolderError(f"--resume: {cfg_path} does not exist (no run to resume)")
+        try:
+            old = config_lib.load(cfg_path)
+        except config_lib.ConfigError as exc:
+            raise RunFolderError(f"--resume: {exc}") from None
+        d = config_lib.diff(old, cfg)
+        if d:
+            shown = ", ".join(f"{k}: {a!r} -> {b!r}" for k, (a, b) in d.items())
+            raise RunFolderError(f"--resume with a config that differs from the run's config.json: {shown}")
+
+
+def run(cfg: config_lib.Config | None = None, out: str = "runs/default", *, phases: str = "both",
+        resume: bool = False, checkpoint_every: int = 10, log=print, command: list[str] | None = None) -> RunResult:
+    """The paper's pipeline into the run folder ``out`` (see the module docstring); returns a :class:`RunResult`.
+
+    ``phases``: "a", "b" (from the folder's phase_a/policy.npz) or "both". ``resume`` continues from the newest
+    checkpoints and skips finished phases (the config must equal the folder's config.json).
+    """
+    cfg = config_lib.default_config() if cfg is None else cfg
+    if phases not in ("a", "b", "both"):
+        raise ValueError(f"phases must be a, b or both, got {phases!r}")
+    _check_folder(out, cfg, resume)
+    os.makedirs(out, exist_ok=True)
+    config_lib.save(cfg, os.path.join(out, "config.json"))
+    write_meta(out, command)
+    status = read_json(os.path.join(out, "status.json"), {}) if resume else {}
+    done = set(status.get("finished_phases", []))
+    set_status(out, "running", finished_phases=sorted(done))
+    try:
+        summary = _run(cfg, out, phases, resume, checkpoint_every, log, done)
+    except BaseException as exc:
+        set_status(out, "failed", error=f"{type(exc).__name__}: {exc}"[:500])
+        raise
+    set_status(out, "finished", finished_phases=sorted(done))
+    policy = os.path.join(out, "phase_b" if phases in ("b", "both") else "phase_a", "policy.npz")
+    return RunResult(out, cfg, policy, summary)
+
+
+def _run(cfg, out, phases, resume, checkpoint_every, log, done: set) -> dict:
+    env = load_env(cfg)
+    coupled = coupled_config(cfg)
+    sum_path = os.path.join(out, "summary.json")
+    summary = read_json(sum_path, {}) if resume else {}
+    common = dict(checkpoint_every=checkpoint_every, log=log)
+
+    def finish(phase):
+        done.add(phase)
+        set_status(out, "running", finished_phases=sorted(done))
+        write_json(sum_path, summary)
+
+    if phases in ("a", "both"):
+        if "a" in done:
+            log("phase (a): finished earlier, skipped")
+        else:
+            demo = demo_lib.load(cfg.task.demonstration)
+            weights, prim = imitate(coupled, demo)
+            _, sig = nominal_rollout(env, coupled, coupling.PolicyParams(weights, prim), cfg.rollout,
+                                     backend=cfg.task.backend)
+            imitation_success = bool(sig.success)
+            log(f"imitation: first nominal attempt return {float(sig.ret):.3g}, ball in cup: {imitation_success}")
+            write_json(os.path.join(out, "imitation.json"), dict(nominal_return=float(sig.ret),
+                                                                 nominal_success=imitation_success))
+            res = run_phase("a", out, cfg, cfg.phase_a, env, coupled, weights, prim, resume=resume, **common)
+            traj, sig = nominal_rollout(env, coupled, res.params, cfg.rollout, backend=cfg.task.backend)
+            np.savez(os.path.join(out, "phase_a", "nominal.npz"),
+                     **{k: np.asarray(v) for k, v in traj._asdict().items() if v is not None})
+            summary["phase_a"] = res.info | dict(imitation_success=imitation_success,
+                                                 final_nominal_success=bool(sig.success),
+                                                 final_nominal_return=float(sig.ret))
+            log(f"phase (a): nominal success {bool(sig.success)} after {res.info['trials']} trials")
+            finish("a")
+    if phases in ("b", "both"):
+        path_a = os.path.join(out, "phase_a", "policy.npz")
+        coupled_a, params_a, _ = load_policy(path_a)
+        if "b" in done:
+            log("phase (b): finished earlier, skipped")
+        else:
+            traj, sig = nominal_rollout(env, coupled_a, params_a, cfg.rollout, backend=cfg.task.backend)
+            if not bool(sig.success):
+                log("warning: phase (a)'s policy does not catch the ball on the nominal start; ybar is fitted to a "
+                    "failed trajectory")
+            prim = refit_ybar(coupled_a, params_a.primitive, traj)
+            weights = coupling_variant(coupled_a, prim, params_a.weights, cfg.primitive.coupling_init,
+                                       **hand_gains(cfg))
+            res = run_phase("b", out, cfg, cfg.phase_b, env, coupled_a, weights, prim, resume=resume, **common)
+            summary["phase_b"] = res.info
+            finish("b")
+        if cfg.evaluation.num and "eval" not in done:
+            _, params_b, _ = load_policy(os.path.join(out, "phase_b", "policy.npz"))
+            log(f"held-out evaluation ({cfg.evaluation.num} starts of seed {cfg.evaluation.seed} per row):")
+            t0 = time.perf_counter()
+            base = params_a.weights  # 'none' and 'hand' keep phase (a)'s w, 'learned' is phase (b)'s
+            variants = {}
+            for c in cfg.evaluation.couplings:
+                w = params_b.weights if c == "learned" else coupling_variant(
+                    coupled_a, params_b.primitive, base, c, **hand_gains(cfg))
+                variants[c] = coupling.PolicyParams(w, params_b.primitive)
+            n = cfg.evaluation.num
+            ev = make_evaluator(env, coupled_a, cfg.rollout, backend=cfg.task.backend,
+                                sharding=rollout_lib.sharding_for(n + (-n) % len(jax.devices())))
+            rows = success_rows(ev, variants, cfg.evaluation.noise_scales, n, cfg.evaluation.seed,
+                                cfg.task.alpha, log=log)
+            write_json(os.path.join(out, "eval.json"), dict(seed=cfg.evaluation.seed, rows=rows,
+                                                            policy="phase_b/policy.npz"))
+            summary["evaluation"] = dict(seconds=time.perf_counter() - t0, learned={
+                f"x{r['noise_scale']:g}": r["success_rate"] for r in rows if r["coupling"] == "learned"})
+            finish("eval")
+    write_json(sum_path, summary)
+    log(f"wrote {out}/summary.json")
+    return summary

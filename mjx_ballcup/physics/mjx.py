@@ -1,0 +1,139 @@
+"""MJX as the physics backend: the split step and the arm's kinematics and dynamics from MJX's forward pass.
+
+Each control step
+  1. runs the position and velocity stages of MuJoCo's forward pass on the current state (kinematics,
+     inertia, collisions, constraints, bias forces): the same computation ``mjx.step`` starts with
+     (:func:`position_velocity_stage`);
+  2. reads the end effector's pose, velocity, Jacobian, Jdot qdot (MJX's exact ``jac_dot``), the arm's mass
+     matrix and bias forces from it (:func:`arm_kinematics`);
+  3. finishes that physics step with the torques (actuation, acceleration, constraint solver, integrator)
+     without recomputing kinematics (:func:`finish_step`), then runs the remaining ``substeps - 1`` plain
+     ``mjx.step`` calls holding the torques (zero-order hold).
+
+This is the only module of the package that imports MJX's private modules (``mujoco.mjx._src``). Importing
+mujoco.mjx prints "Failed to import warp" lines when the optional warp package is absent (it is not needed
+on the CPU): :func:`import_mjx` swallows exactly those lines and lets anything else through.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import re
+import sys
+
+import jax
+import jax.numpy as jnp
+
+from mjx_ballcup.types import ArmKinematics, Physics
+
+_WARP_LINE = re.compile(r"^Failed to import (mujoco_)?warp: .*No module named '?warp'?.*$")
+
+
+def import_mjx():
+    """``mujoco.mjx``, imported without its "Failed to import warp" lines on stdout (other output is kept)."""
+    if "mujoco.mjx" in sys.modules:
+        return sys.modules["mujoco.mjx"]
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        from mujoco import mjx
+    kept = [line for line in buf.getvalue().splitlines() if line and not _WARP_LINE.match(line)]
+    if kept:
+        print("\n".join(kept))
+    return mjx
+
+
+mjx = import_mjx()
+from mujoco.mjx._src import support as _mjx_support  # noqa: E402
+from mujoco.mjx._src.types import IntegratorType  # noqa: E402
+
+
+def put_model(mj_model):
+    return mjx.put_model(mj_model)
+
+
+def put_data(mj_model, mj_data):
+    return mjx.put_data(mj_model, mj_data)
+
+
+def position_velocity_stage(m, d):
+    """The first half of ``mjx.step``: kinematics, inertia, collisions, constraints, bias forces."""
+    return mjx.fwd_velocity(m, mjx.fwd_position(m, d))
+
+
+def finish_step(m, d):
+    """The second half of ``mjx.step`` on a data that has been through :func:`position_velocity_stage`."""
+    d = mjx.fwd_actuation(m, d)
+    d = mjx.fwd_acceleration(m, d)
+    if d._impl.efc_J.size == 0:  # noqa: SLF001 - mirrors mjx.forward
+        d = d.replace(qacc=d.qacc_smooth)
+    else:
+        d = mjx.solve(m, d)
+    if m.opt.integrator == IntegratorType.EULER:
+        return mjx.euler(m, d)
+    if m.opt.integrator == IntegratorType.IMPLICITFAST:
+        return mjx.implicit(m, d)
+    raise NotImplementedError(f"integrator {m.opt.integrator} is not supported by the split step")
+
+
+def step(m, d):
+    return mjx.step(m, d)
+
+
+def arm_kinematics(m, d, site: int, body: int, n: int) -> ArmKinematics:
+    """Read the effector's kinematics and the arm's dynamics from ``d`` (positions and velocities computed).
+
+    ``site``/``body``: the effector site and its body; ``n``: the arm's joints are the first n DOFs.
+    """
+    point = d.site_xpos[site]
+    jacp, jacr = mjx.jac(m, d, point, body)  # (nv, 3) each
+    jdp, jdr = _mjx_support.jac_dot(m, d, point, body)
+    jac = jnp.concatenate([jacp.T, jacr.T], axis=0)[:, :n]  # (6, n)
+    jdot = jnp.concatenate([jdp.T, jdr.T], axis=0)[:, :n]
+    qd = d.qvel[:n]
+    twist = jac @ qd
+    return ArmKinematics(pos=point, rot=d.site_xmat[site], vel=twist[:3], omega=twist[3:], jac=jac,
+                         jdot_qdot=jdot @ qd, mass=mjx.full_m(m, d)[:n, :n], bias=(d.qfrc_bias - d.qfrc_passive)[:n],
+                         q=d.qpos[:n], qd=qd)
+
+
+def jacobians(m, d, site: int, body: int):
+    """(jac (translation, rotation), jac_dot (translation, rotation), full mass matrix) after the forward pass,
+    each Jacobian (nv, 3): for checks against C MuJoCo."""
+    d = position_velocity_stage(m, d)
+    p = d.site_xpos[site]
+    return mjx.jac(m, d, p, body), _mjx_support.jac_dot(m, d, p, body), mjx.full_m(m, d)
+
+
+def substeps_for(timestep: float, control_dt: float) -> int:
+    n = control_dt / timestep
+    if round(n) < 1 or abs(n - round(n)) > 1e-6:
+        raise ValueError(f"control_dt={control_dt} must be a positive multiple of the model's timestep {timestep}")
+    return int(round(n))
+
+
+def make(m, timestep: float, control_dt: float, *, site: int, body: int, num_arm_dofs: int,
+         reuse_kinematics: bool = True) -> Physics:
+    """MJX behind :class:`mjx_ballcup.types.Physics` for the MJX model ``m``.
+
+    ``reuse_kinematics=False`` runs a full ``mjx.step`` after the control law's kinematics (the benchmarks'
+    baseline) instead of finishing the step already begun.
+    """
+    substeps = substeps_for(timestep, control_dt)
+
+    def prepare(d):
+        return position_velocity_stage(m, d)
+
+    def kinematics(dk):
+        return arm_kinematics(m, dk, site, body, num_arm_dofs)
+
+    def advance(d, dk, tau):
+        if reuse_kinematics:  # the step continues from the stage the control law already computed
+            d = finish_step(m, dk.replace(ctrl=tau))
+        else:
+            d = mjx.step(m, d.replace(ctrl=tau))
+        if substeps > 1:
+            d = jax.lax.fori_loop(0, substeps - 1, lambda _, x: mjx.step(m, x), d)
+        return d
+
+    return Physics(prepare=prepare, kinematics=kinematics, advance=advance, substeps=substeps, timestep=timestep)

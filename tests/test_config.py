@@ -1,0 +1,68 @@
+"""The configuration tree: one home per default, presets, an exact JSON round trip, clear errors."""
+
+import dataclasses
+import json
+
+import pytest
+
+from mjx_ballcup import config as config_lib
+from mjx_ballcup import env as env_lib
+from mjx_ballcup.strategies import cem, power
+
+
+@pytest.mark.parametrize("name", list(config_lib.PRESETS))
+def test_presets_round_trip_through_json_exactly(name, tmp_path):
+    cfg = config_lib.preset(name)
+    assert config_lib.from_dict(config_lib.Config, json.loads(json.dumps(config_lib.to_dict(cfg)))) == cfg
+    path = tmp_path / "c.json"
+    config_lib.save(cfg, str(path))
+    assert config_lib.load(str(path)) == cfg
+
+
+def test_the_presets_are_the_protocols():
+    d, p, b = config_lib.default_config(), config_lib.paper_config(), config_lib.batched_config()
+    assert d.phase_a.samples == 1 and d.phase_a.strategy.reuse_history  # the paper's phase (a)
+    assert p.phase_b.samples == 4 and p.phase_b.conditions == 1 and p.phase_b.strategy.reuse_history
+    assert b.phase_a.samples == 16 and not b.phase_a.strategy.reuse_history and b.phase_b.trials_per_iteration == 56
+    assert d.phase_b.noise_scale == 1.0 and d.task.alpha == env_lib.ALPHA
+    assert set(config_lib.diff(d, p)) == {"phase_b.conditions", "phase_b.eval_conditions", "phase_b.iterations",
+                                          "phase_b.samples", "phase_b.strategy.reuse_history"}
+
+
+def test_the_paper_noise_is_defined_once():
+    t = env_lib.noise(2.0)
+    assert float(t.pos_std) == pytest.approx(2 * env_lib.PAPER_POS_STD) and float(t.vel_std) == pytest.approx(0.2)
+    assert env_lib.PAPER_POS_STD == 0.01 and env_lib.PAPER_VEL_STD == 0.1 and env_lib.ALPHA == 1e4
+
+
+def test_overrides_and_strategy_switch():
+    cfg = config_lib.override(config_lib.default_config(), {"phase_b.strategy.name": "cem", "seed": 3})
+    assert isinstance(cfg.phase_b.strategy, cem.Config) and cfg.phase_b.strategy.sigma == (2.0, 20.0, 4.0)
+    assert isinstance(cfg.phase_a.strategy, power.Config) and cfg.seed == 3
+    back = config_lib.from_dict(config_lib.Config, json.loads(json.dumps(config_lib.to_dict(cfg))))
+    assert back == cfg
+
+
+@pytest.mark.parametrize("data, message", [
+    ({"phase_b": {"samples": 0}}, "samples must be >= 1"),
+    ({"phase_b": {"samples": 2.5}}, "phase_b.samples must be a whole number"),
+    ({"phase_b": {"noise_scale": "big"}}, "phase_b.noise_scale must be a number"),
+    ({"phase_b": {"strategy": {"name": "power", "elite_fraction": 0.1}}}, "unknown field(s) elite_fraction"),
+    ({"phase_b": {"strategy": {"name": "nope"}}}, "unknown strategy 'nope'"),
+    ({"task": {"backend": "bullet"}}, "task.backend"),
+    ({"tasks": {}}, "unknown field(s) tasks"),
+    ({"evaluation": {"couplings": ["none", "pd"]}}, "couplings"),
+    ({"rollout": {"horizon": 1}}, "horizon"),
+    ({"phase_a": {"strategy": {"name": "power", "sigma": [1, -1, 0]}}}, "sigma"),
+])
+def test_bad_configs_name_the_field(data, message):
+    with pytest.raises(config_lib.ConfigError, match=None) as exc:
+        config_lib.from_dict(config_lib.Config, data)
+    assert message in str(exc.value)
+
+
+def test_config_is_frozen_and_hashable():
+    cfg = config_lib.default_config()
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cfg.seed = 1
+    assert hash(cfg) == hash(config_lib.default_config())

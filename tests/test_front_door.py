@@ -1,0 +1,45 @@
+"""The README's Python example runs as written (at the tiny sizes of tests/test_cli.py, which compiled the same
+programs earlier in the session), and the package's front door."""
+
+import os
+import re
+
+import pytest
+
+import mjx_ballcup as mb
+from mjx_ballcup import config as config_lib
+
+# one worker runs these files in order, so the README example reuses the programs the CLI test compiled
+pytestmark = pytest.mark.xdist_group("pipeline")
+
+
+README = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "README.md")
+
+
+def tiny_config():
+    return config_lib.override(config_lib.default_config(), {
+        "seeds": 2, "phase_a.iterations": 2, "phase_b.iterations": 2, "phase_b.samples": 2, "phase_b.conditions": 2,
+        "evaluation.num": 4, "evaluation.noise_scales": (1.0, 2.0)})
+
+
+def test_readme_python_example_runs_as_written(tmp_path, monkeypatch, capsys):
+    text = open(README).read()
+    blocks = re.findall(r"```python\n(.*?)```", text, re.S)
+    assert blocks, "the README has no Python example"
+    code = blocks[0]
+    assert len(code.strip().splitlines()) <= 15
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(mb, "default_config", tiny_config)  # tiny sizes; every line of the example runs
+    exec(compile(code, "README.md", "exec"), {})
+    out = capsys.readouterr().out
+    assert "'x1':" in out and "learned" in out
+    assert (tmp_path / "runs" / "example" / "phase_b" / "policy.npz").exists()
+
+
+def test_front_door_names():
+    for name in ("default_config", "preset", "run", "evaluate", "load_policy", "load_config", "override",
+                 "setup_host_devices", "Config"):
+        assert hasattr(mb, name), name
+    assert mb.preset("paper") == config_lib.paper_config()
+    with pytest.raises(AttributeError):
+        mb.no_such_thing  # noqa: B018

@@ -1,0 +1,51 @@
+"""The full closed loop (coupled DMP + OSC + MJX) over 2 s, coupling and contacts active, against an independent
+reference: the same equations in NumPy float64 on C MuJoCo (mjx_ballcup.reference), cup and ball compared."""
+
+import os
+
+import jax
+import numpy as np
+import pytest
+
+from mjx_ballcup import env as env_lib
+from mjx_ballcup import experiment, osc, reference
+from mjx_ballcup import rollout as rollout_lib
+
+# with the CLI tests on one worker (the suite is balanced over two; the reference test reuses their programs)
+pytestmark = pytest.mark.xdist_group("pipeline")
+
+
+POLICY = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "results", "reproduce",
+                      "policy_b_best.npz")  # a learned coupling (kappa, delta != 0) that catches most starts
+
+
+@pytest.fixture(scope="module")
+def runs(env):
+    coupled, params, _ = experiment.load_policy(POLICY)
+    keys = jax.random.split(jax.random.key(1_000_003), 4)
+    starts = [env_lib.reset(k, env, env_lib.noise(1.0)) for k in keys]
+    mjx_runs = [experiment.nominal_rollout(env, coupled, params, rollout_lib.RolloutConfig(), data0=d) for d in starts]
+    ref = reference.CoupledPrimitiveNP(coupled, params)
+    sub = round(coupled.control_dt / env.timestep)
+    ref_runs = [reference.coupled_rollout(env, ref, np.asarray(d.qpos, np.float64), np.asarray(d.qvel, np.float64),
+                                          200, sub, osc.OSCGains()) for d in starts]
+    return coupled, params, mjx_runs, ref_runs
+
+
+def test_closed_loop_matches_the_numpy_c_reference_over_2_s(env, runs):
+    coupled, params, mjx_runs, ref_runs = runs
+    caught = 0
+    for (traj, sig), (cup_r, ball_r) in zip(mjx_runs, ref_runs):
+        cup_err = np.abs(np.asarray(traj.cup_pos) - cup_r).max()
+        ball_err = np.abs(np.asarray(traj.ball_pos) - ball_r).max()
+        y = ball_r - cup_r
+        local = env_lib.ball_in_cup_frame(cup_r[-1], env.cup_home_rot, ball_r[-1])
+        inside = 0 < local[2] < env.geometry.cup_depth and np.linalg.norm(local[:2]) < env.geometry.cup_inner_radius
+        caught += bool(inside)
+        print(f"2 s closed loop, MJX vs NumPy/C: max cup diff {1e3 * cup_err:.3f} mm, ball {1e3 * ball_err:.3f} mm; "
+              f"ball in cup (reference) {inside}, MJX {bool(sig.success)}; the ball moves up to "
+              f"{1e3 * np.abs(y - y[0]).max():.0f} mm relative to the cup")
+        assert bool(sig.success) == bool(inside)
+        assert cup_err < 1e-3 and ball_err < 3e-3
+    assert caught >= 1  # the ball lands in the cup: the contacts act over the last part of such a rollout
+    assert np.abs(np.asarray(params.weights.kappa)).max() > 0  # and the coupling acts throughout
