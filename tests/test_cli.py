@@ -18,7 +18,12 @@ pytestmark = pytest.mark.xdist_group("pipeline")
 
 # tiny sizes shared with tests/test_front_door.py (the same compiled programs)
 TINY = ["--seeds", "2", "--phase-a.iterations", "2", "--phase-b.iterations", "2", "--phase-b.samples", "2",
-        "--phase-b.conditions", "2", "--evaluation.num", "4", "--evaluation.noise-scales", "1", "2"]
+        "--phase-b.conditions", "2", "--evaluation.num", "4", "--evaluation.noise-scales", "1", "2",
+        "--phase-b.strategy.time-varying", "--phase-b.strategy.adapt-variance", "--phase-b.strategy.sigma-floor", "0.3"]
+TINY_CHANGES = {"seeds": 2, "phase_a.iterations": 2, "phase_b.iterations": 2, "phase_b.samples": 2,
+                "phase_b.conditions": 2, "evaluation.num": 4, "evaluation.noise_scales": (1.0, 2.0),
+                "phase_b.strategy.time_varying": True, "phase_b.strategy.adapt_variance": True,
+                "phase_b.strategy.sigma_floor": 0.3}
 
 
 @pytest.fixture(scope="module")
@@ -48,9 +53,7 @@ def test_learn_writes_a_complete_run_folder(learned, capsys):
     # the config reloads into exactly the config the flags asked for
     cfg = config_lib.load(str(out / "config.json"))
     assert cfg.phase_b.samples == 2 and cfg.evaluation.noise_scales == (1.0, 2.0)
-    assert cfg == config_lib.override(config_lib.default_config(), {
-        "seeds": 2, "phase_a.iterations": 2, "phase_b.iterations": 2, "phase_b.samples": 2, "phase_b.conditions": 2,
-        "evaluation.num": 4, "evaluation.noise_scales": (1.0, 2.0)})
+    assert cfg == config_lib.override(config_lib.default_config(), TINY_CHANGES)
     rows = json.loads((out / "eval.json").read_text())["rows"]
     assert {(r["coupling"], r["noise_scale"]) for r in rows} == {(c, s) for c in ("none", "hand", "learned")
                                                                   for s in (1.0, 2.0)}
@@ -58,6 +61,9 @@ def test_learn_writes_a_complete_run_folder(learned, capsys):
         m = list(csv.DictReader(f))
     assert [(int(r["trials"]), int(r["seed"])) for r in m] == [(4, 0), (4, 1), (8, 0), (8, 1)]
     assert "all_zero" in m[0] and "wall_s" in m[0]
+    # the time-varying update and variance adaptation ran in phase b: sigma shrank, never below the floor
+    scale = [float(r["mean_sigma_scale"]) for r in m]
+    assert all(0.3 - 1e-6 <= x <= 1.0 for x in scale) and min(scale) < 1.0
     # seeds are a vmap: seed 1 differs from seed 0, and seed 0 is what a one-seed run of seed 0 gives
     a0, a1 = np.load(out / "phase_b" / "policy.npz"), np.load(out / "phase_b" / "policy_seed1.npz")
     assert not np.array_equal(a0["weights.w"], a1["weights.w"])

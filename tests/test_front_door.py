@@ -17,9 +17,9 @@ README = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))
 
 
 def tiny_config():
-    return config_lib.override(config_lib.default_config(), {
-        "seeds": 2, "phase_a.iterations": 2, "phase_b.iterations": 2, "phase_b.samples": 2, "phase_b.conditions": 2,
-        "evaluation.num": 4, "evaluation.noise_scales": (1.0, 2.0)})
+    from test_cli import TINY_CHANGES  # the CLI test's sizes and options: the same compiled programs
+
+    return config_lib.override(config_lib.default_config(), TINY_CHANGES)
 
 
 def test_readme_python_example_runs_as_written(tmp_path, monkeypatch, capsys):

@@ -64,7 +64,8 @@ def test_bootstrapped_coupled_fit():
 
     cup = demo(t) + np.array([0.4, 0.0, 1.1])
     weights, prim = imitation.fit_coupled(cfg, t, cup, cup + rel(t))
-    assert np.all(np.asarray(weights.kappa) == 0) and np.all(np.asarray(weights.delta) == 0)
+    # the fitted forcing weights live in the learnable vector (non-zero), not twice in the fixed primitive
+    assert np.abs(np.asarray(weights.w)).max() > 1 and np.all(np.asarray(prim.cup.w) == 0)
     ybar = np.asarray(dmp.integrate(cfg.dmp, prim.ybar, 0.01, 151)[0])
     np.testing.assert_allclose(ybar, rel(np.arange(151) * 0.01), atol=1e-3)
     x = np.asarray(dmp.integrate(cfg.dmp, prim.cup._replace(w=weights.w), 0.01, 151)[0])

@@ -169,5 +169,6 @@ def test_benchmarks_run_all_quick(tmp_path):
         "power_iteration.md",
         "optimisations.md",
         "summary.md",
+        "meta.json",
     ):
         assert (tmp_path / f).exists(), f
