@@ -164,9 +164,8 @@ def preset(name: str) -> Config:
 def to_dict(cfg) -> dict:
     """A JSON-able dict of the tree; a strategy section carries its ``name``."""
     out = {}
-    if hasattr(type(cfg), "name") and isinstance(getattr(type(cfg), "name"), str) and cfg.__class__.__module__ \
-            .startswith("mjx_ballcup.strategies"):
-        out["name"] = cfg.name
+    if isinstance(getattr(type(cfg), "name", None), str):  # a strategy's Config: its name is a ClassVar
+        out["name"] = type(cfg).name
     for f in dataclasses.fields(cfg):
         v = getattr(cfg, f.name)
         out[f.name] = to_dict(v) if dataclasses.is_dataclass(v) else (list(v) if isinstance(v, tuple) else v)
