@@ -76,10 +76,6 @@ def finish_step(m, d):
     raise NotImplementedError(f"integrator {m.opt.integrator} is not supported by the split step")
 
 
-def step(m, d):
-    return mjx.step(m, d)
-
-
 def arm_kinematics(m, d, site: int, body: int, n: int) -> ArmKinematics:
     """Read the effector's kinematics and the arm's dynamics from ``d`` (positions and velocities computed).
 
