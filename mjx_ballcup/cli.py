@@ -82,6 +82,8 @@ def _add_config_flags(p: argparse.ArgumentParser) -> dict:
         elif origin is tuple:
             item = typing.get_args(hint)[0]
             kw.update(nargs="+", type=_float if item is float else (_int if item is int else str))
+        elif origin in (typing.Union, types.UnionType) and float in typing.get_args(hint):
+            kw.update(nargs="+", type=_float, metavar="X")  # a number or one per axis
         elif origin in (typing.Union, types.UnionType):
             kw.update(type=_none_or_str, metavar="STR|none")
         else:
@@ -127,8 +129,9 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--coupling", choices=["none", "hand", "learned"], nargs="+", default=["none", "hand", "learned"])
     ev.add_argument("--seed", type=int, default=1_000_003, help="held-out seed (never used in training)")
     ev.add_argument("--horizon", type=_positive_int, default=200)
-    ev.add_argument("--hand-kp", type=_float, default=20.0, help="the PD coupling's position gain (hand rows)")
-    ev.add_argument("--hand-kd", type=_float, default=4.0, help="its velocity gain")
+    ev.add_argument("--hand-kp", type=_float, nargs="+", default=[20.0],
+                    help="the PD coupling's position gain (hand rows): one for x and y, or three (x y z)")
+    ev.add_argument("--hand-kd", type=_float, nargs="+", default=[4.0], help="its velocity gain (one or three)")
     ev.add_argument("--hand-t-on", type=_nonneg_float, default=0.0, help="its onset, s")
     ev.add_argument("--host-devices", type=_positive_int, default=None)
 
@@ -216,6 +219,14 @@ def cmd_make_demo(args) -> int:
     return 0
 
 
+def _gain(values, flag):
+    if len(values) not in (1, 3):
+        from mjx_ballcup.config import ConfigError
+
+        raise ConfigError(f"{flag} takes one number (x and y) or three (x y z), got {len(values)}")
+    return values[0] if len(values) == 1 else tuple(values)
+
+
 def cmd_evaluate(args) -> int:
     from mjx_ballcup import experiment
 
@@ -224,7 +235,8 @@ def cmd_evaluate(args) -> int:
         return 2
     rows = experiment.evaluate(args.policy, noise_scales=args.noise_scale, num=args.num, seed=args.seed,
                                couplings=args.coupling, horizon=args.horizon,
-                               gains=dict(kp=args.hand_kp, kd=args.hand_kd, t_on=args.hand_t_on))
+                               gains=dict(kp=_gain(args.hand_kp, "--hand-kp"), kd=_gain(args.hand_kd, "--hand-kd"),
+                                          t_on=args.hand_t_on))
     os.makedirs(args.out, exist_ok=True)
     experiment.write_json(os.path.join(args.out, "eval.json"),
                           dict(policy=os.path.relpath(os.path.abspath(args.policy), os.path.abspath(args.out)),

@@ -52,8 +52,9 @@ class PrimitiveConfig:
     num_kernels: int = 91  # N forcing kernels per cup DOF (the paper's choice)
     num_coupling_kernels: int = 11  # M <= N coupling kernels
     coupling_init: str = "hand"  # phase (b) starts from the PD coupling ("hand") or from zero coupling ("zero")
-    hand_kp: float = 20.0  # the PD coupling's position gain, m/s^2 per m (coupling.hand_tuned)
-    hand_kd: float = 4.0  # its velocity gain, m/s^2 per m/s
+    # the PD coupling (coupling.hand_tuned): one gain for x and y (z uncoupled), or one per axis (x, y, z)
+    hand_kp: float | tuple[float, ...] = 20.0  # position gain, m/s^2 per m
+    hand_kd: float | tuple[float, ...] = 4.0  # velocity gain, m/s^2 per m/s
     hand_t_on: float = 0.0  # s, the coupling kernels centred before this are off
 
     def __post_init__(self):
@@ -62,6 +63,12 @@ class PrimitiveConfig:
         if not 1 <= self.num_coupling_kernels <= self.num_kernels:
             raise ConfigError(f"primitive.num_coupling_kernels must be in 1..num_kernels ({self.num_kernels}), got "
                               f"{self.num_coupling_kernels}")
+        for name in ("hand_kp", "hand_kd"):
+            v = getattr(self, name)
+            if isinstance(v, tuple) and len(v) == 1:  # one number given as a list (a CLI flag)
+                object.__setattr__(self, name, float(v[0]))
+            elif isinstance(v, tuple) and len(v) != 3:
+                raise ConfigError(f"primitive.{name} must be a number or three numbers (x, y, z), got {list(v)}")
         if self.coupling_init not in ("hand", "zero"):
             raise ConfigError(f"primitive.coupling_init must be 'hand' or 'zero', got {self.coupling_init!r}")
 
@@ -74,6 +81,7 @@ class PhaseConfig:
     eval_conditions: int = 0  # E > 0: the mean policy runs on E fresh starts per iteration (not trials)
     noise_scale: float = 0.0  # the ball's start perturbation, x the paper's training stds (0: the nominal start)
     chunk_size: int = 256  # per-device rollouts vmapped at once
+    common_starts: bool = True  # all samples of an iteration on the same P starts (common random numbers)
     strategy: Any = power.Config()  # one of the registered strategies' Config (mjx_ballcup.strategies)
 
     def __post_init__(self):

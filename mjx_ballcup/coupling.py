@@ -134,29 +134,41 @@ def make_policy(config: CoupledConfig, external_fn) -> Policy:
     return Policy(init_fn=init_fn, step_fn=step_fn)
 
 
-def hand_tuned(config: CoupledConfig, primitive: Primitive, w, *, kp: float = 20.0, kd: float = 4.0,
-               t_on: float = 0.0) -> CoupledWeights:
-    """The hand-tuned baseline: a PD-like correction of the ball's horizontal deviation.
+def hand_tuned(config: CoupledConfig, primitive: Primitive, w, *, kp=20.0, kd=4.0, t_on=0.0) -> CoupledWeights:
+    """The PD coupling: a proportional-derivative correction of the ball's deviation from its expected course.
 
-    The cup's x (y) acceleration is corrected by ``kp (y_x - ybar_x) + kd (ydot_x - ybardot_x)`` (likewise
-    for y) in m/s^2 per m and per m/s, active on the coupling kernels whose centres lie after ``t_on``
-    seconds (the normalised kernels keep the last one active after the movement). z is not coupled. The
-    gains are converted through eq. 6: the coupling term enters the cup's acceleration as
-    ``tau^2 ((g - x0) + a) fhat``.
+    The cup's acceleration along axis k is corrected by ``kp_k (y_k - ybar_k) + kd_k (ydot_k - ybardot_k)`` in
+    m/s^2 per m and per m/s, on the coupling kernels whose centres lie after ``t_on`` seconds (the normalised
+    kernels keep the last one active after the movement). ``kp`` and ``kd`` are a number (the x and y axes; z
+    is not coupled: the paper's hand-tuned coupling) or one gain per axis (x, y, z). The gains are converted
+    through eq. 6: the coupling term enters the cup's acceleration as ``tau^2 ((g - x0) + a) fhat``.
+
+    Traceable in every gain (a search over gains is a vmap, :mod:`mjx_ballcup.tuning`).
     """
     weights = zero_coupling(config, w)
+    dims = min(3, config.dmp.num_dofs, config.external_dims)
+
+    def per_axis(g):
+        g = jnp.asarray(g, jnp.float32)
+        if g.ndim == 0:
+            return jnp.zeros((dims,), jnp.float32).at[: min(2, dims)].set(g)
+        if g.shape != (dims,):
+            raise ValueError(f"a PD gain is a number or one per axis ({dims},), got shape {g.shape}")
+        return g
+
     cdmp = config.coupling_dmp
     centers, _ = cdmp.centers_widths()
-    tau = float(primitive.cup.tau)
-    center_times = -np.log(centers[: config.num_coupling_kernels]) / (cdmp.alpha_h * tau)
-    active = (center_times >= t_on).astype(np.float32)
-    scale = np.asarray(tau**2 * ((primitive.cup.goal - primitive.cup.start) + primitive.cup.amp))
-    kappa = np.zeros(weights.kappa.shape, np.float32)
-    delta = np.zeros(weights.delta.shape, np.float32)
-    for k in range(min(2, config.dmp.num_dofs, config.external_dims)):
-        kappa[:, k, k] = active * kp / scale[k]
-        delta[:, k, k] = active * kd / scale[k]
-    return weights._replace(kappa=jnp.asarray(kappa), delta=jnp.asarray(delta))
+    tau = primitive.cup.tau
+    center_times = -jnp.log(jnp.asarray(centers[: config.num_coupling_kernels])) / (cdmp.alpha_h * tau)
+    active = (center_times >= t_on).astype(jnp.float32)  # (M,)
+    scale = tau**2 * ((primitive.cup.goal - primitive.cup.start) + primitive.cup.amp)  # (K,)
+    k, dy = config.dmp.num_dofs, config.external_dims
+
+    def gain(g):  # (M, K, Dy): gain g_k on (y_k - ybar_k) for axis k, over the active kernels, through eq. 6
+        diag = jnp.zeros((dy,), jnp.float32).at[:dims].set(per_axis(g))
+        return active[:, None, None] * (jnp.eye(k, dy, dtype=jnp.float32) * diag[None, :] / scale[:, None])[None]
+
+    return weights._replace(kappa=gain(kp).astype(jnp.float32), delta=gain(kd).astype(jnp.float32))
 
 
 def parameter_log_basis(config: CoupledConfig, primitive: Primitive, horizon: int) -> jax.Array:

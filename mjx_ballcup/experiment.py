@@ -185,7 +185,8 @@ def make_problem(env, coupled: coupling.CoupledConfig, primitive: coupling.Primi
 
 def sizes(phase: config_lib.PhaseConfig) -> train.IterationSizes:
     return train.IterationSizes(num_samples=phase.samples, num_conditions=phase.conditions,
-                                eval_conditions=phase.eval_conditions, chunk_size=phase.chunk_size)
+                                eval_conditions=phase.eval_conditions, chunk_size=phase.chunk_size,
+                                common_starts=phase.common_starts)
 
 
 def make_strategy(phase: config_lib.PhaseConfig, problem: train.Problem, num_dims: int):
@@ -491,6 +492,32 @@ def run_phase(name: str, out: str, cfg: config_lib.Config, phase: config_lib.Pha
                 final_mean_policy_success=(float(succ[-1, 0]) if nseeds == 1 else succ[-1].tolist()) if len(succ)
                 else None)
     return PhaseResult(all_params[0], all_params, info, metrics)
+
+
+def chunk_for(batch: int, seeds: int, per_device: int = 256) -> int:
+    """A chunk size with which runs per device x chunk stays within one device's good vmap size (map_batch)."""
+    ndev = len(jax.devices())
+    runs = seeds // ndev if seeds % ndev == 0 else seeds
+    return max(1, min(batch, per_device // max(1, runs)))
+
+
+def run_program(folder: str, cfg: config_lib.Config, phase_name: str, env, coupled, weights, primitive, *,
+                log=print, **extra) -> PhaseResult:
+    """One learning phase of ``cfg`` (all its seeds as one program) in a run folder of its own, or, when the folder
+    holds a finished run of the same config, its result read back (a rerun skips finished programs)."""
+    status = read_json(os.path.join(folder, "status.json"), {}) or {}
+    if status.get("state") == "finished" and read_json(os.path.join(folder, "config.json")) == \
+            config_lib.to_dict(cfg):
+        log(f"finished earlier, skipped (delete {folder} to run it again)")
+        return load_phase_result(folder, phase_name, cfg.seeds, cfg.seed)
+    os.makedirs(folder, exist_ok=True)
+    config_lib.save(cfg, os.path.join(folder, "config.json"))
+    write_meta(folder, **extra)
+    set_status(folder, "running")
+    res = run_phase(phase_name, folder, cfg, getattr(cfg, f"phase_{phase_name}"), env, coupled, weights, primitive,
+                    checkpoint_every=0, log=log)
+    set_status(folder, "finished", info={phase_name: res.info})
+    return res
 
 
 def load_phase_result(out: str, name: str, seeds: int, seed: int = 0) -> PhaseResult:

@@ -125,20 +125,28 @@ class CoupledPrimitiveNP:
         return pos, vel, self.cup["tau"] * vdot
 
 
-def coupled_rollout(env, primitive: CoupledPrimitiveNP, qpos, qvel, horizon, substeps, gains):
-    """One closed-loop rollout of the coupled primitive. Returns cup and ball positions (T, 3)."""
-    m = env.mj_model
+def coupled_rollout(env, primitive: CoupledPrimitiveNP, qpos, qvel, horizon, substeps, gains, *, model=None,
+                    full: bool = False):
+    """One closed-loop rollout of the coupled primitive. Returns cup and ball positions (T, 3).
+
+    ``model``: another C model of the same task (e.g. with a converged solver); ``full``: return a dict with also
+    the cup's rotation (T, 3, 3) and the ball's velocity (T, 3) (what the task's success needs).
+    """
+    m = env.mj_model if model is None else model
     d = mujoco.MjData(m)
     d.qpos[:] = qpos
     d.qvel[:] = qvel
     primitive.reset()
     cup, ball = np.zeros((horizon, 3)), np.zeros((horizon, 3))
+    cup_rot, ball_vel = np.zeros((horizon, 3, 3)), np.zeros((horizon, 3))
     jp = np.zeros((3, m.nv))
     b = env.ball_dof
     for k in range(horizon):
         mujoco.mj_step1(m, d)
         cup[k] = d.site_xpos[env.cup_site]
         ball[k] = d.site_xpos[env.ball_site]
+        cup_rot[k] = d.site_xmat[env.cup_site].reshape(3, 3)
+        ball_vel[k] = d.qvel[b : b + 3]
         mujoco.mj_jacSite(m, d, jp, None, env.cup_site)
         cup_vel = jp[:, :7] @ d.qvel[:7]
         target = primitive.step(ball[k] - cup[k], d.qvel[b : b + 3] - cup_vel)
@@ -146,4 +154,6 @@ def coupled_rollout(env, primitive: CoupledPrimitiveNP, qpos, qvel, horizon, sub
         mujoco.mj_step2(m, d)
         for _ in range(substeps - 1):
             mujoco.mj_step(m, d)
+    if full:
+        return dict(cup_pos=cup, cup_rot=cup_rot, ball_pos=ball, ball_vel=ball_vel)
     return cup, ball

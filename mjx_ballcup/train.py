@@ -37,6 +37,7 @@ class IterationSizes:
     num_conditions: int = 1  # P initial conditions per sample (perturbed when the task's stds are > 0)
     eval_conditions: int = 0  # E > 0: the mean runs on E fresh perturbed starts (0: on the P above)
     chunk_size: int = 256  # per-device rollouts vmapped at once (see rollout.map_batch)
+    common_starts: bool = True  # every sample of an iteration runs on the same P starts (common random numbers)
 
     def __post_init__(self):
         for name in ("num_samples", "num_conditions", "chunk_size"):
@@ -124,9 +125,13 @@ def make_iteration(problem: Problem, sizes: IterationSizes, strategy: Strategy, 
         k_explore, k_init, k_eval = jax.random.split(key, 3)
         samples, sstate = strategy.ask(k_explore, state.strategy, hp.strategy)  # (S, D)
         starts = lambda k, n: jax.vmap(lambda kk: problem.reset(kk, hp.task))(jax.random.split(k, n))
-        data = starts(k_init, p)
         th = jnp.repeat(samples, p, axis=0)  # S * P, sample-major: rows i*P .. i*P+P-1 are sample i
-        dd = jax.tree.map(lambda a: jnp.tile(a, (s,) + (1,) * (a.ndim - 1)), data)  # start j at row i*P + j
+        if sizes.common_starts:  # start j at row i*P + j for every sample i
+            data = starts(k_init, p)
+            dd = jax.tree.map(lambda a: jnp.tile(a, (s,) + (1,) * (a.ndim - 1)), data)
+        else:  # S * P independent starts; the mean runs on the first sample's
+            dd = starts(k_init, s * p)
+            data = jax.tree.map(lambda a: a[:p], dd)
         e = sizes.eval_conditions or p
         de = starts(k_eval, e) if sizes.eval_conditions else data  # the mean's starts
         mean = strategy.mean(state.strategy)

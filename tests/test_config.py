@@ -54,11 +54,20 @@ def test_overrides_and_strategy_switch():
     ({"evaluation": {"couplings": ["none", "pd"]}}, "couplings"),
     ({"rollout": {"horizon": 1}}, "horizon"),
     ({"phase_a": {"strategy": {"name": "power", "sigma": [1, -1, 0]}}}, "sigma"),
+    ({"primitive": {"hand_kp": [1, 2]}}, "primitive.hand_kp must be a number or three numbers"),
+    ({"primitive": {"hand_kd": "x"}}, "primitive.hand_kd"),
 ])
 def test_bad_configs_name_the_field(data, message):
     with pytest.raises(config_lib.ConfigError, match=None) as exc:
         config_lib.from_dict(config_lib.Config, data)
     assert message in str(exc.value)
+
+
+def test_pd_gains_are_one_number_or_one_per_axis():
+    cfg = config_lib.override(config_lib.default_config(), {"primitive.hand_kp": [190, 350, 30],
+                                                            "primitive.hand_kd": [3]})
+    assert cfg.primitive.hand_kp == (190.0, 350.0, 30.0) and cfg.primitive.hand_kd == 3.0  # [x]: the number x
+    assert config_lib.from_dict(config_lib.Config, json.loads(json.dumps(config_lib.to_dict(cfg)))) == cfg
 
 
 def test_config_is_frozen_and_hashable():

@@ -183,3 +183,24 @@ def test_config_validation():
         coupling.CoupledConfig(dmp=dmp.DMPConfig(num_kernels=5), num_coupling_kernels=6)
     with pytest.raises(ValueError, match="num_kernels"):
         dmp.DMPConfig(num_kernels=1)
+
+
+def test_pd_coupling_per_axis_gains_and_onset_match_a_numpy_loop():
+    """Per-axis gains (z included), an onset, traced under jit: the correction equals kp_k dy_k + kd_k ddy_k on
+    the kernels centred after t_on and nothing before (checked against the gains computed in a NumPy loop)."""
+    cfg, prim, w, _ = _coupled_setup()
+    kp, kd, t_on = np.array([150.0, 90.0, -30.0]), np.array([2.0, 0.0, 1.0]), 0.3
+    weights = jax.jit(lambda a, b, c: coupling.hand_tuned(cfg, prim, w, kp=a, kd=b, t_on=c))(kp, kd, t_on)
+    cdmp = cfg.coupling_dmp
+    centers, _ = cdmp.centers_widths()
+    tau = float(prim.cup.tau)
+    scale = np.asarray(tau**2 * ((prim.cup.goal - prim.cup.start) + prim.cup.amp))
+    kappa = np.zeros(weights.kappa.shape)
+    for j in range(cfg.num_coupling_kernels):
+        if -np.log(centers[j]) / (cdmp.alpha_h * tau) >= t_on:
+            for a in range(3):
+                kappa[j, a, a] = kp[a] / scale[a]
+    np.testing.assert_allclose(np.asarray(weights.kappa), kappa, rtol=1e-6)
+    assert 0 < np.count_nonzero(kappa[:, 0, 0]) < cfg.num_coupling_kernels  # the onset switches some kernels off
+    with pytest.raises(ValueError, match="one per axis"):
+        coupling.hand_tuned(cfg, prim, w, kp=np.ones(2))

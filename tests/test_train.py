@@ -54,37 +54,42 @@ def toy_problem():
     return train.Problem(reset=reset, rollout=rollout, signals=signals, group=np.zeros(D, np.int32), log_basis=basis), c
 
 
-def reference_power_iteration(problem, state, hp, s, p, e):
-    """The iteration written out plainly in NumPy for PoWER with an empty buffer and reuse_history=False."""
+def reference_power_iteration(problem, state, hp, s, p, e, common=True):
+    """The iteration written out plainly in NumPy for PoWER with an empty buffer and reuse_history=False.
+    ``common``: every sample on the same P starts; else sample i on starts i*P .. i*P+P-1 of S*P (the mean on the
+    first P)."""
     key = jax.random.fold_in(state.key, state.iteration)
     k_explore, k_init, k_eval = jax.random.split(key, 3)
     sigma = np.asarray(hp.strategy.sigma)[problem.group]
     eps = np.asarray(jax.random.normal(k_explore, (s, D))) * sigma
     mean = np.asarray(state.strategy.mean, np.float64)
     samples = mean + eps
-    starts = [np.asarray(problem.reset(k, hp.task)) for k in jax.random.split(k_init, p)]
+    drawn = [np.asarray(problem.reset(k, hp.task)) for k in jax.random.split(k_init, p if common else s * p)]
+    start_of = (lambda i, j: drawn[j]) if common else (lambda i, j: drawn[i * p + j])
+    starts = drawn[:p]
     mean_starts = [np.asarray(problem.reset(k, hp.task)) for k in jax.random.split(k_eval, e)] if e else starts
     c = np.array([0.3, -0.2, 0.1])
     alpha = float(hp.task.alpha)
-    r = np.array([[np.exp(-alpha * np.sum((samples[i] - starts[j] - c) ** 2)) / T for j in range(p)] for i in range(s)])
+    r = np.array([[np.exp(-alpha * np.sum((samples[i] - start_of(i, j) - c) ** 2)) / T for j in range(p)]
+                  for i in range(s)])
     big_r = r.mean(1)  # each sample's return: the mean over ITS starts
     new_mean = mean + (big_r[:, None] * eps).sum(0) / big_r.sum()  # theta + sum R eps / sum R
     mean_r = np.array([np.exp(-alpha * np.sum((mean - d - c) ** 2)) / T for d in mean_starts])
     return new_mean, r, mean_r
 
 
-@pytest.mark.parametrize("e", [0, 3])
-def test_iteration_equals_a_plain_reference_of_the_update(e):
+@pytest.mark.parametrize("e,common", [(0, True), (3, True), (0, False)])
+def test_iteration_equals_a_plain_reference_of_the_update(e, common):
     problem, _ = toy_problem()
     s, p = 4, 3
-    sizes = train.IterationSizes(num_samples=s, num_conditions=p, eval_conditions=e)
+    sizes = train.IterationSizes(num_samples=s, num_conditions=p, eval_conditions=e, common_starts=common)
     strategy = power.make(power.Config(sigma=(0.3,), buffer_size=s, reuse_history=False), D, s, group=problem.group)
     hp = train.HyperParams(strategy.default_params(), ToyTask(pos_std=jnp.float32(0.2), alpha=jnp.float32(2.0)))
     chex.clear_trace_counter()
     step = jax.jit(chex.assert_max_traces(train.make_iteration(problem, sizes, strategy), n=1))
     state = train.init_learner(strategy, jnp.zeros(D), jax.random.key(7))
     for _ in range(3):  # three iterations; the second and third call do not trace again
-        want_mean, r, mean_r = reference_power_iteration(problem, state, hp, s, p, e)
+        want_mean, r, mean_r = reference_power_iteration(problem, state, hp, s, p, e, common)
         state, m = step(state, hp)
         np.testing.assert_allclose(np.asarray(state.strategy.mean), want_mean, rtol=2e-5, atol=2e-6)
         np.testing.assert_allclose(float(m.mean_return), r.mean(), rtol=1e-5)

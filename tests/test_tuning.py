@@ -1,0 +1,78 @@
+"""The tuned PD baseline: the gain vector's conversion, the candidate evaluator against the package's one-policy
+evaluator on the same starts, and experiments/robust.py end to end at tiny sizes."""
+
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+from mjx_ballcup import coupling, experiment, tuning
+from mjx_ballcup import env as env_lib
+from mjx_ballcup import rollout as rollout_lib
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+POLICY_A = os.path.join(ROOT, "results", "reproduce", "policy_a_hand.npz")
+
+
+def test_gain_vector_clips_what_must_be_non_negative_and_round_trips():
+    g = tuning.from_vector(np.array([-5.0, 200.0, -30.0, 1.0, -2.0, 0.5, -0.1]))
+    np.testing.assert_allclose(np.asarray(g.kp), [0.0, 200.0, -30.0])  # kp_z may be negative
+    np.testing.assert_allclose(np.asarray(g.kd), [1.0, 0.0, 0.5])
+    assert float(g.t_on) == 0.0
+    back = tuning.from_dict(json.loads(json.dumps(tuning.as_dict(g))))
+    for a, b in zip(back, g):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b))
+
+
+@pytest.mark.slow
+def test_candidate_evaluator_equals_one_policy_at_a_time(env):
+    """All candidates x starts in one program give each candidate's success and return exactly as the package's
+    evaluator of one policy (a different program) on the same starts."""
+    coupled, params, _ = experiment.load_policy(POLICY_A)
+    rcfg = rollout_lib.RolloutConfig(horizon=60)
+    thetas = np.array([[200.0, 350.0, 30.0, 3.0, 0.0, 0.0, 0.1], [20.0, 20.0, 0.0, 4.0, 4.0, 0.0, 0.0]], np.float32)
+    keys = jax.random.split(jax.random.key(5), 4)
+    task = env_lib.noise(3.0)
+    data = jax.vmap(lambda k: env_lib.reset(k, env, task))(keys)
+    ev = tuning.make_candidate_evaluator(env, coupled, rcfg)
+    sig = jax.device_get(ev(*jax.device_get((params, thetas, data))))
+    one = experiment.make_evaluator(env, coupled, rcfg)
+    for c, th in enumerate(thetas):
+        w = tuning.pd_weights(coupled, params.primitive, params.weights.w, tuning.from_vector(th))
+        ref = jax.device_get(one(coupling.PolicyParams(w, params.primitive), keys, task))
+        np.testing.assert_allclose(sig.ret[c], ref.ret, rtol=1e-4, atol=1e-9)
+        np.testing.assert_array_equal(sig.success[c], ref.success)
+    assert not np.allclose(sig.ret[0], sig.ret[1])  # the two candidates differ
+
+
+@pytest.mark.slow
+def test_robust_script_tiny_end_to_end_and_a_rerun_that_skips(tmp_path):
+    out = tmp_path / "rb"
+    cmd = [sys.executable, os.path.join(ROOT, "experiments/robust.py"), "--out", str(out), "--quick"]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=1200)
+    assert res.returncode == 0, res.stderr[-3000:]
+    for f in ("meta.json", "pd_search.json", "policy_tuned_pd.npz", "ablation.json", "test.json", "creplay.json",
+              "policy_learned.npz", "report.md", "robustness.png", "final/seed0/phase_b/metrics.csv",
+              "ablation/start_zero/seed1/phase_b/policy.npz"):
+        assert (out / f).exists(), f
+    test = json.loads((out / "test.json").read_text())
+    assert {r["noise_scale"] for r in test["learned"]} == {0.0, 3.0}
+    assert all(r["n"] == 1 for r in test["learned"] if r["noise_scale"] == 0.0)  # the nominal start, once
+    crep = json.loads((out / "creplay.json").read_text())
+    assert set(crep) == {"tuned_pd@3", "learned@3"} and all(r["n"] == 2 for r in crep.values())
+    report = (out / "report.md").read_text()
+    assert "Tuned PD" in report and "Ablation" in report and "C MuJoCo" in report
+    # the shipped policies are evaluable by the CLI
+    from mjx_ballcup import experiment as ex
+
+    _, pd, meta = ex.load_policy(str(out / "policy_tuned_pd.npz"))
+    assert meta["coupling"] == "tuned PD" and np.abs(np.asarray(pd.weights.kappa)).max() > 0
+    before = (out / "test.json").read_text()
+    res = subprocess.run(cmd + ["--stages", "final", "test", "report"], capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert res.stdout.count("finished earlier, skipped") == 2  # the two seeds of the final recipe
+    assert (out / "test.json").read_text() == before
