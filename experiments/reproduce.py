@@ -128,28 +128,13 @@ def main(argv=None):
     print(f"imitation: nominal attempt ball in cup {bool(sig0.success)}, return {float(sig0.ret):.3g}", flush=True)
     timings = {}
 
-    def chunk(batch, seeds):  # runs per device x chunk stays within one device's good vmap size (map_batch)
-        per_dev = seeds // ndev if seeds % ndev == 0 else seeds
-        return max(1, min(batch, 256 // max(1, per_dev)))
+    chunk = experiment.chunk_for
 
     def program(name, phase_name, phase_cfg, seeds, weights_, prim_):
         """One learning program (all seeds as one vmapped program) in its own run folder; skipped if finished."""
-        folder = os.path.join(args.out, name)
         cfg = dataclasses.replace(base, seeds=seeds, **{f"phase_{phase_name}": phase_cfg})
-        status = experiment.read_json(os.path.join(folder, "status.json"), {}) or {}
-        if status.get("state") == "finished" and experiment.read_json(os.path.join(folder, "config.json")) == \
-                config_lib.to_dict(cfg):
-            print(f"{name}: finished earlier, skipped (delete {folder} to run it again)", flush=True)
-            res = experiment.load_phase_result(folder, phase_name, seeds)
-        else:
-            os.makedirs(folder, exist_ok=True)
-            config_lib.save(cfg, os.path.join(folder, "config.json"))
-            experiment.write_meta(folder)
-            experiment.set_status(folder, "running")
-            res = experiment.run_phase(phase_name, folder, cfg, phase_cfg, env, coupled, weights_, prim_,
-                                       checkpoint_every=0,
-                                       log=lambda m: print(f"{name}: {m}", flush=True))
-            experiment.set_status(folder, "finished", info={phase_name: res.info})
+        res = experiment.run_program(os.path.join(args.out, name), cfg, phase_name, env, coupled, weights_, prim_,
+                                     log=lambda m: print(f"{name}: {m}", flush=True))
         m = {k: np.asarray(v).reshape(np.shape(v)[0], -1).T for k, v in res.metrics.items()}  # (seeds, iterations)
         timings[name] = dict(compile_s=res.info.get("compile_s", 0.0), run_s=float(m["wall_s"][0].sum()),
                              rollouts=seeds * phase_cfg.iterations * (phase_cfg.samples * phase_cfg.conditions
