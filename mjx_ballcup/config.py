@@ -135,9 +135,25 @@ class Config:
             raise ConfigError(f"seeds must be >= 1, got {self.seeds}")
 
 
+# The tuned PD coupling: the gains experiments/robust.py's CEM search found on training starts at 4x the paper's
+# noise for the reproduction's phase (a) policy (results/robust/pd_search.json; docs/robustness.md: they carry
+# over to the main job's own phase (a) policy). kp, kd per axis (x, y, z).
+TUNED_PD = dict(hand_kp=(194.1826171875, 352.82373046875, 32.778968811035156), hand_kd=(2.79069185256958, 0.0, 0.0),
+                hand_t_on=0.12208212912082672)
+
+
+def robust_phase_b() -> PhaseConfig:
+    """Phase (b) of the main job: from the tuned PD, the coupling only (w frozen), at 4x the training noise, the
+    coupling's exploration std ~30 % of the tuned gains (chosen on validation starts, docs/robustness.md)."""
+    return PhaseConfig(iterations=20, samples=15, conditions=16, noise_scale=4.0,
+                       strategy=power.Config(sigma=(0.0, 300.0, 15.0), reuse_history=False))
+
+
 def default_config() -> Config:
-    """The main job's configuration: imitation, phase (a) in the paper's protocol, phase (b) batched."""
-    return Config()
+    """The main job: imitation, phase (a) in the paper's protocol, phase (b) batched from the tuned PD coupling at
+    4x the training noise. (``Config()`` keeps every field's own default: the PD coupling's first-guess gains and
+    the batched phase (b) at 1x of the reproduction, ``experiments/reproduce.py``.)"""
+    return dataclasses.replace(Config(), primitive=PrimitiveConfig(**TUNED_PD), phase_b=robust_phase_b())
 
 
 def paper_config() -> Config:

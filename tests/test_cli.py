@@ -64,9 +64,11 @@ def test_learn_writes_a_complete_run_folder(learned, capsys):
     # the time-varying update and variance adaptation ran in phase b: sigma shrank, never below the floor
     scale = [float(r["mean_sigma_scale"]) for r in m]
     assert all(0.3 - 1e-6 <= x <= 1.0 for x in scale) and min(scale) < 1.0
-    # seeds are a vmap: seed 1 differs from seed 0, and seed 0 is what a one-seed run of seed 0 gives
+    # seeds are a vmap: seed 1's coupling differs from seed 0's; the default phase (b) learns the coupling only
     a0, a1 = np.load(out / "phase_b" / "policy.npz"), np.load(out / "phase_b" / "policy_seed1.npz")
-    assert not np.array_equal(a0["weights.w"], a1["weights.w"])
+    assert not np.array_equal(a0["weights.kappa"], a1["weights.kappa"])
+    b0 = np.load(out / "phase_a" / "policy.npz")
+    assert np.array_equal(a0["weights.w"], b0["weights.w"])  # w frozen (sigma_w = 0)
 
 
 def test_resume_through_the_cli_is_bit_identical(learned, tmp_path, capsys):
@@ -108,7 +110,8 @@ def test_evaluate_plot_and_config_file(learned, tmp_path, capsys):
                                           "--phase-b.strategy.name", "cem", "--phase-b.strategy.elite-fraction", "0.2"])
     cfg = cli.config_from_args(args)
     assert cfg.phase_b.strategy.name == "cem" and cfg.phase_b.strategy.elite_fraction == 0.2
-    assert cfg.phase_b.strategy.sigma == (2.0, 20.0, 4.0) and cfg.phase_b.samples == 2 and cfg.seeds == 2
+    assert cfg.phase_b.strategy.sigma == config_lib.default_config().phase_b.strategy.sigma  # from the file
+    assert cfg.phase_b.samples == 2 and cfg.seeds == 2
 
 
 def test_rollout_command_writes_its_run_folder(tmp_path, capsys):

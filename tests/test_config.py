@@ -24,9 +24,13 @@ def test_the_presets_are_the_protocols():
     assert d.phase_a.samples == 1 and d.phase_a.strategy.reuse_history  # the paper's phase (a)
     assert p.phase_b.samples == 4 and p.phase_b.conditions == 1 and p.phase_b.strategy.reuse_history
     assert b.phase_a.samples == 16 and not b.phase_a.strategy.reuse_history and b.phase_b.trials_per_iteration == 56
-    assert d.phase_b.noise_scale == 1.0 and d.task.alpha == env_lib.ALPHA
-    assert set(config_lib.diff(d, p)) == {"phase_b.conditions", "phase_b.eval_conditions", "phase_b.iterations",
-                                          "phase_b.samples", "phase_b.strategy.reuse_history"}
+    assert d.phase_b.noise_scale == 4.0 and d.task.alpha == env_lib.ALPHA  # the main job: robust phase (b)
+    assert d.phase_b == config_lib.robust_phase_b() and d.phase_b.strategy.sigma[0] == 0.0  # the coupling only
+    assert d.primitive == config_lib.PrimitiveConfig(**config_lib.TUNED_PD)  # from the tuned PD coupling
+    assert p.phase_b.noise_scale == 1.0 and p.primitive.hand_kp == 20.0  # the paper's protocol, first-guess gains
+    assert set(config_lib.diff(config_lib.Config(), p)) == {
+        "phase_b.conditions", "phase_b.eval_conditions", "phase_b.iterations", "phase_b.samples",
+        "phase_b.strategy.reuse_history"}
 
 
 def test_the_paper_noise_is_defined_once():
@@ -37,7 +41,7 @@ def test_the_paper_noise_is_defined_once():
 
 def test_overrides_and_strategy_switch():
     cfg = config_lib.override(config_lib.default_config(), {"phase_b.strategy.name": "cem", "seed": 3})
-    assert isinstance(cfg.phase_b.strategy, cem.Config) and cfg.phase_b.strategy.sigma == (2.0, 20.0, 4.0)
+    assert isinstance(cfg.phase_b.strategy, cem.Config) and cfg.phase_b.strategy.sigma == (0.0, 300.0, 15.0)
     assert isinstance(cfg.phase_a.strategy, power.Config) and cfg.seed == 3
     back = config_lib.from_dict(config_lib.Config, json.loads(json.dumps(config_lib.to_dict(cfg))))
     assert back == cfg

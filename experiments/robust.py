@@ -1,0 +1,464 @@
+"""Robustness of the learned perceptual coupling against a tuned PD coupling (paper §IV-B, Fig. 6).
+
+The paper's claim is that learning makes the coupling robust: the learned coupling succeeds wherever the
+hand-tuned one does, and beyond. This script measures it against a baseline tuned as seriously:
+
+  pd        the PD coupling's seven gains (kp, kd per axis, onset) searched by CEM on training starts of seed
+            --pd-seed at --pd-noise x the paper's stds (mjx_ballcup.tuning); saved as policy_tuned_pd.npz
+  ablation  PoWER phase (b) from the shipped phase-(a) policy (results/reproduce/policy_a_hand.npz: its w and the
+            ybar refitted to its nominal catch), one change at a time from the development recipe DEV, --dev-seeds seeds
+            each, measured on VALIDATION starts (seed 1000003, the seed development used)
+  final     the final recipe FINAL (DEV with the changes that helped on validation), --seeds seeds, one after another
+  test      none / default-gain PD / tuned PD / every final seed on TEST starts of a fresh seed (--test-seed),
+            --test-num starts per noise level (0x is the nominal start: n = 1); per-seed medians and ranges,
+            Wilson intervals; the median seed's policy is shipped as policy_learned.npz
+  creplay   the tuned PD and the shipped learned policy replayed in C MuJoCo with a converged solver (float64)
+            on --creplay-num of the same test starts per level, against MJX on the same starts
+  report    report.md, robustness.png, learning_curves.png from the files above
+
+Every learning program is a run folder under --out (config.json, meta.json, status.json, phase_b/metrics.csv with
+measured seconds per iteration, policies); a rerun skips finished programs and stages whose output exists.
+Tiny sizes for a smoke test:
+  python experiments/robust.py --out /tmp/rb --quick
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import glob
+import os
+import sys
+import time
+
+import numpy as np
+
+VALIDATION_SEED = 1_000_003  # held-out starts development compared variants on (the default evaluation seed)
+TEST_SEED = 20_261_214  # fresh held-out starts, used once for the final tables
+BASE_POLICY = "results/reproduce/policy_a_hand.npz"
+
+# the development recipe: phase (b) from the tuned PD, coupling only (w frozen), at the PD search's 4x noise, the
+# coupling's exploration std about 10 % of the tuned gains (kappa = kp / (tau^2 (g - x0 + a)) ~ 1000-1400)
+DEV = dict(start="tuned", sigma=(0.0, 100.0, 5.0), noise=4.0, samples=15, conditions=16, iterations=15,
+            buffer_size=10, reuse_history=False, time_varying=False, adapt_variance=False, common_starts=True, kernels=11)
+
+# one change at a time from DEV: (name, what changed, overrides)
+ABLATION = [
+    ("base", "the development recipe", {}),
+    ("sigma_large", "coupling exploration 3x larger (sigma_kappa 300, sigma_delta 15)", dict(sigma=(0.0, 300.0, 15.0))),
+    ("sigma_xlarge", "coupling exploration 6x larger (sigma_kappa 600, sigma_delta 30)", dict(sigma=(0.0, 600.0, 30.0))),
+    ("greedy", "the update over this iteration's best 3 samples, not 10", dict(buffer_size=3)),
+    ("with_w", "w learned too (sigma_w 2)", dict(sigma=(2.0, 100.0, 5.0))),
+    ("noise_5x", "training noise 5x", dict(noise=5.0)),
+    ("start_zero", "start from zero coupling", dict(start="zero")),
+    ("start_default", "start from the default PD gains (kp 20, kd 4)", dict(start="default")),
+    ("noise_2x", "training noise 2x", dict(noise=2.0)),
+    ("sigma_small", "coupling exploration 5x smaller (sigma_kappa 20, sigma_delta 1)", dict(sigma=(0.0, 20.0, 1.0))),
+    ("independent_starts", "independent starts per sample (no common random numbers)", dict(common_starts=False)),
+    ("starts_4", "4 starts per sample (60 samples: same trials)", dict(conditions=4, samples=60)),
+    ("history", "importance sampling over the history (best 10)", dict(reuse_history=True)),
+    ("time_varying", "time-varying update", dict(time_varying=True)),
+    ("adapt_variance", "variance adaptation", dict(adapt_variance=True)),
+    ("noise_1x", "training noise 1x", dict(noise=1.0)),
+    ("kernels_3", "3 coupling kernels", dict(kernels=3)),
+]
+
+
+
+def final_recipe() -> dict:
+    """The main job's phase (b) (mjx_ballcup.config.robust_phase_b, chosen on validation: DEV with the larger
+    coupling exploration, 20 iterations) as a recipe."""
+    from mjx_ballcup import config as config_lib
+
+    ph = config_lib.robust_phase_b()
+    st = ph.strategy
+    return DEV | dict(sigma=tuple(st.sigma), noise=ph.noise_scale, samples=ph.samples, conditions=ph.conditions,
+                      iterations=ph.iterations, buffer_size=st.buffer_size, reuse_history=st.reuse_history,
+                      time_varying=st.time_varying, adapt_variance=st.adapt_variance, common_starts=ph.common_starts)
+
+
+def parse(argv):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", default="results/robust")
+    p.add_argument("--stages", nargs="+", default=["pd", "ablation", "final", "test", "creplay", "report"])
+    p.add_argument("--base-policy", default=BASE_POLICY, help="phase (a)'s policy with the refitted ybar")
+    p.add_argument("--pd-seed", type=int, default=11, help="training starts of the PD search")
+    p.add_argument("--pd-noise", type=float, default=4.0)
+    p.add_argument("--pd-iterations", type=int, default=8)
+    p.add_argument("--pd-candidates", type=int, default=24)
+    p.add_argument("--pd-starts", type=int, default=96)
+    p.add_argument("--seeds", type=int, default=10, help="seeds of the final recipe")
+    p.add_argument("--iterations", type=int, default=None, help="final recipe's iterations (default FINAL's)")
+    p.add_argument("--dev-seeds", type=int, default=2, help="seeds per ablation variant")
+    p.add_argument("--dev-iterations", type=int, default=15, help="iterations per ablation variant")
+    p.add_argument("--ablation", nargs="*", default=None, help="names of the ablation variants to run (default all)")
+    p.add_argument("--dev-num", type=int, default=200, help="validation starts per level and seed")
+    p.add_argument("--dev-levels", type=float, nargs="+", default=[3.0, 4.0, 5.0])
+    p.add_argument("--test-seed", type=int, default=TEST_SEED)
+    p.add_argument("--test-num", type=int, default=1000)
+    p.add_argument("--test-levels", type=float, nargs="+", default=[0.0, 1.0, 2.0, 3.0, 4.0, 5.0])
+    p.add_argument("--creplay-num", type=int, default=1000, help="C MuJoCo replay: test starts per level")
+    p.add_argument("--creplay-levels", type=float, nargs="+", default=[3.0, 4.0, 5.0])
+    p.add_argument("--quick", action="store_true", help="tiny sizes (smoke test)")
+    args = p.parse_args(argv)
+    if args.quick:
+        args.pd_iterations, args.pd_candidates, args.pd_starts = 1, 4, 4
+        args.seeds, args.iterations, args.dev_seeds, args.dev_iterations = 2, 1, 2, 1
+        args.ablation = ["base", "start_zero"] if args.ablation is None else args.ablation
+        args.dev_num, args.dev_levels, args.test_num, args.test_levels = 4, [3.0], 4, [0.0, 3.0]
+        args.creplay_num, args.creplay_levels = 2, [3.0]
+    return args
+
+
+def recipe_config(base_cfg, recipe: dict, seeds: int, iterations: int):
+    from mjx_ballcup import config as config_lib
+    from mjx_ballcup.strategies import power
+
+    phase = config_lib.PhaseConfig(
+        iterations=iterations, samples=recipe["samples"], conditions=recipe["conditions"],
+        noise_scale=recipe["noise"], common_starts=recipe["common_starts"],
+        strategy=power.Config(sigma=tuple(recipe["sigma"]), buffer_size=recipe["buffer_size"],
+                              reuse_history=recipe["reuse_history"],
+                              time_varying=recipe["time_varying"], adapt_variance=recipe["adapt_variance"]))
+    from mjx_ballcup import experiment
+
+    batch = phase.samples * phase.conditions + phase.conditions
+    phase = dataclasses.replace(phase, chunk_size=experiment.chunk_for(batch, seeds))
+    prim = dataclasses.replace(base_cfg.primitive, num_coupling_kernels=recipe["kernels"])
+    return dataclasses.replace(base_cfg, seeds=seeds, primitive=prim, phase_b=phase)
+
+
+def main(argv=None):
+    args = parse(argv)
+    import mjx_ballcup as mb
+
+    mb.setup_host_devices()
+    import jax
+
+    from mjx_ballcup import config as config_lib
+    from mjx_ballcup import coupling, experiment, tuning
+    from mjx_ballcup import rollout as rollout_lib
+
+    out = args.out
+    os.makedirs(out, exist_ok=True)
+    history = (experiment.read_json(os.path.join(out, "meta.json"), {}) or {}).get("invocations", [])
+    m = experiment.meta()
+    history.append(dict(date=m["date"], git_commit=m["git_commit"], command=m["command"], stages=args.stages))
+    experiment.write_meta(out, args=vars(args), invocations=history)  # every stage's run, in order
+    say = lambda m: print(m, flush=True)  # noqa: E731
+    dev_cfg = config_lib.Config()  # the ablation's programs: the fields' own defaults around each recipe
+    base_cfg = config_lib.default_config()  # the final programs: the main job's configuration, seed by seed
+    env = experiment.load_env(base_cfg)
+    coupled0, params_a, _ = experiment.load_policy(args.base_policy)
+    prim = params_a.primitive
+    w_a = params_a.weights.w
+    default_gains = experiment.hand_gains(dev_cfg)  # the first-guess gains kp 20, kd 4
+
+    def coupled_for(kernels):
+        return dataclasses.replace(coupled0, num_coupling_kernels=kernels)
+
+    # ---------------------------------------------------------------------------------------- tuned PD search
+    pd_path = os.path.join(out, "pd_search.json")
+    if "pd" in args.stages and not os.path.exists(pd_path):
+        say(f"PD gain search: CEM, {args.pd_iterations} iterations x {args.pd_candidates} candidates x "
+            f"{args.pd_starts} training starts (seed {args.pd_seed}) at {args.pd_noise:g}x")
+        t0 = time.perf_counter()
+        res = tuning.search(env, coupled0, params_a, noise_scale=args.pd_noise, seed=args.pd_seed,
+                            iterations=args.pd_iterations, candidates=args.pd_candidates, starts=args.pd_starts,
+                            log=say)
+        experiment.write_json(pd_path, dict(gains=tuning.as_dict(res.gains), history=res.history,
+                                            noise_scale=args.pd_noise, seed=args.pd_seed,
+                                            seconds=time.perf_counter() - t0, base_policy=args.base_policy))
+    pd = experiment.read_json(pd_path)
+    if pd is None:
+        raise SystemExit(f"{pd_path} is missing: run the pd stage first")
+    gains = tuning.from_dict(pd["gains"])
+    tuned_pd = coupling.PolicyParams(tuning.pd_weights(coupled0, prim, w_a, gains), prim)
+    if not os.path.exists(os.path.join(out, "policy_tuned_pd.npz")):
+        experiment.save_policy(os.path.join(out, "policy_tuned_pd.npz"), coupled0, tuned_pd,
+                               dict(coupling="tuned PD", gains=pd["gains"], search="pd_search.json",
+                                    base_policy=args.base_policy))
+
+    def start_weights(recipe):
+        c = coupled_for(recipe["kernels"])
+        if recipe["start"] == "tuned":
+            return c, tuning.pd_weights(c, prim, w_a, gains)
+        if recipe["start"] == "default":
+            return c, coupling.hand_tuned(c, prim, w_a, **default_gains)
+        return c, coupling.zero_coupling(c, w_a)
+
+    def learn(name, recipe, seeds, iterations, cfg0):
+        """Seeds one after another, each a single-seed program whose rollouts split over the host devices (the
+        compiled step is shared by the seeds; a seed-vmapped program kept ~1.15 of 2 cores busy here, this ~2)."""
+        c, w0 = start_weights(recipe)
+        results = []
+        for s in range(seeds):
+            cfg = dataclasses.replace(recipe_config(cfg0, recipe, 1, iterations), seed=s)
+            results.append(experiment.run_program(os.path.join(out, name, f"seed{s}"), cfg, "b", env, c, w0, prim,
+                                                  log=lambda m, s=s: say(f"{name} seed {s}: {m}"), recipe=recipe))
+        return c, results
+
+    def success(c, params_list, levels, num, seed):
+        """Per policy: {level: rate}; rows with Wilson intervals (0x: the nominal start, n = 1)."""
+        rows = []
+        for level in levels:
+            n = 1 if level == 0 else num
+            ndev = len(jax.devices())
+            ev = experiment.make_evaluator(env, c, base_cfg.rollout, sharding=rollout_lib.sharding_for(
+                n + (-n) % ndev), chunk_size=256)
+            for i, p in enumerate(params_list):
+                rows += [r | dict(policy=i) for r in experiment.success_rows(ev, {"p": p}, (level,), n, seed, log=None)]
+        return rows
+
+    def table(rows):
+        by = {}
+        for r in rows:
+            by.setdefault(r["noise_scale"], []).append(r["success_rate"])
+        return {lvl: dict(median=float(np.median(v)), min=float(np.min(v)), max=float(np.max(v)), per_seed=v)
+                for lvl, v in by.items()}
+
+    # --------------------------------------------------------------------------------------------- ablation
+    abl_path = os.path.join(out, "ablation.json")
+    if "ablation" in args.stages:
+        abl = experiment.read_json(abl_path, {}) or {}
+        names = [n for n, _, _ in ABLATION] if args.ablation is None else args.ablation
+        if "pd" not in abl.get("_baselines", {}):
+            base_rows = success(coupled0, [tuned_pd], args.dev_levels, args.dev_num, VALIDATION_SEED)
+            abl["_baselines"] = dict(pd=table(base_rows))
+            experiment.write_json(abl_path, abl)
+        for name, what, overrides in ABLATION:
+            if name not in names or name in abl:
+                continue
+            recipe = DEV | overrides
+            c, res = learn(f"ablation/{name}", recipe, args.dev_seeds, args.dev_iterations, dev_cfg)
+            rows = success(c, [r.params for r in res], args.dev_levels, args.dev_num, VALIDATION_SEED)
+            abl[name] = dict(what=what, recipe=recipe, trials=res[0].info.get("trials"), seeds=args.dev_seeds,
+                             validation=table(rows), rows=rows)
+            experiment.write_json(abl_path, abl)
+            say(f"{name} ({what}): validation " + ", ".join(
+                f"{lvl:g}x {100 * t['median']:.1f} %" for lvl, t in abl[name]["validation"].items()))
+
+    # ---------------------------------------------------------------------------------------- final + test
+    FINAL = final_recipe()
+    iterations = args.iterations or FINAL["iterations"]
+    test_path = os.path.join(out, "test.json")
+    if "final" in args.stages or "test" in args.stages:
+        if not args.quick and tuning.as_dict(gains) != tuning.as_dict(tuning.from_dict(dict(
+                kp=base_cfg.primitive.hand_kp, kd=base_cfg.primitive.hand_kd, t_on=base_cfg.primitive.hand_t_on))):
+            raise SystemExit(f"the searched gains ({pd_path}) differ from mjx_ballcup.config.TUNED_PD: copy them there "
+                             "so that the main job starts from the same PD coupling")
+        c, res = learn("final", FINAL, args.seeds, iterations, base_cfg)
+    if "test" in args.stages and not os.path.exists(test_path):
+        say(f"test: {args.test_num} starts of seed {args.test_seed} per level and policy")
+        t0 = time.perf_counter()
+        default_pd = coupling.PolicyParams(coupling.hand_tuned(coupled0, prim, w_a, **default_gains), prim)
+        none = coupling.PolicyParams(coupling.zero_coupling(coupled0, w_a), prim)
+        base_rows = {k: success(coupled0, [p], args.test_levels, args.test_num, args.test_seed)
+                     for k, p in (("none", none), ("default_pd", default_pd), ("tuned_pd", tuned_pd))}
+        learned_rows = success(c, [r.params for r in res], args.test_levels, args.test_num, args.test_seed)
+        per = table(learned_rows)
+        hard = [lvl for lvl in per if lvl >= 3] or list(per)
+        score = [np.mean([per[lvl]["per_seed"][i] for lvl in hard]) for i in range(args.seeds)]
+        median_seed = int(np.argsort(score)[(len(score) - 1) // 2])  # the lower median of the hard-level score
+        experiment.save_policy(os.path.join(out, "policy_learned.npz"), c, res[median_seed].params,
+                               dict(coupling="learned", seed=base_cfg.seed + median_seed, recipe=FINAL,
+                                    chosen="median seed by mean test success at >= 3x", program="final"))
+        experiment.write_json(test_path, dict(seed=args.test_seed, num=args.test_num, train_noise=FINAL["noise"],
+                                              recipe=FINAL, baselines=base_rows,
+                                              learned=learned_rows, learned_table=per, median_seed=median_seed,
+                                              seconds=time.perf_counter() - t0))
+
+    # ------------------------------------------------------------------------------------ C MuJoCo replay
+    creplay_path = os.path.join(out, "creplay.json")
+    if "creplay" in args.stages and not os.path.exists(creplay_path):
+        rows = creplay(env, args, {"tuned_pd": os.path.join(out, "policy_tuned_pd.npz"),
+                                   "learned": os.path.join(out, "policy_learned.npz")}, base_cfg, say)
+        experiment.write_json(creplay_path, rows)
+
+    if "report" in args.stages:
+        report(out, args)
+    return 0
+
+
+def converged_model(env):
+    """A copy of the C model with a converged solver: many Newton iterations, tight tolerance (float64 in C)."""
+    import copy
+
+    m = copy.deepcopy(env.mj_model)
+    m.opt.iterations, m.opt.ls_iterations, m.opt.tolerance, m.opt.ls_tolerance = 100, 50, 1e-12, 1e-6
+    return m
+
+
+def _c_success(job):
+    """One C MuJoCo rollout (in a worker process): job = (policy file, qpos, qvel, horizon, substeps) -> success."""
+    from mjx_ballcup import env as env_lib
+    from mjx_ballcup import experiment, osc
+    from mjx_ballcup import reference as ref_lib
+
+    path, qpos, qvel, horizon, sub = job
+    cache = _c_success.__dict__.setdefault("cache", {})
+    if path not in cache:
+        env = env_lib.load()
+        coupled, params, _ = experiment.load_policy(path)
+        cache[path] = (env, converged_model(env), ref_lib.CoupledPrimitiveNP(coupled, params))
+    env, model, ref = cache[path]
+    rec = ref_lib.coupled_rollout(env, ref, qpos, qvel, horizon, sub, osc.OSCGains(), model=model, full=True)
+    sig = env_lib.task_signals(env, *(np.asarray(rec[k], np.float32) for k in ("cup_pos", "cup_rot", "ball_pos",
+                                                                             "ball_vel")))
+    return bool(sig.success)
+
+
+def creplay(env, args, policies: dict, base_cfg, say):
+    """policies: name -> policy file. C MuJoCo (converged, one process per core) vs MJX on the same test starts."""
+    import multiprocessing
+
+    import jax
+
+    from mjx_ballcup import env as env_lib
+    from mjx_ballcup import experiment
+
+    out = {}
+    ctx = multiprocessing.get_context("spawn")  # no fork of a process that runs XLA
+    with ctx.Pool(os.cpu_count() or 1) as pool:
+        for name, path in policies.items():
+            c, params, _ = experiment.load_policy(path)
+            sub = round(c.control_dt / env.timestep)
+            n = args.creplay_num
+            ndev = len(jax.devices())
+            ev = experiment.make_evaluator(env, c, base_cfg.rollout, sharding=None)
+            for level in args.creplay_levels:
+                keys = jax.random.split(jax.random.key(args.test_seed), n + (-n) % ndev)[:n]  # the test starts
+                task = env_lib.noise(level)
+                m_succ = np.asarray(jax.device_get(ev(params, keys, task)).success)
+                data = jax.device_get(jax.vmap(lambda k: env_lib.reset(k, env, task))(keys))
+                t0 = time.perf_counter()
+                jobs = [(path, np.asarray(data.qpos[i], np.float64), np.asarray(data.qvel[i], np.float64),
+                         base_cfg.rollout.horizon, sub) for i in range(n)]
+                c_succ = np.asarray(pool.map(_c_success, jobs, chunksize=max(1, n // (4 * (os.cpu_count() or 1)))))
+                k_c, k_m = int(c_succ.sum()), int(m_succ.sum())
+                key = f"{name}@{level:g}"
+                out[key] = dict(policy=name, noise_scale=level, n=n, c_mujoco=k_c / n,
+                                c_ci95=experiment.wilson_interval(k_c, n), mjx=k_m / n,
+                                mjx_ci95=experiment.wilson_interval(k_m, n), agree=float(np.mean(c_succ == m_succ)),
+                                c_seconds=time.perf_counter() - t0)
+                say(f"C MuJoCo replay {name} {level:g}x: C {100 * k_c / n:.1f} %, MJX {100 * k_m / n:.1f} % on the same "
+                    f"{n} starts, same outcome on {100 * out[key]['agree']:.1f} % ({out[key]['c_seconds']:.0f} s)")
+    return out
+
+
+def report(out, args):
+    """report.md and robustness.png from ablation.json and test.json (tables only from those files)."""
+    import json
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    read = lambda n: json.load(open(os.path.join(out, n))) if os.path.exists(os.path.join(out, n)) else None  # noqa
+    pd, abl, test, crep = read("pd_search.json"), read("ablation.json"), read("test.json"), read("creplay.json")
+    lines = ["# Robustness: learned coupling vs a tuned PD coupling", "",
+             f"Command: `python experiments/robust.py --out {out}` (machine and versions in meta.json).", ""]
+    if pd:
+        g = pd["gains"]
+        lines += [f"Tuned PD (CEM on training starts of seed {pd['seed']} at {pd['noise_scale']:g}x, by success + "
+                  f"return): kp = {', '.join(f'{v:.0f}' for v in g['kp'])} m/s^2/m (x, y, z), kd = "
+                  f"{', '.join(f'{v:.1f}' for v in g['kd'])} m/s^2/(m/s), onset {g['t_on']:.2f} s "
+                  f"({pd['seconds']:.0f} s).", ""]
+    if test:
+        levels = sorted({r["noise_scale"] for r in test["learned"]})
+        lines += [f"## Test starts (seed {test['seed']}, {test['num']} per level; 0x is the nominal start, n = 1)", "",
+                  "| coupling | " + " | ".join(f"{lv:g}x" for lv in levels) + " |",
+                  "|---|" + "---|" * len(levels)]
+        labels = dict(none="none (phase (a)'s w, no coupling)", default_pd="PD, first-guess gains (kp 20, kd 4)",
+                      tuned_pd="**tuned PD** (the baseline)")
+        for name, rows in test["baselines"].items():
+            cells = []
+            for lv in levels:
+                r = next(r for r in rows if r["noise_scale"] == lv)
+                cells.append(f"{100 * r['success_rate']:.1f} [{100 * r['ci95'][0]:.1f}, {100 * r['ci95'][1]:.1f}]"
+                             if r["n"] > 1 else f"{100 * r['success_rate']:.0f}")
+            lines.append(f"| {labels.get(name, name)} | " + " | ".join(cells) + " |")
+        t = {float(k): v for k, v in test["learned_table"].items()}
+        lines.append(f"| **learned**: median of {len(t[levels[0]]['per_seed'])} seeds [min, max] | " + " | ".join(
+            f"{100 * t[lv]['median']:.1f} [{100 * t[lv]['min']:.1f}, {100 * t[lv]['max']:.1f}]" for lv in levels) + " |")
+        lines += ["", f"Shipped learned policy: seed index {test['median_seed']} (median by mean success at >= 3x).", ""]
+        fig, ax = plt.subplots(figsize=(6, 4))
+        for name, rows in test["baselines"].items():
+            ax.plot(levels, [100 * next(r for r in rows if r["noise_scale"] == lv)["success_rate"] for lv in levels],
+                    "o-", label=name)
+        med, lo, hi = ([100 * t[lv][k] for lv in levels] for k in ("median", "min", "max"))
+        ax.plot(levels, med, "o-", color="k", label="learned (median of seeds)")
+        ax.fill_between(levels, lo, hi, color="k", alpha=0.15, label="learned (range of seeds)")
+        ax.set_xlabel("start noise (x the paper's training stds)")
+        ax.set_ylabel("success on test starts (%)")
+        ax.legend()
+        fig.tight_layout()
+        fig.savefig(os.path.join(out, "robustness.png"), dpi=120)
+        plt.close(fig)
+    curves = sorted(glob.glob(os.path.join(out, "final", "seed*", "phase_b", "metrics.csv")))
+    if curves:
+        import csv
+
+        runs = []
+        for path in curves:
+            with open(path) as f:
+                rows = list(csv.DictReader(f))
+            runs.append((np.array([float(r["trials"]) for r in rows]),
+                         np.array([float(r["mean_policy_success"]) for r in rows]),
+                         np.array([float(r["success_rate"]) for r in rows])))
+        n = min(len(r[0]) for r in runs)
+        trials = runs[0][0][:n]
+        fig, ax = plt.subplots(figsize=(6, 4))
+        for i, (label, color) in enumerate((("mean policy (its 16 starts)", "k"), ("exploration samples", "C0"))):
+            y = 100 * np.stack([r[1 + i][:n] for r in runs])
+            ax.plot(trials, np.median(y, 0), color=color, label=f"learned, {label}: median of {len(runs)} seeds")
+            ax.fill_between(trials, y.min(0), y.max(0), color=color, alpha=0.15)
+        if test:
+            noise = test.get("train_noise", final_recipe()["noise"])
+            row = next((r for r in test["baselines"]["tuned_pd"] if r["noise_scale"] == noise), None)
+            if row:
+                ax.axhline(100 * row["success_rate"], color="C3", ls="--",
+                           label=f"tuned PD at {noise:g}x (test starts)")
+        ax.set_xlabel("trials per seed")
+        ax.set_ylabel("success on training starts (%)")
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(os.path.join(out, "learning_curves.png"), dpi=120)
+        plt.close(fig)
+    if abl:
+        pdv = abl.get("_baselines", {}).get("pd", {})
+        levels = sorted(pdv, key=float)
+        n_val = next((a["rows"][0]["n"] for k, a in abl.items() if k != "_baselines" and a.get("rows")), "?")
+        lines += ["## Ablation on validation starts (seed 1000003), one change at a time",
+                  "", f"{n_val} validation starts per level and seed; each cell the median of the seeds (min, max). "
+                  "The development recipe: " + ", ".join(f"{k} {v}" for k, v in DEV.items()) + ".",
+                  "", "| variant | trials/seed | seeds | " + " | ".join(f"{float(lv):g}x" for lv in levels) + " |",
+                  "|---|---|---|" + "---|" * len(levels),
+                  "| tuned PD (no learning) | 0 | - | " + " | ".join(f"{100 * pdv[lv]['median']:.1f}" for lv in levels)
+                  + " |"]
+        for name, what, _ in ABLATION:
+            if name in abl:
+                a = abl[name]
+                lines.append(f"| {what} | {a['trials']} | {a['seeds']} | " + " | ".join(
+                    f"{100 * a['validation'][lv]['median']:.1f} ({100 * a['validation'][lv]['min']:.1f}, "
+                    f"{100 * a['validation'][lv]['max']:.1f})" if lv in a["validation"] else "-" for lv in levels)
+                    + " |")
+        missing = [name for name, _, _ in ABLATION if name not in abl]
+        if missing:
+            lines += ["", f"Not run: {', '.join(missing)}."]
+        lines.append("")
+    if crep:
+        lines += ["## C MuJoCo replay, converged solver (100 Newton iterations, tolerance 1e-12, float64)", "",
+                  "| policy | noise | n | C MuJoCo | MJX | same outcome |", "|---|---|---|---|---|---|"]
+        for r in crep.values():
+            lines.append(f"| {r['policy']} | {r['noise_scale']:g}x | {r['n']} | {100 * r['c_mujoco']:.1f} | "
+                         f"{100 * r['mjx']:.1f} | {100 * r['agree']:.1f} % |")
+        lines.append("")
+    with open(os.path.join(out, "report.md"), "w") as f:
+        f.write("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
