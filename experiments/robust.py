@@ -77,27 +77,37 @@ def final_recipe() -> dict:
                       time_varying=st.time_varying, adapt_variance=st.adapt_variance, common_starts=ph.common_starts)
 
 
+STAGES = ("pd", "ablation", "final", "test", "creplay", "report")
+
+
+def _positive(text):
+    v = int(text)
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
+    return v
+
+
 def parse(argv):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="results/robust")
-    p.add_argument("--stages", nargs="+", default=["pd", "ablation", "final", "test", "creplay", "report"])
+    p.add_argument("--stages", nargs="+", choices=STAGES, default=list(STAGES))
     p.add_argument("--base-policy", default=BASE_POLICY, help="phase (a)'s policy with the refitted ybar")
     p.add_argument("--pd-seed", type=int, default=11, help="training starts of the PD search")
     p.add_argument("--pd-noise", type=float, default=4.0)
-    p.add_argument("--pd-iterations", type=int, default=8)
-    p.add_argument("--pd-candidates", type=int, default=24)
-    p.add_argument("--pd-starts", type=int, default=96)
-    p.add_argument("--seeds", type=int, default=10, help="seeds of the final recipe")
-    p.add_argument("--iterations", type=int, default=None, help="final recipe's iterations (default FINAL's)")
-    p.add_argument("--dev-seeds", type=int, default=2, help="seeds per ablation variant")
-    p.add_argument("--dev-iterations", type=int, default=15, help="iterations per ablation variant")
+    p.add_argument("--pd-iterations", type=_positive, default=8)
+    p.add_argument("--pd-candidates", type=_positive, default=24)
+    p.add_argument("--pd-starts", type=_positive, default=96)
+    p.add_argument("--seeds", type=_positive, default=10, help="seeds of the final recipe")
+    p.add_argument("--iterations", type=_positive, default=None, help="final recipe's iterations (default FINAL's)")
+    p.add_argument("--dev-seeds", type=_positive, default=2, help="seeds per ablation variant")
+    p.add_argument("--dev-iterations", type=_positive, default=15, help="iterations per ablation variant")
     p.add_argument("--ablation", nargs="*", default=None, help="names of the ablation variants to run (default all)")
-    p.add_argument("--dev-num", type=int, default=200, help="validation starts per level and seed")
+    p.add_argument("--dev-num", type=_positive, default=200, help="validation starts per level and seed")
     p.add_argument("--dev-levels", type=float, nargs="+", default=[3.0, 4.0, 5.0])
     p.add_argument("--test-seed", type=int, default=TEST_SEED)
-    p.add_argument("--test-num", type=int, default=1000)
+    p.add_argument("--test-num", type=_positive, default=1000)
     p.add_argument("--test-levels", type=float, nargs="+", default=[0.0, 1.0, 2.0, 3.0, 4.0, 5.0])
-    p.add_argument("--creplay-num", type=int, default=1000, help="C MuJoCo replay: test starts per level")
+    p.add_argument("--creplay-num", type=_positive, default=1000, help="C MuJoCo replay: test starts per level")
     p.add_argument("--creplay-levels", type=float, nargs="+", default=[3.0, 4.0, 5.0])
     p.add_argument("--quick", action="store_true", help="tiny sizes (smoke test)")
     args = p.parse_args(argv)

@@ -12,6 +12,7 @@ SCRIPTS = [
     "experiments/make_demonstration.py",
     "experiments/reproduce.py",
     "experiments/render_video.py",
+    "experiments/robust.py",
     "benchmarks/rollouts_per_second.py",
     "benchmarks/power_iteration.py",
     "benchmarks/optimisations.py",
@@ -37,6 +38,8 @@ def test_help(script):
         ("benchmarks/power_iteration.py", ["--out", "x", "--samples", "0"]),
         ("benchmarks/optimisations.py", ["--out", "x", "--batch", "0"]),
         ("experiments/make_demonstration.py", ["--iterations", "0"]),
+        ("experiments/robust.py", ["--stages", "nope"]),
+        ("experiments/robust.py", ["--seeds", "0"]),
     ],
 )
 def test_bad_arguments(script, args):

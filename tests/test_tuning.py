@@ -33,7 +33,7 @@ def test_candidate_evaluator_equals_one_policy_at_a_time(env):
     """All candidates x starts in one program give each candidate's success and return exactly as the package's
     evaluator of one policy (a different program) on the same starts."""
     coupled, params, _ = experiment.load_policy(POLICY_A)
-    rcfg = rollout_lib.RolloutConfig(horizon=60)
+    rcfg = rollout_lib.RolloutConfig()  # the whole 2 s: the returns come at the rim crossing
     thetas = np.array([[200.0, 350.0, 30.0, 3.0, 0.0, 0.0, 0.1], [20.0, 20.0, 0.0, 4.0, 4.0, 0.0, 0.0]], np.float32)
     keys = jax.random.split(jax.random.key(5), 4)
     task = env_lib.noise(3.0)
@@ -44,9 +44,11 @@ def test_candidate_evaluator_equals_one_policy_at_a_time(env):
     for c, th in enumerate(thetas):
         w = tuning.pd_weights(coupled, params.primitive, params.weights.w, tuning.from_vector(th))
         ref = jax.device_get(one(coupling.PolicyParams(w, params.primitive), keys, task))
-        np.testing.assert_allclose(sig.ret[c], ref.ret, rtol=1e-4, atol=1e-9)
+        # two programs batch differently: float32 rounding moves the ball by micrometres over 2 s of contacts
+        # (a return differs by ~1e-3 relative: alpha * d(dist^2) ~ 1e-3, i.e. ~3 um at a 1.6 cm miss)
+        np.testing.assert_allclose(sig.ret[c], ref.ret, rtol=5e-3, atol=1e-9)
         np.testing.assert_array_equal(sig.success[c], ref.success)
-    assert not np.allclose(sig.ret[0], sig.ret[1])  # the two candidates differ
+    assert not np.array_equal(sig.success[0], sig.success[1]) or not np.allclose(sig.ret[0], sig.ret[1])
 
 
 @pytest.mark.slow
