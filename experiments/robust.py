@@ -396,7 +396,7 @@ def report(out, args):
         fig, ax = plt.subplots(figsize=(6, 4))
         for name, rows in test["baselines"].items():
             ax.plot(levels, [100 * next(r for r in rows if r["noise_scale"] == lv)["success_rate"] for lv in levels],
-                    "o-", label=name)
+                    "o-", label=labels.get(name, name).replace("**", ""))
         med, lo, hi = ([100 * t[lv][k] for lv in levels] for k in ("median", "min", "max"))
         ax.plot(levels, med, "o-", color="k", label="learned (median of seeds)")
         ax.fill_between(levels, lo, hi, color="k", alpha=0.15, label="learned (range of seeds)")
