@@ -122,6 +122,7 @@ def parse(argv):
 
 def recipe_config(base_cfg, recipe: dict, seeds: int, iterations: int):
     from mjx_ballcup import config as config_lib
+    from mjx_ballcup import experiment
     from mjx_ballcup.strategies import power
 
     phase = config_lib.PhaseConfig(
@@ -130,8 +131,6 @@ def recipe_config(base_cfg, recipe: dict, seeds: int, iterations: int):
         strategy=power.Config(sigma=tuple(recipe["sigma"]), buffer_size=recipe["buffer_size"],
                               reuse_history=recipe["reuse_history"],
                               time_varying=recipe["time_varying"], adapt_variance=recipe["adapt_variance"]))
-    from mjx_ballcup import experiment
-
     batch = phase.samples * phase.conditions + phase.conditions
     phase = dataclasses.replace(phase, chunk_size=experiment.chunk_for(batch, seeds))
     prim = dataclasses.replace(base_cfg.primitive, num_coupling_kernels=recipe["kernels"])

@@ -168,7 +168,7 @@ def hand_tuned(config: CoupledConfig, primitive: Primitive, w, *, kp=20.0, kd=4.
         diag = jnp.zeros((dy,), jnp.float32).at[:dims].set(per_axis(g))
         return active[:, None, None] * (jnp.eye(k, dy, dtype=jnp.float32) * diag[None, :] / scale[:, None])[None]
 
-    return weights._replace(kappa=gain(kp).astype(jnp.float32), delta=gain(kd).astype(jnp.float32))
+    return weights._replace(kappa=gain(kp), delta=gain(kd))
 
 
 def parameter_log_basis(config: CoupledConfig, primitive: Primitive, horizon: int) -> jax.Array:

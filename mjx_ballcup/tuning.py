@@ -65,7 +65,9 @@ def pd_weights(coupled, primitive, w, gains: PDGains) -> coupling.CoupledWeights
 def make_candidate_evaluator(env, coupled, rollout_cfg=rollout_lib.RolloutConfig(), sharding=None,
                              chunk_size: int = 256):
     """jitted (PolicyParams (the base w), thetas (C, 7), starts data (P,)) -> TaskSignals (C, P)."""
-    ro = env_lib.make_rollout(env, coupling.make_policy(coupled, env_lib.external_variable), rollout_cfg)
+    from mjx_ballcup import experiment  # (experiment does not import this module)
+
+    ro = experiment.policy_rollout(env, coupled, rollout_cfg)
 
     @jax.jit
     def evaluate(params, thetas, data):
