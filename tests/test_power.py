@@ -1,5 +1,6 @@
 """PoWER on hand-made numbers and toy problems."""
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -229,3 +230,57 @@ def test_variance_adaptation_shrinks_sigma_and_converges_closer():
     print(f"mean final distance to the optimum: adapted {np.mean([e for e, _ in adapted]):.3f}, "
           f"fixed sigma {np.mean(fixed):.3f}")
     assert np.mean([e for e, _ in adapted]) < 0.5 * np.mean(fixed)
+
+
+# ------------------------------------------------------------------------------------ sigma decay
+
+
+def test_sigma_decay_on_hand_made_numbers():
+    """sigma_scale after n updates is max(d^n, floor), the exploration drawn with it; d = 1 changes nothing."""
+    cfg = power.PowerConfig(num_dims=2, num_samples=4, buffer_size=4)
+    params = power.PowerParams(sigma=jnp.array([2.0, 0.5]), sigma_floor=jnp.float32(0.3),
+                               sigma_decay=jnp.float32(0.8))
+    state = power.init(cfg, jnp.zeros(2))
+    expected = [0.8, 0.64, 0.512, 0.4096, 0.32768, 0.3, 0.3]
+    for n, e in enumerate(expected):
+        key = jax.random.key(n)
+        samples = power.ask(key, cfg, state, params)
+        eps = jax.random.normal(key, (4, 2)) * jnp.array([2.0, 0.5]) * state.sigma_scale
+        np.testing.assert_allclose(np.asarray(samples), np.asarray(state.mean + eps), rtol=1e-6)
+        state, m = power.tell(cfg, state, samples, -jnp.sum(samples**2, axis=1), params=params)
+        np.testing.assert_allclose(np.asarray(state.sigma_scale), [e, e], rtol=1e-6)
+        np.testing.assert_allclose(float(m.mean_sigma_scale), e, rtol=1e-6)
+    const = params._replace(sigma_decay=jnp.float32(1.0))
+    s0 = power.init(cfg, jnp.zeros(2))
+    samples = power.ask(jax.random.key(0), cfg, s0, const)
+    a, _ = power.tell(cfg, s0, samples, -jnp.sum(samples**2, axis=1), params=const)
+    b, _ = power.tell(cfg, s0, samples, -jnp.sum(samples**2, axis=1))  # no params: the plain update
+    chex.assert_trees_all_equal(a, b)
+    with pytest.raises(ValueError, match="sigma_decay"):
+        power.Config(sigma_decay=0.0)
+    with pytest.raises(ValueError, match="sigma_decay"):
+        power.Config(sigma_decay=1.5)
+
+
+def test_sigma_decay_settles_closer_on_a_noisy_quadratic():
+    """With noisy returns the constant-sigma mean keeps random-walking; the decayed one settles nearer the optimum."""
+    cfg = power.PowerConfig(num_dims=5, num_samples=8, buffer_size=8, reuse_history=False)
+    target = jnp.array([0.5, -1.0, 2.0, 0.0, 1.5])
+
+    def final_error(decay, seed):
+        params = power.PowerParams(sigma=jnp.full(5, 0.5), sigma_floor=jnp.float32(0.05),
+                                   sigma_decay=jnp.float32(decay))
+
+        def iteration(state, key):
+            k1, k2 = jax.random.split(key)
+            samples = power.ask(k1, cfg, state, params)
+            noisy = -jnp.sum((samples - target) ** 2, axis=1) + 2.0 * jax.random.normal(k2, (8,))
+            return power.tell(cfg, state, samples, noisy, params=params)
+
+        state, _ = jax.lax.scan(iteration, power.init(cfg, jnp.zeros(5)),
+                                jax.random.split(jax.random.key(seed), 300))
+        return float(jnp.linalg.norm(state.mean - target))
+
+    fixed = np.median([final_error(1.0, s) for s in range(6)])
+    decayed = np.median([final_error(0.98, s) for s in range(6)])
+    assert decayed < 0.8 * fixed, (decayed, fixed)  # measured: 0.71 vs 1.11

@@ -34,6 +34,12 @@ Two options of the paper's PoWER (Kober & Peters 2009), both off by default:
   noisy estimate. It needs at least 2 samples per iteration (with one, the weight is always 1 and sigma
   random-walks).
 
+And one schedule, off by default (``sigma_decay`` = 1): **sigma decay**, sigma_j' = max(d sigma_j, sigma_floor
+sigma0_j) after every update, a geometric annealing of the exploration (with variance adaptation, applied to the
+adapted sigma). With a weak selection signal (noisy returns, nearly uniform weights over the buffer) PoWER's mean
+random-walks with steps of about sigma / sqrt(K) per parameter; the decay lets early iterations explore widely
+and the last ones settle.
+
 The optimiser knows no physics: ``init / ask / tell`` over a :class:`PowerState` pytree, sizes static in
 :class:`PowerConfig`, numbers traced in :class:`PowerParams`. :func:`make` wraps them behind the
 package's :class:`mjx_ballcup.types.Strategy` interface, with the settings of :class:`Config`.
@@ -69,8 +75,9 @@ class PowerConfig:
 
 class PowerParams(NamedTuple):
     sigma: jax.Array  # (D,) exploration std per parameter (0 freezes that parameter); (G,) per group in make()
-    sigma_floor: jax.Array = np.float32(0.1)  # () with adapt_variance: sigma never below this x sigma
+    sigma_floor: jax.Array = np.float32(0.1)  # () with adapt_variance or sigma_decay: sigma never below this x sigma
     sigma_rate: jax.Array = np.float32(0.2)  # () with adapt_variance: eta, how fast sigma^2 follows the spread
+    sigma_decay: jax.Array = np.float32(1.0)  # () sigma x this after every update (1: constant), down to sigma_floor
 
 
 class PowerState(NamedTuple):
@@ -197,6 +204,8 @@ def tell(config: PowerConfig, state: PowerState, samples: jax.Array, log_ret: ja
         var = (1.0 - params.sigma_rate) * (scale * sigma0) ** 2 + params.sigma_rate * spread2
         adapted = jnp.clip(jnp.sqrt(var) / jnp.where(sigma0 > 0, sigma0, 1.0), params.sigma_floor, 1.0)
         scale = jnp.where(cur_any & (sigma0 > 0), adapted, scale)
+    if params is not None:  # the decay schedule (1: none); scale >= sigma_floor already, so this keeps it there
+        scale = jnp.maximum(scale * params.sigma_decay, params.sigma_floor)
     new = PowerState(mean=state.mean + step, buffer_theta=best_theta, buffer_log_ret=best, buffer_log_q=best_lq,
                      sigma_scale=scale, iteration=state.iteration + 1)
     ess = jnp.where(any_valid, 1.0 / jnp.maximum(jnp.sum(w**2, axis=0), 1e-30), 0.0)
@@ -223,14 +232,17 @@ class Config:
     reuse_history: bool = True  # importance sampling over the whole history (False: this iteration only)
     time_varying: bool = False  # reward-to-go weighted by kernel activation (module doc)
     adapt_variance: bool = False  # exploration std follows the return-weighted spread (module doc)
-    sigma_floor: float = 0.1  # with adapt_variance: the lowest std, as a fraction of sigma
+    sigma_floor: float = 0.1  # with adapt_variance or sigma_decay: the lowest std, as a fraction of sigma
     sigma_rate: float = 0.2  # with adapt_variance: eta, how fast sigma^2 follows the spread
+    sigma_decay: float = 1.0  # sigma x this after every update, down to sigma_floor (1: constant; module doc)
 
     def __post_init__(self):
         if any(not (v >= 0 and np.isfinite(v)) for v in self.sigma):
             raise ValueError(f"power: every sigma must be a finite number >= 0, got {self.sigma}")
         if self.buffer_size < 1:
             raise ValueError(f"power: buffer_size must be >= 1, got {self.buffer_size}")
+        if not 0 < self.sigma_decay <= 1:
+            raise ValueError(f"power: sigma_decay must be in (0, 1], got {self.sigma_decay}")
         if not 0 <= self.sigma_floor <= 1 or not 0 < self.sigma_rate <= 1:
             raise ValueError(f"power: need 0 <= sigma_floor <= 1 and 0 < sigma_rate <= 1, got {self.sigma_floor}, "
                              f"{self.sigma_rate}")
@@ -257,7 +269,7 @@ def make(config: Config, num_dims: int, num_samples: int, *, group=None, log_bas
 
     def default_params() -> PowerParams:
         return PowerParams(sigma=jnp.asarray(config.sigma, jnp.float32), sigma_floor=jnp.float32(config.sigma_floor),
-                           sigma_rate=jnp.float32(config.sigma_rate))
+                           sigma_rate=jnp.float32(config.sigma_rate), sigma_decay=jnp.float32(config.sigma_decay))
 
     def init_fn(key, theta0, params):
         del key, params
