@@ -34,13 +34,20 @@ import time
 import numpy as np
 
 VALIDATION_SEED = 1_000_003  # held-out starts development compared variants on (the default evaluation seed)
-TEST_SEED = 20_261_214  # fresh held-out starts, used once for the final tables
+TEST_SEED = 20_261_216  # fresh held-out starts, used once for the final tables
+# the first final recipe was tested on seed 20261214 (its results: ROUND1/); those starts have been seen, so the
+# second final recipe was chosen on validation starts only and is tested on TEST_SEED
+ROUND1 = "round1"
 BASE_POLICY = "results/reproduce/policy_a_hand.npz"
 
 # the development recipe: phase (b) from the tuned PD, coupling only (w frozen), at the PD search's 4x noise, the
 # coupling's exploration std about 10 % of the tuned gains (kappa = kp / (tau^2 (g - x0 + a)) ~ 1000-1400)
 DEV = dict(start="tuned", sigma=(0.0, 100.0, 5.0), noise=4.0, samples=15, conditions=16, iterations=15,
-            buffer_size=10, reuse_history=False, time_varying=False, adapt_variance=False, common_starts=True, kernels=11)
+            buffer_size=10, reuse_history=False, time_varying=False, adapt_variance=False, sigma_decay=1.0,
+            common_starts=True, kernels=11)
+# the first final recipe (DEV + sigma_large, 20 iterations; its test table is in docs/robustness.md); the second
+# block of the ablation starts from it
+FIRST_FINAL = dict(sigma=(0.0, 300.0, 15.0), iterations=20)
 
 # one change at a time from DEV: (name, what changed, overrides)
 ABLATION = [
@@ -61,6 +68,14 @@ ABLATION = [
     ("adapt_variance", "variance adaptation", dict(adapt_variance=True)),
     ("noise_1x", "training noise 1x", dict(noise=1.0)),
     ("kernels_3", "3 coupling kernels", dict(kernels=3)),
+    # from the first final recipe (sigma_kappa 300, 20 iterations): what settles its noisy last iterate
+    ("first_final", "the first final recipe: sigma_kappa 300, sigma_delta 15, 20 iterations", FIRST_FINAL),
+    ("first_final_decay", "first final + sigma decay 0.9 per iteration (to 0.12x at the end)",
+     FIRST_FINAL | dict(sigma_decay=0.9)),
+    ("first_final_starts_4", "first final + 4 starts per sample (60 samples: same trials)",
+     FIRST_FINAL | dict(conditions=4, samples=60)),
+    ("first_final_decay_starts_4", "first final + sigma decay 0.9 + 4 starts x 60 samples",
+     FIRST_FINAL | dict(sigma_decay=0.9, conditions=4, samples=60)),
 ]
 
 
@@ -74,7 +89,8 @@ def final_recipe() -> dict:
     st = ph.strategy
     return DEV | dict(sigma=tuple(st.sigma), noise=ph.noise_scale, samples=ph.samples, conditions=ph.conditions,
                       iterations=ph.iterations, buffer_size=st.buffer_size, reuse_history=st.reuse_history,
-                      time_varying=st.time_varying, adapt_variance=st.adapt_variance, common_starts=ph.common_starts)
+                      time_varying=st.time_varying, adapt_variance=st.adapt_variance, sigma_decay=st.sigma_decay,
+                      common_starts=ph.common_starts)
 
 
 STAGES = ("pd", "ablation", "final", "test", "creplay", "report")
@@ -130,7 +146,8 @@ def recipe_config(base_cfg, recipe: dict, seeds: int, iterations: int):
         noise_scale=recipe["noise"], common_starts=recipe["common_starts"],
         strategy=power.Config(sigma=tuple(recipe["sigma"]), buffer_size=recipe["buffer_size"],
                               reuse_history=recipe["reuse_history"],
-                              time_varying=recipe["time_varying"], adapt_variance=recipe["adapt_variance"]))
+                              time_varying=recipe["time_varying"], adapt_variance=recipe["adapt_variance"],
+                              sigma_decay=recipe["sigma_decay"]))
     batch = phase.samples * phase.conditions + phase.conditions
     phase = dataclasses.replace(phase, chunk_size=experiment.chunk_for(batch, seeds))
     prim = dataclasses.replace(base_cfg.primitive, num_coupling_kernels=recipe["kernels"])
@@ -238,8 +255,8 @@ def main(argv=None):
         for name, what, overrides in ABLATION:
             if name not in names or name in abl:
                 continue
-            recipe = DEV | overrides
-            c, res = learn(f"ablation/{name}", recipe, args.dev_seeds, args.dev_iterations, dev_cfg)
+            recipe = DEV | dict(iterations=args.dev_iterations) | overrides
+            c, res = learn(f"ablation/{name}", recipe, args.dev_seeds, recipe["iterations"], dev_cfg)
             rows = success(c, [r.params for r in res], args.dev_levels, args.dev_num, VALIDATION_SEED)
             abl[name] = dict(what=what, recipe=recipe, trials=res[0].info.get("trials"), seeds=args.dev_seeds,
                              validation=table(rows), rows=rows)
@@ -374,6 +391,7 @@ def report(out, args):
                   f"return): kp = {', '.join(f'{v:.0f}' for v in g['kp'])} m/s^2/m (x, y, z), kd = "
                   f"{', '.join(f'{v:.1f}' for v in g['kd'])} m/s^2/(m/s), onset {g['t_on']:.2f} s "
                   f"({pd['seconds']:.0f} s).", ""]
+    round1 = read(os.path.join(ROUND1, "test.json"))
     if test:
         levels = sorted({r["noise_scale"] for r in test["learned"]})
         lines += [f"## Test starts (seed {test['seed']}, {test['num']} per level; 0x is the nominal start, n = 1)", "",
@@ -392,6 +410,25 @@ def report(out, args):
         lines.append(f"| **learned**: median of {len(t[levels[0]]['per_seed'])} seeds [min, max] | " + " | ".join(
             f"{100 * t[lv]['median']:.1f} [{100 * t[lv]['min']:.1f}, {100 * t[lv]['max']:.1f}]" for lv in levels) + " |")
         lines += ["", f"Shipped learned policy: seed index {test['median_seed']} (median by mean success at >= 3x).", ""]
+        rec = test.get("recipe", {})
+        lines += ["Learning recipe (chosen on validation starts): " + ", ".join(f"{k} {v}" for k, v in rec.items())
+                  + ".", ""]
+    if round1:
+        lv1 = sorted({r["noise_scale"] for r in round1["learned"]})
+        t1 = {float(k): v for k, v in round1["learned_table"].items()}
+        pd1 = round1["baselines"]["tuned_pd"]
+        changed = {k: (v, test["recipe"].get(k)) for k, v in round1.get("recipe", {}).items()
+                   if test and test["recipe"].get(k) != v}
+        lines += [f"## First final recipe, on its test starts (seed {round1['seed']}, {round1['num']} per level)", "",
+                  f"From {ROUND1}/ (the first final recipe; these test starts have been seen since, so the recipe above "
+                  "was chosen on validation starts and tested on a fresh seed). It differs from the recipe above in: "
+                  + (", ".join(f"{k} {a} (now {b})" for k, (a, b) in changed.items()) or "nothing") + ".", "",
+                  "| coupling | " + " | ".join(f"{lv:g}x" for lv in lv1) + " |", "|---|" + "---|" * len(lv1),
+                  "| tuned PD | " + " | ".join(
+                      f"{100 * next(r for r in pd1 if r['noise_scale'] == lv)['success_rate']:.1f}" for lv in lv1) + " |",
+                  f"| learned, first recipe: median of {len(t1[lv1[0]]['per_seed'])} seeds [min, max] | " + " | ".join(
+                      f"{100 * t1[lv]['median']:.1f} [{100 * t1[lv]['min']:.1f}, {100 * t1[lv]['max']:.1f}]"
+                      for lv in lv1) + " |", ""]
         fig, ax = plt.subplots(figsize=(6, 4))
         for name, rows in test["baselines"].items():
             ax.plot(levels, [100 * next(r for r in rows if r["noise_scale"] == lv)["success_rate"] for lv in levels],

@@ -23,6 +23,7 @@ import json
 import os
 import re
 import time
+import zipfile
 from importlib import resources
 from typing import NamedTuple
 
@@ -270,6 +271,17 @@ def save(path: str, demo: DemoData) -> None:
     np.savez_compressed(path, time=demo.time, cup=demo.cup, ball=demo.ball, meta=json.dumps(demo.meta))
 
 
+def npz_problem(exc: BaseException) -> str:
+    """What is wrong with a file np.load(allow_pickle=False) refused, in words (one home for .npz inputs)."""
+    if isinstance(exc, zipfile.BadZipFile) or isinstance(exc, EOFError):
+        return f"a truncated or damaged .npz archive ({exc})"
+    if isinstance(exc, ValueError) and "pickle" in str(exc):
+        return "not an .npz archive (unknown format)"
+    if isinstance(exc, KeyError):
+        return f"a field is missing ({exc})"
+    return f"{type(exc).__name__}: {exc}"
+
+
 def load(path: str | None = None) -> DemoData:
     """Load a demonstration file (the shipped one by default); a broken file gives a clear error."""
     from mjx_ballcup.imitation import DemonstrationError, validate
@@ -281,9 +293,9 @@ def load(path: str | None = None) -> DemoData:
     try:
         with np.load(path, allow_pickle=False) as f:
             time_, cup, ball, meta = f["time"], f["cup"], f["ball"], json.loads(str(f["meta"]))
-    except (OSError, ValueError, KeyError, json.JSONDecodeError, EOFError) as exc:
+    except (OSError, ValueError, KeyError, json.JSONDecodeError, EOFError, zipfile.BadZipFile) as exc:
         raise DemonstrationError(f"{path!r} is not a readable demonstration file "
-                                 f"(expected an .npz with time, cup, ball, meta): {exc}") from exc
+                                 f"(expected an .npz with time, cup, ball, meta): {npz_problem(exc)}") from None
     validate(time_, cup, num_dofs=3, name=f"{path} (cup)")
     validate(time_, ball, num_dofs=3, name=f"{path} (ball)")
     return DemoData(time=time_, cup=cup, ball=ball, meta=meta)

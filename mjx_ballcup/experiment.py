@@ -19,6 +19,7 @@ Also here: the policy file (``policy.npz``), the evaluator of a policy over pert
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import datetime
@@ -231,7 +232,7 @@ def load_policy(path: str):
     except FileNotFoundError:
         raise PolicyFileError(f"no policy file at {path!r}") from None
     except Exception as exc:  # noqa: BLE001 - zipfile, pickle refusal, JSON, ...: all one message
-        raise PolicyFileError(f"{path!r} is not a readable policy file ({type(exc).__name__}: {exc})") from None
+        raise PolicyFileError(f"{path!r} is not a readable policy file ({demo_lib.npz_problem(exc)})") from None
     try:
         dcfg = dmp.DMPConfig(**{k: config[k] for k in ("num_kernels", "num_dofs", "alpha_h", "alpha_g", "beta_g",
                                                            "overlap")})
@@ -251,7 +252,31 @@ def load_policy(path: str):
     for leaf in jax.tree.leaves((weights, prim)):
         if not np.all(np.isfinite(np.asarray(leaf))):
             raise PolicyFileError(f"{path!r} contains NaN or inf parameters")
+    check_physical(coupling.PolicyParams(weights, prim), where=repr(path))
     return coupled, coupling.PolicyParams(weights, prim), meta_
+
+
+# bounds of a physically meaningful policy: imitation and learning here give weights up to ~7e3 (ybar's forcing
+# weights) and coupling gains up to ~2e3, positions within ~1.2 m of the base; 1e6 and 5 m leave a wide margin and
+# still refuse a policy whose numbers can only saturate every torque (1e30 weights, w x 1e4)
+MAX_WEIGHT = 1e6
+MAX_POSITION = 5.0  # m, |start|, |goal| of a DMP in world coordinates
+
+
+def check_physical(params: coupling.PolicyParams, where: str = "policy") -> None:
+    """Refuse non-physical parameters with a PolicyFileError naming the field: tau <= 0, a weight beyond
+    MAX_WEIGHT, a start or goal beyond MAX_POSITION."""
+    for group, tree in (("weights", params.weights), ("cup", params.primitive.cup), ("ybar", params.primitive.ybar)):
+        for k, v in tree._asdict().items():
+            v = np.asarray(v)
+            if k == "tau" and not np.all(v > 0):
+                raise PolicyFileError(f"{where}: {group}.tau = {v} must be > 0 (the primitive's duration)")
+            if k in ("start", "goal") and np.max(np.abs(v), initial=0) > MAX_POSITION:
+                raise PolicyFileError(f"{where}: {group}.{k} reaches {np.max(np.abs(v)):.3g} m, beyond "
+                                      f"{MAX_POSITION:g} m of the arm's base: not a position the arm can reach")
+            if k in ("w", "kappa", "delta") and np.max(np.abs(v), initial=0) > MAX_WEIGHT:
+                raise PolicyFileError(f"{where}: {group}.{k} has a weight of {np.max(np.abs(v)):.3g}, beyond "
+                                      f"{MAX_WEIGHT:g}: such a policy only saturates the torques")
 
 
 # ------------------------------------------------------------------------------------------------- evaluation
@@ -330,7 +355,45 @@ def evaluate(policy, *, noise_scales=(1.0, 2.0), num: int = 1000, seed: int = 1_
 
 
 class RunFolderError(ValueError):
-    """A run folder that cannot be used as asked (nothing to resume, another config)."""
+    """A run folder that cannot be used as asked (nothing to resume, another config, another writer)."""
+
+
+LOCK_FILE = ".lock"
+
+
+@contextlib.contextmanager
+def folder_lock(folder: str):
+    """Hold an exclusive OS lock (``flock``) on ``folder/.lock`` for the block: one writer per run folder.
+
+    The lock belongs to the open file, so the kernel releases it when the holder exits in any way (kill -9
+    included): a stale ``.lock`` file of a dead process locks nothing. The file names its holder (pid, host, start
+    time, command) for the message a second writer gets.
+    """
+    import fcntl
+    import socket
+
+    os.makedirs(folder, exist_ok=True)
+    path = os.path.join(folder, LOCK_FILE)
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            try:
+                holder = json.loads(os.pread(fd, 4096, 0).decode() or "{}")
+            except (ValueError, UnicodeDecodeError):
+                holder = {}
+            who = ", ".join(f"{k} {holder[k]}" for k in ("pid", "host", "since") if k in holder) or "unknown"
+            raise RunFolderError(f"run folder {folder!r} is in use by another process ({who}); wait for it to "
+                                 "finish or use another --out") from None
+        info = json.dumps(dict(pid=os.getpid(), host=socket.gethostname(),
+                               since=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+                               command=sys.argv[:8])).encode()
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, info, 0)
+        yield
+    finally:
+        os.close(fd)  # closing the descriptor drops the lock
 
 
 def set_status(out: str, state: str, **fields) -> None:
@@ -455,8 +518,13 @@ def run_phase(name: str, out: str, cfg: config_lib.Config, phase: config_lib.Pha
     compile_s = time.perf_counter() - t0
     log(f"compiled in {compile_s:.1f} s" if cached is None else "compiled earlier in this process, reused")
     writer = MetricsWriter(os.path.join(folder, "metrics.csv"), sz.rollouts_per_iteration, nseeds)
-    if resume and os.path.isdir(os.path.join(folder, "checkpoints")):
-        _, _, hist = train.load_checkpoint(os.path.join(folder, "checkpoints"), state)
+    hist = None
+    if resume:
+        try:
+            _, _, hist = train.load_checkpoint(os.path.join(folder, "checkpoints"), state, log=None)
+        except train.NoCheckpoint:  # stopped before its first checkpoint: the phase starts again, same numbers
+            log(f"phase ({name}): no checkpoint was written yet; it starts from iteration 0")
+    if hist is not None:
         writer.rewrite(hist)
     else:
         resume = False
@@ -506,17 +574,20 @@ def run_program(folder: str, cfg: config_lib.Config, phase_name: str, env, coupl
     """One learning phase of ``cfg`` (all its seeds as one program) in a run folder of its own, or, when the folder
     holds a finished run of the same config, its result read back (a rerun skips finished programs)."""
     status = read_json(os.path.join(folder, "status.json"), {}) or {}
-    if status.get("state") == "finished" and read_json(os.path.join(folder, "config.json")) == \
-            config_lib.to_dict(cfg):
+    try:  # read with today's defaults: a field added since the run (at its default) is the same program
+        same = config_lib.load(os.path.join(folder, "config.json")) == cfg
+    except (OSError, config_lib.ConfigError):
+        same = False
+    if status.get("state") == "finished" and same:
         log(f"finished earlier, skipped (delete {folder} to run it again)")
         return load_phase_result(folder, phase_name, cfg.seeds, cfg.seed)
-    os.makedirs(folder, exist_ok=True)
-    config_lib.save(cfg, os.path.join(folder, "config.json"))
-    write_meta(folder, **extra)
-    set_status(folder, "running")
-    res = run_phase(phase_name, folder, cfg, getattr(cfg, f"phase_{phase_name}"), env, coupled, weights, primitive,
-                    checkpoint_every=0, log=log)
-    set_status(folder, "finished", info={phase_name: res.info})
+    with folder_lock(folder):
+        config_lib.save(cfg, os.path.join(folder, "config.json"))
+        write_meta(folder, **extra)
+        set_status(folder, "running")
+        res = run_phase(phase_name, folder, cfg, getattr(cfg, f"phase_{phase_name}"), env, coupled, weights,
+                        primitive, checkpoint_every=0, log=log)
+        set_status(folder, "finished", info={phase_name: res.info})
     return res
 
 
@@ -557,10 +628,30 @@ def _check_folder(out: str, cfg: config_lib.Config, resume: bool) -> None:
             old = config_lib.load(cfg_path)
         except config_lib.ConfigError as exc:
             raise RunFolderError(f"--resume: {exc}") from None
-        d = config_lib.diff(old, cfg)
+        d = {k: v for k, v in config_lib.diff(old, cfg).items() if k not in _extensions(old, cfg)}
         if d:
             shown = ", ".join(f"{k}: {a!r} -> {b!r}" for k, (a, b) in d.items())
             raise RunFolderError(f"--resume with a config that differs from the run's config.json: {shown}")
+
+
+def _extensions(old: config_lib.Config, new: config_lib.Config) -> set:
+    """The config fields by which ``new`` extends the run of ``old``: more iterations of a phase."""
+    return {f"phase_{p}.iterations" for p in ("a", "b")
+            if getattr(new, f"phase_{p}").iterations > getattr(old, f"phase_{p}").iterations}
+
+
+def _reopen_extended(out: str, cfg: config_lib.Config, done: set, log) -> None:
+    """On a resume that asks for more iterations: reopen the extended phase (and what follows it), which then
+    continues from its last checkpoint exactly as a run started with that many iterations would."""
+    ext = _extensions(config_lib.load(os.path.join(out, "config.json")), cfg)
+    if "phase_a.iterations" in ext and ("b" in done or os.path.isdir(os.path.join(out, "phase_b"))):
+        raise RunFolderError("--resume with more phase (a) iterations after phase (b) started: phase (b) learned "
+                             "from the shorter phase (a); start a new run folder instead")
+    for field, reopen in (("phase_a.iterations", {"a"}), ("phase_b.iterations", {"b", "eval"})):
+        if field in ext and done & reopen:
+            log(f"extending the run: {field} {getattr(cfg, field.split('.')[0]).iterations}; "
+                f"{', '.join(sorted(done & reopen))} reopened")
+            done -= reopen
 
 
 def run(cfg: config_lib.Config | None = None, out: str = "runs/default", *, phases: str = "both",
@@ -574,11 +665,18 @@ def run(cfg: config_lib.Config | None = None, out: str = "runs/default", *, phas
     if phases not in ("a", "b", "both"):
         raise ValueError(f"phases must be a, b or both, got {phases!r}")
     _check_folder(out, cfg, resume)
-    os.makedirs(out, exist_ok=True)
-    config_lib.save(cfg, os.path.join(out, "config.json"))
-    write_meta(out, command)
+    with folder_lock(out):
+        _check_folder(out, cfg, resume)  # again, now that no other writer can change the folder
+        return _run_locked(cfg, out, phases, resume, checkpoint_every, log, command)
+
+
+def _run_locked(cfg, out, phases, resume, checkpoint_every, log, command) -> RunResult:
     status = read_json(os.path.join(out, "status.json"), {}) if resume else {}
     done = set(status.get("finished_phases", []))
+    if resume:
+        _reopen_extended(out, cfg, done, log)
+    config_lib.save(cfg, os.path.join(out, "config.json"))
+    write_meta(out, command)
     set_status(out, "running", finished_phases=sorted(done))
     try:
         summary = _run(cfg, out, phases, resume, checkpoint_every, log, done)

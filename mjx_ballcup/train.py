@@ -198,6 +198,14 @@ class CheckpointError(RuntimeError):
     """A checkpoint that is missing, incompatible with the run, or unreadable."""
 
 
+class NoCheckpoint(CheckpointError):
+    """No checkpoint was written yet (a run stopped before its first one, or during that first write)."""
+
+
+class CheckpointMismatch(CheckpointError):
+    """A readable checkpoint of another run (other shapes or fields): an older one will not fit either."""
+
+
 def _to_tree(state: LearnerState, metrics_so_far: dict) -> dict:
     """Host (NumPy) arrays only, so a checkpoint carries no device layout and restores on any device count."""
     leaves = jax.tree_util.tree_flatten_with_path(jax.device_get(state.strategy))[0]
@@ -216,27 +224,51 @@ def save_checkpoint(directory: str, step: int, state: LearnerState, metrics_so_f
         mgr.wait_until_finished()
 
 
-def load_checkpoint(directory: str, template: LearnerState):
-    """Restore the newest checkpoint in ``directory`` into the structure of ``template``; returns (step, state,
-    metrics dict)."""
+def _short(exc: BaseException, limit: int = 200) -> str:
+    text = " ".join(f"{type(exc).__name__}: {exc}".split())  # orbax/TensorStore errors are multi-kB dumps
+    return text if len(text) <= limit else text[:limit] + " ..."
+
+
+def load_checkpoint(directory: str, template: LearnerState, log: Callable[[str], None] | None = print):
+    """Restore the newest intact checkpoint in ``directory`` into the structure of ``template``; returns (step,
+    state, metrics dict). A newest checkpoint that cannot be read (cut off mid-write, damaged) is passed over for
+    the next older one, with a warning through ``log`` naming both; only when none can be read is it an error."""
     import orbax.checkpoint as ocp
 
     directory = os.path.abspath(directory)
     if not os.path.isdir(directory):
-        raise CheckpointError(f"no checkpoint folder at {directory!r}: nothing to resume")
+        raise NoCheckpoint(f"no checkpoint folder at {directory!r}: nothing to resume")
     try:
         mgr = ocp.CheckpointManager(directory)
-        step = mgr.latest_step()
+        steps = sorted(mgr.all_steps(), reverse=True)
     except Exception as exc:  # noqa: BLE001
-        raise CheckpointError(f"cannot read the checkpoints in {directory!r}: {exc}") from exc
-    if step is None:
-        raise CheckpointError(f"no checkpoint in {directory!r}: nothing to resume")
+        raise CheckpointError(f"cannot read the checkpoints in {directory!r}: {_short(exc)}") from None
+    if not steps:
+        mgr.close()
+        raise NoCheckpoint(f"no checkpoint in {directory!r}: nothing to resume")
+    failed = []
     try:
-        raw = mgr.restore(step)
-    except Exception as exc:  # noqa: BLE001
-        raise CheckpointError(f"checkpoint {step} in {directory!r} is corrupt or unreadable: {exc}") from exc
+        for step in steps:
+            try:
+                raw = mgr.restore(step)
+                step, state, metrics = _from_raw(raw, step, directory, template)
+            except CheckpointMismatch:
+                raise
+            except Exception as exc:  # noqa: BLE001 - whatever broke it, try the next older one
+                failed.append(f"checkpoint {step} ({_short(exc)})")
+                continue
+            if failed and log:
+                log(f"warning: {'; '.join(failed)} in {directory!r} could not be restored; resumed from the newest "
+                    f"intact checkpoint, {step}")
+            return step, state, metrics
     finally:
         mgr.close()
+    if len(failed) == 1:
+        raise CheckpointError(f"{failed[0].replace(' (', ' is corrupt or unreadable (', 1)} in {directory!r}")
+    raise CheckpointError(f"no checkpoint in {directory!r} can be restored: {'; '.join(failed)}")
+
+
+def _from_raw(raw, step: int, directory: str, template: LearnerState):
     try:
         stored = raw["strategy"]
         paths, treedef = jax.tree_util.tree_flatten_with_path(template.strategy)
@@ -244,16 +276,16 @@ def load_checkpoint(directory: str, template: LearnerState):
         for path, want in paths:
             name = jax.tree_util.keystr(path) or "root"
             if name not in stored:
-                raise CheckpointError(f"checkpoint {step} in {directory!r} does not fit this run: it has no {name}")
+                raise CheckpointMismatch(f"checkpoint {step} in {directory!r} does not fit this run: it has no {name}")
             got = np.asarray(stored[name])
             if got.shape != np.shape(want) or got.dtype != np.asarray(want).dtype:
-                raise CheckpointError(f"checkpoint {step} in {directory!r} does not fit this run: {name} has "
+                raise CheckpointMismatch(f"checkpoint {step} in {directory!r} does not fit this run: {name} has "
                                       f"shape {got.shape} {got.dtype}, the run needs {np.shape(want)} "
                                       f"{np.asarray(want).dtype}")
             leaves.append(jnp.asarray(got))
         extra = set(stored) - {jax.tree_util.keystr(p) or "root" for p, _ in paths}
         if extra:
-            raise CheckpointError(f"checkpoint {step} in {directory!r} does not fit this run: it holds "
+            raise CheckpointMismatch(f"checkpoint {step} in {directory!r} does not fit this run: it holds "
                                   f"{sorted(extra)} the run's strategy does not have")
         key = jax.random.wrap_key_data(jnp.asarray(raw["key"]))
         iteration = jnp.asarray(raw["iteration"], jnp.int32)
@@ -261,10 +293,10 @@ def load_checkpoint(directory: str, template: LearnerState):
     except CheckpointError:
         raise
     except Exception as exc:  # noqa: BLE001
-        raise CheckpointError(f"checkpoint {step} in {directory!r} lacks the learner state: {exc}") from exc
+        raise CheckpointError(f"it lacks the learner state: {_short(exc)}") from None
     if iteration.shape != np.shape(template.iteration) or not bool(np.all(np.asarray(iteration) == step)):
-        raise CheckpointError(f"checkpoint {step} in {directory!r} holds iteration {np.asarray(iteration).tolist()}, "
-                              f"the run needs shape {np.shape(template.iteration)}")
+        raise CheckpointMismatch(f"checkpoint {step} in {directory!r} holds iteration "
+                                 f"{np.asarray(iteration).tolist()}, the run needs shape {np.shape(template.iteration)}")
     state = LearnerState(strategy=jax.tree_util.tree_unflatten(treedef, leaves), key=key, iteration=iteration)
     return step, state, metrics
 
@@ -286,7 +318,7 @@ def run_loop(iteration_jit, state: LearnerState, hp: HyperParams, num_iterations
     if resume:
         if checkpoint_dir is None:
             raise CheckpointError("--resume needs a checkpoint folder")
-        start, state, old = load_checkpoint(checkpoint_dir, state)
+        start, state, old = load_checkpoint(checkpoint_dir, state, log=log)
         if place is not None:
             state = place(state)
         for k, v in old.items():

@@ -185,3 +185,43 @@ def test_other_errors_are_one_line(tmp_path, capsys):
     bad_cfg.write_text('{"phase_b": {"samples": "many"}}')
     assert cli.main(["learn", "--out", str(tmp_path / "r"), "--config", str(bad_cfg)]) == 2
     assert "phase_b.samples must be a whole number" in capsys.readouterr().err
+
+
+def test_a_run_is_extended_by_asking_for_more_iterations_on_resume(learned, tmp_path, capsys):
+    """Phase (b) 2 -> 3 iterations on --resume continues from its last checkpoint and ends bit for bit where a run
+    started with 3 does; more phase (a) iterations after phase (b) are refused."""
+    longer = [a if a != "2" or TINY[i - 1] != "--phase-b.iterations" else "3" for i, a in enumerate(TINY)]
+    assert longer != TINY
+    ext = tmp_path / "extended"
+    shutil.copytree(learned, ext)
+    assert cli.main(["learn", "--out", str(ext), "--checkpoint-every", "1", "--resume"] + longer) == 0
+    printed = capsys.readouterr().out
+    assert "extending the run: phase_b.iterations 3" in printed and "resumed from iteration 2" in printed
+    fresh = tmp_path / "fresh"
+    assert cli.main(["learn", "--out", str(fresh), "--checkpoint-every", "1"] + longer) == 0
+    a, b = np.load(fresh / "phase_b" / "policy.npz"), np.load(ext / "phase_b" / "policy.npz")
+    for k in a.files:
+        if "." in k:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    assert json.loads((ext / "eval.json").read_text())["rows"] == json.loads((fresh / "eval.json").read_text())["rows"]
+    assert config_lib.load(str(ext / "config.json")).phase_b.iterations == 3
+    more_a = [a if a != "2" or longer[i - 1] != "--phase-a.iterations" else "3" for i, a in enumerate(longer)]
+    assert cli.main(["learn", "--out", str(ext), "--resume"] + more_a) == 2
+    assert "after phase (b) started" in capsys.readouterr().err
+
+
+def test_resume_before_the_first_checkpoint_starts_the_phase_again(learned, tmp_path, capsys):
+    """Killed during phase (b)'s first checkpoint write (its folder empty): --resume runs phase (b) from 0."""
+    out = tmp_path / "early"
+    shutil.copytree(learned, out)
+    shutil.rmtree(out / "phase_b" / "checkpoints")
+    (out / "phase_b" / "checkpoints").mkdir()
+    os.remove(out / "phase_b" / "policy.npz")
+    status = json.loads((out / "status.json").read_text())
+    (out / "status.json").write_text(json.dumps(status | dict(state="running", finished_phases=["a"])))
+    assert cli.main(["learn", "--out", str(out), "--checkpoint-every", "1", "--resume"] + TINY) == 0
+    assert "no checkpoint was written yet" in capsys.readouterr().out
+    a, b = np.load(learned / "phase_b" / "policy.npz"), np.load(out / "phase_b" / "policy.npz")
+    for k in a.files:
+        if "." in k:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)

@@ -222,11 +222,25 @@ def test_resume_matches_an_uninterrupted_run_bit_for_bit_and_checkpoint_errors(n
                                jax.random.key(0))
     with pytest.raises(train.CheckpointError, match="does not fit"):
         train.load_checkpoint(ck, other)
+    # a newest checkpoint cut off mid-write: resume falls back to the older one, says so, ends the same
+    for root, _, files in os.walk(os.path.join(ck, "4")):
+        for f in files:
+            path = os.path.join(root, f)
+            with open(path, "r+b") as fh:
+                fh.truncate(os.path.getsize(path) // 2)
+    said = []
+    again, _ = train.run_loop(step, state0, hp, 4, rollouts_per_iteration=8, checkpoint_dir=ck, checkpoint_every=0,
+                              resume=True, log=said.append)
+    chex.assert_trees_all_equal(again.strategy, full.strategy)
+    warning = [m for m in said if m.startswith("warning")]
+    assert len(warning) == 1 and "checkpoint 4" in warning[0] and "newest intact checkpoint, 2" in warning[0], said
+    assert len(warning[0]) < 800  # named, not a TensorStore dump
+    assert any("resumed from iteration 2" in m for m in said)
     for root, _, files in os.walk(ck):  # corrupt every stored file
         for f in files:
             with open(os.path.join(root, f), "wb") as fh:
                 fh.write(b"\x00garbage")
-    with pytest.raises(train.CheckpointError):
+    with pytest.raises(train.CheckpointError, match="no checkpoint .* can be restored: checkpoint 4 .*; checkpoint 2"):
         train.load_checkpoint(ck, state0)
 
 
