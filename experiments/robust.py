@@ -330,7 +330,9 @@ def _c_success(job):
     env, model, ref = cache[path]
     rec = ref_lib.coupled_rollout(env, ref, qpos, qvel, horizon, sub, osc.OSCGains(), model=model, full=True)
     sig = env_lib.task_signals(env, *(np.asarray(rec[k], np.float32) for k in ("cup_pos", "cup_rot", "ball_pos",
-                                                                             "ball_vel")))
+                                                                             "ball_vel")),
+                               target_pos=np.asarray(rec["target_pos"], np.float32),
+                               torque=np.asarray(rec["torque"], np.float32))
     return bool(sig.success)
 
 

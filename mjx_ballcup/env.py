@@ -26,6 +26,13 @@ from mjx_ballcup.physics import mjx as mjx_physics
 from mjx_ballcup.types import Arm, ArmKinematics, EffectorTarget, Policy, Task
 
 NUM_ARM_DOFS = 7
+# an absurd rollout (flagged, weight 0 in learning, like a diverged one): the commanded cup position farther than
+# MAX_TARGET_DISTANCE from the shoulder, or some joint torque at its limit in more than MAX_SATURATED_SHARE of the
+# control steps. Measured here: the cup reaches at most 0.68 m from the shoulder; tuned and learned couplings at 5x
+# the paper's noise command up to 1.5 m and saturate up to 73 % of an episode on their worst starts (64 starts);
+# a policy with w x 10 saturates 97 % and commands 7 m, w x 1e4 saturates 100 % and commands 6 km.
+MAX_TARGET_DISTANCE = 3.0  # m from the shoulder, > 4 x the arm's reach
+MAX_SATURATED_SHARE = 0.9
 DEFAULT_XML = "ballcup.xml"
 
 from mjx_ballcup.paper import ALPHA, PAPER_POS_STD, PAPER_VEL_STD  # noqa: E402  (re-exported: the task's numbers)
@@ -102,6 +109,7 @@ class BallCup:
         self.ball_qpos = m.jnt_qposadr[m.body("ball").jntadr[0]]  # first of 7 (pos, quat)
         self.ball_dof = m.jnt_dofadr[m.body("ball").jntadr[0]]  # first of 6 (lin vel, ang vel)
         self.torque_limit = np.asarray(m.actuator_ctrlrange[:, 1], np.float32)
+        self.shoulder = np.asarray(m.body_pos[m.jnt_bodyid[0]], np.float32)  # the first joint's body, world
         self.joint_range = np.asarray(m.jnt_range[:NUM_ARM_DOFS], np.float32)
         self.timestep = float(m.opt.timestep)
 
@@ -222,7 +230,8 @@ class TaskSignals(NamedTuple):
     log_ret: jax.Array  # () log of ret computed without underflow (-inf when ret is exactly 0)
     log_rewards: jax.Array  # (T,) log(r_t / T) without underflow (-inf where r_t = 0): sums to log_ret
     success: jax.Array  # () bool, the ball ends inside the cup (False for a diverged rollout)
-    diverged: jax.Array  # () bool, non-finite state, absurd speed, or the ball centre inside a wall
+    diverged: jax.Array  # () bool, non-finite state, absurd speed, the ball centre inside a wall, or absurd
+    absurd: jax.Array  # () bool, targets beyond MAX_TARGET_DISTANCE or torques saturated beyond MAX_SATURATED_SHARE
 
 
 def ball_in_cup_frame(cup_pos: jax.Array, cup_rot: jax.Array, ball_pos: jax.Array) -> jax.Array:
@@ -230,7 +239,8 @@ def ball_in_cup_frame(cup_pos: jax.Array, cup_rot: jax.Array, ball_pos: jax.Arra
     return jnp.einsum("...ji,...j->...i", cup_rot, ball_pos - cup_pos)
 
 
-def task_signals(env: BallCup, cup_pos, cup_rot, ball_pos, ball_vel, alpha=ALPHA) -> TaskSignals:
+def task_signals(env: BallCup, cup_pos, cup_rot, ball_pos, ball_vel, alpha=ALPHA, target_pos=None,
+                 torque=None) -> TaskSignals:
     """Reward, return, success and divergence of one rollout; NaN-safe.
 
     Args:
@@ -238,6 +248,8 @@ def task_signals(env: BallCup, cup_pos, cup_rot, ball_pos, ball_vel, alpha=ALPHA
       cup_rot: (T, 3, 3) cup frame rotation (columns = cup axes in world).
       ball_pos, ball_vel: (T, 3) ball centre position and velocity, world.
       alpha: reward sharpness (1/m^2).
+      target_pos, torque: optional (T, 3) commanded cup positions and (T, 7) applied torques: with them an
+        absurd rollout (see MAX_TARGET_DISTANCE, MAX_SATURATED_SHARE) is flagged and counts as diverged.
     """
     g = env.geometry
     finite = (jnp.all(jnp.isfinite(cup_pos)) & jnp.all(jnp.isfinite(cup_rot))
@@ -256,7 +268,14 @@ def task_signals(env: BallCup, cup_pos, cup_rot, ball_pos, ball_vel, alpha=ALPHA
     in_wall = (radial > g.cup_inner_radius) & (radial < g.cup_inner_radius + g.cup_wall_thickness) & (
         local[:, 2] > 0) & (height < 0)
     too_fast = jnp.any(jnp.linalg.norm(ball_vel, axis=-1) > 50.0)
-    diverged = (~finite) | jnp.any(in_wall) | too_fast
+    absurd = jnp.zeros((), bool)
+    if target_pos is not None:
+        reach = jnp.linalg.norm(jnp.nan_to_num(target_pos, nan=jnp.inf) - env.shoulder, axis=-1)
+        absurd = absurd | jnp.any(reach > MAX_TARGET_DISTANCE)
+    if torque is not None:
+        at_limit = jnp.any(jnp.abs(jnp.nan_to_num(torque)) >= 0.999 * env.torque_limit, axis=-1)
+        absurd = absurd | (jnp.mean(at_limit) > MAX_SATURATED_SHARE)
+    diverged = (~finite) | jnp.any(in_wall) | too_fast | absurd
     final = local[-1]
     inside = (final[2] > 0) & (final[2] < g.cup_depth) & (jnp.linalg.norm(final[:2]) < g.cup_inner_radius)
     rewards = jnp.where(diverged, 0.0, rewards)
@@ -266,7 +285,7 @@ def task_signals(env: BallCup, cup_pos, cup_rot, ball_pos, ball_vel, alpha=ALPHA
     log_ret = jax.nn.logsumexp(log_r)
     log_ret = jnp.where(jnp.any(crossed) & ~diverged, log_ret, -jnp.inf)
     return TaskSignals(rewards=rewards, ret=ret, log_ret=log_ret, log_rewards=log_r, success=inside & ~diverged,
-                       diverged=diverged)
+                       diverged=diverged, absurd=absurd)
 
 
 # ------------------------------------------------------------------------------ what the rollout engine sees
@@ -319,7 +338,8 @@ def make_task(env: BallCup, *, record_qpos: bool = False) -> Task:
 
 def signals(env: BallCup, traj: Trajectory, alpha=ALPHA) -> TaskSignals:
     """Task signals of one trajectory (vmap for a batch)."""
-    return task_signals(env, traj.cup_pos, traj.cup_rot, traj.ball_pos, traj.ball_vel, alpha)
+    return task_signals(env, traj.cup_pos, traj.cup_rot, traj.ball_pos, traj.ball_vel, alpha, traj.target_pos,
+                        traj.torque)
 
 
 def hold_policy(env: BallCup):

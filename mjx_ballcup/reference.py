@@ -130,7 +130,8 @@ def coupled_rollout(env, primitive: CoupledPrimitiveNP, qpos, qvel, horizon, sub
     """One closed-loop rollout of the coupled primitive. Returns cup and ball positions (T, 3).
 
     ``model``: another C model of the same task (e.g. with a converged solver); ``full``: return a dict with also
-    the cup's rotation (T, 3, 3) and the ball's velocity (T, 3) (what the task's success needs).
+    the cup's rotation (T, 3, 3), the ball's velocity (T, 3), the commanded cup position (T, 3) and the applied
+    torques (T, nu) (what the task's success and its absurd-rollout flag need).
     """
     m = env.mj_model if model is None else model
     d = mujoco.MjData(m)
@@ -139,6 +140,7 @@ def coupled_rollout(env, primitive: CoupledPrimitiveNP, qpos, qvel, horizon, sub
     primitive.reset()
     cup, ball = np.zeros((horizon, 3)), np.zeros((horizon, 3))
     cup_rot, ball_vel = np.zeros((horizon, 3, 3)), np.zeros((horizon, 3))
+    target_pos, torque = np.zeros((horizon, 3)), np.zeros((horizon, m.nu))
     jp = np.zeros((3, m.nv))
     b = env.ball_dof
     for k in range(horizon):
@@ -151,9 +153,11 @@ def coupled_rollout(env, primitive: CoupledPrimitiveNP, qpos, qvel, horizon, sub
         cup_vel = jp[:, :7] @ d.qvel[:7]
         target = primitive.step(ball[k] - cup[k], d.qvel[b : b + 3] - cup_vel)
         d.ctrl[:] = osc_numpy(env, m, d, *target, gains)
+        target_pos[k], torque[k] = target[0], d.ctrl
         mujoco.mj_step2(m, d)
         for _ in range(substeps - 1):
             mujoco.mj_step(m, d)
     if full:
-        return dict(cup_pos=cup, cup_rot=cup_rot, ball_pos=ball, ball_vel=ball_vel)
+        return dict(cup_pos=cup, cup_rot=cup_rot, ball_pos=ball, ball_vel=ball_vel, target_pos=target_pos,
+                    torque=torque)
     return cup, ball

@@ -70,13 +70,20 @@ class LearnerState(NamedTuple):
     iteration: jax.Array  # () int32, iterations done
 
 
+def _count(sig, field: str) -> jax.Array:
+    """How many rollouts carry a flag (0 for a task whose signals lack it)."""
+    flag = getattr(sig, field, None)
+    return jnp.zeros((), jnp.int32) if flag is None else jnp.sum(flag)
+
+
 class IterationMetrics(NamedTuple):
     mean_return: jax.Array  # () mean return of this iteration's exploration rollouts
     max_return: jax.Array  # ()
     success_rate: jax.Array  # () of the exploration rollouts
     mean_policy_return: jax.Array  # () the strategy's mean on its starts
     mean_policy_success: jax.Array  # () its success rate
-    diverged: jax.Array  # () number of diverged rollouts
+    diverged: jax.Array  # () number of diverged rollouts (absurd ones included)
+    absurd: jax.Array  # () number of absurd rollouts (targets out of reach or torques saturated; env.TaskSignals)
     strategy: Any  # the strategy's metrics NamedTuple (e.g. PowerMetrics)
 
 
@@ -146,7 +153,8 @@ def make_iteration(problem: Problem, sizes: IterationSizes, strategy: Strategy, 
         metrics = IterationMetrics(
             mean_return=sig.ret.mean(), max_return=sig.ret.max(), success_rate=sig.success.mean(),
             mean_policy_return=mean_sig.ret.mean(), mean_policy_success=mean_sig.success.mean(),
-            diverged=jnp.sum(sig.diverged) + jnp.sum(mean_sig.diverged), strategy=sm)
+            diverged=jnp.sum(sig.diverged) + jnp.sum(mean_sig.diverged),
+            absurd=_count(sig, "absurd") + _count(mean_sig, "absurd"), strategy=sm)
         new_state = LearnerState(strategy=new_sstate, key=state.key, iteration=state.iteration + 1)
         if sharding is not None:  # the learner state stays replicated, so the step's signature is stable
             rep = jax.sharding.NamedSharding(sharding.mesh, jax.sharding.PartitionSpec())

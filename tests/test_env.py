@@ -211,3 +211,27 @@ def test_diverged_rollouts_are_flagged(env):
     g = env.geometry
     wall = env_lib.task_signals(env, *_scripted(env, np.full(5, 0.04), offset=(g.cup_inner_radius + 0.003, 0)))
     assert bool(wall.diverged)
+
+
+def test_absurd_rollouts_are_flagged_and_count_as_diverged(env):
+    """Targets beyond MAX_TARGET_DISTANCE from the shoulder, or a torque at its limit in more than
+    MAX_SATURATED_SHARE of the steps, on a scripted catch that succeeds otherwise."""
+    cup, rot, ball, vel = _scripted(env, np.r_[np.linspace(-0.2, 0.2, 10), np.linspace(0.2, 0.03, 10)])
+    t = cup.shape[0]
+    near = jnp.asarray(env.shoulder) + jnp.array([0.5, 0.0, 0.0])
+    targets = jnp.tile(near, (t, 1))
+    lim = jnp.asarray(env.torque_limit)
+    calm = jnp.zeros((t, 7))
+    ok = env_lib.task_signals(env, cup, rot, ball, vel, target_pos=targets, torque=calm)
+    assert bool(ok.success) and not bool(ok.absurd) and not bool(ok.diverged)
+    far = targets.at[3].set(jnp.asarray(env.shoulder) + jnp.array([0.0, env_lib.MAX_TARGET_DISTANCE + 0.01, 0.0]))
+    bad = env_lib.task_signals(env, cup, rot, ball, vel, target_pos=far, torque=calm)
+    assert bool(bad.absurd) and bool(bad.diverged) and not bool(bad.success) and float(bad.ret) == 0.0
+    assert float(bad.log_ret) == -np.inf  # weight 0 in learning
+    n_sat = int(np.ceil(env_lib.MAX_SATURATED_SHARE * t))  # strictly more than the share: flagged
+    for n, flagged in ((n_sat if n_sat / t > env_lib.MAX_SATURATED_SHARE else n_sat + 1, True), (n_sat - 1, False)):
+        tau = calm.at[:n, 2].set(-lim[2])
+        sig = env_lib.task_signals(env, cup, rot, ball, vel, target_pos=targets, torque=tau)
+        assert bool(sig.absurd) == flagged and bool(sig.success) != flagged, (n, t)
+    nan_target = env_lib.task_signals(env, cup, rot, ball, vel, target_pos=targets.at[0, 0].set(jnp.nan), torque=calm)
+    assert bool(nan_target.absurd)
