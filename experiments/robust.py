@@ -14,7 +14,9 @@ hand-tuned one does, and beyond. This script measures it against a baseline tune
             Wilson intervals; the median seed's policy is shipped as policy_learned.npz
   creplay   the tuned PD and the shipped learned policy replayed in C MuJoCo with a converged solver (float64)
             on --creplay-num of the same test starts per level, against MJX on the same starts
-  report    report.md, robustness.png, learning_curves.png from the files above
+  long      the final recipe continued to --long-points iterations (20,160 trials at 84) for --long-seeds seeds, one
+            run extended on resume, the policy at each point evaluated on validation starts (learning curves)
+  report    report.md, robustness.png, learning_curves.png, long_curves.png from the files above
 
 Every learning program is a run folder under --out (config.json, meta.json, status.json, phase_b/metrics.csv with
 measured seconds per iteration, policies); a rerun skips finished programs and stages whose output exists.
@@ -81,8 +83,8 @@ ABLATION = [
 
 
 def final_recipe() -> dict:
-    """The main job's phase (b) (mjx_ballcup.config.robust_phase_b, chosen on validation: DEV with the larger
-    coupling exploration, 20 iterations) as a recipe."""
+    """The main job's phase (b) (mjx_ballcup.config.robust_phase_b, chosen on validation: the first final recipe
+    with 60 samples x 4 starts per iteration, the ablation's first_final_starts_4) as a recipe."""
     from mjx_ballcup import config as config_lib
 
     ph = config_lib.robust_phase_b()
@@ -93,7 +95,7 @@ def final_recipe() -> dict:
                       common_starts=ph.common_starts)
 
 
-STAGES = ("pd", "ablation", "final", "test", "creplay", "report")
+STAGES = ("pd", "ablation", "final", "test", "creplay", "long", "report")
 
 
 def _positive(text):
@@ -125,6 +127,9 @@ def parse(argv):
     p.add_argument("--test-levels", type=float, nargs="+", default=[0.0, 1.0, 2.0, 3.0, 4.0, 5.0])
     p.add_argument("--creplay-num", type=_positive, default=1000, help="C MuJoCo replay: test starts per level")
     p.add_argument("--creplay-levels", type=float, nargs="+", default=[3.0, 4.0, 5.0])
+    p.add_argument("--long-seeds", type=_positive, default=3, help="seeds of the long learning curves")
+    p.add_argument("--long-points", type=_positive, nargs="+", default=[5, 10, 20, 40, 84],
+                   help="iterations at which the long runs are evaluated (84 x 240 = 20,160 trials)")
     p.add_argument("--quick", action="store_true", help="tiny sizes (smoke test)")
     args = p.parse_args(argv)
     if args.quick:
@@ -133,6 +138,7 @@ def parse(argv):
         args.ablation = ["base", "start_zero"] if args.ablation is None else args.ablation
         args.dev_num, args.dev_levels, args.test_num, args.test_levels = 4, [3.0], 4, [0.0, 3.0]
         args.creplay_num, args.creplay_levels = 2, [3.0]
+        args.long_seeds, args.long_points = 1, [1, 2]
     return args
 
 
@@ -300,6 +306,37 @@ def main(argv=None):
         rows = creplay(env, args, {"tuned_pd": os.path.join(out, "policy_tuned_pd.npz"),
                                    "learned": os.path.join(out, "policy_learned.npz")}, base_cfg, say)
         experiment.write_json(creplay_path, rows)
+
+    # ----------------------------------------------------------------------------- long learning curves
+    long_path = os.path.join(out, "long.json")
+    if "long" in args.stages:
+        done = experiment.read_json(long_path, {}) or {}
+        c, w0 = start_weights(FINAL)
+        points = sorted(set(args.long_points))
+        for s in range(args.long_seeds):
+            folder = os.path.join(out, "long", f"seed{s}")
+            for n_it in points:
+                tag = f"seed{s}@{n_it}"
+                if tag in done:
+                    continue
+                cfg = dataclasses.replace(recipe_config(base_cfg, FINAL, 1, n_it), seed=s)
+                ck = os.path.join(folder, "phase_b", "checkpoints")
+                with experiment.folder_lock(folder):
+                    config_lib.save(cfg, os.path.join(folder, "config.json"))
+                    experiment.write_meta(folder, recipe=FINAL, points=points)
+                    experiment.set_status(folder, "running", iterations=n_it)
+                    res = experiment.run_phase("b", folder, cfg, cfg.phase_b, env, c, w0, prim,
+                                               checkpoint_every=points[-1], resume=os.path.isdir(ck),
+                                               log=lambda m, s=s: say(f"long seed {s}: {m}"))
+                    experiment.save_policy(os.path.join(folder, f"policy_it{n_it}.npz"), c, res.params,
+                                           dict(coupling="learned", recipe=FINAL, iterations=n_it, seed=s))
+                    experiment.set_status(folder, "finished", iterations=n_it)
+                rows = success(c, [res.params], args.dev_levels, args.dev_num, VALIDATION_SEED)
+                done[tag] = dict(seed=s, iterations=n_it, trials=res.info.get("trials"),
+                                 validation={f"{r['noise_scale']:g}": r["success_rate"] for r in rows})
+                experiment.write_json(long_path, done)
+                say(f"long seed {s}, {n_it} iterations ({done[tag]['trials']} trials): validation " + ", ".join(
+                    f"{k}x {100 * v:.1f} %" for k, v in done[tag]["validation"].items()))
 
     if "report" in args.stages:
         report(out, args)
@@ -496,6 +533,44 @@ def report(out, args):
         if missing:
             lines += ["", f"Not run: {', '.join(missing)}."]
         lines.append("")
+    long = read("long.json")
+    if long:
+        pts = sorted({v["iterations"] for v in long.values()})
+        lv = sorted({k for v in long.values() for k in v["validation"]}, key=float)
+        pdv = (abl or {}).get("_baselines", {}).get("pd", {})
+        lines += ["## Long runs: the final recipe continued (validation starts, seed 1000003)", "",
+                  f"{args.dev_num} validation starts per level; each cell the median of the seeds (min, max); one run "
+                  "per seed, extended on resume, evaluated at each point.", "",
+                  "| iterations | trials/seed | seeds | " + " | ".join(f"{float(x):g}x" for x in lv) + " |",
+                  "|---|---|---|" + "---|" * len(lv)]
+        if pdv:
+            lines.append("| tuned PD | 0 | - | " + " | ".join(
+                f"{100 * pdv[f'{float(x):.1f}']['median']:.1f}" if f"{float(x):.1f}" in pdv else "-" for x in lv) + " |")
+        curves = {}
+        for n_it in pts:
+            got = [v for v in long.values() if v["iterations"] == n_it]
+            cells = []
+            for x in lv:
+                vals = [100 * g["validation"][x] for g in got]
+                curves.setdefault(x, []).append((got[0]["trials"], np.median(vals), min(vals), max(vals)))
+                cells.append(f"{np.median(vals):.1f} ({min(vals):.1f}, {max(vals):.1f})")
+            lines.append(f"| {n_it} | {got[0]['trials']} | {len(got)} | " + " | ".join(cells) + " |")
+        lines.append("")
+        fig, ax = plt.subplots(figsize=(6, 4))
+        for i, (x, c) in enumerate(curves.items()):
+            t_, med, lo, hi = map(np.asarray, zip(*c))
+            ax.plot(t_, med, "o-", color=f"C{i}", label=f"learned at {float(x):g}x (median of seeds)")
+            ax.fill_between(t_, lo, hi, color=f"C{i}", alpha=0.15)
+            if f"{float(x):.1f}" in pdv:
+                ax.axhline(100 * pdv[f"{float(x):.1f}"]["median"], color=f"C{i}", ls="--", lw=1,
+                           label=f"tuned PD at {float(x):g}x")
+        ax.set_xscale("log")
+        ax.set_xlabel("trials per seed")
+        ax.set_ylabel("success on validation starts (%)")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(os.path.join(out, "long_curves.png"), dpi=120)
+        plt.close(fig)
     if crep:
         lines += ["## C MuJoCo replay, converged solver (100 Newton iterations, tolerance 1e-12, float64)", "",
                   "| policy | noise | n | C MuJoCo | MJX | same outcome |", "|---|---|---|---|---|---|"]

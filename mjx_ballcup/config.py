@@ -144,8 +144,10 @@ TUNED_PD = dict(hand_kp=(194.1826171875, 352.82373046875, 32.778968811035156), h
 
 def robust_phase_b() -> PhaseConfig:
     """Phase (b) of the main job: from the tuned PD, the coupling only (w frozen), at 4x the training noise, the
-    coupling's exploration std ~30 % of the tuned gains (chosen on validation starts, docs/robustness.md)."""
-    return PhaseConfig(iterations=20, samples=15, conditions=16, noise_scale=4.0,
+    coupling's exploration std ~30 % of the tuned gains, 60 samples x 4 starts per iteration (the update over the
+    best 10 of 60: a stronger selection than of 15 x 16 at the same trials), chosen on validation starts
+    (docs/robustness.md)."""
+    return PhaseConfig(iterations=20, samples=60, conditions=4, noise_scale=4.0,
                        strategy=power.Config(sigma=(0.0, 300.0, 15.0), reuse_history=False))
 
 
