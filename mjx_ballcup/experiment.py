@@ -522,6 +522,8 @@ def run_phase(name: str, out: str, cfg: config_lib.Config, phase: config_lib.Pha
     if resume:
         try:
             _, _, hist = train.load_checkpoint(os.path.join(folder, "checkpoints"), state, log=None)
+        except train.NoIntactCheckpoint as exc:  # every checkpoint damaged: start again (the same numbers)
+            log(f"warning: {exc}; phase ({name}) starts again from iteration 0")
         except train.NoCheckpoint:  # stopped before its first checkpoint: the phase starts again, same numbers
             log(f"phase ({name}): no checkpoint was written yet; it starts from iteration 0")
     if hist is not None:

@@ -210,6 +210,10 @@ class NoCheckpoint(CheckpointError):
     """No checkpoint was written yet (a run stopped before its first one, or during that first write)."""
 
 
+class NoIntactCheckpoint(NoCheckpoint):
+    """Checkpoints were written, but none can be restored."""
+
+
 class CheckpointMismatch(CheckpointError):
     """A readable checkpoint of another run (other shapes or fields): an older one will not fit either."""
 
@@ -272,8 +276,8 @@ def load_checkpoint(directory: str, template: LearnerState, log: Callable[[str],
     finally:
         mgr.close()
     if len(failed) == 1:
-        raise CheckpointError(f"{failed[0].replace(' (', ' is corrupt or unreadable (', 1)} in {directory!r}")
-    raise CheckpointError(f"no checkpoint in {directory!r} can be restored: {'; '.join(failed)}")
+        raise NoIntactCheckpoint(f"{failed[0].replace(' (', ' is corrupt or unreadable (', 1)} in {directory!r}")
+    raise NoIntactCheckpoint(f"no checkpoint in {directory!r} can be restored: {'; '.join(failed)}")
 
 
 def _from_raw(raw, step: int, directory: str, template: LearnerState):

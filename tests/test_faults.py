@@ -112,3 +112,43 @@ def test_truncated_or_random_policy_and_demonstration_files_are_one_line(tmp_pat
     err = capsys.readouterr().err
     assert "not a readable demonstration file" in err and demo in err and err.count("\n") == 1, err
     assert "Traceback" not in err
+
+
+TINY_RUN = ["--seeds", "1", "--phase-a.iterations", "2", "--phase-b.iterations", "2", "--phase-b.samples", "2",
+            "--phase-b.conditions", "2", "--evaluation.num", "4", "--evaluation.noise-scales", "1"]
+
+
+def _cli(*args, devices):
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    return subprocess.run([sys.executable, "-m", "mjx_ballcup", *args, "--host-devices", str(devices)], env=env,
+                          capture_output=True, text=True, timeout=900)
+
+
+@pytest.mark.slow
+def test_resume_on_another_device_count_and_kill_9_mid_run(tmp_path):
+    """A run on 2 host devices, killed by SIGKILL in phase (b), resumed on 1 device: it continues from the newest
+    checkpoint (host arrays, no device layout) and ends within float32 rounding of the uninterrupted run."""
+    import numpy as np
+
+    full = tmp_path / "full"
+    r = _cli("learn", "--out", str(full), "--checkpoint-every", "1", *TINY_RUN, devices=2)
+    assert r.returncode == 0, r.stderr[-2000:]
+    cut = tmp_path / "cut"
+    p = subprocess.Popen([sys.executable, "-m", "mjx_ballcup", "learn", "--out", str(cut), "--checkpoint-every", "1",
+                          *TINY_RUN, "--host-devices", "2"], stdout=subprocess.PIPE, text=True,
+                         env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    in_b = False
+    for line in p.stdout:  # kill -9 right after phase (b)'s first iteration: during or after its checkpoint write
+        in_b = in_b or line.startswith("phase (b):")
+        if in_b and "iter    1/2" in line:
+            break
+    os.kill(p.pid, signal.SIGKILL)
+    p.wait()
+    assert not (cut / "eval.json").exists()
+    r = _cli("learn", "--out", str(cut), "--checkpoint-every", "1", "--resume", *TINY_RUN, devices=1)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "resumed from iteration" in r.stdout or "finished earlier" in r.stdout
+    a, b = np.load(full / "phase_b" / "policy.npz"), np.load(cut / "phase_b" / "policy.npz")
+    for k in a.files:
+        if "." in k:
+            np.testing.assert_allclose(a[k], b[k], rtol=1e-4, atol=1e-4, err_msg=k)

@@ -1,5 +1,7 @@
 """PoWER on hand-made numbers and toy problems."""
 
+import functools
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -267,9 +269,10 @@ def test_sigma_decay_settles_closer_on_a_noisy_quadratic():
     cfg = power.PowerConfig(num_dims=5, num_samples=8, buffer_size=8, reuse_history=False)
     target = jnp.array([0.5, -1.0, 2.0, 0.0, 1.5])
 
-    def final_error(decay, seed):
-        params = power.PowerParams(sigma=jnp.full(5, 0.5), sigma_floor=jnp.float32(0.05),
-                                   sigma_decay=jnp.float32(decay))
+    @jax.jit
+    @functools.partial(jax.vmap, in_axes=(None, 0))
+    def final_error(decay, key):
+        params = power.PowerParams(sigma=jnp.full(5, 0.5), sigma_floor=jnp.float32(0.05), sigma_decay=decay)
 
         def iteration(state, key):
             k1, k2 = jax.random.split(key)
@@ -277,10 +280,10 @@ def test_sigma_decay_settles_closer_on_a_noisy_quadratic():
             noisy = -jnp.sum((samples - target) ** 2, axis=1) + 2.0 * jax.random.normal(k2, (8,))
             return power.tell(cfg, state, samples, noisy, params=params)
 
-        state, _ = jax.lax.scan(iteration, power.init(cfg, jnp.zeros(5)),
-                                jax.random.split(jax.random.key(seed), 300))
-        return float(jnp.linalg.norm(state.mean - target))
+        state, _ = jax.lax.scan(iteration, power.init(cfg, jnp.zeros(5)), jax.random.split(key, 300))
+        return jnp.linalg.norm(state.mean - target)
 
-    fixed = np.median([final_error(1.0, s) for s in range(6)])
-    decayed = np.median([final_error(0.98, s) for s in range(6)])
+    keys = jnp.stack([jax.random.key(s) for s in range(6)])
+    fixed = float(jnp.median(final_error(jnp.float32(1.0), keys)))
+    decayed = float(jnp.median(final_error(jnp.float32(0.98), keys)))
     assert decayed < 0.8 * fixed, (decayed, fixed)  # measured: 0.71 vs 1.11
