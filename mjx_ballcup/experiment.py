@@ -59,6 +59,18 @@ def _git_commit() -> str | None:
     return out.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
 
 
+def _cpu_model() -> str:
+    """The CPU's model name (platform.processor() is empty on Linux)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor()
+
+
 def meta(command: list[str] | None = None) -> dict:
     """Where and with what a result was made."""
     import mujoco
@@ -74,7 +86,7 @@ def meta(command: list[str] | None = None) -> dict:
         mjx_version = getattr(mjx_physics.mjx, "__version__", None)
     return dict(package="mjx_ballcup", version=mjx_ballcup.__version__, git_commit=_git_commit(),
                 jax=jax.__version__, mujoco=mujoco.__version__, mujoco_mjx=mjx_version,
-                python=platform.python_version(), machine=platform.machine(), processor=platform.processor(),
+                python=platform.python_version(), machine=platform.machine(), processor=_cpu_model(),
                 cpu_count=os.cpu_count(), devices=[str(d) for d in jax.devices()],
                 xla_flags=os.environ.get("XLA_FLAGS", ""),
                 date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
@@ -677,6 +689,11 @@ def _run_locked(cfg, out, phases, resume, checkpoint_every, log, command) -> Run
     done = set(status.get("finished_phases", []))
     if resume:
         _reopen_extended(out, cfg, done, log)
+        before = len((read_json(os.path.join(out, "meta.json"), {}) or {}).get("devices", []))
+        if before and before != len(jax.devices()):
+            log(f"resuming on {len(jax.devices())} host device(s), the run started on {before}: the checkpoints hold "
+                "no device layout, but the batch splits differently, so the numbers may differ from an uninterrupted "
+                "run in the last bits (float32 rounding)")
     config_lib.save(cfg, os.path.join(out, "config.json"))
     write_meta(out, command)
     set_status(out, "running", finished_phases=sorted(done))

@@ -147,7 +147,8 @@ def test_resume_on_another_device_count_and_kill_9_mid_run(tmp_path):
     assert not (cut / "eval.json").exists()
     r = _cli("learn", "--out", str(cut), "--checkpoint-every", "1", "--resume", *TINY_RUN, devices=1)
     assert r.returncode == 0, r.stderr[-2000:]
-    assert "resumed from iteration" in r.stdout or "finished earlier" in r.stdout
+    assert "resumed from iteration" in r.stdout or "no checkpoint was written yet" in r.stdout, r.stdout[-3000:]
+    assert "resuming on 1 host device(s), the run started on 2" in r.stdout
     a, b = np.load(full / "phase_b" / "policy.npz"), np.load(cut / "phase_b" / "policy.npz")
     for k in a.files:
         if "." in k:
