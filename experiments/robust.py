@@ -456,8 +456,9 @@ def report(out, args):
         lv1 = sorted({r["noise_scale"] for r in round1["learned"]})
         t1 = {float(k): v for k, v in round1["learned_table"].items()}
         pd1 = round1["baselines"]["tuned_pd"]
-        changed = {k: (v, test["recipe"].get(k)) for k, v in round1.get("recipe", {}).items()
-                   if test and test["recipe"].get(k) != v}
+        rec1 = round1.get("recipe") or (read(os.path.join(ROUND1, "final", "seed0", "meta.json")) or {}).get(
+            "recipe", {})  # the first round's test.json predates its recipe field
+        changed = {k: (v, test["recipe"].get(k)) for k, v in rec1.items() if test and test["recipe"].get(k) != v}
         lines += [f"## First final recipe, on its test starts (seed {round1['seed']}, {round1['num']} per level)", "",
                   f"From {ROUND1}/ (the first final recipe; these test starts have been seen since, so the recipe above "
                   "was chosen on validation starts and tested on a fresh seed). It differs from the recipe above in: "
