@@ -114,6 +114,8 @@ def test_evaluate_plot_and_config_file(learned, tmp_path, capsys):
     assert cfg.phase_b.samples == 2 and cfg.seeds == 2
 
 
+@pytest.mark.slow  # compiles a rollout program of its own (about 45 s here) that no other test shares: the long set
+@pytest.mark.xdist_group("rollout_cli")  # shares no program with the pipeline tests: free to run on the other worker
 def test_rollout_command_writes_its_run_folder(tmp_path, capsys):
     out = tmp_path / "run"
     assert cli.main(["rollout", "--out", str(out), "--batch", "2", "--horizon", "10", "--noise-scale", "2"]) == 0
@@ -132,7 +134,8 @@ def test_learn_help_shows_every_default(capsys):
     text = capsys.readouterr().out
     for path, (value, _) in config_lib.leaves(config_lib.default_config()).items():
         assert cli.flag_name(path) in text, path
-    assert "--phase-b.samples" in text and "default: 15" in text and "[cem]" in text
+    samples = config_lib.default_config().phase_b.samples
+    assert "--phase-b.samples" in text and f"default: {samples}" in text and "[cem]" in text
 
 
 @pytest.mark.parametrize("argv, message", [

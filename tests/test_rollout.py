@@ -87,6 +87,7 @@ def test_orientation_error_is_zero_when_aligned_and_signed(env):
     assert e[0] < 0 and abs(e[0] + np.sin(a)) < 1e-6 and abs(e[1]) < 1e-7 and abs(e[2]) < 1e-7
 
 
+@pytest.mark.slow  # its own sharded, chunked program (about 50 s to compile here); the long set runs it
 def test_sharded_and_chunked_batch_equals_the_plain_vmap(env, circle_batch):
     assert len(jax.devices()) >= 2  # conftest asks XLA for two host devices
     fn, radii, data, ro = circle_batch

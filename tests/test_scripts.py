@@ -147,6 +147,7 @@ def test_render_video_skips_cleanly_without_opengl(tmp_path):
     assert "none-such" in (tmp_path / "catch_skipped.txt").read_text()
 
 
+@pytest.mark.slow  # compiles every benchmark's programs (about 3.5 min on a 2-core AMD EPYC): the long set
 def test_benchmarks_run_all_quick(tmp_path):
     res = subprocess.run(
         [sys.executable, os.path.join(ROOT, "benchmarks/run_all.py"), "--out", str(tmp_path), "--quick"],

@@ -67,7 +67,13 @@ def test_robust_script_tiny_end_to_end_and_a_rerun_that_skips(tmp_path):
     crep = json.loads((out / "creplay.json").read_text())
     assert set(crep) == {"tuned_pd@3", "learned@3"} and all(r["n"] == 2 for r in crep.values())
     report = (out / "report.md").read_text()
-    assert "Tuned PD" in report and "Ablation" in report and "C MuJoCo" in report
+    assert "Tuned PD" in report and "Ablation" in report and "C MuJoCo" in report and "Long runs" in report
+    # the long stage: one run extended from 1 to 2 iterations on resume, evaluated at both points
+    long = json.loads((out / "long.json").read_text())
+    assert set(long) == {"seed0@1", "seed0@2"} and long["seed0@2"]["trials"] == 2 * long["seed0@1"]["trials"]
+    assert "long seed 0: resumed from iteration 1" in res.stdout
+    assert (out / "long/seed0/phase_b/metrics.csv").read_text().count("\n") == 3  # header + 2 iterations
+    assert (out / "long_curves.png").exists()
     # the shipped policies are evaluable by the CLI
     from mjx_ballcup import experiment as ex
 
