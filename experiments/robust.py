@@ -452,6 +452,19 @@ def report(out, args):
         rec = test.get("recipe", {})
         lines += ["Learning recipe (chosen on validation starts): " + ", ".join(f"{k} {v}" for k, v in rec.items())
                   + ".", ""]
+        fig, ax = plt.subplots(figsize=(6, 4))
+        for name, rows in test["baselines"].items():
+            ax.plot(levels, [100 * next(r for r in rows if r["noise_scale"] == lv)["success_rate"] for lv in levels],
+                    "o-", label=labels.get(name, name).replace("**", ""))
+        med, lo, hi = ([100 * t[lv][k] for lv in levels] for k in ("median", "min", "max"))
+        ax.plot(levels, med, "o-", color="k", label="learned (median of seeds)")
+        ax.fill_between(levels, lo, hi, color="k", alpha=0.15, label="learned (range of seeds)")
+        ax.set_xlabel("start noise (x the paper's training stds)")
+        ax.set_ylabel("success on test starts (%)")
+        ax.legend()
+        fig.tight_layout()
+        fig.savefig(os.path.join(out, "robustness.png"), dpi=120)
+        plt.close(fig)
     if round1:
         lv1 = sorted({r["noise_scale"] for r in round1["learned"]})
         t1 = {float(k): v for k, v in round1["learned_table"].items()}
@@ -469,19 +482,6 @@ def report(out, args):
                   f"| learned, first recipe: median of {len(t1[lv1[0]]['per_seed'])} seeds [min, max] | " + " | ".join(
                       f"{100 * t1[lv]['median']:.1f} [{100 * t1[lv]['min']:.1f}, {100 * t1[lv]['max']:.1f}]"
                       for lv in lv1) + " |", ""]
-        fig, ax = plt.subplots(figsize=(6, 4))
-        for name, rows in test["baselines"].items():
-            ax.plot(levels, [100 * next(r for r in rows if r["noise_scale"] == lv)["success_rate"] for lv in levels],
-                    "o-", label=labels.get(name, name).replace("**", ""))
-        med, lo, hi = ([100 * t[lv][k] for lv in levels] for k in ("median", "min", "max"))
-        ax.plot(levels, med, "o-", color="k", label="learned (median of seeds)")
-        ax.fill_between(levels, lo, hi, color="k", alpha=0.15, label="learned (range of seeds)")
-        ax.set_xlabel("start noise (x the paper's training stds)")
-        ax.set_ylabel("success on test starts (%)")
-        ax.legend()
-        fig.tight_layout()
-        fig.savefig(os.path.join(out, "robustness.png"), dpi=120)
-        plt.close(fig)
     curves = sorted(glob.glob(os.path.join(out, "final", "seed*", "phase_b", "metrics.csv")))
     if curves:
         import csv
