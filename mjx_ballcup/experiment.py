@@ -692,8 +692,9 @@ def _run_locked(cfg, out, phases, resume, checkpoint_every, log, command) -> Run
         before = len((read_json(os.path.join(out, "meta.json"), {}) or {}).get("devices", []))
         if before and before != len(jax.devices()):
             log(f"resuming on {len(jax.devices())} host device(s), the run started on {before}: the checkpoints hold "
-                "no device layout, but the batch splits differently, so the numbers may differ from an uninterrupted "
-                "run in the last bits (float32 rounding)")
+                "no device layout, but the batch splits differently: float32 rounding differs and grows through the "
+                "contacts, so the result may differ from an uninterrupted run (measured: about 1e-3 relative on the "
+                "weights after one resumed tiny iteration)")
     config_lib.save(cfg, os.path.join(out, "config.json"))
     write_meta(out, command)
     set_status(out, "running", finished_phases=sorted(done))
