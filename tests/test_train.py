@@ -128,7 +128,11 @@ def test_scan_equals_python_loop_and_seeds_are_a_vmap_also_sharded():
     np.testing.assert_allclose(np.asarray(sm.mean_return), np.asarray(pm.mean_return), rtol=1e-6)
 
 
-TOY_SETTINGS = {"power": dict(sigma=(0.3,)), "cem": dict(sigma=(0.3,), elite_fraction=0.25, std_add=0.05)}
+TOY_SETTINGS = {"power": dict(sigma=(0.3,)), "cem": dict(sigma=(0.3,), elite_fraction=0.25, std_add=0.05),
+                "cmaes": dict(sigma=(0.3,)), "snes": dict(sigma=(0.3,)), "pibb": dict(sigma=(0.3,)),
+                "reinforce": dict(sigma=(0.1,), learning_rate=0.5, optimizer="adam", utility="rank"),
+                "enac": dict(sigma=(0.1,), learning_rate=0.5, optimizer="adam", utility="rank", ridge=0.1),
+                "rwr": dict(sigma=(0.3,), beta=3.0, utility="rank", adapt_std=True)}
 
 
 @pytest.mark.parametrize("name", list(strategies.REGISTRY))
@@ -197,7 +201,9 @@ def test_a_strategy_added_without_touching_the_iteration():
         del strategies.REGISTRY["random_search"]
 
 
-@pytest.mark.parametrize("name", ["power", "cem"])
+# power and cem in the README's test command; every other registered strategy in the long set (-m slow)
+@pytest.mark.parametrize("name", [n if n in ("power", "cem") else pytest.param(n, marks=pytest.mark.slow)
+                                  for n in strategies.REGISTRY])
 def test_resume_matches_an_uninterrupted_run_bit_for_bit_and_checkpoint_errors(name, tmp_path):
     problem, _ = toy_problem()
     sizes = train.IterationSizes(num_samples=4, num_conditions=2)

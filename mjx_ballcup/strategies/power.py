@@ -285,3 +285,6 @@ def make(config: Config, num_dims: int, num_samples: int, *, group=None, log_bas
     return Strategy(name=Config.name, num_dims=num_dims, num_samples=num_samples, default_params=default_params,
                     init=init_fn, ask=ask_fn, tell=tell_fn, mean=lambda state: state.mean,
                     metrics_fields=PowerMetrics._fields)
+
+
+Params = PowerParams  # the traced numbers (a sweep over them is a vmap, and reuses the compiled program)
