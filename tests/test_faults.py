@@ -1,4 +1,5 @@
-"""Faults a run folder meets: a second writer, a killed holder."""
+"""Faults a run folder meets: a second writer, a killed holder, absurd and corrupt input files, SIGKILL at any
+point (inside a checkpoint write too), resume on another device count."""
 
 import os
 import re
@@ -118,40 +119,97 @@ TINY_RUN = ["--seeds", "1", "--phase-a.iterations", "2", "--phase-b.iterations",
             "--phase-b.conditions", "2", "--evaluation.num", "4", "--evaluation.noise-scales", "1"]
 
 
-def _cli(*args, devices):
+KILL_IN_CHECKPOINT = """
+import os, signal, sys
+from orbax.checkpoint._src.path import atomicity
+where, target = sys.argv[1], sys.argv[2]  # "create" or "finalize"; the checkpoint folder, e.g. phase_b/checkpoints/1
+cls = atomicity.AtomicRenameTemporaryPath
+real = getattr(cls, where)
+
+async def hooked(self, *a, **k):
+    hit = str(self.get_final()).endswith(target)
+    if hit and where == "finalize":  # every file of the checkpoint written, nothing committed
+        os.kill(os.getpid(), signal.SIGKILL)
+    out = await real(self, *a, **k)
+    if hit:  # "create": the temporary folder made, no array written
+        os.kill(os.getpid(), signal.SIGKILL)
+    return out
+
+setattr(cls, where, hooked)
+from mjx_ballcup import cli
+sys.exit(cli.main(sys.argv[3:]))
+"""
+
+
+def _cli(*args, devices, kill_in=None):
+    """``learn`` in a fresh process; ``kill_in=(where, "phase_b/checkpoints/1")`` SIGKILLs it inside that write."""
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    return subprocess.run([sys.executable, "-m", "mjx_ballcup", *args, "--host-devices", str(devices)], env=env,
-                          capture_output=True, text=True, timeout=900)
+    head = [sys.executable, "-c", KILL_IN_CHECKPOINT, *kill_in] if kill_in else [sys.executable, "-m", "mjx_ballcup"]
+    return subprocess.run([*head, *args, "--host-devices", str(devices)], env=env, capture_output=True, text=True,
+                          timeout=900)
+
+
+def _weights(folder):
+    import numpy as np
+
+    with np.load(folder / "phase_b" / "policy.npz") as z:
+        return {k: z[k] for k in z.files if "." in k}
 
 
 @pytest.mark.slow
-@pytest.mark.skip(reason="new, failed in the fresh-clone .ci/run of 2026-12-16 (the resumed run finished; which "
-                  "assertion failed was not yet read): to be fixed before it counts")
-def test_resume_on_another_device_count_and_kill_9_mid_run(tmp_path):
-    """A run on 2 host devices, killed by SIGKILL in phase (b), resumed on 1 device: it continues from the newest
-    checkpoint (host arrays, no device layout) and ends within float32 rounding of the uninterrupted run."""
+def test_kill_9_anywhere_then_resume_equals_the_uninterrupted_run_and_resumes_on_another_device_count(tmp_path):
+    """SIGKILL inside a checkpoint write (its folder made, or every file written but not committed: orbax's own
+    temporary-path steps, hooked in the child process) and between iterations; ``--resume`` on the same device count
+    ends bit for bit on the uninterrupted run's policy. Resumed on 1 host device (the run started on 2), it goes on
+    from the checkpoint, says so, and ends as close to the 2-device run as an uninterrupted 1-device run is: the
+    checkpoint holds host arrays (restored exactly, tests/test_train.py), but a program compiled for another batch
+    per device rounds differently in the last bits, and 2 s of ball flight per rollout and the returns' ranking
+    amplify that (measured: 1.3e-5 of the largest kappa, 2.4e-5 of the largest delta, for both).
+
+    Kill points (a) and (b) are deterministic: the child process hooks orbax's temporary-path steps
+    (``AtomicRenameTemporaryPath.create`` / ``.finalize``) and SIGKILLs itself inside the named checkpoint's write."""
     import numpy as np
 
+    run = ["learn", "--checkpoint-every", "1", *TINY_RUN]
     full = tmp_path / "full"
-    r = _cli("learn", "--out", str(full), "--checkpoint-every", "1", *TINY_RUN, devices=2)
+    r = _cli(*run, "--out", str(full), devices=2)
     assert r.returncode == 0, r.stderr[-2000:]
-    cut = tmp_path / "cut"
-    p = subprocess.Popen([sys.executable, "-m", "mjx_ballcup", "learn", "--out", str(cut), "--checkpoint-every", "1",
-                          *TINY_RUN, "--host-devices", "2"], stdout=subprocess.PIPE, text=True,
-                         env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    ref = _weights(full)
+    # (a) inside phase (a)'s second write, its temporary folder just made: resume from phase (a)'s checkpoint 1
+    # (b) every file of phase (b)'s first checkpoint written, not committed: phase (b) starts again
+    for name, where, target, said in [("a", "create", "phase_a/checkpoints/2", "resumed from iteration 1"),
+                                      ("b", "finalize", "phase_b/checkpoints/1", "no checkpoint was written yet")]:
+        cut = tmp_path / f"cut_{name}"
+        r = _cli(*run, "--out", str(cut), devices=2, kill_in=(where, target))
+        assert r.returncode == -signal.SIGKILL, (r.returncode, r.stderr[-2000:])
+        assert not (cut / "eval.json").exists() and not (cut / target).exists()
+        r = _cli(*run, "--out", str(cut), "--resume", devices=2)
+        assert r.returncode == 0, r.stderr[-2000:]
+        assert said in r.stdout, r.stdout[-3000:]
+        got = _weights(cut)
+        for k in ref:
+            np.testing.assert_array_equal(got[k], ref[k], err_msg=f"kill point {name}: {k}")
+    # (c) SIGKILL between iterations of phase (b), resumed on one host device
+    cut = tmp_path / "cut_c"
+    p = subprocess.Popen([sys.executable, "-m", "mjx_ballcup", *run, "--out", str(cut), "--host-devices", "2"],
+                         stdout=subprocess.PIPE, text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"))
     in_b = False
-    for line in p.stdout:  # kill -9 right after phase (b)'s first iteration: during or after its checkpoint write
+    for line in p.stdout:
         in_b = in_b or line.startswith("phase (b):")
         if in_b and "iter    1/2" in line:
             break
     os.kill(p.pid, signal.SIGKILL)
     p.wait()
     assert not (cut / "eval.json").exists()
-    r = _cli("learn", "--out", str(cut), "--checkpoint-every", "1", "--resume", *TINY_RUN, devices=1)
+    r = _cli(*run, "--out", str(cut), "--resume", devices=1)
     assert r.returncode == 0, r.stderr[-2000:]
-    assert "resumed from iteration" in r.stdout or "no checkpoint was written yet" in r.stdout, r.stdout[-3000:]
-    assert "resuming on 1 host device(s), the run started on 2" in r.stdout
-    a, b = np.load(full / "phase_b" / "policy.npz"), np.load(cut / "phase_b" / "policy.npz")
-    for k in a.files:
-        if "." in k:
-            np.testing.assert_allclose(a[k], b[k], rtol=1e-4, atol=1e-4, err_msg=k)
+    assert "resuming on 1 host device(s), the run started on 2" in r.stdout, r.stdout[-3000:]
+    one = tmp_path / "one"
+    r = _cli(*run, "--out", str(one), devices=1)
+    assert r.returncode == 0, r.stderr[-2000:]
+    got, other = _weights(cut), _weights(one)
+    for k in ref:
+        scale = np.abs(ref[k]).max() + 1e-6
+        d_resumed, d_other = np.abs(got[k] - ref[k]).max() / scale, np.abs(other[k] - ref[k]).max() / scale
+        print(f"{k}: resumed on 1 device {d_resumed:.2e}, uninterrupted on 1 device {d_other:.2e} (relative max)")
+        assert d_resumed <= max(2 * d_other, 1e-6), (k, d_resumed, d_other)

@@ -29,6 +29,8 @@ def circle_batch(env):
     return fn, radii, data, ro
 
 
+@pytest.mark.slow  # two programs of its own (about 17 s here); every rollout runs the split step, checked against
+# C MuJoCo and the NumPy reference in the README's test command (test_env, test_reference)
 def test_split_step_equals_mjx_step(env):
     m = env.mjx_model
     d0 = env_lib.reset(jax.random.key(0), env, env_lib.TaskParams(pos_std=0.05, vel_std=0.5))
@@ -125,3 +127,49 @@ def test_the_rollout_engine_knows_no_task_and_only_the_physics_module_touches_mj
         n.startswith("mujoco.mjx._src") for n in imports(p))}
     assert private == {"physics/mjx.py"}
     assert not any(n.startswith("mjx_ballcup.rollout") for n in imports(root / "coupling.py"))
+
+
+def test_map_batch_guards_against_the_jax_39103_cpu_miscompile():
+    """jax 0.10.2 on the CPU miscomputes a jitted vmap of a matrix-vector product followed by a reduction at large
+    batch (jax issue 39103: float32 from 32769 rows). The rollout engine never vmaps more than ``chunk_size``
+    (default 256) instances at once: wider batches run as a lax.map over vmapped chunks, which the issue's own
+    reproducer shows computes correctly where the plain vmap does not."""
+    from mjx_ballcup import config as config_lib
+
+    assert config_lib.PhaseConfig().chunk_size <= 256 and 256 < 16385
+    n = 32769
+    i = jnp.arange(n, dtype=jnp.float32)
+    x = jnp.stack((i, jnp.zeros_like(i), jnp.zeros_like(i)), axis=1)
+    m = jnp.eye(3, dtype=jnp.float32)
+    single = lambda row: jnp.sum((m @ row) ** 2)
+    ref = np.arange(n, dtype=np.float64) ** 2
+    guarded = np.asarray(jax.jit(lambda x: rollout_lib.map_batch(single, x, chunk_size=256))(x))
+    np.testing.assert_allclose(guarded, ref, rtol=2e-7)
+    plain = np.asarray(jax.jit(jax.vmap(single))(x))
+    err = lambda y: np.max(np.abs(y - ref) / np.maximum(ref, 1))  # noqa: E731
+    print(f"jax {jax.__version__}: the plain vmap's largest relative error {err(plain):.1e} (the miscompile where it "
+          f"is not ~1e-7), map_batch's {err(guarded):.1e}")
+
+
+@pytest.mark.slow  # 2 x 1024 rollouts and two programs (about 3 min here): the long set
+def test_a_batch_of_1024_rollouts_equals_the_same_starts_in_small_chunks(env):
+    """The largest batch the benchmarks use, split over the host devices and chunked at 256, against the same starts
+    run 8 at a time: the same outcome and return for every start (jax issue 39103 guard, at the engine's scale)."""
+    from mjx_ballcup import experiment
+
+    coupled, params, _ = experiment.load_policy("results/robust/policy_learned.npz")
+    cfg = rollout_lib.RolloutConfig(control_dt=coupled.control_dt)
+    keys = jax.random.split(jax.random.key(5), 1024)
+    task = env_lib.noise(3.0)
+    big = experiment.make_evaluator(env, coupled, cfg, sharding=rollout_lib.sharding_for(1024), chunk_size=256)
+    small = experiment.make_evaluator(env, coupled, cfg, sharding=None, chunk_size=8)
+    a = jax.device_get(big(params, keys, task))
+    b = jax.device_get(jax.jit(lambda k: jax.lax.map(lambda kk: small(params, kk, task), k.reshape(128, 8)))(keys))
+    b = jax.tree.map(lambda v: v.reshape((1024,) + v.shape[2:]), b)
+    same = int(np.sum(a.success == b.success))
+    close = np.isclose(a.ret, b.ret, rtol=1e-3, atol=1e-6)
+    print(f"1024 starts at 3x: success {a.success.mean():.3f} and {b.success.mean():.3f}; same outcome for {same}, "
+          f"return within 1e-3 for {int(close.sum())}")
+    # two differently batched programs round differently, and a grazing catch can flip (1 of 6,000 in the C replay of
+    # docs/robustness.md); a miscompiled reduction would change far more
+    assert same >= 1019 and close.sum() >= 1000
