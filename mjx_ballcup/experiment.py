@@ -305,11 +305,16 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
     return (max(0.0, centre - half), min(1.0, centre + half))
 
 
-@functools.lru_cache(maxsize=16)
 def make_evaluator(env, coupled, rollout_cfg: rollout_lib.RolloutConfig = rollout_lib.RolloutConfig(),
                    sharding=None, chunk_size: int = 256, backend: str = "mjx"):
     """jitted (PolicyParams, keys (B,), TaskParams) -> TaskSignals (B,), the policy shared by the batch (one per
-    structure: the policy's numbers are arguments, so every policy of that structure reuses it)."""
+    structure: the policy's numbers are arguments, so every policy of that structure reuses it, however the
+    arguments were spelled: positional or keyword)."""
+    return _evaluator(env, coupled, rollout_cfg, sharding, chunk_size, backend)
+
+
+@functools.lru_cache(maxsize=16)
+def _evaluator(env, coupled, rollout_cfg, sharding, chunk_size, backend):
     ro = policy_rollout(env, coupled, rollout_cfg, backend)
 
     @jax.jit
@@ -486,8 +491,10 @@ def run_phase(name: str, out: str, cfg: config_lib.Config, phase: config_lib.Pha
     ndev = len(jax.devices())
     nseeds = cfg.seeds
     # the compiled step closes over the primitive's numbers: one per (structure, numbers), reused in this process
+    # (the strategy's traced numbers, e.g. a learning rate of a sweep, are arguments: they share the program)
     program_key = (id(env), coupled, cfg.rollout, cfg.task.backend, cfg.task.alpha, dataclasses.replace(
-        phase, iterations=1), nseeds, ndev, host_sharding, _digest((weights, primitive)))
+        phase, iterations=1, strategy=None), strategies.program_key(phase.strategy), nseeds, ndev, host_sharding,
+        _digest((weights, primitive)))
     cached = _PROGRAMS.get(program_key)
     if cached is None:
         problem, theta0, unravel = make_problem(env, coupled, primitive, weights, cfg.rollout, cfg.task.backend)
@@ -495,11 +502,11 @@ def run_phase(name: str, out: str, cfg: config_lib.Config, phase: config_lib.Pha
     else:
         problem, theta0, unravel, strategy, step = cached
     sz = sizes(phase)
-    hp = hyper_params(strategy, phase, cfg.task.alpha)
+    hp = hyper_params(make_strategy(phase, problem, theta0.size), phase, cfg.task.alpha)  # this phase's numbers
     if nseeds == 1:
         sharding = rollout_lib.sharding_for(sz.batch_size) if host_sharding else None
         iteration = train.make_iteration(problem, sz, strategy, sharding=sharding)
-        state = train.init_learner(strategy, theta0, phase_key(cfg.seed, name, key_tag))
+        state = train.init_learner(strategy, theta0, phase_key(cfg.seed, name, key_tag), hp.strategy)
         if sharding is not None:  # the learner state is replicated over the devices the rollouts use
             rep = jax.sharding.NamedSharding(sharding.mesh, jax.sharding.PartitionSpec())
             state, hp = jax.device_put((state, hp), rep)
@@ -510,7 +517,7 @@ def run_phase(name: str, out: str, cfg: config_lib.Config, phase: config_lib.Pha
     else:
         iteration = train.make_iteration(problem, sz, strategy, sharding=None)
         keys = jnp.stack([phase_key(cfg.seed + i, name, key_tag) for i in range(nseeds)])
-        state = jax.vmap(lambda k: train.init_learner(strategy, theta0, k))(keys)
+        state = jax.vmap(lambda k: train.init_learner(strategy, theta0, k, hp.strategy))(keys)
         step_fn = jax.vmap(iteration, in_axes=(0, None))
         seed_sh = rollout_lib.batch_sharding(ndev) if host_sharding and ndev > 1 and nseeds % ndev == 0 else None
         if seed_sh is not None:
@@ -693,8 +700,8 @@ def _run_locked(cfg, out, phases, resume, checkpoint_every, log, command) -> Run
         if before and before != len(jax.devices()):
             log(f"resuming on {len(jax.devices())} host device(s), the run started on {before}: the checkpoints hold "
                 "no device layout, but the batch splits differently: float32 rounding differs and grows through the "
-                "contacts, so the result may differ from an uninterrupted run (measured: about 1e-3 relative on the "
-                "weights after one resumed tiny iteration)")
+                "contacts, so the result may differ from an uninterrupted run as much as a run on the other device "
+                "count does (measured: about 1e-5 of the largest coupling gain after one resumed tiny iteration)")
     config_lib.save(cfg, os.path.join(out, "config.json"))
     write_meta(out, command)
     set_status(out, "running", finished_phases=sorted(done))

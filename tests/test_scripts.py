@@ -13,6 +13,7 @@ SCRIPTS = [
     "experiments/reproduce.py",
     "experiments/render_video.py",
     "experiments/robust.py",
+    "experiments/compare_strategies.py",
     "benchmarks/rollouts_per_second.py",
     "benchmarks/power_iteration.py",
     "benchmarks/optimisations.py",
@@ -40,6 +41,8 @@ def test_help(script):
         ("experiments/make_demonstration.py", ["--iterations", "0"]),
         ("experiments/robust.py", ["--stages", "nope"]),
         ("experiments/robust.py", ["--seeds", "0"]),
+        ("experiments/compare_strategies.py", ["--methods", "sgd"]),
+        ("experiments/compare_strategies.py", ["--test-levels", "-1"]),
     ],
 )
 def test_bad_arguments(script, args):
@@ -176,3 +179,27 @@ def test_benchmarks_run_all_quick(tmp_path):
         "meta.json",
     ):
         assert (tmp_path / f).exists(), f
+
+
+@pytest.mark.slow  # compiles one phase-(b) program per method (about 1 min each here): the long set
+def test_compare_strategies_tiny_end_to_end_one_program_per_method_and_a_rerun_that_skips(tmp_path):
+    out = tmp_path / "cs"
+    cmd = [sys.executable, os.path.join(ROOT, "experiments/compare_strategies.py"), "--out", str(out), "--quick",
+           "--methods", "power", "reinforce"]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=1200)
+    assert res.returncode == 0, res.stderr[-3000:]
+    # the grid's values are traced numbers: each method compiles once, its other values reuse the program
+    assert res.stdout.count("compiled in") == 2, res.stdout[-3000:]
+    assert res.stdout.count("compiled earlier in this process, reused") == 2 * 2 + 2  # the grid's rest + test
+    tune = json.loads((out / "tune.json").read_text())
+    assert set(tune) == {"power/0.5", "power/1", "power/2", "reinforce/0.03", "reinforce/0.1", "reinforce/0.3"}
+    test = json.loads((out / "test.json").read_text())
+    assert set(test) == {"tuned_pd", "power", "reinforce"}
+    best = max((v for v in tune.values() if v["method"] == "power"), key=lambda v: v["score"])
+    assert test["power"]["value"] == best["value"] and test["power"]["trials"] == 4
+    for f in ("meta.json", "comparison.md", "learning_curves.png",
+              f"test/power/{best['value']:g}/seed100/phase_b/metrics.csv"):
+        assert (out / f).exists(), f
+    assert "| power |" in (out / "comparison.md").read_text()
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0 and "compiled in" not in res.stdout  # nothing left to run

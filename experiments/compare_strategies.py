@@ -1,0 +1,279 @@
+"""PoWER against the other policy-search methods on the same compiled Ball-in-a-Cup phase (b), equal budgets.
+
+Every method learns the perceptual coupling (kappa, delta: 198 gains; w frozen) from the main job's start (phase
+(a)'s shipped policy results/reproduce/policy_a_hand.npz with the tuned PD coupling of mjx_ballcup.config), at the
+main job's training noise, with the same samples x starts per iteration and the same number of iterations, so
+the same number of trials; each behind the same Strategy interface in the same compiled iteration:
+
+  tune    each method's main hyper-parameter over a grid (METHODS), --tune-seeds seeds per value, measured on
+          VALIDATION starts (seed 1000003) at --dev-levels; the value with the best median mean success is kept.
+          The grid's values are traced numbers: one compiled program per method serves the whole grid
+  test    the chosen value, --seeds seeds, on TEST starts of a fresh seed (--test-seed), --test-num per level,
+          with the tuned PD coupling (the start) on the same starts as the reference; medians and ranges over
+          seeds, Wilson intervals per seed
+  report  comparison.md and learning_curves.png (median mean-policy success on the training starts against
+          trials, per method, the tuned PD's test success at the training noise as a line)
+
+Every learning program is a run folder under --out (config.json, meta.json, status.json, phase_b/metrics.csv with
+measured seconds per iteration, policies); a rerun skips finished programs and stages whose output exists.
+Tiny sizes for a smoke test:
+  python experiments/compare_strategies.py --out /tmp/cs --quick
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import sys
+import time
+
+import numpy as np
+
+VALIDATION_SEED = 1_000_003
+TEST_SEED = 20_261_217  # fresh: the robustness study's test seeds were 20261214 and 20261216
+BASE_POLICY = "results/reproduce/policy_a_hand.npz"
+TEST_SEED_OFFSET = 100  # learning seeds of the test stage: 100, 101, ... (tuning used 0, 1, ...)
+
+# method -> (fixed settings of its Config, the main hyper-parameter, its grid). "sigma_scale" multiplies the main
+# job's exploration std (0, 300, 15) (w, kappa, delta); the others are Config fields, sigma at 1x.
+METHODS = {
+    "power": (dict(buffer_size=10, reuse_history=False), "sigma_scale", (0.5, 1.0, 2.0)),
+    "cem": (dict(elite_fraction=0.1), "sigma_scale", (0.5, 1.0, 2.0)),
+    "cmaes": ({}, "sigma_scale", (0.5, 1.0, 2.0)),
+    "snes": ({}, "sigma_scale", (0.5, 1.0, 2.0)),
+    "pibb": (dict(eliteness=10.0), "sigma_scale", (0.5, 1.0, 2.0)),
+    "reinforce": (dict(optimizer="adam", utility="rank"), "learning_rate", (0.03, 0.1, 0.3)),
+    "enac": (dict(optimizer="adam", utility="rank", ridge=0.1), "learning_rate", (0.03, 0.1, 0.3)),
+    "rwr": (dict(utility="return"), "beta", (5.0, 20.0, 80.0)),
+}
+
+
+def _positive(text):
+    v = int(text)
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
+    return v
+
+
+def parse(argv):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", default="results/compare")
+    p.add_argument("--stages", nargs="+", choices=("tune", "test", "report"), default=["tune", "test", "report"])
+    p.add_argument("--methods", nargs="+", choices=list(METHODS), default=list(METHODS))
+    p.add_argument("--base-policy", default=BASE_POLICY)
+    p.add_argument("--iterations", type=_positive, default=None, help="default: the main job's phase (b)")
+    p.add_argument("--samples", type=_positive, default=None, help="samples per iteration (default: the main job's)")
+    p.add_argument("--conditions", type=_positive, default=None, help="starts per sample (default: the main job's)")
+    p.add_argument("--tune-seeds", type=_positive, default=2)
+    p.add_argument("--seeds", type=_positive, default=10)
+    p.add_argument("--dev-num", type=_positive, default=200)
+    p.add_argument("--dev-levels", type=float, nargs="+", default=[3.0, 4.0, 5.0])
+    p.add_argument("--test-seed", type=int, default=TEST_SEED)
+    p.add_argument("--test-num", type=_positive, default=1000)
+    p.add_argument("--test-levels", type=float, nargs="+", default=[1.0, 2.0, 3.0, 4.0, 5.0])
+    p.add_argument("--quick", action="store_true", help="tiny sizes (smoke test)")
+    args = p.parse_args(argv)
+    if any(not v >= 0 for v in args.dev_levels + args.test_levels):
+        p.error("noise levels must be >= 0")
+    if args.quick:
+        args.iterations, args.samples, args.conditions = 1, 2, 2
+        args.tune_seeds, args.seeds, args.dev_num, args.test_num = 1, 1, 4, 4
+        args.dev_levels, args.test_levels = [3.0], [3.0]
+    return args
+
+
+def phase_config(base_cfg, method: str, value: float, args):
+    from mjx_ballcup import experiment, strategies
+
+    ref = base_cfg.phase_b
+    settings, hp, _ = METHODS[method]
+    sigma = tuple(float(s) for s in ref.strategy.sigma)
+    kw = dict(settings)
+    if hp == "sigma_scale":
+        sigma = tuple(value * s for s in sigma)
+    else:
+        kw[hp] = value
+    phase = dataclasses.replace(ref, iterations=args.iterations or ref.iterations, samples=args.samples or ref.samples,
+                                conditions=args.conditions or ref.conditions,
+                                strategy=strategies.config_class(method)(sigma=sigma, **kw))
+    phase = dataclasses.replace(phase, chunk_size=experiment.chunk_for(
+        phase.samples * phase.conditions + phase.conditions, 1))
+    return phase
+
+
+def main(argv=None):
+    args = parse(argv)
+    import mjx_ballcup as mb
+
+    mb.setup_host_devices()
+    import jax
+
+    from mjx_ballcup import config as config_lib
+    from mjx_ballcup import coupling, experiment
+    from mjx_ballcup import rollout as rollout_lib
+
+    out = args.out
+    os.makedirs(out, exist_ok=True)
+    history = (experiment.read_json(os.path.join(out, "meta.json"), {}) or {}).get("invocations", [])
+    m = experiment.meta()
+    history.append(dict(date=m["date"], git_commit=m["git_commit"], command=m["command"], stages=args.stages))
+    experiment.write_meta(out, args=vars(args), methods={k: dict(settings=v[0], hp=v[1], grid=v[2])
+                                                          for k, v in METHODS.items()}, invocations=history)
+    say = lambda msg: print(msg, flush=True)  # noqa: E731
+    base_cfg = config_lib.default_config()
+    env = experiment.load_env(base_cfg)
+    coupled, params_a, _ = experiment.load_policy(args.base_policy)
+    prim = params_a.primitive
+    start = coupling.hand_tuned(coupled, prim, params_a.weights.w, **experiment.hand_gains(base_cfg))  # tuned PD
+    tuned_pd = coupling.PolicyParams(start, prim)
+
+    def learn(tag, method, value, seeds):
+        """Seeds one after another (a single-seed program splits its rollouts over the host devices); the test
+        stage's seeds start at TEST_SEED_OFFSET, so none of its runs repeats a tuning run."""
+        res = []
+        first = TEST_SEED_OFFSET if tag == "test" else 0
+        for s in range(first, first + seeds):
+            cfg = dataclasses.replace(base_cfg, seeds=1, seed=s, phase_b=phase_config(base_cfg, method, value, args))
+            res.append(experiment.run_program(os.path.join(out, tag, method, f"{value:g}", f"seed{s}"), cfg, "b", env,
+                                              coupled, start, prim, log=lambda msg, s=s: say(
+                                                  f"{method} {METHODS[method][1]}={value:g} seed {s}: {msg}")))
+        return res
+
+    def success(params_list, levels, num, seed):
+        rows = []
+        for level in levels:
+            n = 1 if level == 0 else num
+            ev = experiment.make_evaluator(env, coupled, base_cfg.rollout, sharding=rollout_lib.sharding_for(
+                n + (-n) % len(jax.devices())), chunk_size=256)
+            for i, p in enumerate(params_list):
+                rows += [r | dict(policy=i) for r in experiment.success_rows(ev, {"p": p}, (level,), n, seed, log=None)]
+        return rows
+
+    def table(rows):
+        by = {}
+        for r in rows:
+            by.setdefault(r["noise_scale"], []).append(r["success_rate"])
+        return {f"{lvl:g}": dict(median=float(np.median(v)), min=float(np.min(v)), max=float(np.max(v)), per_seed=v)
+                for lvl, v in by.items()}
+
+    # ------------------------------------------------------------------------------------------------- tune
+    tune_path = os.path.join(out, "tune.json")
+    tune = experiment.read_json(tune_path, {}) or {}
+    if "tune" in args.stages:
+        for method in args.methods:
+            _, hp, grid = METHODS[method]
+            for value in grid:
+                key = f"{method}/{value:g}"
+                if key in tune:
+                    continue
+                res = learn("tune", method, value, args.tune_seeds)
+                t = table(success([r.params for r in res], args.dev_levels, args.dev_num, VALIDATION_SEED))
+                score = float(np.median([np.mean([t[f"{lvl:g}"]["per_seed"][i] for lvl in args.dev_levels])
+                                         for i in range(args.tune_seeds)]))
+                tune[key] = dict(method=method, hp=hp, value=value, validation=t, score=score,
+                                 trials=res[0].info["trials"], wall_s=[r.info["wall_s"] for r in res],
+                                 compile_s=[r.info["compile_s"] for r in res])
+                experiment.write_json(tune_path, tune)
+                say(f"{method} {hp}={value:g}: validation " + ", ".join(
+                    f"{k}x {100 * v['median']:.1f} %" for k, v in t.items()) + f" (score {100 * score:.1f})")
+
+    def chosen(method):
+        cands = [v for v in tune.values() if v["method"] == method]
+        if not cands:
+            raise SystemExit(f"{tune_path} has no tuning result for {method}: run the tune stage first")
+        return max(cands, key=lambda v: v["score"])  # the first of the grid on ties
+
+    # ------------------------------------------------------------------------------------------------- test
+    test_path = os.path.join(out, "test.json")
+    test = experiment.read_json(test_path, {}) or {}
+    if "test" in args.stages:
+        if "tuned_pd" not in test:
+            test["tuned_pd"] = dict(table=table(success([tuned_pd], args.test_levels, args.test_num, args.test_seed)))
+            experiment.write_json(test_path, test)
+        for method in args.methods:
+            if method in test:
+                continue
+            best = chosen(method)
+            t0 = time.perf_counter()
+            res = learn("test", method, best["value"], args.seeds)
+            rows = success([r.params for r in res], args.test_levels, args.test_num, args.test_seed)
+            test[method] = dict(hp=best["hp"], value=best["value"], table=table(rows), rows=rows,
+                                trials=res[0].info["trials"], wall_s=[r.info["wall_s"] for r in res],
+                                compile_s=[r.info["compile_s"] for r in res], seconds=time.perf_counter() - t0,
+                                seed=args.test_seed, num=args.test_num)
+            experiment.write_json(test_path, test)
+            say(f"{method} (test, {best['hp']}={best['value']:g}): " + ", ".join(
+                f"{k}x {100 * v['median']:.1f} %" for k, v in test[method]["table"].items()))
+
+    if "report" in args.stages:
+        report(out, args, tune, test, base_cfg.phase_b.noise_scale)
+    return 0
+
+
+def report(out, args, tune, test, train_noise: float):
+    """comparison.md and learning_curves.png from tune.json, test.json and the test runs' metrics.csv."""
+    import csv
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    methods = [m for m in METHODS if m in test]
+    lines = ["# Policy-search methods on Ball-in-a-Cup phase (b), equal budgets", "",
+             f"Command: `python experiments/compare_strategies.py --out {out}` (+ the options in meta.json).", ""]
+    if methods:
+        levels = list(test[methods[0]]["table"])
+        lines += [f"Test starts of seed {test[methods[0]]['seed']}, {test[methods[0]]['num']} per level; median "
+                  f"(min, max) over {len(test[methods[0]]['wall_s'])} seeds; {test[methods[0]]['trials']} trials per "
+                  "seed; hyper-parameter chosen on validation starts (tune.json).", "",
+                  "| method | chosen | " + " | ".join(f"{lvl}x" for lvl in levels) + " | learning s per seed |",
+                  "|---|---|" + "---|" * len(levels) + "---|"]
+        pd = test.get("tuned_pd", {}).get("table", {})
+        lines.append("| tuned PD (start) | - | " + " | ".join(
+            f"{100 * pd[lvl]['median']:.1f}" if lvl in pd else "-" for lvl in levels) + " | - |")
+        for m in methods:
+            t = test[m]["table"]
+            cells = [f"{100 * t[lvl]['median']:.1f} ({100 * t[lvl]['min']:.1f}, {100 * t[lvl]['max']:.1f})"
+                     for lvl in levels]
+            lines.append(f"| {m} | {test[m]['hp']} {test[m]['value']:g} | " + " | ".join(cells)
+                         + f" | {np.median(test[m]['wall_s']):.0f} |")
+    if tune:
+        lines += ["", "Validation (tune.json): median over seeds of the mean success at "
+                  + ", ".join(f"{lvl:g}x" for lvl in args.dev_levels), "",
+                  "| method | hp | value | score % |", "|---|---|---|---|"]
+        for v in tune.values():
+            lines.append(f"| {v['method']} | {v['hp']} | {v['value']:g} | {100 * v['score']:.1f} |")
+    with open(os.path.join(out, "comparison.md"), "w") as f:
+        f.write("\n".join(lines) + "\n")
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for m in methods:
+        curves = []
+        for s in range(TEST_SEED_OFFSET, TEST_SEED_OFFSET + len(test[m]["wall_s"])):
+            path = os.path.join(out, "test", m, f"{test[m]['value']:g}", f"seed{s}", "phase_b", "metrics.csv")
+            if os.path.exists(path):
+                with open(path) as fh:
+                    rows = list(csv.DictReader(fh))
+                curves.append([(int(r["trials"]), float(r["mean_policy_success"])) for r in rows])
+        if curves:
+            n = min(len(c) for c in curves)
+            x = [c[0] for c in curves[0][:n]]
+            y = np.median([[c[1] for c in cur[:n]] for cur in curves], axis=0)
+            ax.plot(x, 100 * y, label=m)
+    train_level = f"{train_noise:g}"
+    pd = test.get("tuned_pd", {}).get("table", {})
+    if train_level in pd:
+        ax.axhline(100 * pd[train_level]["median"], color="k", ls="--", lw=1, label=f"tuned PD ({train_level}x test)")
+    ax.set_xlabel("trials")
+    ax.set_ylabel("mean-policy success on training starts (%)")
+    ax.set_title("Phase (b), median over seeds")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(os.path.join(out, "learning_curves.png"), dpi=120)
+    plt.close(fig)
+    print(f"wrote {out}/comparison.md and learning_curves.png", flush=True)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
