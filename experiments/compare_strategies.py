@@ -11,8 +11,9 @@ the same number of trials; each behind the same Strategy interface in the same c
   test    the chosen value, --seeds seeds, on TEST starts of a fresh seed (--test-seed), --test-num per level,
           with the tuned PD coupling (the start) on the same starts as the reference; medians and ranges over
           seeds, Wilson intervals per seed
-  report  comparison.md and learning_curves.png (median mean-policy success on the training starts against
-          trials, per method, the tuned PD's test success at the training noise as a line)
+  report  comparison.md and learning_curves.png (median success of each iteration's samples, on training
+          starts at the training noise, against trials, per method; the tuned PD's test success at that noise as
+          a line)
 
 Every learning program is a run folder under --out (config.json, meta.json, status.json, phase_b/metrics.csv with
 measured seconds per iteration, policies); a rerun skips finished programs and stages whose output exists.
@@ -221,13 +222,19 @@ def report(out, args, tune, test, train_noise: float):
     import matplotlib.pyplot as plt
 
     methods = [m for m in METHODS if m in test]
+    from mjx_ballcup import experiment
+
+    meta = experiment.read_json(os.path.join(out, "meta.json"), {}) or {}
     lines = ["# Policy-search methods on Ball-in-a-Cup phase (b), equal budgets", "",
-             f"Command: `python experiments/compare_strategies.py --out {out}` (+ the options in meta.json).", ""]
+             f"Machine: {meta.get('processor', '?')}, {len(meta.get('devices', []))} XLA host devices; jax "
+             f"{meta.get('jax', '?')}. Commands, in order (meta.json):", ""]
+    lines += [f"    {' '.join(inv.get('command') or [])}" for inv in meta.get("invocations", [])] + [""]
     if methods:
         levels = list(test[methods[0]]["table"])
         lines += [f"Test starts of seed {test[methods[0]]['seed']}, {test[methods[0]]['num']} per level; median "
                   f"(min, max) over {len(test[methods[0]]['wall_s'])} seeds; {test[methods[0]]['trials']} trials per "
-                  "seed; hyper-parameter chosen on validation starts (tune.json).", "",
+                  "seed; hyper-parameter chosen on validation starts (tune.json); a choice at the edge of its "
+                  "grid says the grid should be extended before the result counts.", "",
                   "| method | chosen | " + " | ".join(f"{lvl}x" for lvl in levels) + " | learning s per seed |",
                   "|---|---|" + "---|" * len(levels) + "---|"]
         pd = test.get("tuned_pd", {}).get("table", {})
@@ -237,7 +244,9 @@ def report(out, args, tune, test, train_noise: float):
             t = test[m]["table"]
             cells = [f"{100 * t[lvl]['median']:.1f} ({100 * t[lvl]['min']:.1f}, {100 * t[lvl]['max']:.1f})"
                      for lvl in levels]
-            lines.append(f"| {m} | {test[m]['hp']} {test[m]['value']:g} | " + " | ".join(cells)
+            grid = METHODS[m][2]
+            edge = " (grid edge)" if test[m]["value"] in (min(grid), max(grid)) else ""
+            lines.append(f"| {m} | {test[m]['hp']} {test[m]['value']:g}{edge} | " + " | ".join(cells)
                          + f" | {np.median(test[m]['wall_s']):.0f} |")
     if tune:
         lines += ["", "Validation (tune.json): median over seeds of the mean success at "
@@ -255,7 +264,7 @@ def report(out, args, tune, test, train_noise: float):
             if os.path.exists(path):
                 with open(path) as fh:
                     rows = list(csv.DictReader(fh))
-                curves.append([(int(r["trials"]), float(r["mean_policy_success"])) for r in rows])
+                curves.append([(int(r["trials"]), float(r["success_rate"])) for r in rows])
         if curves:
             n = min(len(c) for c in curves)
             x = [c[0] for c in curves[0][:n]]
@@ -266,8 +275,8 @@ def report(out, args, tune, test, train_noise: float):
     if train_level in pd:
         ax.axhline(100 * pd[train_level]["median"], color="k", ls="--", lw=1, label=f"tuned PD ({train_level}x test)")
     ax.set_xlabel("trials")
-    ax.set_ylabel("mean-policy success on training starts (%)")
-    ax.set_title("Phase (b), median over seeds")
+    ax.set_ylabel("success of the iteration's samples (%)")
+    ax.set_title("Phase (b) at the training noise, median over seeds")
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(os.path.join(out, "learning_curves.png"), dpi=120)

@@ -167,10 +167,15 @@ class BallCup:
                 f"cup r={g.cup_inner_radius:.3f} depth={g.cup_depth:.3f}, string L={g.string_length:.3f})")
 
 
-@functools.lru_cache(maxsize=4)
 def load(xml_path: str | None = None, solver_iterations: int | None = None,
          ls_iterations: int | None = None) -> BallCup:
-    """Load (and cache) the task; the same arguments give the same object, so jit caches are shared."""
+    """Load (and cache) the task; the same arguments give the same object (however they are spelled: ``load()``
+    and ``load(None)`` are one), so jit caches and the compiled programs keyed on it are shared."""
+    return _load(xml_path, solver_iterations, ls_iterations)
+
+
+@functools.lru_cache(maxsize=4)
+def _load(xml_path, solver_iterations, ls_iterations) -> BallCup:
     return BallCup(xml_path, solver_iterations=solver_iterations, ls_iterations=ls_iterations)
 
 

@@ -128,6 +128,21 @@ def test_rollout_command_writes_its_run_folder(tmp_path, capsys):
     assert "env-steps/s" in capsys.readouterr().out
 
 
+@pytest.mark.xdist_group("shipped_eval")  # on the other worker, early: it compiles the same evaluation program as
+# the pipeline fixture's run (the persistent cache then serves the fixture)
+def test_evaluate_the_shipped_learned_policy(tmp_path, capsys):
+    """The shipped learned coupling on 4 held-out starts per level: all caught at 1x and 2x, where the same primitive
+    without coupling catches none of them."""
+    out = tmp_path / "shipped"
+    assert cli.main(["evaluate", "--policy", "results/robust/policy_learned.npz", "--out", str(out), "--num", "4",
+                     "--noise-scale", "1", "2", "--coupling", "none", "learned"]) == 0
+    rows = {(r["coupling"], r["noise_scale"]): r["successes"] for r in
+            json.loads((out / "eval.json").read_text())["rows"]}
+    assert rows == {("none", 1.0): 0, ("none", 2.0): 0, ("learned", 1.0): 4, ("learned", 2.0): 4}
+    assert "learned  noise x2" in capsys.readouterr().out
+
+
+@pytest.mark.xdist_group("cli_arguments")  # no program of the pipeline: off its worker
 def test_learn_help_shows_every_default(capsys):
     with pytest.raises(SystemExit):
         cli.main(["learn", "--help"])
@@ -138,6 +153,7 @@ def test_learn_help_shows_every_default(capsys):
     assert "--phase-b.samples" in text and f"default: {samples}" in text and "[cem]" in text
 
 
+@pytest.mark.xdist_group("cli_arguments")  # no program of the pipeline: off its worker
 @pytest.mark.parametrize("argv, message", [
     (["rollout", "--out", "x", "--batch", "0"], "must be >= 1"),
     (["rollout", "--out", "x", "--batch", "two"], "whole number"),
@@ -156,6 +172,7 @@ def test_bad_arguments_get_a_clear_message(argv, message, capsys):
     assert message in capsys.readouterr().err
 
 
+@pytest.mark.xdist_group("cli_arguments")  # no program of the pipeline: off its worker
 @pytest.mark.parametrize("extra, message", [
     (["--primitive.num-kernels", "5", "--primitive.num-coupling-kernels", "6"], "num_coupling_kernels"),
     (["--phase-b.strategy.adapt-variance", "--phase-b.samples", "1"], "samples >= 2"),
@@ -172,6 +189,7 @@ def test_learn_errors_are_one_line(extra, message, tmp_path, capsys):
     assert message in err and err.count("\n") == 1 and "Traceback" not in err
 
 
+@pytest.mark.xdist_group("cli_arguments")  # no program of the pipeline: off its worker
 def test_other_errors_are_one_line(tmp_path, capsys):
     assert cli.main(["evaluate", "--policy", str(tmp_path / "nope.npz"), "--out", str(tmp_path / "e")]) == 2
     assert "no policy file" in capsys.readouterr().err

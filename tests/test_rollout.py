@@ -41,6 +41,9 @@ def test_split_step_equals_mjx_step(env):
     np.testing.assert_array_equal(np.asarray(a.qvel), np.asarray(b.qvel))
 
 
+@pytest.mark.slow  # the circle program (about 50 s to compile here), shared with the two tests below: the long set;
+# the OSC law is held against MuJoCo's Jacobians and mass matrix and the closed loop against the NumPy / C MuJoCo
+# reference in the README's test command (test_env, test_reference)
 def test_osc_tracks_a_circle_with_the_cup_upright(env, circle_batch):
     fn, radii, data, _ = circle_batch
     traj, _ = fn(radii, data)
@@ -58,6 +61,7 @@ def test_osc_tracks_a_circle_with_the_cup_upright(env, circle_batch):
     assert np.all(np.abs(tau) <= env.torque_limit + 1e-5)
 
 
+@pytest.mark.slow  # the circle program (above)
 def test_nan_member_does_not_contaminate_the_batch(env, circle_batch):
     fn, radii, data, _ = circle_batch
     clean, _ = fn(radii, data)

@@ -213,6 +213,7 @@ def _solve(name, fn, dims, seeds=3):
     return jax.jit(jax.vmap(one))(jax.random.split(jax.random.key(7), seeds))
 
 
+@pytest.mark.slow  # two programs per strategy (about 8 s each here): the long set
 @pytest.mark.parametrize("name", list(TOY))
 def test_every_strategy_solves_the_quadratic_and_the_shifted_rosenbrock(name):
     assert set(TOY) == set(strategies.REGISTRY)
