@@ -108,19 +108,13 @@ def main(argv=None):
     import mjx_ballcup as mb
 
     mb.setup_host_devices()
-    import jax
-
     from mjx_ballcup import config as config_lib
     from mjx_ballcup import coupling, experiment
-    from mjx_ballcup import rollout as rollout_lib
 
     out = args.out
     os.makedirs(out, exist_ok=True)
-    history = (experiment.read_json(os.path.join(out, "meta.json"), {}) or {}).get("invocations", [])
-    m = experiment.meta()
-    history.append(dict(date=m["date"], git_commit=m["git_commit"], command=m["command"], stages=args.stages))
-    experiment.write_meta(out, args=vars(args), methods={k: dict(settings=v[0], hp=v[1], grid=v[2])
-                                                          for k, v in METHODS.items()}, invocations=history)
+    experiment.record_invocation(out, args.stages, args=vars(args), methods={
+        k: dict(settings=v[0], hp=v[1], grid=v[2]) for k, v in METHODS.items()})
     say = lambda msg: print(msg, flush=True)  # noqa: E731
     base_cfg = config_lib.default_config()
     env = experiment.load_env(base_cfg)
@@ -142,21 +136,9 @@ def main(argv=None):
         return res
 
     def success(params_list, levels, num, seed):
-        rows = []
-        for level in levels:
-            n = 1 if level == 0 else num
-            ev = experiment.make_evaluator(env, coupled, base_cfg.rollout, sharding=rollout_lib.sharding_for(
-                n + (-n) % len(jax.devices())), chunk_size=256)
-            for i, p in enumerate(params_list):
-                rows += [r | dict(policy=i) for r in experiment.success_rows(ev, {"p": p}, (level,), n, seed, log=None)]
-        return rows
+        return experiment.success_by_level(env, coupled, base_cfg.rollout, params_list, levels, num, seed)
 
-    def table(rows):
-        by = {}
-        for r in rows:
-            by.setdefault(r["noise_scale"], []).append(r["success_rate"])
-        return {f"{lvl:g}": dict(median=float(np.median(v)), min=float(np.min(v)), max=float(np.max(v)), per_seed=v)
-                for lvl, v in by.items()}
+    table = experiment.seed_table
 
     # ------------------------------------------------------------------------------------------------- tune
     tune_path = os.path.join(out, "tune.json")
@@ -170,14 +152,14 @@ def main(argv=None):
                     continue
                 res = learn("tune", method, value, args.tune_seeds)
                 t = table(success([r.params for r in res], args.dev_levels, args.dev_num, VALIDATION_SEED))
-                score = float(np.median([np.mean([t[f"{lvl:g}"]["per_seed"][i] for lvl in args.dev_levels])
+                score = float(np.median([np.mean([t[lvl]["per_seed"][i] for lvl in args.dev_levels])
                                          for i in range(args.tune_seeds)]))
                 tune[key] = dict(method=method, hp=hp, value=value, validation=t, score=score,
                                  trials=res[0].info["trials"], wall_s=[r.info["wall_s"] for r in res],
                                  compile_s=[r.info["compile_s"] for r in res])
                 experiment.write_json(tune_path, tune)
                 say(f"{method} {hp}={value:g}: validation " + ", ".join(
-                    f"{k}x {100 * v['median']:.1f} %" for k, v in t.items()) + f" (score {100 * score:.1f})")
+                    f"{k:g}x {100 * v['median']:.1f} %" for k, v in t.items()) + f" (score {100 * score:.1f})")
 
     def chosen(method):
         cands = [v for v in tune.values() if v["method"] == method]
@@ -205,7 +187,7 @@ def main(argv=None):
                                 seed=args.test_seed, num=args.test_num)
             experiment.write_json(test_path, test)
             say(f"{method} (test, {best['hp']}={best['value']:g}): " + ", ".join(
-                f"{k}x {100 * v['median']:.1f} %" for k, v in test[method]["table"].items()))
+                f"{k:g}x {100 * v['median']:.1f} %" for k, v in test[method]["table"].items()))
 
     if "report" in args.stages:
         report(out, args, tune, test, base_cfg.phase_b.noise_scale)
@@ -235,7 +217,8 @@ def report(out, args, tune, test, train_noise: float):
                   f"(min, max) over {len(test[methods[0]]['wall_s'])} seeds; {test[methods[0]]['trials']} trials per "
                   "seed; hyper-parameter chosen on validation starts (tune.json); a choice at the edge of its "
                   "grid says the grid should be extended before the result counts.", "",
-                  "| method | chosen | " + " | ".join(f"{lvl}x" for lvl in levels) + " | learning s per seed |",
+                  "| method | chosen | " + " | ".join(f"{float(lvl):g}x" for lvl in levels)
+                  + " | learning s per seed |",
                   "|---|---|" + "---|" * len(levels) + "---|"]
         pd = test.get("tuned_pd", {}).get("table", {})
         lines.append("| tuned PD (start) | - | " + " | ".join(
@@ -270,10 +253,10 @@ def report(out, args, tune, test, train_noise: float):
             x = [c[0] for c in curves[0][:n]]
             y = np.median([[c[1] for c in cur[:n]] for cur in curves], axis=0)
             ax.plot(x, 100 * y, label=m)
-    train_level = f"{train_noise:g}"
     pd = test.get("tuned_pd", {}).get("table", {})
-    if train_level in pd:
-        ax.axhline(100 * pd[train_level]["median"], color="k", ls="--", lw=1, label=f"tuned PD ({train_level}x test)")
+    train_level = next((k for k in pd if float(k) == train_noise), None)  # JSON keys: "4.0" (or "4")
+    if train_level is not None:
+        ax.axhline(100 * pd[train_level]["median"], color="k", ls="--", lw=1, label=f"tuned PD ({train_noise:g}x test)")
     ax.set_xlabel("trials")
     ax.set_ylabel("success of the iteration's samples (%)")
     ax.set_title("Phase (b) at the training noise, median over seeds")

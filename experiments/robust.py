@@ -165,18 +165,12 @@ def main(argv=None):
     import mjx_ballcup as mb
 
     mb.setup_host_devices()
-    import jax
-
     from mjx_ballcup import config as config_lib
     from mjx_ballcup import coupling, experiment, tuning
-    from mjx_ballcup import rollout as rollout_lib
 
     out = args.out
     os.makedirs(out, exist_ok=True)
-    history = (experiment.read_json(os.path.join(out, "meta.json"), {}) or {}).get("invocations", [])
-    m = experiment.meta()
-    history.append(dict(date=m["date"], git_commit=m["git_commit"], command=m["command"], stages=args.stages))
-    experiment.write_meta(out, args=vars(args), invocations=history)  # every stage's run, in order
+    experiment.record_invocation(out, args.stages, args=vars(args))  # every stage's run, in order
     say = lambda m: print(m, flush=True)  # noqa: E731
     dev_cfg = config_lib.Config()  # the ablation's programs: the fields' own defaults around each recipe
     base_cfg = config_lib.default_config()  # the final programs: the main job's configuration, seed by seed
@@ -232,22 +226,9 @@ def main(argv=None):
 
     def success(c, params_list, levels, num, seed):
         """Per policy: {level: rate}; rows with Wilson intervals (0x: the nominal start, n = 1)."""
-        rows = []
-        for level in levels:
-            n = 1 if level == 0 else num
-            ndev = len(jax.devices())
-            ev = experiment.make_evaluator(env, c, base_cfg.rollout, sharding=rollout_lib.sharding_for(
-                n + (-n) % ndev), chunk_size=256)
-            for i, p in enumerate(params_list):
-                rows += [r | dict(policy=i) for r in experiment.success_rows(ev, {"p": p}, (level,), n, seed, log=None)]
-        return rows
+        return experiment.success_by_level(env, c, base_cfg.rollout, params_list, levels, num, seed)
 
-    def table(rows):
-        by = {}
-        for r in rows:
-            by.setdefault(r["noise_scale"], []).append(r["success_rate"])
-        return {lvl: dict(median=float(np.median(v)), min=float(np.min(v)), max=float(np.max(v)), per_seed=v)
-                for lvl, v in by.items()}
+    table = experiment.seed_table
 
     # --------------------------------------------------------------------------------------------- ablation
     abl_path = os.path.join(out, "ablation.json")

@@ -354,6 +354,37 @@ def success_rows(evaluate, params_by_coupling: dict, noise_scales, num: int, see
     return rows
 
 
+def success_by_level(env, coupled, rollout_cfg, params_list, levels, num: int, seed: int) -> list[dict]:
+    """:func:`success_rows` of each policy (``policy``: its index) at each noise level on ``num`` held-out starts of
+    ``seed``; level 0 is the nominal start, evaluated once (n = 1)."""
+    rows = []
+    for level in levels:
+        n = 1 if level == 0 else num
+        ev = make_evaluator(env, coupled, rollout_cfg, sharding=rollout_lib.sharding_for(n + (-n) % len(jax.devices())),
+                            chunk_size=256)
+        for i, p in enumerate(params_list):
+            rows += [r | dict(policy=i) for r in success_rows(ev, {"p": p}, (level,), n, seed, log=None)]
+    return rows
+
+
+def seed_table(rows: list[dict]) -> dict:
+    """{noise level: median, min, max and per-policy success rates} of :func:`success_by_level`'s rows."""
+    by = {}
+    for r in rows:
+        by.setdefault(r["noise_scale"], []).append(r["success_rate"])
+    return {lvl: dict(median=float(np.median(v)), min=float(np.min(v)), max=float(np.max(v)), per_seed=v)
+            for lvl, v in by.items()}
+
+
+def record_invocation(out: str, stages, **extra) -> None:
+    """``out/meta.json`` of a multi-stage experiment folder: the machine and versions of :func:`meta`, ``extra``, and
+    every invocation so far in order (date, commit, command, stages)."""
+    history = (read_json(os.path.join(out, "meta.json"), {}) or {}).get("invocations", [])
+    m = meta()
+    history.append(dict(date=m["date"], git_commit=m["git_commit"], command=m["command"], stages=list(stages)))
+    write_meta(out, invocations=history, **extra)
+
+
 def evaluate(policy, *, noise_scales=(1.0, 2.0), num: int = 1000, seed: int = 1_000_003,
              couplings=("learned",), gains: dict | None = None, horizon: int = 200, env=None, log=print) -> list[dict]:
     """Held-out success of a policy (a policy.npz path, or (CoupledConfig, PolicyParams)) per coupling and noise.

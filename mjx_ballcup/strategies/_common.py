@@ -63,6 +63,21 @@ class Coordinates:
         return (theta[..., self.idx] - theta0[self.idx]) / scale
 
 
+def start(name: str, theta0, num_dims: int) -> jax.Array:
+    """The initial theta as float32, its shape checked."""
+    theta0 = jnp.asarray(theta0, jnp.float32)
+    if theta0.shape != (num_dims,):
+        raise ValueError(f"{name}: initial theta must have shape ({num_dims},), got {theta0.shape}")
+    return theta0
+
+
+def best(f: jax.Array, samples: jax.Array, best_fitness: jax.Array, best_theta: jax.Array):
+    """The best fitness seen and the sample that had it, after this iteration's fitness ``f`` of ``samples``."""
+    i = jnp.argmax(f)
+    better = f[i] > best_fitness
+    return jnp.where(better, f[i], best_fitness), jnp.where(better, samples[i], best_theta)
+
+
 def fitness(log_ret: jax.Array) -> jax.Array:
     """Higher is better; NaN (a broken rollout) counts as the worst, like a zero return (-inf)."""
     return jnp.where(jnp.isnan(log_ret), -jnp.inf, log_ret)

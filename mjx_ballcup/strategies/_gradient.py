@@ -57,9 +57,7 @@ def make(name: str, config, params_type, estimate, num_dims: int, num_samples: i
 
     def init_fn(key, theta0, params):
         del key
-        theta0 = jnp.asarray(theta0, jnp.float32)
-        if theta0.shape != (num_dims,):
-            raise ValueError(f"{name}: initial theta must have shape ({num_dims},), got {theta0.shape}")
+        theta0 = _common.start(name, theta0, num_dims)
         mean = jnp.zeros((n,), jnp.float32)
         return GradientState(theta0=theta0, scale=coords.scale(params.sigma), mean=mean, opt_state=opt.init(mean),
                              best_fitness=jnp.float32(-jnp.inf), best_theta=theta0, iteration=jnp.zeros((), jnp.int32))
@@ -74,11 +72,9 @@ def make(name: str, config, params_type, estimate, num_dims: int, num_samples: i
         g = estimate(z, _common.utility(evaluation.log_ret, config.utility), params)
         d, opt_state = opt.update(g, state.opt_state)
         step = params.learning_rate * d
-        i = jnp.argmax(f)
-        better = f[i] > state.best_fitness
+        bf, bt = _common.best(f, samples, state.best_fitness, state.best_theta)
         new = GradientState(theta0=state.theta0, scale=state.scale, mean=state.mean + step, opt_state=opt_state,
-                            best_fitness=jnp.where(better, f[i], state.best_fitness),
-                            best_theta=jnp.where(better, samples[i], state.best_theta), iteration=state.iteration + 1)
+                            best_fitness=bf, best_theta=bt, iteration=state.iteration + 1)
         return new, GradientMetrics(best_fitness=new.best_fitness, step_norm=jnp.linalg.norm(step),
                                     gradient_norm=jnp.linalg.norm(g))
 

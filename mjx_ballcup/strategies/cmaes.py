@@ -100,9 +100,7 @@ def make(config: Config, num_dims: int, num_samples: int, *, group=None, log_bas
 
     def init_fn(key, theta0, params: CMAParams) -> CMAState:
         del key
-        theta0 = jnp.asarray(theta0, jnp.float32)
-        if theta0.shape != (num_dims,):
-            raise ValueError(f"cmaes: initial theta must have shape ({num_dims},), got {theta0.shape}")
+        theta0 = _common.start("cmaes", theta0, num_dims)
         eye = jnp.eye(n, dtype=jnp.float32)
         zeros = jnp.zeros((n,), jnp.float32)
         return CMAState(theta0=theta0, scale=coords.scale(params.sigma), mean=zeros, step=jnp.float32(1.0), cov=eye,

@@ -88,9 +88,7 @@ def make(config: Config, num_dims: int, num_samples: int, *, group=None, log_bas
 
     def init_fn(key, theta0, params: PIBBParams) -> PIBBState:
         del key
-        theta0 = jnp.asarray(theta0, jnp.float32)
-        if theta0.shape != (num_dims,):
-            raise ValueError(f"pibb: initial theta must have shape ({num_dims},), got {theta0.shape}")
+        theta0 = _common.start("pibb", theta0, num_dims)
         return PIBBState(theta0=theta0, scale=coords.scale(params.sigma), mean=jnp.zeros((n,), jnp.float32),
                          std=jnp.ones((n,), jnp.float32), best_fitness=jnp.float32(-jnp.inf), best_theta=theta0,
                          iteration=jnp.zeros((), jnp.int32))
@@ -107,12 +105,11 @@ def make(config: Config, num_dims: int, num_samples: int, *, group=None, log_bas
         spread = p @ (x - state.mean) ** 2
         var = (1 - params.cov_rate) * state.std**2 + params.cov_rate * spread
         std = jnp.maximum(jnp.sqrt(var), params.std_floor)
-        i = jnp.argmax(f)
-        better = f[i] > state.best_fitness
+        bf, bt = _common.best(f, samples, state.best_fitness, state.best_theta)
         none = ~jnp.any(jnp.isfinite(f))  # every return zero: nothing to weight, stay
         new = PIBBState(theta0=state.theta0, scale=state.scale, mean=jnp.where(none, state.mean, mean),
-                        std=jnp.where(none, state.std, std), best_fitness=jnp.where(better, f[i], state.best_fitness),
-                        best_theta=jnp.where(better, samples[i], state.best_theta), iteration=state.iteration + 1)
+                        std=jnp.where(none, state.std, std), best_fitness=bf, best_theta=bt,
+                        iteration=state.iteration + 1)
         return new, PIBBMetrics(best_fitness=new.best_fitness, mean_std=jnp.mean(new.std),
                                 weight_ess=1.0 / jnp.sum(p**2))
 

@@ -76,9 +76,7 @@ def make(config: Config, num_dims: int, num_samples: int, *, group=None, log_bas
 
     def init_fn(key, theta0, params: RWRParams) -> RWRState:
         del key
-        theta0 = jnp.asarray(theta0, jnp.float32)
-        if theta0.shape != (num_dims,):
-            raise ValueError(f"rwr: initial theta must have shape ({num_dims},), got {theta0.shape}")
+        theta0 = _common.start("rwr", theta0, num_dims)
         return RWRState(theta0=theta0, scale=coords.scale(params.sigma), mean=jnp.zeros((n,), jnp.float32),
                         std=jnp.ones((n,), jnp.float32), best_fitness=jnp.float32(-jnp.inf), best_theta=theta0,
                         iteration=jnp.zeros((), jnp.int32))
@@ -93,11 +91,9 @@ def make(config: Config, num_dims: int, num_samples: int, *, group=None, log_bas
         x = coords.to_x(state.theta0, state.scale, samples)
         mean = u @ x
         std = jnp.maximum(jnp.sqrt(u @ (x - mean) ** 2), params.std_floor) if config.adapt_std else state.std
-        i = jnp.argmax(f)
-        better = f[i] > state.best_fitness
-        new = RWRState(theta0=state.theta0, scale=state.scale, mean=mean, std=std,
-                       best_fitness=jnp.where(better, f[i], state.best_fitness),
-                       best_theta=jnp.where(better, samples[i], state.best_theta), iteration=state.iteration + 1)
+        bf, bt = _common.best(f, samples, state.best_fitness, state.best_theta)
+        new = RWRState(theta0=state.theta0, scale=state.scale, mean=mean, std=std, best_fitness=bf, best_theta=bt,
+                       iteration=state.iteration + 1)
         return new, RWRMetrics(best_fitness=new.best_fitness, mean_std=jnp.mean(std), weight_ess=1.0 / jnp.sum(u**2))
 
     return Strategy(name=Config.name, num_dims=num_dims, num_samples=num_samples, default_params=default_params,

@@ -80,9 +80,7 @@ def make(config: Config, num_dims: int, num_samples: int, *, group=None, log_bas
 
     def init_fn(key, theta0, params: SNESParams) -> SNESState:
         del key
-        theta0 = jnp.asarray(theta0, jnp.float32)
-        if theta0.shape != (num_dims,):
-            raise ValueError(f"snes: initial theta must have shape ({num_dims},), got {theta0.shape}")
+        theta0 = _common.start("snes", theta0, num_dims)
         return SNESState(theta0=theta0, scale=coords.scale(params.sigma), mean=jnp.zeros((n,), jnp.float32),
                          std=jnp.ones((n,), jnp.float32), best_fitness=jnp.float32(-jnp.inf), best_theta=theta0,
                          iteration=jnp.zeros((), jnp.int32))
@@ -97,11 +95,9 @@ def make(config: Config, num_dims: int, num_samples: int, *, group=None, log_bas
         u = utilities(f)
         mean = state.mean + params.lr_mean * state.std * (u @ z)
         std = state.std * jnp.exp(0.5 * params.lr_std * (u @ (z**2 - 1)))
-        i = jnp.argmax(f)
-        better = f[i] > state.best_fitness
-        new = SNESState(theta0=state.theta0, scale=state.scale, mean=mean, std=std,
-                        best_fitness=jnp.where(better, f[i], state.best_fitness),
-                        best_theta=jnp.where(better, samples[i], state.best_theta), iteration=state.iteration + 1)
+        bf, bt = _common.best(f, samples, state.best_fitness, state.best_theta)
+        new = SNESState(theta0=state.theta0, scale=state.scale, mean=mean, std=std, best_fitness=bf, best_theta=bt,
+                        iteration=state.iteration + 1)
         return new, SNESMetrics(best_fitness=new.best_fitness, mean_std=jnp.mean(std))
 
     return Strategy(name=Config.name, num_dims=num_dims, num_samples=num_samples, default_params=default_params,
