@@ -22,7 +22,7 @@ def _ev(f):
 def test_cmaes_equals_purecma_step_after_step():
     """n = 5 searched parameters (a sixth frozen), lambda = 8, 12 iterations on a rotated ellipsoid: ask/tell of ours,
     the same samples and fitness values told to purecma (eigen decomposition every iteration)."""
-    pcma = pytest.importorskip("cma.more_algorithms.purecma")
+    from cma.more_algorithms import purecma as pcma  # pycma, a dev dependency (pyproject.toml)
     n, lam, s0 = 5, 8, 0.5
     theta0 = np.array([0.3, -0.2, 0.1, 0.0, 0.4, 7.0], np.float32)
     group = np.array([0, 0, 0, 0, 0, 1])
