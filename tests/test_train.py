@@ -275,3 +275,28 @@ def test_iteration_sizes_validation():
     problem, _ = toy_problem()
     with pytest.raises(ValueError, match="samples"):
         train.make_iteration(problem, train.IterationSizes(num_samples=3), power.make(power.Config(), D, 4))
+
+
+@pytest.mark.parametrize("name", list(strategies.REGISTRY))
+def test_a_program_made_for_other_traced_numbers_gives_the_same_run(name):
+    """run_phase reuses one compiled step for configs with the same strategies.program_key: the strategy made from
+    config A, given config B's params, must run exactly as the strategy made from B (no number of the Config
+    captured outside its Params)."""
+    import dataclasses
+
+    problem, _ = toy_problem()
+    cls = strategies.config_class(name)
+    a = cls(**TOY_SETTINGS[name])
+    traced = set(strategies.module(name).Params._fields) - {"sigma"}
+    b = dataclasses.replace(a, sigma=tuple(0.5 * s for s in a.sigma),
+                            **{f: 0.5 * getattr(a, f) for f in traced if hasattr(a, f)})
+    assert strategies.program_key(a) == strategies.program_key(b) and a != b
+    sizes = train.IterationSizes(num_samples=8, num_conditions=2)
+    st_a, st_b = (strategies.make(c, D, 8, group=problem.group, log_basis=problem.log_basis) for c in (a, b))
+    hp = train.HyperParams(st_b.default_params(), ToyTask(pos_std=jnp.float32(0.1), alpha=jnp.float32(2.0)))
+    runs = []
+    for st in (st_a, st_b):
+        state = train.init_learner(st, jnp.zeros(D), jax.random.key(1), hp.strategy)
+        runs.append(jax.jit(lambda s, h, st=st: train.run_scan(train.make_iteration(problem, sizes, st), s, h, 3))(
+            state, hp)[0])
+    chex.assert_trees_all_equal(runs[0].strategy, runs[1].strategy)
