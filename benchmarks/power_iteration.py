@@ -2,7 +2,7 @@
 
 The phase-(b) problem of the package (coupled DMP from the shipped demonstration, hand-tuned start,
 perturbed starts at the training stds), S samples x P starts plus the mean policy on the same P starts,
-the batch sharded over the host devices. Per batch size: compile time of the iteration, median wall
+the batch sharded over the host devices, with the physics of each ``--backends`` (MJX, C MuJoCo) in turn. Per batch size: compile time of the iteration, median wall
 time of --iterations iterations run as a Python loop over the compiled step (the learner state stays on
 the devices; ``--donate`` donates it), XLA buffer sizes and the process's peak RSS.
 
@@ -35,6 +35,8 @@ def parse(argv=None):
     p.add_argument("--iterations", type=int, default=4, help="timed iterations per batch size")
     p.add_argument("--host-devices", type=int, default=2)
     p.add_argument("--donate", action="store_true", help="donate the learner state to the step")
+    p.add_argument("--backends", nargs="+", default=["mjx"], choices=["mjx", "c"],
+                   help="physics backends, measured one after the other in this run")
     args = p.parse_args(argv)
     if min(args.samples + [args.conditions, args.horizon, args.iterations, args.host_devices]) < 1:
         p.error("samples, conditions, horizon, iterations and host-devices must be >= 1")
@@ -67,14 +69,14 @@ def main(argv=None):
     strategy_cfg = power.Config(sigma=(2.0, 20.0, 4.0), reuse_history=False)
     ndev = min(args.host_devices, len(jax.devices()))
     rows = []
-    for s in args.samples:
+    for backend, s in [(bk, s) for bk in args.backends for s in args.samples]:
         phase = config_lib.PhaseConfig(iterations=1, samples=s, conditions=args.conditions, noise_scale=1.0,
                                        strategy=strategy_cfg)
         sizes = experiment.sizes(phase)
         b = sizes.batch_size
         shard = rollout_lib.batch_sharding(ndev) if ndev > 1 and b % ndev == 0 else None
         problem, theta0, _ = experiment.make_problem(env, coupled, prim, w0, rollout_lib.RolloutConfig(
-            horizon=args.horizon))
+            horizon=args.horizon), backend)
         strategy = experiment.make_strategy(phase, problem, theta0.size)
         hp = experiment.hyper_params(strategy, phase, env_lib.ALPHA)
         iteration = train.make_iteration(problem, sizes, strategy, sharding=shard)
@@ -100,6 +102,7 @@ def main(argv=None):
             pass
         sec = float(np.median(times))
         row = dict(
+            backend=backend,
             samples=s,
             conditions=args.conditions,
             batch=b,
@@ -117,7 +120,7 @@ def main(argv=None):
         )
         rows.append(row)
         print(
-            f"S={s:3d} x P={args.conditions} (+mean) = {b:4d} rollouts of {args.horizon} steps: compile "
+            f"{backend}: S={s:3d} x P={args.conditions} (+mean) = {b:4d} rollouts of {args.horizon} steps: compile "
             f"{compile_s:5.1f} s, iteration {sec:6.2f} s (min {min(times):.2f}, max {max(times):.2f}), "
             f"{b / sec:6.1f} rollouts/s",
             flush=True,
@@ -130,14 +133,14 @@ def main(argv=None):
         f"mujoco {meta['mujoco']}; phase-(b) iteration, horizon {args.horizon} control steps "
         f"({args.horizon * 0.01:g} s), donate {args.donate}",
         "",
-        "| S | P | rollouts / iteration | devices | compile s | iteration s (median) | min-max | rollouts/s | "
+        "| physics | S | P | rollouts / iteration | devices | compile s | iteration s (median) | min-max | rollouts/s | "
         "XLA buffers MB | peak RSS MB |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         mem = f"{r['xla_bytes'] / 2**20:.0f}" if r["xla_bytes"] else ""
         lines.append(
-            f"| {r['samples']} | {r['conditions']} | {r['batch']} | {r['devices']} | {r['compile_s']:.1f} | "
+            f"| {r['backend']} | {r['samples']} | {r['conditions']} | {r['batch']} | {r['devices']} | {r['compile_s']:.1f} | "
             f"{r['seconds_median']:.2f} | {r['seconds_min']:.2f}-{r['seconds_max']:.2f} | "
             f"{r['rollouts_per_s']:.1f} | {mem} | {r['peak_rss_mb']:.0f} |"
         )

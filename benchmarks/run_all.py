@@ -42,6 +42,7 @@ QUICK = {
         "0",
     ],
     "power_iteration.py": ["--samples", "1", "--conditions", "2", "--horizon", "10", "--iterations", "1"],
+    "c_backend.py": ["--batch-sizes", "2", "--horizon", "10", "--repeats", "1"],
     "optimisations.py": [
         "--batch",
         "2",

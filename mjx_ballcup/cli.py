@@ -20,6 +20,12 @@ import sys
 import time
 
 
+def physics_backends():
+    from mjx_ballcup.physics import BACKENDS
+
+    return BACKENDS
+
+
 def _positive_int(text):
     try:
         v = int(text)
@@ -146,6 +152,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--noise-scale", type=_nonneg_float, default=1.0, help="multiple of the paper's training stds")
     r.add_argument("--policy", choices=["circle", "hold"], default="circle")
     r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--backend", choices=list(physics_backends()), default="mjx",
+                   help="physics: mjx (float32, any JAX device) or c (C MuJoCo, float64, host threads)")
     r.add_argument("--host-devices", type=_positive_int, default=None)
 
     d = sub.add_parser("make-demo", help="make the teacher demonstration",
@@ -317,7 +325,7 @@ def cmd_rollout(args) -> int:
     ndev = len(jax.devices())
     ndev = ndev if args.batch % ndev == 0 else 1
     data, params = jax.device_put((data, params), rollout_lib.batch_sharding(ndev))
-    ro = env_lib.make_rollout(env, policy, cfg)
+    ro = env_lib.make_rollout(env, policy, cfg, backend=args.backend)
 
     def single(p, d):
         traj, _ = ro(p, d)
@@ -327,7 +335,7 @@ def cmd_rollout(args) -> int:
         return rollout_lib.map_batch(single, p, d, sharding=rollout_lib.batch_sharding(ndev))
 
     print(f"{env}\nrollout: {args.batch} x {cfg.duration:.2f} s, policy {args.policy}, noise "
-          f"{env_lib.describe_noise(args.noise_scale)}, {ndev} device(s)", flush=True)
+          f"{env_lib.describe_noise(args.noise_scale)}, {ndev} device(s), physics {args.backend}", flush=True)
     t0 = time.perf_counter()
     compiled = jax.jit(run).lower(params, data).compile()
     t_compile = time.perf_counter() - t0
@@ -338,7 +346,7 @@ def cmd_rollout(args) -> int:
     err = np.linalg.norm(np.asarray(traj.target_pos) - np.asarray(traj.cup_pos), axis=-1)
     tilt = np.degrees(np.arccos(np.clip(np.asarray(traj.cup_rot)[..., 2, 2], -1, 1)))
     summary = dict(command="rollout", batch=args.batch, horizon=args.horizon, duration_s=cfg.duration,
-                   policy=args.policy, noise_scale=args.noise_scale, seed=args.seed, devices=ndev,
+                   policy=args.policy, noise_scale=args.noise_scale, seed=args.seed, devices=ndev, backend=args.backend,
                    compile_s=t_compile, run_s=t_run, env_steps_per_s=steps / t_run,
                    rollouts_per_s=args.batch / t_run, mean_return=float(jnp.mean(sig.ret)),
                    success_rate=float(jnp.mean(sig.success)), diverged=int(jnp.sum(sig.diverged)),

@@ -63,6 +63,8 @@ def make_rollout(physics: Physics, task: Task, policy: Policy, config: RolloutCo
         return (d, pstate), task.record(obs, kin, target, tau, d)
 
     def rollout(params, data0, gains: osc.OSCGains = osc.OSCGains()):
+        if physics.init is not None:
+            data0 = physics.init(data0)
         d = physics.prepare(data0)
         pstate = policy.init_fn(params, task.observe(d, physics.kinematics(d)))
         (d, _), traj = jax.lax.scan(lambda c, x: control_step(c, x, params, gains), (data0, pstate), None,

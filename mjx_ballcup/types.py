@@ -4,7 +4,8 @@
   (policy_state, EffectorTarget)``: what the arm's end effector should do next.
 * :class:`Physics`   a simulator behind the rollout engine: ``prepare`` (kinematics and dynamics of the
   current state), ``kinematics`` (what the control law reads), ``advance`` (finish the step with the torques
-  and hold them for the remaining substeps). MJX is one (:mod:`mjx_ballcup.physics.mjx`).
+  and hold them for the remaining substeps), ``init`` (the task's start state, an MJX data, into the backend's
+  own). MJX (:mod:`mjx_ballcup.physics.mjx`) and C MuJoCo (:mod:`mjx_ballcup.physics.c`) are two.
 * :class:`Task`      what the rollout engine records and shows the policy: ``observe(data, kin) -> obs`` and
   ``record(obs, kin, target, torque, data) -> record``, plus the :class:`Arm` the control law drives.
 * :class:`Strategy`  a policy-search method in evosax's shape (:mod:`mjx_ballcup.strategies`).
@@ -70,6 +71,7 @@ class Physics(NamedTuple):
     advance: Callable[[PyTree, PyTree, jax.Array], PyTree]  # (data, prepared data, torques) -> next control step
     substeps: int  # physics steps per control step
     timestep: float  # s, one physics step
+    init: Callable[[PyTree], PyTree] | None = None  # the task's start state (MJX data) -> the backend's data; None: as is
 
 
 class Task(NamedTuple):

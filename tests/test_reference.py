@@ -1,5 +1,6 @@
-"""The full closed loop (coupled DMP + OSC + MJX) over 2 s, coupling and contacts active, against an independent
-reference: the same equations in NumPy float64 on C MuJoCo (mjx_ballcup.reference), cup and ball compared."""
+"""The full closed loop (coupled DMP + OSC + physics) over 2 s, coupling and contacts active, against an independent
+reference: the same equations in NumPy float64 on C MuJoCo (mjx_ballcup.reference), cup and ball compared; with MJX
+physics and with the C backend (mjx_ballcup.physics.c), and the two backends against each other."""
 
 import os
 
@@ -29,11 +30,13 @@ def runs(env):
     sub = round(coupled.control_dt / env.timestep)
     ref_runs = [reference.coupled_rollout(env, ref, np.asarray(d.qpos, np.float64), np.asarray(d.qvel, np.float64),
                                           200, sub, osc.OSCGains()) for d in starts]
-    return coupled, params, mjx_runs, ref_runs
+    c_runs = [experiment.nominal_rollout(env, coupled, params, rollout_lib.RolloutConfig(), data0=d, backend="c")
+              for d in starts]
+    return coupled, params, mjx_runs, ref_runs, c_runs
 
 
 def test_closed_loop_matches_the_numpy_c_reference_over_2_s(env, runs):
-    coupled, params, mjx_runs, ref_runs = runs
+    coupled, params, mjx_runs, ref_runs, _ = runs
     caught = 0
     for (traj, sig), (cup_r, ball_r) in zip(mjx_runs, ref_runs):
         cup_err = np.abs(np.asarray(traj.cup_pos) - cup_r).max()
@@ -49,3 +52,19 @@ def test_closed_loop_matches_the_numpy_c_reference_over_2_s(env, runs):
         assert cup_err < 1e-3 and ball_err < 3e-3
     assert caught >= 1  # the ball lands in the cup: the contacts act over the last part of such a rollout
     assert np.abs(np.asarray(params.weights.kappa)).max() > 0  # and the coupling acts throughout
+
+
+def test_the_c_backend_matches_the_reference_and_mjx_over_2_s(env, runs):
+    """The same float64 C physics as the reference: only the control law's float32 (JAX) against float64 (NumPy)
+    differs, so the paths agree to 1e-4 m; against MJX's float32 physics within the bars above, success identical."""
+    _, _, mjx_runs, ref_runs, c_runs = runs
+    for (tc, sc), (tm, sm), (cup_r, ball_r) in zip(c_runs, mjx_runs, ref_runs, strict=True):
+        err_ref = max(np.abs(np.asarray(tc.cup_pos) - cup_r).max(), np.abs(np.asarray(tc.ball_pos) - ball_r).max())
+        cup_m = np.abs(np.asarray(tc.cup_pos) - np.asarray(tm.cup_pos)).max()
+        ball_m = np.abs(np.asarray(tc.ball_pos) - np.asarray(tm.ball_pos)).max()
+        print(f"2 s closed loop, C backend vs NumPy/C reference {1e3 * err_ref:.4f} mm; vs MJX: cup {1e3 * cup_m:.3f} "
+              f"mm, ball {1e3 * ball_m:.3f} mm; success C {bool(sc.success)}, MJX {bool(sm.success)}")
+        assert err_ref < 1e-4
+        assert cup_m < 1e-3 and ball_m < 3e-3
+        assert bool(sc.success) == bool(sm.success)
+    assert sum(bool(sc.success) for _, sc in c_runs) >= 1

@@ -16,6 +16,7 @@ SCRIPTS = [
     "experiments/compare_strategies.py",
     "benchmarks/rollouts_per_second.py",
     "benchmarks/power_iteration.py",
+    "benchmarks/c_backend.py",
     "benchmarks/optimisations.py",
     "benchmarks/run_all.py",
 ]
@@ -37,6 +38,8 @@ def test_help(script):
         ("experiments/render_video.py", ["--policy", "p.npz", "--out", "x", "--every", "0"]),
         ("benchmarks/rollouts_per_second.py", ["--out", "x", "--batch-sizes", "0"]),
         ("benchmarks/power_iteration.py", ["--out", "x", "--samples", "0"]),
+        ("benchmarks/power_iteration.py", ["--out", "x", "--backends", "warp"]),
+        ("benchmarks/c_backend.py", ["--out", "x", "--batch-sizes", "0"]),
         ("benchmarks/optimisations.py", ["--out", "x", "--batch", "0"]),
         ("experiments/make_demonstration.py", ["--iterations", "0"]),
         ("experiments/robust.py", ["--stages", "nope"]),

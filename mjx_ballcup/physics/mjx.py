@@ -76,14 +76,20 @@ def finish_step(m, d):
     raise NotImplementedError(f"integrator {m.opt.integrator} is not supported by the split step")
 
 
+def point_jacobians(m, d, point, body: int):
+    """((jacp, jacr), (jacp_dot, jacr_dot)), each (nv, 3), of a world point on ``body`` from ``d.cdof``,
+    ``d.cdof_dot``, ``d.cvel`` and ``d.subtree_com`` (MJX's ``jac`` and exact ``jac_dot``); ``d`` may be any object
+    with those fields (the C backend passes its own)."""
+    return mjx.jac(m, d, point, body), _mjx_support.jac_dot(m, d, point, body)
+
+
 def arm_kinematics(m, d, site: int, body: int, n: int) -> ArmKinematics:
     """Read the effector's kinematics and the arm's dynamics from ``d`` (positions and velocities computed).
 
     ``site``/``body``: the effector site and its body; ``n``: the arm's joints are the first n DOFs.
     """
     point = d.site_xpos[site]
-    jacp, jacr = mjx.jac(m, d, point, body)  # (nv, 3) each
-    jdp, jdr = _mjx_support.jac_dot(m, d, point, body)
+    (jacp, jacr), (jdp, jdr) = point_jacobians(m, d, point, body)  # (nv, 3) each
     jac = jnp.concatenate([jacp.T, jacr.T], axis=0)[:, :n]  # (6, n)
     jdot = jnp.concatenate([jdp.T, jdr.T], axis=0)[:, :n]
     qd = d.qvel[:n]

@@ -1,0 +1,134 @@
+"""The C MuJoCo physics backend against its limit and against MJX, side by side in one run.
+
+Rows, each at batch B with the same perturbed starts (3x the paper's noise, seed 3) and horizon (2 s, 1000 physics
+steps of 2 ms):
+  open_loop   ``mujoco.rollout`` on all cores, replaying the torques of the c row: C MuJoCo alone, same work
+  c           the closed loop (learned coupled DMP + OSC in JAX, C MuJoCo through the backend), one compiled program
+  mjx         the same closed loop with MJX physics
+Each row: the best of ``--repeats`` warm runs after a first (compiling) one; threads and devices stated.
+
+Writes ``<out>/c_backend.json`` and ``.md``. Example:
+  python benchmarks/c_backend.py --out benchmarks/results/c_backend
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+POLICY = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "results", "robust",
+                      "policy_learned.npz")
+
+
+def parse(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", required=True)
+    p.add_argument("--batch-sizes", type=int, nargs="+", default=[64, 256, 1024])
+    p.add_argument("--horizon", type=int, default=200, help="control steps of 10 ms")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--host-devices", type=int, default=2)
+    p.add_argument("--skip-mjx", action="store_true", help="no MJX rows (they take most of the time)")
+    args = p.parse_args(argv)
+    if min(args.batch_sizes + [args.horizon - 1, args.repeats, args.host_devices]) < 1:
+        p.error("batch sizes, repeats, host-devices must be >= 1 and horizon >= 2")
+    return args
+
+
+def best_of(fn, repeats):
+    t0 = time.perf_counter()
+    fn()
+    first = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return first, min(times)
+
+
+def main(argv=None):
+    args = parse(argv)
+    from mjx_ballcup import _xla
+
+    if args.host_devices > 1:
+        _xla.set_host_device_count(args.host_devices)
+    import jax
+    import mujoco
+    import numpy as np
+    from mujoco import rollout as mj_rollout
+
+    from mjx_ballcup import env as env_lib
+    from mjx_ballcup import experiment
+    from mjx_ballcup import rollout as rollout_lib
+    from mjx_ballcup.bench import machine_meta, write_markdown
+    from mjx_ballcup.physics import c as c_physics
+
+    env = env_lib.load()
+    m = env.mj_model
+    meta = machine_meta(jax, mujoco, args)
+    coupled, params, _ = experiment.load_policy(POLICY)
+    cfg = rollout_lib.RolloutConfig(horizon=args.horizon)
+    sub = round(cfg.control_dt / env.timestep)
+    threads = c_physics.default_threads()
+    rows = []
+    full = int(mujoco.mjtState.mjSTATE_FULLPHYSICS)
+    pool = mj_rollout.Rollout(nthread=threads)
+    datas = [mujoco.MjData(m) for _ in range(threads)]
+    for b in args.batch_sizes:
+        keys = jax.random.split(jax.random.key(3), b)
+        d0 = jax.vmap(lambda k: env_lib.reset(k, env, env_lib.noise(3.0)))(keys)
+        steps = b * args.horizon * sub
+        shard = rollout_lib.sharding_for(b)
+        dd = jax.device_put(d0, shard) if shard is not None else d0
+        torque = jax.jit(lambda d, shard=shard: rollout_lib.map_batch(
+            lambda x: experiment.policy_rollout(env, coupled, cfg, "c")(params, x)[0].torque, d, sharding=shard))(dd)
+        # open loop: C MuJoCo alone from the same starts with the torques the C closed loop applied (held for each
+        # control step's substeps): the same trajectories, contacts and solver work, without the control law
+        init = np.zeros((b, mujoco.mj_stateSize(m, full)))
+        d = mujoco.MjData(m)
+        for i in range(b):
+            d.qpos[:], d.qvel[:] = np.asarray(d0.qpos[i], np.float64), np.asarray(d0.qvel[i], np.float64)
+            mujoco.mj_getState(m, d, init[i], full)
+        ctrl = np.repeat(np.asarray(torque, np.float64), sub, axis=1)
+        first, best = best_of(lambda init=init, ctrl=ctrl: pool.rollout(m, datas, init, ctrl), args.repeats)
+        rows.append(dict(kind="open_loop", batch=b, threads=threads, devices=0, first_s=first, best_s=best,
+                         env_steps_per_s=steps / best))
+        for backend in ("c",) + (() if args.skip_mjx else ("mjx",)):
+            single = experiment.policy_rollout(env, coupled, cfg, backend)
+            fn = jax.jit(lambda d, single=single, shard=shard: jax.vmap(lambda t: env_lib.signals(env, t))(
+                rollout_lib.map_batch(lambda x: single(params, x)[0], d, sharding=shard)).success)
+            out = {}
+            first, best = best_of(lambda fn=fn, out=out, dd=dd: out.update(s=jax.block_until_ready(fn(dd))),
+                                  args.repeats)
+            rows.append(dict(kind=backend, batch=b, threads=threads if backend == "c" else 0,
+                             devices=shard.mesh.size if shard is not None else 1, first_s=first, best_s=best,
+                             env_steps_per_s=steps / best, success_rate=float(np.mean(out["s"]))))
+        open_rate = next(r for r in rows if r["batch"] == b and r["kind"] == "open_loop")["env_steps_per_s"]
+        for r in rows:
+            if r["batch"] == b:
+                r["vs_open_loop"] = r["env_steps_per_s"] / open_rate
+                extra = f", success {100 * r['success_rate']:.1f} %" if "success_rate" in r else ""
+                print(f"B={b:5d} {r['kind']:9s}: {r['env_steps_per_s']:9.0f} env-steps/s "
+                      f"({r['vs_open_loop']:.2f}x open loop; first run {r['first_s']:.1f} s){extra}", flush=True)
+    pool.close()
+    os.makedirs(args.out, exist_ok=True)
+    with open(os.path.join(args.out, "c_backend.json"), "w") as f:
+        json.dump(dict(meta=meta, rows=rows), f, indent=1)
+    lines = [f"{meta.get('cpu_model', meta['machine'])}, {meta['cpu_count']} cores, jax {meta['jax']}, mujoco "
+             f"{meta['mujoco']}; horizon {args.horizon} control steps x {sub} physics steps; best of {args.repeats} "
+             f"warm runs", "",
+             "| rows | B | threads | JAX devices | env-steps/s | vs open loop | first run s (compile) | success |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        succ = f"{100 * r['success_rate']:.1f} %" if "success_rate" in r else ""
+        lines.append(f"| {r['kind']} | {r['batch']} | {r['threads'] or ''} | {r['devices'] or ''} | "
+                     f"{r['env_steps_per_s']:.0f} | {r['vs_open_loop']:.2f} | {r['first_s']:.1f} | {succ} |")
+    write_markdown(args.out, "c_backend", lines)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

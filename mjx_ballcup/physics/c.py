@@ -1,0 +1,207 @@
+"""C MuJoCo as the physics backend, reached from inside the compiled rollout through ``jax.pure_callback``.
+
+The policy, the task and the operational-space law stay in JAX (float32, batched by ``vmap``); the physics is C
+MuJoCo in float64, stepped by MuJoCo's own batched thread pool (``mujoco.batch.Batch``, native threads, no GIL).
+One callback per control step takes the batch's states and torques and, per instance, holds the torques for
+``substeps`` calls of ``mj_step``, then computes the position and velocity stages at the new state (``mj_step1``'s
+stages, ``mjSTAGE_VEL``). A persistent batch continues the next call's first step from those stages, so the
+control law's kinematics cost nothing extra: this is the split step (``mj_step1`` -> law -> ``mj_step2``) of the
+NumPy/C reference loop (:mod:`mjx_ballcup.reference`), batched.
+
+What the control law reads comes back from the same call: the sites' poses, the bias and passive forces, the
+inertia (MuJoCo's CSR ``M``, scattered into the dense arm block in JAX) and the motion subspaces ``cdof``,
+``cdof_dot``, ``cvel``, ``subtree_com``, from which JAX forms the effector's Jacobian and Jdot with MJX's own
+formulas (:func:`mjx_ballcup.physics.mjx.point_jacobians`) in float32; :func:`check_kinematics` holds them against
+``mj_jacSite``, ``mj_jacDot`` and ``mj_fullM``.
+
+The state travels through the JAX program bit for bit: MuJoCo's ``mjSTATE_INTEGRATION`` row (time, qpos, qvel,
+the solver's warm start, ...) as float64 viewed as uint32 pairs (:class:`CData` ``.bits``), so a control step
+continues exactly where the last one ended, and an instance's physics depends on its own state and torques only,
+not on the batch, the thread count or which device calls. A simulation that MuJoCo finds unstable (a bad qpos,
+qvel or qacc: C MuJoCo then silently resets it) comes back as NaN, which the task counts as diverged, as MJX's NaN.
+
+Under ``vmap`` the callback sees the whole batch (``vmap_method="broadcast_all"``); sharded over several host
+devices (:func:`mjx_ballcup.rollout.map_batch`) each device calls it with its shard, on a batch of its own from a
+free list, so the JAX work of one device (policy, OSC) overlaps with the physics of the other.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from mjx_ballcup.types import ArmKinematics, Physics
+
+_BAD_WARNINGS = [int(mujoco.mjtWarning.mjWARN_BADQPOS), int(mujoco.mjtWarning.mjWARN_BADQVEL),
+                 int(mujoco.mjtWarning.mjWARN_BADQACC)]
+_OUTPUTS = ("site_xpos", "site_xmat", "cdof", "cdof_dot", "cvel", "subtree_com", "M", "qfrc_bias", "qfrc_passive")
+
+
+class CData(NamedTuple):
+    """The C backend's state of one instance and what the control law reads at it (computed in C, float64)."""
+
+    bits: jax.Array  # (2 * nstate,) uint32: the mjSTATE_INTEGRATION row as float64, exactly
+    time: jax.Array  # () float32
+    qpos: jax.Array  # (nq,)
+    qvel: jax.Array  # (nv,)
+    site_xpos: jax.Array  # (nsite, 3)
+    site_xmat: jax.Array  # (3, 3) the effector site's orientation
+    cdof: jax.Array  # (nv, 6)
+    cdof_dot: jax.Array  # (nv, 6)
+    cvel: jax.Array  # (nbody, 6)
+    subtree_com: jax.Array  # (nbody, 3)
+    mass_csr: jax.Array  # (nC,) MuJoCo's sparse inertia M
+    bias: jax.Array  # (nv,) qfrc_bias - qfrc_passive
+
+
+def default_threads() -> int:
+    """Threads per physics call: one per logical CPU."""
+    return os.cpu_count() or 1
+
+
+def dense_index(mj_model) -> np.ndarray:
+    """(nv, nv) index into MuJoCo's CSR inertia ``M`` (lower triangle, rows ``M_rowadr``), -1 for a structural zero."""
+    nv = mj_model.nv
+    idx = -np.ones((nv, nv), np.int32)
+    for i in range(nv):
+        for k in range(mj_model.M_rowadr[i], mj_model.M_rowadr[i] + mj_model.M_rownnz[i]):
+            j = mj_model.M_colind[k]
+            idx[i, j] = idx[j, i] = k
+    return idx
+
+
+class _Host:
+    """The host side for one model: free batches per size, the state layout; shared by every program."""
+
+    def __init__(self, mj_model, site: int, substeps: int, threads: int):
+        self.m = mj_model
+        self.site, self.substeps, self.threads = site, substeps, threads
+        self.nstate = mujoco.mj_stateSize(mj_model, int(mujoco.mjtState.mjSTATE_INTEGRATION))
+        self._free: dict[int, list] = {}
+        self._lock = threading.Lock()
+
+    def _acquire(self, nsim: int):
+        from mujoco import batch as mjbatch
+
+        with self._lock:
+            free = self._free.setdefault(nsim, [])
+            if free:
+                return free.pop()
+        b = mjbatch.Batch(self.m, nsim, nthread=self.threads, persistent=True)
+        b.reset(stage=int(mujoco.mjtStage.mjSTAGE_NONE))
+        return b
+
+    def _release(self, b) -> None:
+        with self._lock:
+            self._free[b.nsim].append(b)
+
+    def run(self, state: np.ndarray | None, tau: np.ndarray | None, start=None):
+        """One call on a batch: ``state`` (B, nstate) rows and ``tau`` (B, nu) -> step; or ``start`` (time, qpos,
+        qvel, warm) -> the stages at the start state. Returns (state rows, outputs), float64 copies."""
+        nsim = (state if state is not None else start[1]).shape[0]
+        b = self._acquire(nsim)
+        try:
+            before = b.warning[:, _BAD_WARNINGS, 1].copy()
+            vel = int(mujoco.mjtStage.mjSTAGE_VEL)
+            if start is not None:
+                b.state[:] = 0.0
+                for name, value in zip(("time", "qpos", "qvel", "qacc_warmstart"), start, strict=True):
+                    b.bind(name)[:] = value
+                b.forward(stage=vel)
+            else:
+                b.state[:] = state
+                b.bind("ctrl")[:] = tau
+                b.step(nstep=self.substeps, stage=vel)
+            rows = b.state.copy()
+            outs = [b.bind(name).copy() for name in _OUTPUTS]
+            bad = np.any(b.warning[:, _BAD_WARNINGS, 1] != before, axis=1)
+        finally:
+            self._release(b)
+        if bad.any():  # MuJoCo reset these after an instability: report them as diverged, as MJX's NaN
+            rows[bad] = np.nan
+            for o in outs:
+                o[bad] = np.nan
+        return rows, outs
+
+
+_HOSTS: dict = {}
+
+
+def host_for(mj_model, site: int, substeps: int, threads: int | None = None) -> _Host:
+    """One host side per (model, site, substeps, threads): its batches outlive the programs that call them."""
+    threads = default_threads() if threads is None else int(threads)
+    if threads < 1:
+        raise ValueError(f"threads must be >= 1, got {threads}")
+    key = (id(mj_model), site, substeps, threads)
+    if key not in _HOSTS:
+        _HOSTS[key] = _Host(mj_model, site, substeps, threads)
+    return _HOSTS[key]
+
+
+def make(mj_model, mjx_model, timestep: float, control_dt: float, *, site: int, body: int, num_arm_dofs: int,
+         threads: int | None = None) -> Physics:
+    """C MuJoCo behind :class:`mjx_ballcup.types.Physics` (``mjx_model``: only its static tree, for the Jacobians)."""
+    from mjx_ballcup.physics.mjx import point_jacobians, substeps_for
+
+    substeps = substeps_for(timestep, control_dt)
+    host = host_for(mj_model, site, substeps, threads)
+    m, n = mj_model, num_arm_dofs
+    nq, nv, nstate = m.nq, m.nv, host.nstate
+    arm_index = dense_index(m)[:n, :n]
+    if np.any(arm_index < 0):
+        arm_index = np.where(arm_index < 0, m.nC, arm_index)  # structural zeros read a padded 0
+
+    def pack(batch_shape, rows, outs):
+        xpos, xmat, cdof, cdof_dot, cvel, subtree_com, mass, qfrc_bias, qfrc_passive = outs
+        f32 = lambda a: np.asarray(a, np.float32)  # noqa: E731
+        res = (np.ascontiguousarray(rows).view(np.uint32), f32(rows[:, 0]), f32(rows[:, 1:1 + nq]),
+               f32(rows[:, 1 + nq:1 + nq + nv]), f32(xpos), f32(xmat[:, site].reshape(-1, 3, 3)), f32(cdof),
+               f32(cdof_dot), f32(cvel), f32(subtree_com), f32(mass), f32(qfrc_bias - qfrc_passive))
+        return tuple(r.reshape(batch_shape + r.shape[1:]) for r in res)
+
+    def host_init(time, qpos, qvel, warm):
+        batch_shape = qpos.shape[:-1]
+        f64 = lambda a, k: np.asarray(a, np.float64).reshape((-1,) + k)  # noqa: E731
+        return pack(batch_shape, *host.run(None, None, (f64(time, ()), f64(qpos, (nq,)), f64(qvel, (nv,)),
+                                                         f64(warm, (nv,)))))
+
+    def host_step(bits, tau):
+        batch_shape = bits.shape[:-1]
+        state = np.ascontiguousarray(bits).reshape(-1, 2 * nstate).view(np.float64)
+        return pack(batch_shape, *host.run(state, np.asarray(tau, np.float64).reshape(-1, m.nu)))
+
+    s = lambda *shape, dt=jnp.float32: jax.ShapeDtypeStruct(shape, dt)  # noqa: E731
+    shapes = CData(bits=s(2 * nstate, dt=jnp.uint32), time=s(), qpos=s(nq), qvel=s(nv), site_xpos=s(m.nsite, 3),
+                   site_xmat=s(3, 3), cdof=s(nv, 6), cdof_dot=s(nv, 6), cvel=s(m.nbody, 6),
+                   subtree_com=s(m.nbody, 3), mass_csr=s(m.nC), bias=s(nv))
+
+    def callback(fn, *args):
+        return CData(*jax.pure_callback(fn, tuple(shapes), *args, vmap_method="broadcast_all"))
+
+    def init(d):
+        if isinstance(d, CData):
+            return d
+        return callback(host_init, d.time, d.qpos, d.qvel, d.qacc_warmstart)
+
+    def kinematics(d: CData) -> ArmKinematics:
+        point = d.site_xpos[site]
+        (jacp, jacr), (jdp, jdr) = point_jacobians(mjx_model, d, point, body)  # (nv, 3) each
+        jac = jnp.concatenate([jacp.T, jacr.T], axis=0)[:, :n]
+        jdot = jnp.concatenate([jdp.T, jdr.T], axis=0)[:, :n]
+        qd = d.qvel[:n]
+        twist = jac @ qd
+        mass = jnp.concatenate([d.mass_csr, jnp.zeros((1,), d.mass_csr.dtype)])[arm_index]
+        return ArmKinematics(pos=point, rot=d.site_xmat, vel=twist[:3], omega=twist[3:], jac=jac,
+                             jdot_qdot=jdot @ qd, mass=mass, bias=d.bias[:n], q=d.qpos[:n], qd=qd)
+
+    def advance(d, dk, tau):
+        return callback(host_step, dk.bits, tau)
+
+    return Physics(prepare=init, kinematics=kinematics, advance=advance, substeps=substeps, timestep=timestep,
+                   init=init)

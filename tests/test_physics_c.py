@@ -1,0 +1,81 @@
+"""The C MuJoCo backend (mjx_ballcup.physics.c) inside the compiled rollout: its kinematics against C MuJoCo's own
+functions, determinism whatever the batch or the devices, an unstable simulation reported as diverged. (Its closed
+loop against the NumPy/C reference loop and against the MJX backend: tests/test_reference.py.)"""
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from mjx_ballcup import env as env_lib
+from mjx_ballcup import rollout as rollout_lib
+from mjx_ballcup.physics import c as c_physics
+
+
+def test_c_kinematics_match_mujocos_own_functions(env):
+    """J, Jdot qdot, M and the bias forces the law reads (formed in JAX from cdof, cvel, CSR M) against
+    mj_jacSite, mj_jacDot, mj_fullM at a moving state (arm swinging, ball flying)."""
+    m = env.mj_model
+    phys = c_physics.make(m, env.mjx_model, env.timestep, 0.01, site=env.cup_site, body=env.cup_body, num_arm_dofs=7)
+    rng = np.random.default_rng(0)
+    d0 = env.mjx_data0.replace(qvel=jnp.asarray(rng.normal(0, 1.0, m.nv), jnp.float32),
+                               qpos=env.mjx_data0.qpos.at[:7].add(jnp.asarray(rng.normal(0, 0.3, 7), jnp.float32)))
+    cd = jax.jit(phys.init)(d0)
+    kin = jax.jit(phys.kinematics)(cd)
+    d = mujoco.MjData(m)
+    d.qpos[:], d.qvel[:] = np.asarray(d0.qpos, np.float64), np.asarray(d0.qvel, np.float64)
+    mujoco.mj_step1(m, d)
+    jp, jr, jdp, jdr = (np.zeros((3, m.nv)) for _ in range(4))
+    mujoco.mj_jacSite(m, d, jp, jr, env.cup_site)
+    mujoco.mj_jacDot(m, d, jdp, jdr, d.site_xpos[env.cup_site], env.cup_body)
+    mass = np.zeros((m.nv, m.nv))
+    mujoco.mj_fullM(m, d, mass)
+    want = dict(jac=np.vstack([jp, jr])[:, :7], jdot_qdot=np.vstack([jdp, jdr])[:, :7] @ d.qvel[:7],
+                mass=mass[:7, :7], bias=(d.qfrc_bias - d.qfrc_passive)[:7], pos=d.site_xpos[env.cup_site],
+                rot=d.site_xmat[env.cup_site].reshape(3, 3))
+    for k, v in want.items():
+        got = np.asarray(getattr(kin, k))
+        scale = np.abs(v).max()
+        assert np.abs(v).max() > 0, k
+        np.testing.assert_allclose(got, v, rtol=0, atol=2e-6 * max(scale, 1.0), err_msg=k)
+    assert np.abs(want["jdot_qdot"]).max() > 0.1  # the state moves: Jdot qdot is not trivially zero
+    np.testing.assert_array_equal(c_physics.dense_index(m)[:7, :7] >= 0, np.ones((7, 7), bool))
+
+
+def test_c_physics_is_exact_per_instance_whatever_the_batch_and_the_devices(env):
+    """An instance's C physics depends on its own state and torques only: the same bits whether it is stepped alone,
+    in a batch of 8, or in shards of 4 on two devices. (The JAX side may round differently under another batch
+    shape, as any XLA program; this holds the physics, where the results' float64 lives.)"""
+    phys = c_physics.make(env.mj_model, env.mjx_model, env.timestep, 0.01, site=env.cup_site, body=env.cup_body,
+                          num_arm_dofs=7)
+    keys = jax.random.split(jax.random.key(5), 8)
+    d0 = jax.vmap(lambda k: env_lib.reset(k, env, env_lib.noise(4.0)))(keys)
+    tau = jnp.asarray(np.random.default_rng(1).normal(0, 5.0, (8, 7)), jnp.float32)
+
+    def ten_steps(d, u):
+        d = phys.init(d)
+        for k in range(10):
+            d = phys.advance(d, d, u * (1 + 0.1 * k))
+        return d.bits
+
+    batched = np.asarray(jax.jit(jax.vmap(ten_steps))(d0, tau))
+    alone = np.stack([np.asarray(jax.jit(ten_steps)(jax.tree.map(lambda x, i=i: x[i], d0), tau[i])) for i in (0, 5)])
+    np.testing.assert_array_equal(batched[[0, 5]], alone)
+    assert len(jax.devices()) >= 2
+    shard = rollout_lib.batch_sharding(2)
+    sharded = jax.jit(lambda d, u: rollout_lib.map_batch(ten_steps, d, u, sharding=shard))(
+        *jax.device_put((d0, tau), shard))
+    np.testing.assert_array_equal(np.asarray(sharded), batched)
+    assert np.unique(batched, axis=0).shape[0] == 8  # eight different starts, eight different states
+
+
+def test_an_unstable_c_simulation_is_reported_as_diverged(env):
+    """C MuJoCo resets a simulation with a bad qvel and goes on silently; the backend returns NaN for it instead."""
+    policy = env_lib.hold_policy(env)
+    ro = env_lib.make_rollout(env, policy, rollout_lib.RolloutConfig(horizon=5), backend="c")
+    bad = env.mjx_data0.replace(qvel=env.mjx_data0.qvel.at[env.ball_dof].set(1e11))
+    traj, _ = jax.jit(ro)(jnp.zeros(3), bad)
+    assert bool(env_lib.signals(env, traj).diverged)
+    traj, _ = jax.jit(ro)(jnp.zeros(3), env.mjx_data0)
+    sig = env_lib.signals(env, traj)
+    assert not bool(sig.diverged) and np.isfinite(np.asarray(traj.ball_pos)).all()
