@@ -5,6 +5,9 @@ steps of 2 ms):
   open_loop   ``mujoco.rollout`` on all cores, replaying the torques of the c row: C MuJoCo alone, same work
   c           the closed loop (learned coupled DMP + OSC in JAX, C MuJoCo through the backend), one compiled program
   mjx         the same closed loop with MJX physics
+  python      the plain loop a user would write: the same DMP, coupling and OSC in NumPy on C MuJoCo
+              (mjx_ballcup.reference, float64, mj_step1 / mj_step2), one rollout per task on a pool of Python threads
+              (``mj_step`` releases the GIL), --python-rollouts of the same starts
 Each row: the best of ``--repeats`` warm runs after a first (compiling) one; threads and devices stated.
 
 Writes ``<out>/c_backend.json`` and ``.md``. Example:
@@ -31,8 +34,9 @@ def parse(argv=None):
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--host-devices", type=int, default=2)
     p.add_argument("--skip-mjx", action="store_true", help="no MJX rows (they take most of the time)")
+    p.add_argument("--python-rollouts", type=int, default=32, help="rollouts of the python row (0: none)")
     args = p.parse_args(argv)
-    if min(args.batch_sizes + [args.horizon - 1, args.repeats, args.host_devices]) < 1:
+    if min(args.batch_sizes + [args.horizon - 1, args.repeats, args.host_devices, args.python_rollouts + 1]) < 1:
         p.error("batch sizes, repeats, host-devices must be >= 1 and horizon >= 2")
     return args
 
@@ -55,13 +59,15 @@ def main(argv=None):
 
     if args.host_devices > 1:
         _xla.set_host_device_count(args.host_devices)
+    from concurrent.futures import ThreadPoolExecutor
+
     import jax
     import mujoco
     import numpy as np
     from mujoco import rollout as mj_rollout
 
     from mjx_ballcup import env as env_lib
-    from mjx_ballcup import experiment
+    from mjx_ballcup import experiment, osc, physics, reference
     from mjx_ballcup import rollout as rollout_lib
     from mjx_ballcup.bench import machine_meta, write_markdown
     from mjx_ballcup.physics import c as c_physics
@@ -81,10 +87,8 @@ def main(argv=None):
         keys = jax.random.split(jax.random.key(3), b)
         d0 = jax.vmap(lambda k: env_lib.reset(k, env, env_lib.noise(3.0)))(keys)
         steps = b * args.horizon * sub
-        shard = rollout_lib.sharding_for(b)
-        dd = jax.device_put(d0, shard) if shard is not None else d0
-        torque = jax.jit(lambda d, shard=shard: rollout_lib.map_batch(
-            lambda x: experiment.policy_rollout(env, coupled, cfg, "c")(params, x)[0].torque, d, sharding=shard))(dd)
+        torque = jax.jit(lambda d: rollout_lib.map_batch(
+            lambda x: experiment.policy_rollout(env, coupled, cfg, "c")(params, x)[0].torque, d))(d0)
         # open loop: C MuJoCo alone from the same starts with the torques the C closed loop applied (held for each
         # control step's substeps): the same trajectories, contacts and solver work, without the control law
         init = np.zeros((b, mujoco.mj_stateSize(m, full)))
@@ -97,6 +101,8 @@ def main(argv=None):
         rows.append(dict(kind="open_loop", batch=b, threads=threads, devices=0, first_s=first, best_s=best,
                          env_steps_per_s=steps / best))
         for backend in ("c",) + (() if args.skip_mjx else ("mjx",)):
+            shard = rollout_lib.sharding_for(b) if physics.shardable(backend) else None  # C: one JAX device
+            dd = jax.device_put(d0, shard) if shard is not None else d0
             single = experiment.policy_rollout(env, coupled, cfg, backend)
             fn = jax.jit(lambda d, single=single, shard=shard: jax.vmap(lambda t: env_lib.signals(env, t))(
                 rollout_lib.map_batch(lambda x: single(params, x)[0], d, sharding=shard)).success)
@@ -114,6 +120,24 @@ def main(argv=None):
                 print(f"B={b:5d} {r['kind']:9s}: {r['env_steps_per_s']:9.0f} env-steps/s "
                       f"({r['vs_open_loop']:.2f}x open loop; first run {r['first_s']:.1f} s){extra}", flush=True)
     pool.close()
+    if args.python_rollouts:
+        keys = jax.random.split(jax.random.key(3), args.python_rollouts)
+        d0 = jax.vmap(lambda k: env_lib.reset(k, env, env_lib.noise(3.0)))(keys)
+        qpos, qvel = np.asarray(d0.qpos, np.float64), np.asarray(d0.qvel, np.float64)
+
+        def one(i):
+            prim = reference.CoupledPrimitiveNP(coupled, params)
+            return reference.coupled_rollout(env, prim, qpos[i], qvel[i], args.horizon, sub, osc.OSCGains())
+
+        with ThreadPoolExecutor(threads) as ex:
+            first, best = best_of(lambda: list(ex.map(one, range(args.python_rollouts))), args.repeats)
+        steps = args.python_rollouts * args.horizon * sub
+        rows.append(dict(kind="python", batch=args.python_rollouts, threads=threads, devices=0, first_s=first,
+                         best_s=best, env_steps_per_s=steps / best))
+        ref = min((r for r in rows if r["kind"] == "open_loop"), key=lambda r: abs(r["batch"] - 256), default=None)
+        rows[-1]["vs_open_loop"] = steps / best / ref["env_steps_per_s"] if ref else float("nan")
+        print(f"python loop, {threads} threads, {args.python_rollouts} rollouts: {steps / best:.0f} env-steps/s",
+              flush=True)
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, "c_backend.json"), "w") as f:
         json.dump(dict(meta=meta, rows=rows), f, indent=1)

@@ -2,7 +2,8 @@
 
 The phase-(b) problem of the package (coupled DMP from the shipped demonstration, hand-tuned start,
 perturbed starts at the training stds), S samples x P starts plus the mean policy on the same P starts,
-the batch sharded over the host devices, with the physics of each ``--backends`` (MJX, C MuJoCo) in turn. Per batch size: compile time of the iteration, median wall
+the batch sharded over the host devices (MJX; the C backend runs on one), the physics of each ``--backends`` in
+turn. Per batch size: compile time of the iteration, median wall
 time of --iterations iterations run as a Python loop over the compiled step (the learner state stays on
 the devices; ``--donate`` donates it), XLA buffer sizes and the process's peak RSS.
 
@@ -59,6 +60,7 @@ def main(argv=None):
     from mjx_ballcup.strategies import power
     from mjx_ballcup import demonstration as demo_lib
     from mjx_ballcup import env as env_lib
+    from mjx_ballcup import physics
     from mjx_ballcup import rollout as rollout_lib
 
     env = env_lib.load()
@@ -74,7 +76,8 @@ def main(argv=None):
                                        strategy=strategy_cfg)
         sizes = experiment.sizes(phase)
         b = sizes.batch_size
-        shard = rollout_lib.batch_sharding(ndev) if ndev > 1 and b % ndev == 0 else None
+        split = ndev > 1 and b % ndev == 0 and physics.shardable(backend)
+        shard = rollout_lib.batch_sharding(ndev) if split else None
         problem, theta0, _ = experiment.make_problem(env, coupled, prim, w0, rollout_lib.RolloutConfig(
             horizon=args.horizon), backend)
         strategy = experiment.make_strategy(phase, problem, theta0.size)
@@ -133,14 +136,15 @@ def main(argv=None):
         f"mujoco {meta['mujoco']}; phase-(b) iteration, horizon {args.horizon} control steps "
         f"({args.horizon * 0.01:g} s), donate {args.donate}",
         "",
-        "| physics | S | P | rollouts / iteration | devices | compile s | iteration s (median) | min-max | rollouts/s | "
-        "XLA buffers MB | peak RSS MB |",
+        "| physics | S | P | rollouts / iteration | devices | compile s | iteration s (median) | min-max | "
+        "rollouts/s | XLA buffers MB | peak RSS MB |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         mem = f"{r['xla_bytes'] / 2**20:.0f}" if r["xla_bytes"] else ""
         lines.append(
-            f"| {r['backend']} | {r['samples']} | {r['conditions']} | {r['batch']} | {r['devices']} | {r['compile_s']:.1f} | "
+            f"| {r['backend']} | {r['samples']} | {r['conditions']} | {r['batch']} | {r['devices']} | "
+            f"{r['compile_s']:.1f} | "
             f"{r['seconds_median']:.2f} | {r['seconds_min']:.2f}-{r['seconds_max']:.2f} | "
             f"{r['rollouts_per_s']:.1f} | {mem} | {r['peak_rss_mb']:.0f} |"
         )

@@ -135,6 +135,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--coupling", choices=["none", "hand", "learned"], nargs="+", default=["none", "hand", "learned"])
     ev.add_argument("--seed", type=int, default=1_000_003, help="held-out seed (never used in training)")
     ev.add_argument("--horizon", type=_positive_int, default=200)
+    ev.add_argument("--backend", choices=list(physics_backends()), default="mjx",
+                    help="physics: mjx (float32, any JAX device) or c (C MuJoCo, float64, host threads)")
     ev.add_argument("--hand-kp", type=_float, nargs="+", default=[20.0],
                     help="the PD coupling's position gain (hand rows): one for x and y, or three (x y z)")
     ev.add_argument("--hand-kd", type=_float, nargs="+", default=[4.0], help="its velocity gain (one or three)")
@@ -242,13 +244,13 @@ def cmd_evaluate(args) -> int:
         print(f"error: --out {args.out!r} is a file, not a folder", file=sys.stderr)
         return 2
     rows = experiment.evaluate(args.policy, noise_scales=args.noise_scale, num=args.num, seed=args.seed,
-                               couplings=args.coupling, horizon=args.horizon,
+                               couplings=args.coupling, horizon=args.horizon, backend=args.backend,
                                gains=dict(kp=_gain(args.hand_kp, "--hand-kp"), kd=_gain(args.hand_kd, "--hand-kd"),
                                           t_on=args.hand_t_on))
     os.makedirs(args.out, exist_ok=True)
     experiment.write_json(os.path.join(args.out, "eval.json"),
                           dict(policy=os.path.relpath(os.path.abspath(args.policy), os.path.abspath(args.out)),
-                               seed=args.seed, rows=rows))
+                               seed=args.seed, backend=args.backend, rows=rows))
     experiment.write_meta(args.out)
     return 0
 
@@ -322,8 +324,10 @@ def cmd_rollout(args) -> int:
     params = jnp.ones((args.batch,)) if args.policy == "circle" else jnp.zeros((args.batch, 3))
     keys = jax.random.split(jax.random.key(args.seed), args.batch)
     data = jax.vmap(lambda k: env_lib.reset(k, env, env_lib.noise(args.noise_scale)))(keys)
+    from mjx_ballcup import physics
+
     ndev = len(jax.devices())
-    ndev = ndev if args.batch % ndev == 0 else 1
+    ndev = ndev if args.batch % ndev == 0 and physics.shardable(args.backend) else 1
     data, params = jax.device_put((data, params), rollout_lib.batch_sharding(ndev))
     ro = env_lib.make_rollout(env, policy, cfg, backend=args.backend)
 

@@ -42,6 +42,7 @@ from mjx_ballcup import coupling, dmp, imitation, strategies, train
 from mjx_ballcup import demonstration as demo_lib
 from mjx_ballcup import env as env_lib
 from mjx_ballcup import rollout as rollout_lib
+from mjx_ballcup import physics as physics_lib
 
 # ------------------------------------------------------------------------------------------------ provenance
 
@@ -309,7 +310,9 @@ def make_evaluator(env, coupled, rollout_cfg: rollout_lib.RolloutConfig = rollou
                    sharding=None, chunk_size: int = 256, backend: str = "mjx"):
     """jitted (PolicyParams, keys (B,), TaskParams) -> TaskSignals (B,), the policy shared by the batch (one per
     structure: the policy's numbers are arguments, so every policy of that structure reuses it, however the
-    arguments were spelled: positional or keyword)."""
+    arguments were spelled: positional or keyword). A backend that cannot be sharded runs on one device."""
+    if not physics_lib.shardable(backend):
+        sharding = None
     return _evaluator(env, coupled, rollout_cfg, sharding, chunk_size, backend)
 
 
@@ -386,14 +389,17 @@ def record_invocation(out: str, stages, **extra) -> None:
 
 
 def evaluate(policy, *, noise_scales=(1.0, 2.0), num: int = 1000, seed: int = 1_000_003,
-             couplings=("learned",), gains: dict | None = None, horizon: int = 200, env=None, log=print) -> list[dict]:
+             couplings=("learned",), gains: dict | None = None, horizon: int = 200, env=None, log=print,
+             backend: str = "mjx") -> list[dict]:
     """Held-out success of a policy (a policy.npz path, or (CoupledConfig, PolicyParams)) per coupling and noise.
 
-    ``gains`` are the PD coupling's (kp, kd, t_on) for the 'hand' rows (default: coupling.hand_tuned's)."""
+    ``gains`` are the PD coupling's (kp, kd, t_on) for the 'hand' rows (default: coupling.hand_tuned's);
+    ``backend`` the physics (:data:`mjx_ballcup.physics.BACKENDS`)."""
     coupled, params = load_policy(policy)[:2] if isinstance(policy, (str, os.PathLike)) else policy
     env = env_lib.load() if env is None else env
     rcfg = rollout_lib.RolloutConfig(control_dt=coupled.control_dt, horizon=horizon)
-    ev = make_evaluator(env, coupled, rcfg, sharding=rollout_lib.sharding_for(num + (-num) % len(jax.devices())))
+    ev = make_evaluator(env, coupled, rcfg, sharding=rollout_lib.sharding_for(num + (-num) % len(jax.devices())),
+                        backend=backend)
     variants = {c: coupling.PolicyParams(coupling_variant(coupled, params.primitive, params.weights, c,
                                                           **(gains or {})), params.primitive) for c in couplings}
     return success_rows(ev, variants, noise_scales, num, seed, log=log)
@@ -521,6 +527,7 @@ def run_phase(name: str, out: str, cfg: config_lib.Config, phase: config_lib.Pha
     os.makedirs(folder, exist_ok=True)
     ndev = len(jax.devices())
     nseeds = cfg.seeds
+    host_sharding = host_sharding and physics_lib.shardable(cfg.task.backend)
     # the compiled step closes over the primitive's numbers: one per (structure, numbers), reused in this process
     # (the strategy's traced numbers, e.g. a learning rate of a sweep, are arguments: they share the program)
     program_key = (id(env), coupled, cfg.rollout, cfg.task.backend, cfg.task.alpha, dataclasses.replace(

@@ -2,11 +2,17 @@
 functions, determinism whatever the batch or the devices, an unstable simulation reported as diverged. (Its closed
 loop against the NumPy/C reference loop and against the MJX backend: tests/test_reference.py.)"""
 
+import json
+import os
+import shutil
+
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+import pytest
 
+from mjx_ballcup import cli
 from mjx_ballcup import env as env_lib
 from mjx_ballcup import rollout as rollout_lib
 from mjx_ballcup.physics import c as c_physics
@@ -79,3 +85,45 @@ def test_an_unstable_c_simulation_is_reported_as_diverged(env):
     traj, _ = jax.jit(ro)(jnp.zeros(3), env.mjx_data0)
     sig = env_lib.signals(env, traj)
     assert not bool(sig.diverged) and np.isfinite(np.asarray(traj.ball_pos)).all()
+
+
+@pytest.mark.slow
+def test_the_pipeline_runs_on_the_c_backend_and_resumes_bit_for_bit(tmp_path, capsys):
+    """``learn --task.backend c`` end to end at tiny sizes (two seeds as one vmapped program, phase (b) over two host
+    devices), then cut back to phase (b)'s checkpoint after iteration 1 and resumed: the same policy bit for bit."""
+    out = tmp_path / "c_run"
+    args = ["learn", "--checkpoint-every", "1", "--task.backend", "c", "--seeds", "2", "--phase-a.iterations", "2",
+            "--phase-b.iterations", "2", "--phase-b.samples", "2", "--phase-b.conditions", "2", "--evaluation.num", "4",
+            "--evaluation.noise-scales", "1"]
+    assert cli.main(args[:1] + ["--out", str(out)] + args[1:]) == 0
+    assert json.loads((out / "config.json").read_text())["task"]["backend"] == "c"
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["phase_b"]["trials"] == 8
+    cut = tmp_path / "cut"
+    shutil.copytree(out, cut)
+    shutil.rmtree(cut / "phase_b" / "checkpoints" / "2")
+    os.remove(cut / "phase_b" / "policy.npz")
+    status = json.loads((cut / "status.json").read_text())
+    (cut / "status.json").write_text(json.dumps(status | dict(state="running", finished_phases=["a"])))
+    assert cli.main(args[:1] + ["--out", str(cut), "--resume"] + args[1:]) == 0
+    assert "resumed from iteration 1" in capsys.readouterr().out
+    a, b = np.load(out / "phase_b" / "policy.npz"), np.load(cut / "phase_b" / "policy.npz")
+    for k in a.files:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    assert not np.array_equal(a["weights.kappa"], np.load(out / "phase_a" / "policy.npz")["weights.kappa"])
+
+
+def test_c_evaluations_run_on_one_device_even_when_asked_to_shard(env):
+    """jax 0.10.2 deadlocks a pure_callback under shard_map on several CPU devices beyond ~100 KB per device
+    (mjx_ballcup.physics.shardable); a C-backend evaluator given a two-device sharding runs unsharded: 512 starts,
+    256 per device if it were split (which hangs), finish."""
+    from mjx_ballcup import experiment, physics
+
+    assert physics.shardable("mjx") and not physics.shardable("c")
+    coupled, params, _ = experiment.load_policy("results/robust/policy_learned.npz")
+    cfg = rollout_lib.RolloutConfig(horizon=20)
+    ev = experiment.make_evaluator(env, coupled, cfg, sharding=rollout_lib.batch_sharding(2), backend="c")
+    keys = jax.random.split(jax.random.key(9), 512)
+    task = env_lib.noise(2.0)
+    sig = jax.block_until_ready(ev(params, keys, task))
+    assert sig.diverged.shape == (512,) and not bool(np.asarray(sig.diverged).any())
