@@ -26,6 +26,24 @@ def env():
 
 
 @pytest.fixture(scope="session")
+def cut_run():
+    """``cut_run(finished, dst)``: a copy of a finished run folder cut back to its phase-(b) checkpoint after
+    iteration 1, as if killed there (phase (a) finished), for a ``--resume`` to continue."""
+    import json
+    import shutil
+
+    def cut(finished, dst):
+        shutil.copytree(finished, dst)
+        shutil.rmtree(dst / "phase_b" / "checkpoints" / "2")
+        os.remove(dst / "phase_b" / "policy.npz")
+        status = json.loads((dst / "status.json").read_text())
+        (dst / "status.json").write_text(json.dumps(status | dict(state="running", finished_phases=["a"])))
+        return dst
+
+    return cut
+
+
+@pytest.fixture(scope="session")
 def mjx_scan(env):
     """A jitted open-loop replay of a torque sequence with mjx.step: (data0, ctrls (T, 7)) -> positions."""
     from mjx_ballcup.physics.mjx import mjx

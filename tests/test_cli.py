@@ -71,14 +71,9 @@ def test_learn_writes_a_complete_run_folder(learned, capsys):
     assert np.array_equal(a0["weights.w"], b0["weights.w"])  # w frozen (sigma_w = 0)
 
 
-def test_resume_through_the_cli_is_bit_identical(learned, tmp_path, capsys):
+def test_resume_through_the_cli_is_bit_identical(learned, tmp_path, capsys, cut_run):
     """Cut a finished run back to its phase-(b) checkpoint after iteration 1, as if killed there, and resume."""
-    out = tmp_path / "cut"
-    shutil.copytree(learned, out)
-    shutil.rmtree(out / "phase_b" / "checkpoints" / "2")
-    os.remove(out / "phase_b" / "policy.npz")
-    status = json.loads((out / "status.json").read_text())
-    (out / "status.json").write_text(json.dumps(status | dict(state="running", finished_phases=["a"])))
+    out = cut_run(learned, tmp_path / "cut")
     assert cli.main(["learn", "--out", str(out), "--checkpoint-every", "1", "--resume"] + TINY) == 0
     printed = capsys.readouterr().out
     assert "phase (a): finished earlier, skipped" in printed and "resumed from iteration 1" in printed

@@ -1,10 +1,9 @@
 """The C MuJoCo backend (mjx_ballcup.physics.c) inside the compiled rollout: its kinematics against C MuJoCo's own
-functions, determinism whatever the batch or the devices, an unstable simulation reported as diverged. (Its closed
-loop against the NumPy/C reference loop and against the MJX backend: tests/test_reference.py.)"""
+functions, an unstable simulation reported as diverged; in the long set determinism whatever the batch or the
+devices, the one-device guard, the pipeline resumed bit for bit. (Its closed loop against the NumPy/C reference loop
+and against the MJX backend: tests/test_reference.py.)"""
 
 import json
-import os
-import shutil
 
 import jax
 import jax.numpy as jnp
@@ -48,6 +47,7 @@ def test_c_kinematics_match_mujocos_own_functions(env):
     np.testing.assert_array_equal(c_physics.dense_index(m)[:7, :7] >= 0, np.ones((7, 7), bool))
 
 
+@pytest.mark.slow
 def test_c_physics_is_exact_per_instance_whatever_the_batch_and_the_devices(env):
     """An instance's C physics depends on its own state and torques only: the same bits whether it is stepped alone,
     in a batch of 8, or in shards of 4 on two devices. (The JAX side may round differently under another batch
@@ -88,7 +88,7 @@ def test_an_unstable_c_simulation_is_reported_as_diverged(env):
 
 
 @pytest.mark.slow
-def test_the_pipeline_runs_on_the_c_backend_and_resumes_bit_for_bit(tmp_path, capsys):
+def test_the_pipeline_runs_on_the_c_backend_and_resumes_bit_for_bit(tmp_path, capsys, cut_run):
     """``learn --task.backend c`` end to end at tiny sizes (two seeds as one vmapped program, phase (b) over two host
     devices), then cut back to phase (b)'s checkpoint after iteration 1 and resumed: the same policy bit for bit."""
     out = tmp_path / "c_run"
@@ -99,12 +99,7 @@ def test_the_pipeline_runs_on_the_c_backend_and_resumes_bit_for_bit(tmp_path, ca
     assert json.loads((out / "config.json").read_text())["task"]["backend"] == "c"
     summary = json.loads((out / "summary.json").read_text())
     assert summary["phase_b"]["trials"] == 8
-    cut = tmp_path / "cut"
-    shutil.copytree(out, cut)
-    shutil.rmtree(cut / "phase_b" / "checkpoints" / "2")
-    os.remove(cut / "phase_b" / "policy.npz")
-    status = json.loads((cut / "status.json").read_text())
-    (cut / "status.json").write_text(json.dumps(status | dict(state="running", finished_phases=["a"])))
+    cut = cut_run(out, tmp_path / "cut")
     assert cli.main(args[:1] + ["--out", str(cut), "--resume"] + args[1:]) == 0
     assert "resumed from iteration 1" in capsys.readouterr().out
     a, b = np.load(out / "phase_b" / "policy.npz"), np.load(cut / "phase_b" / "policy.npz")
@@ -113,6 +108,7 @@ def test_the_pipeline_runs_on_the_c_backend_and_resumes_bit_for_bit(tmp_path, ca
     assert not np.array_equal(a["weights.kappa"], np.load(out / "phase_a" / "policy.npz")["weights.kappa"])
 
 
+@pytest.mark.slow
 def test_c_evaluations_run_on_one_device_even_when_asked_to_shard(env):
     """jax 0.10.2 deadlocks a pure_callback under shard_map on several CPU devices beyond ~100 KB per device
     (mjx_ballcup.physics.shardable); a C-backend evaluator given a two-device sharding runs unsharded: 512 starts,
