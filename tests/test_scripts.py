@@ -17,6 +17,7 @@ SCRIPTS = [
     "benchmarks/rollouts_per_second.py",
     "benchmarks/power_iteration.py",
     "benchmarks/c_backend.py",
+    "benchmarks/callback_shard_map_hang.py",
     "benchmarks/optimisations.py",
     "benchmarks/run_all.py",
 ]

@@ -12,9 +12,9 @@ def shardable(name: str) -> bool:
     """Whether the backend's rollouts may be split over several host devices (``shard_map``).
 
     Not the C backend: on jax 0.10.2 a ``jax.pure_callback`` inside a ``lax.scan`` inside ``shard_map`` over two CPU
-    devices deadlocks (every thread idle) once a callback moves more than about 100 KB per device, e.g. 128
-    instances of 300 float32 (a 20-line reproducer without this package; measured here: 64 x 300 runs, 128 x 300
-    hangs, one device runs 1024 x 300). The C backend's physics runs on MuJoCo's own threads anyway: on one JAX
+    devices deadlocks (every thread idle) once a callback moves more than about 100 KB per device
+    (``benchmarks/callback_shard_map_hang.py``, without this package: 64 x 300 float32 per device finishes, 128 x 300
+    hangs, one device finishes 1024 x 300). The C backend's physics runs on MuJoCo's own threads anyway: on one JAX
     device it measured 117k env-steps/s against 122k split over two (batch 256).
     """
     return name != "c"
