@@ -20,10 +20,11 @@ import sys
 import time
 
 
-def physics_backends():
+def _add_backend_flag(parser) -> None:
     from mjx_ballcup.physics import BACKENDS
 
-    return BACKENDS
+    parser.add_argument("--backend", choices=list(BACKENDS), default="mjx",
+                        help="physics: mjx (float32, any JAX device) or c (C MuJoCo, float64, host threads)")
 
 
 def _positive_int(text):
@@ -135,8 +136,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--coupling", choices=["none", "hand", "learned"], nargs="+", default=["none", "hand", "learned"])
     ev.add_argument("--seed", type=int, default=1_000_003, help="held-out seed (never used in training)")
     ev.add_argument("--horizon", type=_positive_int, default=200)
-    ev.add_argument("--backend", choices=list(physics_backends()), default="mjx",
-                    help="physics: mjx (float32, any JAX device) or c (C MuJoCo, float64, host threads)")
+    _add_backend_flag(ev)
     ev.add_argument("--hand-kp", type=_float, nargs="+", default=[20.0],
                     help="the PD coupling's position gain (hand rows): one for x and y, or three (x y z)")
     ev.add_argument("--hand-kd", type=_float, nargs="+", default=[4.0], help="its velocity gain (one or three)")
@@ -154,8 +154,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--noise-scale", type=_nonneg_float, default=1.0, help="multiple of the paper's training stds")
     r.add_argument("--policy", choices=["circle", "hold"], default="circle")
     r.add_argument("--seed", type=int, default=0)
-    r.add_argument("--backend", choices=list(physics_backends()), default="mjx",
-                   help="physics: mjx (float32, any JAX device) or c (C MuJoCo, float64, host threads)")
+    _add_backend_flag(r)
     r.add_argument("--host-devices", type=_positive_int, default=None)
 
     d = sub.add_parser("make-demo", help="make the teacher demonstration",

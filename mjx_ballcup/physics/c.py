@@ -11,7 +11,7 @@ NumPy/C reference loop (:mod:`mjx_ballcup.reference`), batched.
 What the control law reads comes back from the same call: the sites' poses, the bias and passive forces, the
 inertia (MuJoCo's CSR ``M``, scattered into the dense arm block in JAX) and the motion subspaces ``cdof``,
 ``cdof_dot``, ``cvel``, ``subtree_com``, from which JAX forms the effector's Jacobian and Jdot with MJX's own
-formulas (:func:`mjx_ballcup.physics.mjx.point_jacobians`) in float32; :func:`check_kinematics` holds them against
+formulas (:func:`mjx_ballcup.physics.mjx.effector_kinematics`) in float32; :func:`check_kinematics` holds them against
 ``mj_jacSite``, ``mj_jacDot`` and ``mj_fullM``.
 
 The state travels through the JAX program bit for bit: MuJoCo's ``mjSTATE_INTEGRATION`` row (time, qpos, qvel,
@@ -147,7 +147,7 @@ def host_for(mj_model, site: int, substeps: int, threads: int | None = None) -> 
 def make(mj_model, mjx_model, timestep: float, control_dt: float, *, site: int, body: int, num_arm_dofs: int,
          threads: int | None = None) -> Physics:
     """C MuJoCo behind :class:`mjx_ballcup.types.Physics` (``mjx_model``: only its static tree, for the Jacobians)."""
-    from mjx_ballcup.physics.mjx import point_jacobians, substeps_for
+    from mjx_ballcup.physics.mjx import effector_kinematics, substeps_for
 
     substeps = substeps_for(timestep, control_dt)
     host = host_for(mj_model, site, substeps, threads)
@@ -190,15 +190,8 @@ def make(mj_model, mjx_model, timestep: float, control_dt: float, *, site: int, 
         return callback(host_init, d.time, d.qpos, d.qvel, d.qacc_warmstart)
 
     def kinematics(d: CData) -> ArmKinematics:
-        point = d.site_xpos[site]
-        (jacp, jacr), (jdp, jdr) = point_jacobians(mjx_model, d, point, body)  # (nv, 3) each
-        jac = jnp.concatenate([jacp.T, jacr.T], axis=0)[:, :n]
-        jdot = jnp.concatenate([jdp.T, jdr.T], axis=0)[:, :n]
-        qd = d.qvel[:n]
-        twist = jac @ qd
         mass = jnp.concatenate([d.mass_csr, jnp.zeros((1,), d.mass_csr.dtype)])[arm_index]
-        return ArmKinematics(pos=point, rot=d.site_xmat, vel=twist[:3], omega=twist[3:], jac=jac,
-                             jdot_qdot=jdot @ qd, mass=mass, bias=d.bias[:n], q=d.qpos[:n], qd=qd)
+        return effector_kinematics(mjx_model, d, d.site_xpos[site], d.site_xmat, body, n, mass, d.bias[:n])
 
     def advance(d, dk, tau):
         return callback(host_step, dk.bits, tau)

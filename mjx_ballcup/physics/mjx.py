@@ -83,28 +83,33 @@ def point_jacobians(m, d, point, body: int):
     return mjx.jac(m, d, point, body), _mjx_support.jac_dot(m, d, point, body)
 
 
-def arm_kinematics(m, d, site: int, body: int, n: int) -> ArmKinematics:
-    """Read the effector's kinematics and the arm's dynamics from ``d`` (positions and velocities computed).
-
-    ``site``/``body``: the effector site and its body; ``n``: the arm's joints are the first n DOFs.
-    """
-    point = d.site_xpos[site]
+def effector_kinematics(m, d, point, rot, body: int, n: int, mass, bias) -> ArmKinematics:
+    """:class:`ArmKinematics` of the effector at world ``point`` (orientation ``rot``) on ``body``, its Jacobian and
+    Jdot qdot from ``d``'s motion subspaces (:func:`point_jacobians`), the arm's first ``n`` DOFs; ``mass`` (n, n)
+    and ``bias`` (n,) given by the backend. ``d`` needs cdof, cdof_dot, cvel, subtree_com, qpos, qvel."""
     (jacp, jacr), (jdp, jdr) = point_jacobians(m, d, point, body)  # (nv, 3) each
     jac = jnp.concatenate([jacp.T, jacr.T], axis=0)[:, :n]  # (6, n)
     jdot = jnp.concatenate([jdp.T, jdr.T], axis=0)[:, :n]
     qd = d.qvel[:n]
     twist = jac @ qd
-    return ArmKinematics(pos=point, rot=d.site_xmat[site], vel=twist[:3], omega=twist[3:], jac=jac,
-                         jdot_qdot=jdot @ qd, mass=mjx.full_m(m, d)[:n, :n], bias=(d.qfrc_bias - d.qfrc_passive)[:n],
-                         q=d.qpos[:n], qd=qd)
+    return ArmKinematics(pos=point, rot=rot, vel=twist[:3], omega=twist[3:], jac=jac, jdot_qdot=jdot @ qd, mass=mass,
+                         bias=bias, q=d.qpos[:n], qd=qd)
+
+
+def arm_kinematics(m, d, site: int, body: int, n: int) -> ArmKinematics:
+    """Read the effector's kinematics and the arm's dynamics from ``d`` (positions and velocities computed).
+
+    ``site``/``body``: the effector site and its body; ``n``: the arm's joints are the first n DOFs.
+    """
+    return effector_kinematics(m, d, d.site_xpos[site], d.site_xmat[site], body, n, mjx.full_m(m, d)[:n, :n],
+                               (d.qfrc_bias - d.qfrc_passive)[:n])
 
 
 def jacobians(m, d, site: int, body: int):
     """(jac (translation, rotation), jac_dot (translation, rotation), full mass matrix) after the forward pass,
     each Jacobian (nv, 3): for checks against C MuJoCo."""
     d = position_velocity_stage(m, d)
-    p = d.site_xpos[site]
-    return mjx.jac(m, d, p, body), _mjx_support.jac_dot(m, d, p, body), mjx.full_m(m, d)
+    return *point_jacobians(m, d, d.site_xpos[site], body), mjx.full_m(m, d)
 
 
 def substeps_for(timestep: float, control_dt: float) -> int:
