@@ -31,6 +31,25 @@ def test_help(script):
     assert out.returncode == 0 and "usage" in out.stdout.lower()
 
 
+def test_gpu_script_parses_and_refuses_the_cpu():
+    """benchmarks/gpu.sh: valid shell, its flags accepted by the benchmarks it runs, a clear error without a GPU."""
+    path = os.path.join(ROOT, "benchmarks/gpu.sh")
+    assert subprocess.run(["bash", "-n", path], capture_output=True).returncode == 0
+    with open(path) as f:
+        commands = f.read().replace("\\\n", " ").splitlines()
+    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    import power_iteration
+    import rollouts_per_second
+
+    runs = [c.split()[1:] for c in commands if c.startswith("python benchmarks/")]
+    assert [r[0] for r in runs] == ["benchmarks/rollouts_per_second.py", "benchmarks/power_iteration.py"]
+    for module, run in zip((rollouts_per_second, power_iteration), runs, strict=True):
+        module.parse([a.replace('"$out"', "x") for a in run[1:]])  # argparse exits on a flag it does not know
+    res = subprocess.run(["bash", path], capture_output=True, text=True, timeout=120,
+                         env=os.environ | {"JAX_PLATFORMS": "cpu"})
+    assert res.returncode == 2 and "no accelerator" in res.stderr
+
+
 @pytest.mark.parametrize(
     "script, args",
     [
