@@ -124,6 +124,11 @@ def build_parser() -> argparse.ArgumentParser:
     learn.add_argument("--checkpoint-every", type=_positive_int, default=10)
     learn.add_argument("--host-devices", type=_positive_int, default=None,
                        help="XLA CPU devices to shard over (default: one per core, at most 8)")
+    dist = learn.add_argument_group("several processes (jax.distributed; every process runs the same command)")
+    dist.add_argument("--num-processes", type=_positive_int, default=1,
+                      help="processes in the run (on one or several machines); process k > 0 writes OUT/process_k")
+    dist.add_argument("--process-id", type=int, default=0, help="this process's index, 0 .. NUM_PROCESSES - 1")
+    dist.add_argument("--coordinator", default=None, help="host:port of process 0 (reachable from every process)")
     learn.set_defaults(config_flags=_add_config_flags(learn))
 
     ev = sub.add_parser("evaluate", help="success rates of a saved policy",
@@ -189,6 +194,14 @@ def main(argv=None) -> int:
         except RuntimeError:
             if args.host_devices:  # asked for explicitly: it must hold
                 raise
+    if getattr(args, "num_processes", 1) > 1 or getattr(args, "coordinator", None) or getattr(args, "process_id", 0):
+        from mjx_ballcup import distributed
+
+        try:
+            distributed.initialize(args.coordinator, args.num_processes, args.process_id)
+        except distributed.DistributedError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
     handlers = {"rollout": cmd_rollout, "make-demo": cmd_make_demo, "learn": cmd_learn, "evaluate": cmd_evaluate,
                 "plot": cmd_plot}
     try:

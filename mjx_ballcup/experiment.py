@@ -38,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjx_ballcup import config as config_lib
-from mjx_ballcup import coupling, dmp, imitation, strategies, train
+from mjx_ballcup import coupling, distributed, dmp, imitation, strategies, train
 from mjx_ballcup import demonstration as demo_lib
 from mjx_ballcup import env as env_lib
 from mjx_ballcup import rollout as rollout_lib
@@ -89,6 +89,7 @@ def meta(command: list[str] | None = None) -> dict:
                 jax=jax.__version__, mujoco=mujoco.__version__, mujoco_mjx=mjx_version,
                 python=platform.python_version(), machine=platform.machine(), processor=_cpu_model(),
                 cpu_count=os.cpu_count(), devices=[str(d) for d in jax.devices()],
+                process=dict(index=jax.process_index(), count=jax.process_count()),
                 xla_flags=os.environ.get("XLA_FLAGS", ""),
                 date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
                 command=list(sys.argv if command is None else command))
@@ -324,11 +325,12 @@ def _evaluator(env, coupled, rollout_cfg, sharding, chunk_size, backend):
     def evaluate(params, keys, task):
         data = jax.vmap(lambda k: env_lib.reset(k, env, task))(keys)
 
-        def single(d):
-            traj, _ = ro(params, d)
-            return env_lib.signals(env, traj, task.alpha)
+        def single(p, alpha, d):
+            traj, _ = ro(p, d)
+            return env_lib.signals(env, traj, alpha)
 
-        return rollout_lib.map_batch(single, data, sharding=sharding, chunk_size=chunk_size)
+        return rollout_lib.map_batch(single, data, shared=(params, task.alpha), sharding=sharding,
+                                     chunk_size=chunk_size)
 
     return evaluate
 
@@ -345,7 +347,8 @@ def success_rows(evaluate, params_by_coupling: dict, noise_scales, num: int, see
     rows = []
     for which, params in params_by_coupling.items():
         for scale in noise_scales:
-            sig = jax.device_get(evaluate(params, keys, env_lib.noise(scale, alpha)))
+            args = distributed.replicate((params, keys, env_lib.noise(scale, alpha)), rollout_lib.batch_sharding().mesh)
+            sig = distributed.to_host(evaluate(*args))
             k = int(np.sum(sig.success[:num]))
             lo, hi = wilson_interval(k, num)
             rows.append(dict(coupling=which, noise_scale=float(scale), n=num, successes=k, success_rate=k / num,
@@ -486,6 +489,10 @@ class MetricsWriter:
 
     def append(self, it: int, row: dict):
         new = self.fields is None
+        if not new:  # the file's column order (a restored history's may differ from a fresh row's)
+            if set(row) != set(self.fields):
+                raise ValueError(f"metrics {sorted(row)} do not fit {self.path}'s columns {sorted(self.fields)}")
+            row = {k: row[k] for k in self.fields}
         with open(self.path, "w" if new else "a", newline="") as f:
             w = csv.writer(f)
             if new:
@@ -547,8 +554,8 @@ def run_phase(name: str, out: str, cfg: config_lib.Config, phase: config_lib.Pha
         state = train.init_learner(strategy, theta0, phase_key(cfg.seed, name, key_tag), hp.strategy)
         if sharding is not None:  # the learner state is replicated over the devices the rollouts use
             rep = jax.sharding.NamedSharding(sharding.mesh, jax.sharding.PartitionSpec())
-            state, hp = jax.device_put((state, hp), rep)
-            place = lambda st: jax.device_put(st, rep)
+            state, hp = distributed.put((state, hp), rep)
+            place = lambda st: distributed.put(st, rep)
         else:
             place = None
         step_fn = iteration
@@ -561,8 +568,8 @@ def run_phase(name: str, out: str, cfg: config_lib.Config, phase: config_lib.Pha
         if seed_sh is not None:
             spec, rep = jax.sharding.PartitionSpec("batch"), jax.sharding.PartitionSpec()
             step_fn = jax.shard_map(step_fn, mesh=seed_sh.mesh, in_specs=(spec, rep), out_specs=spec, check_vma=False)
-            state = jax.device_put(state, seed_sh)
-            place = lambda st: jax.device_put(st, seed_sh)
+            state = distributed.put(state, seed_sh)
+            place = lambda st: distributed.put(st, seed_sh)
         else:
             place = None
     log(f"phase ({name}): {strategy.name}, {theta0.size} parameters, {sz.rollouts_per_iteration} rollouts per "
@@ -600,8 +607,8 @@ def run_phase(name: str, out: str, cfg: config_lib.Config, phase: config_lib.Pha
                                     checkpoint_every=checkpoint_every, resume=resume, log=log,
                                     on_iteration=on_iteration, place=place)
     wall = time.perf_counter() - t0
-    means = np.asarray(jax.device_get(jax.vmap(strategy.mean)(state.strategy) if nseeds > 1
-                                      else strategy.mean(state.strategy)))
+    means = np.asarray(distributed.to_host(jax.vmap(strategy.mean)(state.strategy) if nseeds > 1
+                                           else strategy.mean(state.strategy)))
     means = means.reshape(nseeds, -1)
     all_params = [coupling.PolicyParams(unravel(jnp.asarray(m)), primitive) for m in means]
     for i, p in enumerate(all_params):
@@ -723,6 +730,7 @@ def run(cfg: config_lib.Config | None = None, out: str = "runs/default", *, phas
     cfg = config_lib.default_config() if cfg is None else cfg
     if phases not in ("a", "b", "both"):
         raise ValueError(f"phases must be a, b or both, got {phases!r}")
+    out = distributed.run_folder(out)  # over several processes: process k > 0 writes out/process_k
     _check_folder(out, cfg, resume)
     with folder_lock(out):
         _check_folder(out, cfg, resume)  # again, now that no other writer can change the folder

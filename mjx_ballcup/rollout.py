@@ -17,6 +17,7 @@ This module knows no task, no motor primitive and no simulator: only the interfa
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import numpy as np
@@ -79,31 +80,39 @@ def batch_rollout(rollout_fn, params, data0, gains=osc.OSCGains(), *, params_axi
     return jax.vmap(lambda p, d: rollout_fn(p, d, gains), in_axes=(params_axis, data_axis))(params, data0)
 
 
-def map_batch(single_fn, *args, sharding: jax.sharding.NamedSharding | None = None, chunk_size: int = 256):
+def map_batch(single_fn, *args, shared=(), sharding: jax.sharding.NamedSharding | None = None,
+              chunk_size: int = 256):
     """Apply ``single_fn`` (written for one instance) over the leading axis of ``args``.
 
+    ``shared`` (a tuple) goes to every instance whole, first: ``single_fn(*shared, *instance_args)``; pass the
+    program's own arguments that every instance uses there rather than closing over them (over several processes a
+    closed-over argument would carry the global devices' layout into the per-device program).
     The batch is split over the devices of ``sharding`` with ``shard_map`` (one shard per device), and
     each device runs its shard as a ``vmap`` if it holds at most ``chunk_size`` instances, else as a
     ``lax.map`` over equal vmapped chunks of at most ``chunk_size``. Measured on this 2-core CPU: a vmap of 512 per
     device on 2 host devices never finished (all threads idle), while chunks of 256 run; one device
     ran 1024 in one vmap. Results equal the plain vmap (chunking changes no arithmetic per instance).
     """
-    def local(*xs):
+    shared = tuple(shared)
+
+    def local(common, *xs):
+        fn = functools.partial(single_fn, *common)
         b = jax.tree.leaves(xs)[0].shape[0]
         if b <= chunk_size:
-            return jax.vmap(single_fn)(*xs)
+            return jax.vmap(fn)(*xs)
         chunk = max(c for c in range(1, chunk_size + 1) if b % c == 0)  # equal chunks, at most chunk_size
-        return jax.lax.map(lambda x: single_fn(*x), xs, batch_size=chunk)
+        return jax.lax.map(lambda x: fn(*x), xs, batch_size=chunk)
 
     if sharding is None or sharding.mesh.size == 1:
-        return local(*args)
+        return local(shared, *args)
     n = sharding.mesh.size
     b = jax.tree.leaves(args)[0].shape[0]
     if b % n:
         raise ValueError(f"batch {b} does not split over {n} devices")
     spec = jax.sharding.PartitionSpec(*sharding.mesh.axis_names)
     # check_vma=False: MJX's solver scans start from unvarying constants
-    return jax.shard_map(local, mesh=sharding.mesh, in_specs=spec, out_specs=spec, check_vma=False)(*args)
+    return jax.shard_map(local, mesh=sharding.mesh, in_specs=(jax.sharding.PartitionSpec(),) + (spec,) * len(args),
+                         out_specs=spec, check_vma=False)(shared, *args)
 
 
 def batch_sharding(num_devices: int | None = None) -> jax.sharding.NamedSharding:

@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mjx_ballcup import distributed
 from mjx_ballcup import rollout as rollout_lib
 from mjx_ballcup.types import Evaluation, Strategy
 
@@ -218,21 +219,35 @@ class CheckpointMismatch(CheckpointError):
     """A readable checkpoint of another run (other shapes or fields): an older one will not fit either."""
 
 
-def _to_tree(state: LearnerState, metrics_so_far: dict) -> dict:
+def _to_tree(state: LearnerState, metrics_so_far: dict, get=distributed.to_host) -> dict:
     """Host (NumPy) arrays only, so a checkpoint carries no device layout and restores on any device count."""
-    leaves = jax.tree_util.tree_flatten_with_path(jax.device_get(state.strategy))[0]
+    leaves = jax.tree_util.tree_flatten_with_path(get(state.strategy))[0]
     return dict(strategy={jax.tree_util.keystr(path) or "root": np.asarray(v) for path, v in leaves},
-                key=np.asarray(jax.device_get(jax.random.key_data(state.key))),
-                iteration=np.asarray(jax.device_get(state.iteration)),
+                key=np.asarray(get(jax.random.key_data(state.key))),
+                iteration=np.asarray(get(state.iteration)),
                 metrics={k: np.asarray(v) for k, v in metrics_so_far.items()})
 
 
+def _manager_options(**kw):
+    """Orbax's options; over several processes process 0 alone reads and writes checkpoints (no barrier)."""
+    import orbax.checkpoint as ocp
+
+    if distributed.process_count() > 1:
+        kw["multiprocessing_options"] = ocp.options.MultiprocessingOptions(primary_host=0, active_processes={0})
+    return ocp.CheckpointManagerOptions(**kw)
+
+
 def save_checkpoint(directory: str, step: int, state: LearnerState, metrics_so_far: dict) -> None:
+    """Over several processes only process 0 writes checkpoints (orbax writes host arrays from process 0 alone);
+    every process must call this (the state is gathered from all)."""
     import orbax.checkpoint as ocp
 
     directory = os.path.abspath(directory)
-    with ocp.CheckpointManager(directory, options=ocp.CheckpointManagerOptions(max_to_keep=2)) as mgr:
-        mgr.save(step, args=ocp.args.StandardSave(_to_tree(state, metrics_so_far)))
+    tree = _to_tree(state, metrics_so_far)
+    if distributed.process_index() != 0:
+        return
+    with ocp.CheckpointManager(directory, options=_manager_options(max_to_keep=2)) as mgr:
+        mgr.save(step, args=ocp.args.StandardSave(tree))
         mgr.wait_until_finished()
 
 
@@ -242,6 +257,28 @@ def _short(exc: BaseException, limit: int = 200) -> str:
 
 
 def load_checkpoint(directory: str, template: LearnerState, log: Callable[[str], None] | None = print):
+    """:func:`load_checkpoint_here`; over several processes process 0 reads its checkpoints (from its run folder)
+    and sends the result, or the error, to the others (all must call it together)."""
+    if distributed.process_count() == 1:
+        return load_checkpoint_here(directory, template, log)
+    if distributed.process_index() == 0:
+        try:
+            step, state, metrics = load_checkpoint_here(directory, template, log)
+            payload = ("ok", step, _to_tree(state, {}, get=jax.device_get), metrics)  # this process's arrays
+        except Exception as exc:  # noqa: BLE001 - every process raises it, below
+            payload = ("error", type(exc).__name__, str(exc))
+    else:
+        payload = None
+    payload = distributed.broadcast_from_0(payload)
+    if payload[0] == "error":
+        kinds = {c.__name__: c for c in (NoIntactCheckpoint, NoCheckpoint, CheckpointMismatch)}
+        raise kinds.get(payload[1], CheckpointError)(payload[2])
+    _, step, tree, metrics = payload
+    _, state, _ = _from_raw(tree, step, directory, template)
+    return step, state, metrics
+
+
+def load_checkpoint_here(directory: str, template: LearnerState, log: Callable[[str], None] | None = print):
     """Restore the newest intact checkpoint in ``directory`` into the structure of ``template``; returns (step,
     state, metrics dict). A newest checkpoint that cannot be read (cut off mid-write, damaged) is passed over for
     the next older one, with a warning through ``log`` naming both; only when none can be read is it an error."""
@@ -251,7 +288,7 @@ def load_checkpoint(directory: str, template: LearnerState, log: Callable[[str],
     if not os.path.isdir(directory):
         raise NoCheckpoint(f"no checkpoint folder at {directory!r}: nothing to resume")
     try:
-        mgr = ocp.CheckpointManager(directory)
+        mgr = ocp.CheckpointManager(directory, options=_manager_options())
         steps = sorted(mgr.all_steps(), reverse=True)
     except Exception as exc:  # noqa: BLE001
         raise CheckpointError(f"cannot read the checkpoints in {directory!r}: {_short(exc)}") from None
@@ -290,10 +327,11 @@ def _from_raw(raw, step: int, directory: str, template: LearnerState):
             if name not in stored:
                 raise CheckpointMismatch(f"checkpoint {step} in {directory!r} does not fit this run: it has no {name}")
             got = np.asarray(stored[name])
-            if got.shape != np.shape(want) or got.dtype != np.asarray(want).dtype:
+            want_shape = np.shape(want)
+            want_dtype = np.dtype(want.dtype if hasattr(want, "dtype") else np.asarray(want).dtype)
+            if got.shape != want_shape or got.dtype != want_dtype:  # (the template may span several processes)
                 raise CheckpointMismatch(f"checkpoint {step} in {directory!r} does not fit this run: {name} has "
-                                      f"shape {got.shape} {got.dtype}, the run needs {np.shape(want)} "
-                                      f"{np.asarray(want).dtype}")
+                                      f"shape {got.shape} {got.dtype}, the run needs {want_shape} {want_dtype}")
             leaves.append(jnp.asarray(got))
         extra = set(stored) - {jax.tree_util.keystr(p) or "root" for p, _ in paths}
         if extra:
@@ -345,8 +383,9 @@ def run_loop(iteration_jit, state: LearnerState, hp: HyperParams, num_iterations
         if max_iterations is not None and done >= max_iterations:
             break
         t0 = time.perf_counter()
+        distributed.barrier()  # over several processes: each iteration starts together (no-op with one)
         state, m = iteration_jit(state, hp)
-        row = {k: np.asarray(v) for k, v in flat_metrics(jax.device_get(m)).items()}
+        row = {k: np.asarray(v) for k, v in flat_metrics(distributed.to_host(m)).items()}
         dt = time.perf_counter() - t0
         done += 1
         row["wall_s"] = np.asarray(dt)  # measured per iteration (all seeds of a vmapped run together)

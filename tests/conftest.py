@@ -28,16 +28,24 @@ def env():
 @pytest.fixture(scope="session")
 def cut_run():
     """``cut_run(finished, dst)``: a copy of a finished run folder cut back to its phase-(b) checkpoint after
-    iteration 1, as if killed there (phase (a) finished), for a ``--resume`` to continue."""
+    iteration 1, as if killed there (phase (a) finished), for a ``--resume`` to continue; the folders of the other
+    processes of a multi-process run (``process_k``) are cut back with it."""
     import json
     import shutil
 
+    def cut_in_place(folder):
+        if folder.name.startswith("process_"):  # another process of the run: its checkpoints are process 0's
+            assert not (folder / "phase_b" / "checkpoints").exists()
+        else:
+            shutil.rmtree(folder / "phase_b" / "checkpoints" / "2")
+        os.remove(folder / "phase_b" / "policy.npz")
+        status = json.loads((folder / "status.json").read_text())
+        (folder / "status.json").write_text(json.dumps(status | dict(state="running", finished_phases=["a"])))
+
     def cut(finished, dst):
         shutil.copytree(finished, dst)
-        shutil.rmtree(dst / "phase_b" / "checkpoints" / "2")
-        os.remove(dst / "phase_b" / "policy.npz")
-        status = json.loads((dst / "status.json").read_text())
-        (dst / "status.json").write_text(json.dumps(status | dict(state="running", finished_phases=["a"])))
+        for folder in [dst, *sorted(dst.glob("process_*"))]:
+            cut_in_place(folder)
         return dst
 
     return cut

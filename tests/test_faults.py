@@ -213,3 +213,24 @@ def test_kill_9_anywhere_then_resume_equals_the_uninterrupted_run_and_resumes_on
         d_resumed, d_other = np.abs(got[k] - ref[k]).max() / scale, np.abs(other[k] - ref[k]).max() / scale
         print(f"{k}: resumed on 1 device {d_resumed:.2e}, uninterrupted on 1 device {d_other:.2e} (relative max)")
         assert d_resumed <= max(2 * d_other, 1e-6), (k, d_resumed, d_other)
+
+
+def test_metrics_appended_after_a_resume_go_under_their_own_columns(tmp_path):
+    """A history restored from a checkpoint comes back with its metrics in another order (orbax sorts the keys)
+    than a fresh iteration's row: the rows appended after a resume are written in the file's column order."""
+    import csv
+
+    import numpy as np
+
+    path = str(tmp_path / "metrics.csv")
+    fresh = {"mean_return": np.array([0.25, 0.5]), "success_rate": np.array([1.0, 0.0]), "wall_s": np.array(2.0)}
+    restored = {k: [fresh[k]] for k in sorted(fresh, reverse=True)}  # another order than the row's
+    w = experiment.MetricsWriter(path, trials_per_iteration=4, seeds=2)
+    w.rewrite(restored)
+    w.append(1, fresh)
+    with open(path) as f:
+        rows = list(csv.DictReader(f))
+    assert [(r["iteration"], r["seed"], r["mean_return"], r["success_rate"]) for r in rows] == [
+        ("1", "0", "0.25", "1.0"), ("1", "1", "0.5", "0.0"), ("2", "0", "0.25", "1.0"), ("2", "1", "0.5", "0.0")]
+    with pytest.raises(ValueError, match="do not fit"):
+        w.append(2, {"mean_return": np.array([0.0, 0.0]), "wall_s": np.array(1.0)})

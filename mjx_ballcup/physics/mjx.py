@@ -49,11 +49,12 @@ from mujoco.mjx._src.types import IntegratorType  # noqa: E402
 
 
 def put_model(mj_model):
-    return mjx.put_model(mj_model)
+    # this process's first device: MJX's own default, jax.devices()[0], is process 0's device in a multi-process run
+    return mjx.put_model(mj_model, device=jax.local_devices()[0])
 
 
 def put_data(mj_model, mj_data):
-    return mjx.put_data(mj_model, mj_data)
+    return mjx.put_data(mj_model, mj_data, device=jax.local_devices()[0])
 
 
 def position_velocity_stage(m, d):

@@ -1,0 +1,121 @@
+"""One run over two processes (jax.distributed on localhost, gloo collectives, one device each) gives the same
+numbers as one process with two devices: the same programs run on the same shards. Long set (three runs)."""
+
+import csv
+import json
+import os
+import socket
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from test_cli import TINY
+
+from mjx_ballcup import cli, distributed
+
+pytestmark = pytest.mark.slow
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        return s.getsockname()[1]
+
+
+def _two_processes(out, *extra, timeout=900):
+    port = _free_port()
+    cmd = [sys.executable, "-m", "mjx_ballcup", "learn", "--out", str(out), "--checkpoint-every", "1",
+           "--host-devices", "1", "--num-processes", "2", "--coordinator", f"localhost:{port}", *TINY, *extra]
+    procs = [subprocess.Popen(cmd + ["--process-id", str(k)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                              text=True) for k in range(2)]
+    logs = []
+    try:
+        for p in procs:
+            logs.append(p.communicate(timeout=timeout)[0])
+    finally:
+        for p in procs:
+            p.kill()
+    for p, log in zip(procs, logs, strict=True):
+        assert p.returncode == 0, log[-3000:]
+    return logs
+
+
+def _numbers(folder):
+    """Every array of every .npz and every metric except the wall-clock, of a run folder (not its subfolders)."""
+    arrays = {}
+    for root in ("phase_a", "phase_b"):
+        for name in sorted(os.listdir(folder / root)):
+            if name.endswith(".npz"):
+                with np.load(folder / root / name) as z:
+                    arrays |= {f"{root}/{name}:{k}": z[k] for k in z.files if z[k].dtype.kind in "fiub"}
+        with open(folder / root / "metrics.csv") as f:
+            rows = list(csv.DictReader(f))
+        for name in sorted(set(rows[0]) - {"wall_s"}):  # by name: a resumed run rewrites the columns' order
+            arrays[f"{root}/metrics:{name}"] = np.array([float(r[name]) for r in rows])
+    arrays["eval"] = np.array([r["successes"] for r in json.loads((folder / "eval.json").read_text())["rows"]])
+    return arrays
+
+
+def _assert_same(a, b):
+    assert a.keys() == b.keys()
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+@pytest.fixture(scope="module")
+def one_process(tmp_path_factory):
+    out = tmp_path_factory.mktemp("dist") / "one"
+    assert cli.main(["learn", "--out", str(out), "--checkpoint-every", "1"] + TINY) == 0  # 2 host devices
+    return out
+
+
+def test_two_processes_equal_one_process_and_resume_bit_for_bit(one_process, tmp_path, cut_run):
+    out = tmp_path / "two"
+    logs = _two_processes(out)
+    ref = _numbers(one_process)
+    assert ref["eval"].size == 6 and len(ref) > 20
+    _assert_same(_numbers(out), ref)  # process 0's folder
+    _assert_same(_numbers(out / "process_1"), ref)  # process 1 wrote the same run into its own folder
+    meta = json.loads((out / "process_1" / "meta.json").read_text())
+    assert meta["process"] == dict(index=1, count=2) and len(meta["devices"]) == 2
+    assert "learned coupling, held-out success" in logs[0]
+
+    cut = cut_run(out, tmp_path / "cut")
+    logs = _two_processes(cut, "--resume")
+    assert "resumed from iteration 1" in logs[0] and "resumed from iteration 1" in logs[1]
+    _assert_same(_numbers(cut), ref)
+    _assert_same(_numbers(cut / "process_1"), ref)
+
+
+def test_one_seed_split_over_two_processes_equals_one_process(tmp_path):
+    """One seed: the batch of rollouts is split over the processes, and the update gathers it (gloo collectives
+    inside the compiled step)."""
+    one = ["--seeds", "1"]
+    assert cli.main(["learn", "--out", str(tmp_path / "one"), "--checkpoint-every", "1"] + TINY + one) == 0
+    _two_processes(tmp_path / "two", *one)
+    ref = _numbers(tmp_path / "one")
+    _assert_same(_numbers(tmp_path / "two"), ref)
+    _assert_same(_numbers(tmp_path / "two" / "process_1"), ref)
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--num-processes", "2", "--process-id", "2", "--coordinator", "localhost:1"], "--process-id must be in 0 .. 1"),
+    (["--num-processes", "2", "--coordinator", "nohost"], "--coordinator must be host:port"),
+    (["--num-processes", "2"], "--coordinator must be host:port"),
+    (["--process-id", "1"], "--process-id must be in 0 .. 0"),
+])
+def test_bad_multi_process_settings_are_named(args, message, tmp_path, capsys):
+    assert cli.main(["learn", "--out", str(tmp_path / "x")] + args) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
+
+
+def test_one_process_helpers_are_plain():
+    import jax.numpy as jnp
+
+    assert distributed.process_count() == 1 and distributed.run_folder("runs/x") == "runs/x"
+    x = {"a": jnp.arange(3.0)}
+    np.testing.assert_array_equal(distributed.to_host(x)["a"], np.arange(3.0))
+    assert distributed.replicate(x, None) is x
+    distributed.barrier()  # nothing to wait for
