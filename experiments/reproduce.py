@@ -516,7 +516,8 @@ def report(out, summary, rows, per_seed, trajs, pick):
     if l2 is not None and h1 is not None:
         lines += [
             "",
-            f"Bar of issue 5: learned at x2 ({100 * l2:.1f} %) >= hand-tuned at x1 ({100 * h1:.1f} %): "
+            "Robustness bar (learned at double the noise against the PD coupling at the training noise): "
+            f"learned at x2 ({100 * l2:.1f} %) >= hand-tuned at x1 ({100 * h1:.1f} %): "
             f"{'met' if l2 >= h1 else 'NOT met'}.",
         ]
         r2 = rate("learned_robust", 2.0)

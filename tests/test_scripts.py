@@ -141,7 +141,7 @@ def test_reproduce_tiny_with_video_and_a_rerun_that_skips_finished_programs(tmp_
         ((r["seed"], r["iteration"], r["mean_return"]) for r in own), key=lambda x: (int(x[0]), int(x[1])))
     assert [float(r["wall_s"]) for r in table[:2]] == sorted(float(r["wall_s"]) for r in table[:2])  # cumulative
     report = (out / "report.md").read_text()
-    assert "Against the paper" in report and "Bar of issue 5" not in report  # x1 is not in this sweep
+    assert "Against the paper" in report and "Robustness bar" not in report  # x1 is not in this sweep
     # the video: made where OpenGL exists, else a clean skip that says why
     assert (out / "catch.gif").exists() or "no OpenGL" in (out / "catch_skipped.txt").read_text()
     # a rerun keeps the finished programs and gives the same tables
