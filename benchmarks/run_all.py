@@ -2,7 +2,9 @@
 
   rollouts_per_second.py   physics vs mujoco.rollout, closed loop vs the NumPy loop, horizon, XLA flags
   power_iteration.py       one PoWER iteration against batch, compile time, memory
+  c_backend.py             the C MuJoCo backend against its open-loop limit and against MJX
   optimisations.py         one change at a time against the package's settings
+  osc_law.py               the operational-space law's linear algebra, before and after
 
 Then writes <out>/summary.md with the headline ratios, all measured in this run. Example:
   python benchmarks/run_all.py --out benchmarks/results            # about 25 minutes on 2 cores
@@ -53,6 +55,7 @@ QUICK = {
         "--variants",
         "baseline",
     ],
+    "osc_law.py": ["--batch", "2", "--horizon", "10", "--repeats", "1", "--skip-mjx"],
 }
 
 
