@@ -139,7 +139,7 @@ def run_variant(name, args):
         horizon=args.horizon,
         unroll={"unroll_2": 2, "unroll_4": 4}.get(name, 1),
     )
-    ro = env_lib.make_rollout(env, coupling.make_policy(coupled, env_lib.external_variable), rcfg,
+    ro = env_lib.make_rollout(env, coupling.make_policy(coupled, env_lib.external_variable), rcfg, backend="mjx",
                               reuse_kinematics=name != "kinematics_twice")
 
     def single(d):

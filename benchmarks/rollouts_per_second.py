@@ -202,7 +202,7 @@ def main(argv=None):
         if (b, horizon) in measured:  # the same program was timed already in this run
             return measured[(b, horizon)]
         rcfg = rollout_lib.RolloutConfig(control_dt=coupled.control_dt, horizon=horizon)
-        ro = experiment.policy_rollout(env, coupled, rcfg)
+        ro = experiment.policy_rollout(env, coupled, rcfg, "mjx")  # the MJX closed loop (the C one: c_backend.py)
 
         def single(d):
             traj, _ = ro(params, d)

@@ -109,14 +109,14 @@ def main(argv=None):
 
     mb.setup_host_devices()
     from mjx_ballcup import config as config_lib
-    from mjx_ballcup import coupling, experiment
+    from mjx_ballcup import coupling, experiment, physics
 
     out = args.out
     os.makedirs(out, exist_ok=True)
     experiment.record_invocation(out, args.stages, args=vars(args), methods={
         k: dict(settings=v[0], hp=v[1], grid=v[2]) for k, v in METHODS.items()})
     say = lambda msg: print(msg, flush=True)  # noqa: E731
-    base_cfg = config_lib.default_config()
+    base_cfg = config_lib.override(config_lib.default_config(), {"task.backend": physics.SHIPPED})  # results/' physics
     env = experiment.load_env(base_cfg)
     coupled, params_a, _ = experiment.load_policy(args.base_policy)
     prim = params_a.primitive
@@ -136,7 +136,8 @@ def main(argv=None):
         return res
 
     def success(params_list, levels, num, seed):
-        return experiment.success_by_level(env, coupled, base_cfg.rollout, params_list, levels, num, seed)
+        return experiment.success_by_level(env, coupled, base_cfg.rollout, params_list, levels, num, seed,
+                                           backend=base_cfg.task.backend)
 
     table = experiment.seed_table
 

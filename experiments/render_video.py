@@ -64,7 +64,7 @@ def main(argv=None) -> int:
     import jax
     import numpy as np
 
-    from mjx_ballcup import coupling, experiment
+    from mjx_ballcup import coupling, experiment, physics
     from mjx_ballcup import env as env_lib
     from mjx_ballcup import rollout as rollout_lib
 
@@ -79,7 +79,7 @@ def main(argv=None) -> int:
     key = jax.random.split(jax.random.key(args.seed), args.start_index + 1)[args.start_index]
     data0 = env_lib.reset(key, env, env_lib.noise(args.noise_scale))
     rcfg = rollout_lib.RolloutConfig(control_dt=coupled.control_dt, horizon=args.horizon)
-    traj, _ = experiment.single_rollout(env, coupled, rcfg)(params, data0)  # the nominal rollouts' program
+    traj, _ = experiment.single_rollout(env, coupled, rcfg, physics.SHIPPED)(params, data0)  # as reproduce.py's
     sig = env_lib.signals(env, traj)
     qpos = np.asarray(traj.qpos)[:: args.every]
     frames = render.render_qpos(env.mj_model, qpos, width=args.width, height=args.height)

@@ -110,7 +110,7 @@ def main(argv=None):
     import numpy as np
 
     from mjx_ballcup import config as config_lib
-    from mjx_ballcup import coupling, experiment
+    from mjx_ballcup import coupling, experiment, physics
     from mjx_ballcup import demonstration as demo_lib
     from mjx_ballcup import env as env_lib
     from mjx_ballcup import rollout as rollout_lib
@@ -120,11 +120,13 @@ def main(argv=None):
     experiment.write_meta(args.out, args=vars(args))
     t_all = time.perf_counter()
     ndev = len(jax.devices())
-    base = config_lib.Config()  # the fields' own defaults: first-guess PD gains, phase (b) at 1x
+    # the fields' own defaults (first-guess PD gains, phase (b) at 1x) on the physics of the shipped results
+    base = config_lib.override(config_lib.Config(), {"task.backend": physics.SHIPPED})
+    backend = base.task.backend
     env = experiment.load_env(base)
     coupled = experiment.coupled_config(base)
     weights, prim = experiment.imitate(coupled, demo_lib.load())
-    _, sig0 = experiment.nominal_rollout(env, coupled, coupling.PolicyParams(weights, prim))
+    _, sig0 = experiment.nominal_rollout(env, coupled, coupling.PolicyParams(weights, prim), backend=backend)
     print(f"imitation: nominal attempt ball in cup {bool(sig0.success)}, return {float(sig0.ret):.3g}", flush=True)
     timings = {}
 
@@ -175,7 +177,7 @@ def main(argv=None):
 
     # ---- phase (b) from seed 0's paper-protocol phase-(a) policy
     params_a = runs["a_paper"]["res"].all_params[0]
-    traj_a, sig_a = experiment.nominal_rollout(env, coupled, params_a)
+    traj_a, sig_a = experiment.nominal_rollout(env, coupled, params_a, backend=backend)
     prim_b = experiment.refit_ybar(coupled, prim, traj_a)
     w_hand = experiment.coupling_variant(coupled, prim_b, params_a.weights, "hand", **experiment.hand_gains(base))
     sig_b = (args.sigma_w_b, args.sigma_kappa, args.sigma_delta)
@@ -201,12 +203,12 @@ def main(argv=None):
     # ---- held-out evaluation
     t0 = time.perf_counter()
     n_pad = args.eval_num + (-args.eval_num) % ndev
-    evaluate = experiment.make_evaluator(env, coupled, sharding=rollout_lib.sharding_for(n_pad))
+    evaluate = experiment.make_evaluator(env, coupled, sharding=rollout_lib.sharding_for(n_pad), backend=backend)
 
     def success(weights_, scale, n):
         params = {"x": coupling.PolicyParams(weights_, prim_b)}
         ev = evaluate if n + (-n) % ndev == n_pad else experiment.make_evaluator(
-            env, coupled, sharding=rollout_lib.sharding_for(n + (-n) % ndev))
+            env, coupled, sharding=rollout_lib.sharding_for(n + (-n) % ndev), backend=backend)
         r = experiment.success_rows(ev, params, [scale], n, args.eval_seed, log=None)[0]
         return {k: v for k, v in r.items() if k not in ("coupling", "noise_scale")}
 
@@ -252,7 +254,7 @@ def main(argv=None):
     # ---- Fig. 5: one perturbed start at x1, the first held-out one on which the uncoupled primitive misses and
     # the learned coupling catches (the rule is fixed here; the rates above say how typical that is)
     def ro(params_, d0_):  # the same compiled single rollout as the nominal ones above
-        return experiment.nominal_rollout(env, coupled, params_, data0=d0_)
+        return experiment.nominal_rollout(env, coupled, params_, data0=d0_, backend=backend)
 
     task1 = env_lib.noise(1.0)
     keys = jax.random.split(jax.random.key(args.eval_seed), 64)

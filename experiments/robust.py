@@ -166,14 +166,16 @@ def main(argv=None):
 
     mb.setup_host_devices()
     from mjx_ballcup import config as config_lib
-    from mjx_ballcup import coupling, experiment, tuning
+    from mjx_ballcup import coupling, experiment, physics, tuning
 
     out = args.out
     os.makedirs(out, exist_ok=True)
     experiment.record_invocation(out, args.stages, args=vars(args))  # every stage's run, in order
     say = lambda m: print(m, flush=True)  # noqa: E731
-    dev_cfg = config_lib.Config()  # the ablation's programs: the fields' own defaults around each recipe
-    base_cfg = config_lib.default_config()  # the final programs: the main job's configuration, seed by seed
+    # the ablation's programs: the fields' own defaults around each recipe; the final programs: the main job's
+    # configuration, seed by seed; both on the physics the shipped results were computed with
+    dev_cfg = config_lib.override(config_lib.Config(), {"task.backend": physics.SHIPPED})
+    base_cfg = config_lib.override(config_lib.default_config(), {"task.backend": physics.SHIPPED})
     env = experiment.load_env(base_cfg)
     coupled0, params_a, _ = experiment.load_policy(args.base_policy)
     prim = params_a.primitive
@@ -191,7 +193,7 @@ def main(argv=None):
         t0 = time.perf_counter()
         res = tuning.search(env, coupled0, params_a, noise_scale=args.pd_noise, seed=args.pd_seed,
                             iterations=args.pd_iterations, candidates=args.pd_candidates, starts=args.pd_starts,
-                            log=say)
+                            log=say, backend=base_cfg.task.backend)
         experiment.write_json(pd_path, dict(gains=tuning.as_dict(res.gains), history=res.history,
                                             noise_scale=args.pd_noise, seed=args.pd_seed,
                                             seconds=time.perf_counter() - t0, base_policy=args.base_policy))
@@ -226,7 +228,8 @@ def main(argv=None):
 
     def success(c, params_list, levels, num, seed):
         """Per policy: {level: rate}; rows with Wilson intervals (0x: the nominal start, n = 1)."""
-        return experiment.success_by_level(env, c, base_cfg.rollout, params_list, levels, num, seed)
+        return experiment.success_by_level(env, c, base_cfg.rollout, params_list, levels, num, seed,
+                                           backend=base_cfg.task.backend)
 
     table = experiment.seed_table
 
@@ -371,7 +374,7 @@ def creplay(env, args, policies: dict, base_cfg, say):
             sub = round(c.control_dt / env.timestep)
             n = args.creplay_num
             ndev = len(jax.devices())
-            ev = experiment.make_evaluator(env, c, base_cfg.rollout, sharding=None)
+            ev = experiment.make_evaluator(env, c, base_cfg.rollout, sharding=None, backend=base_cfg.task.backend)
             for level in args.creplay_levels:
                 keys = jax.random.split(jax.random.key(args.test_seed), n + (-n) % ndev)[:n]  # the test starts
                 task = env_lib.noise(level)

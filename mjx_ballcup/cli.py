@@ -21,10 +21,11 @@ import time
 
 
 def _add_backend_flag(parser) -> None:
-    from mjx_ballcup.physics import BACKENDS
+    from mjx_ballcup import physics
 
-    parser.add_argument("--backend", choices=list(BACKENDS), default="mjx",
-                        help="physics: mjx (float32, any JAX device) or c (C MuJoCo, float64, host threads)")
+    parser.add_argument("--backend", choices=list(physics.CHOICES), default=physics.DEFAULT,
+                        help="physics: mjx (float32, any JAX device), c (C MuJoCo, float64, host threads) or auto "
+                             "(c on the CPU, mjx on an accelerator)")
 
 
 def _positive_int(text):
@@ -250,8 +251,9 @@ def _gain(values, flag):
 
 
 def cmd_evaluate(args) -> int:
-    from mjx_ballcup import experiment
+    from mjx_ballcup import experiment, physics
 
+    args.backend = physics.resolve(args.backend)  # written into eval.json as the physics it stands for
     if os.path.exists(args.out) and not os.path.isdir(args.out):
         print(f"error: --out {args.out!r} is a file, not a folder", file=sys.stderr)
         return 2
@@ -338,6 +340,7 @@ def cmd_rollout(args) -> int:
     data = jax.vmap(lambda k: env_lib.reset(k, env, env_lib.noise(args.noise_scale)))(keys)
     from mjx_ballcup import physics
 
+    args.backend = physics.resolve(args.backend)
     ndev = len(jax.devices())
     ndev = ndev if args.batch % ndev == 0 and physics.shardable(args.backend) else 1
     data, params = jax.device_put((data, params), rollout_lib.batch_sharding(ndev))

@@ -22,7 +22,7 @@ import types
 import typing
 from typing import Any
 
-from mjx_ballcup import paper, strategies
+from mjx_ballcup import paper, physics, strategies
 from mjx_ballcup.rollout import RolloutConfig
 from mjx_ballcup.strategies import power
 
@@ -36,13 +36,11 @@ class TaskConfig:
     xml: str | None = None  # MJCF file; None: the shipped assets/ballcup.xml
     demonstration: str | None = None  # demonstration .npz; None: the shipped data/demonstration.npz
     alpha: float = paper.ALPHA  # reward sharpness, 1/m^2
-    backend: str = "mjx"  # physics backend (mjx_ballcup.physics.BACKENDS)
+    backend: str = physics.DEFAULT  # physics backend (mjx_ballcup.physics.CHOICES; "auto": C MuJoCo on the CPU, else MJX)
 
     def __post_init__(self):
-        from mjx_ballcup import physics
-
-        if self.backend not in physics.BACKENDS:
-            raise ConfigError(f"task.backend must be one of {physics.BACKENDS}, got {self.backend!r}")
+        if self.backend not in physics.CHOICES:
+            raise ConfigError(f"task.backend must be one of {physics.CHOICES}, got {self.backend!r}")
         if not self.alpha > 0:
             raise ConfigError(f"task.alpha must be > 0, got {self.alpha}")
 

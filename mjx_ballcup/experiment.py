@@ -165,28 +165,32 @@ def coupling_variant(coupled, primitive, weights: coupling.CoupledWeights, which
     raise ValueError(f"coupling must be none, hand or learned, got {which!r}")
 
 
-def policy_rollout(env, coupled, rollout_cfg: rollout_lib.RolloutConfig, backend: str = "mjx", *,
+def policy_rollout(env, coupled, rollout_cfg: rollout_lib.RolloutConfig, backend: str = physics_lib.DEFAULT, *,
                    record_qpos: bool = False):
     """The closed-loop rollout of the coupled primitive: (PolicyParams, data0) -> (Trajectory, final data)."""
     return env_lib.make_rollout(env, coupling.make_policy(coupled, env_lib.external_variable), rollout_cfg,
                                 backend=backend, record_qpos=record_qpos)
 
 
+def single_rollout(env, coupled, rollout_cfg=rollout_lib.RolloutConfig(), backend=physics_lib.DEFAULT):
+    """One jitted single rollout (recording qpos, for rendering) per (task, primitive structure, rollout config,
+    physics): compiled once, reused (the nominal rollouts, Fig. 5 and the video share it)."""
+    return _single_rollout(env, coupled, rollout_cfg, physics_lib.resolve(backend))
+
+
 @functools.lru_cache(maxsize=8)
-def single_rollout(env, coupled, rollout_cfg=rollout_lib.RolloutConfig(), backend="mjx"):
-    """One jitted single rollout (recording qpos, for rendering) per (task, primitive structure, rollout config):
-    compiled once, reused (the nominal rollouts, Fig. 5 and the video share it)."""
+def _single_rollout(env, coupled, rollout_cfg, backend):
     return jax.jit(policy_rollout(env, coupled, rollout_cfg, backend, record_qpos=True))
 
 
-def nominal_rollout(env, coupled, params, rollout_cfg=rollout_lib.RolloutConfig(), data0=None, backend="mjx"):
+def nominal_rollout(env, coupled, params, rollout_cfg=rollout_lib.RolloutConfig(), data0=None, backend=physics_lib.DEFAULT):
     """One rollout of ``params`` from the nominal start (or ``data0``); returns (Trajectory, TaskSignals)."""
     traj, _ = single_rollout(env, coupled, rollout_cfg, backend)(params, env.mjx_data0 if data0 is None else data0)
     return traj, env_lib.signals(env, traj)
 
 
 def make_problem(env, coupled: coupling.CoupledConfig, primitive: coupling.Primitive,
-                 weights: coupling.CoupledWeights, rollout_cfg: rollout_lib.RolloutConfig, backend: str = "mjx"):
+                 weights: coupling.CoupledWeights, rollout_cfg: rollout_lib.RolloutConfig, backend: str = physics_lib.DEFAULT):
     """The learning problem over the flat vector of ``weights``: (train.Problem, theta0 (D,), unravel)."""
     vec, unravel, group = coupling.flatten(weights)
     ro = policy_rollout(env, coupled, rollout_cfg, backend)
@@ -308,10 +312,11 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
 
 
 def make_evaluator(env, coupled, rollout_cfg: rollout_lib.RolloutConfig = rollout_lib.RolloutConfig(),
-                   sharding=None, chunk_size: int = 256, backend: str = "mjx"):
+                   sharding=None, chunk_size: int = 256, backend: str = physics_lib.DEFAULT):
     """jitted (PolicyParams, keys (B,), TaskParams) -> TaskSignals (B,), the policy shared by the batch (one per
     structure: the policy's numbers are arguments, so every policy of that structure reuses it, however the
     arguments were spelled: positional or keyword). A backend that cannot be sharded runs on one device."""
+    backend = physics_lib.resolve(backend)
     if not physics_lib.shardable(backend):
         sharding = None
     return _evaluator(env, coupled, rollout_cfg, sharding, chunk_size, backend)
@@ -360,14 +365,15 @@ def success_rows(evaluate, params_by_coupling: dict, noise_scales, num: int, see
     return rows
 
 
-def success_by_level(env, coupled, rollout_cfg, params_list, levels, num: int, seed: int) -> list[dict]:
+def success_by_level(env, coupled, rollout_cfg, params_list, levels, num: int, seed: int,
+                     backend: str = physics_lib.DEFAULT) -> list[dict]:
     """:func:`success_rows` of each policy (``policy``: its index) at each noise level on ``num`` held-out starts of
     ``seed``; level 0 is the nominal start, evaluated once (n = 1)."""
     rows = []
     for level in levels:
         n = 1 if level == 0 else num
         ev = make_evaluator(env, coupled, rollout_cfg, sharding=rollout_lib.sharding_for(n + (-n) % len(jax.devices())),
-                            chunk_size=256)
+                            chunk_size=256, backend=backend)
         for i, p in enumerate(params_list):
             rows += [r | dict(policy=i) for r in success_rows(ev, {"p": p}, (level,), n, seed, log=None)]
     return rows
@@ -393,11 +399,11 @@ def record_invocation(out: str, stages, **extra) -> None:
 
 def evaluate(policy, *, noise_scales=(1.0, 2.0), num: int = 1000, seed: int = 1_000_003,
              couplings=("learned",), gains: dict | None = None, horizon: int = 200, env=None, log=print,
-             backend: str = "mjx") -> list[dict]:
+             backend: str = physics_lib.DEFAULT) -> list[dict]:
     """Held-out success of a policy (a policy.npz path, or (CoupledConfig, PolicyParams)) per coupling and noise.
 
     ``gains`` are the PD coupling's (kp, kd, t_on) for the 'hand' rows (default: coupling.hand_tuned's);
-    ``backend`` the physics (:data:`mjx_ballcup.physics.BACKENDS`)."""
+    ``backend`` the physics (:data:`mjx_ballcup.physics.CHOICES`)."""
     coupled, params = load_policy(policy)[:2] if isinstance(policy, (str, os.PathLike)) else policy
     env = env_lib.load() if env is None else env
     rcfg = rollout_lib.RolloutConfig(control_dt=coupled.control_dt, horizon=horizon)
@@ -728,6 +734,9 @@ def run(cfg: config_lib.Config | None = None, out: str = "runs/default", *, phas
     checkpoints and skips finished phases (the config must equal the folder's config.json).
     """
     cfg = config_lib.default_config() if cfg is None else cfg
+    # "auto" physics becomes the backend it stands for here (C MuJoCo on the CPU), so that config.json names it and a
+    # resume on another machine is refused rather than continued on other physics
+    cfg = dataclasses.replace(cfg, task=dataclasses.replace(cfg.task, backend=physics_lib.resolve(cfg.task.backend)))
     if phases not in ("a", "b", "both"):
         raise ValueError(f"phases must be a, b or both, got {phases!r}")
     out = distributed.run_folder(out)  # over several processes: process k > 0 writes out/process_k

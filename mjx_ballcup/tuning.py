@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_ballcup import coupling
+from mjx_ballcup import coupling, physics
 from mjx_ballcup import env as env_lib
 from mjx_ballcup import rollout as rollout_lib
 from mjx_ballcup.strategies import cem
@@ -63,11 +63,13 @@ def pd_weights(coupled, primitive, w, gains: PDGains) -> coupling.CoupledWeights
 
 @functools.lru_cache(maxsize=4)
 def make_candidate_evaluator(env, coupled, rollout_cfg=rollout_lib.RolloutConfig(), sharding=None,
-                             chunk_size: int = 256):
+                             chunk_size: int = 256, backend: str = physics.DEFAULT):
     """jitted (PolicyParams (the base w), thetas (C, 7), starts data (P,)) -> TaskSignals (C, P)."""
     from mjx_ballcup import experiment  # (experiment does not import this module)
 
-    ro = experiment.policy_rollout(env, coupled, rollout_cfg)
+    ro = experiment.policy_rollout(env, coupled, rollout_cfg, backend)
+    if not physics.shardable(backend):
+        sharding = None  # the C backend runs on one JAX device (mjx_ballcup.physics.shardable)
 
     @jax.jit
     def evaluate(params, thetas, data):
@@ -95,14 +97,15 @@ class SearchResult(NamedTuple):
 
 def search(env, coupled, params: coupling.PolicyParams, *, noise_scale: float, seed: int, iterations: int = 8,
            candidates: int = 24, starts: int = 96, elite_fraction: float = 0.25, return_weight: float = 100.0,
-           start=DEFAULT_START, sigma=DEFAULT_SIGMA, log=print) -> SearchResult:
+           start=DEFAULT_START, sigma=DEFAULT_SIGMA, log=print, backend: str = physics.DEFAULT) -> SearchResult:
     """CEM over the PD coupling's seven gains on training starts of ``seed`` at ``noise_scale`` x the paper's stds.
 
     ``params`` gives the primitive and its w (the coupling is replaced). Returns the final mean's gains.
     """
     n = candidates * starts
-    sharding = rollout_lib.sharding_for(n)
-    ev = make_candidate_evaluator(env, coupled, rollout_lib.RolloutConfig(control_dt=coupled.control_dt), sharding)
+    sharding = rollout_lib.sharding_for(n) if physics.shardable(backend) else None
+    ev = make_candidate_evaluator(env, coupled, rollout_lib.RolloutConfig(control_dt=coupled.control_dt), sharding,
+                                  backend=physics.resolve(backend))
     strat = cem.make(cem.Config(sigma=tuple(sigma), elite_fraction=elite_fraction, smoothing=0.7, std_add=0.05),
                      7, candidates, group=GROUP)
     hp = strat.default_params()

@@ -53,7 +53,9 @@ def test_learn_writes_a_complete_run_folder(learned, capsys):
     # the config reloads into exactly the config the flags asked for
     cfg = config_lib.load(str(out / "config.json"))
     assert cfg.phase_b.samples == 2 and cfg.evaluation.noise_scales == (1.0, 2.0)
-    assert cfg == config_lib.override(config_lib.default_config(), TINY_CHANGES)
+    # ... with "auto" physics written as the backend it stood for: C MuJoCo on this CPU
+    assert cfg == config_lib.override(config_lib.default_config(), TINY_CHANGES | {"task.backend": "c"})
+    assert config_lib.default_config().task.backend == "auto"
     rows = json.loads((out / "eval.json").read_text())["rows"]
     assert {(r["coupling"], r["noise_scale"]) for r in rows} == {(c, s) for c in ("none", "hand", "learned")
                                                                   for s in (1.0, 2.0)}

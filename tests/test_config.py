@@ -79,3 +79,17 @@ def test_config_is_frozen_and_hashable():
     with pytest.raises(dataclasses.FrozenInstanceError):
         cfg.seed = 1
     assert hash(cfg) == hash(config_lib.default_config())
+
+
+def test_auto_physics_is_c_mujoco_on_the_cpu_and_mjx_elsewhere(monkeypatch):
+    import jax
+
+    from mjx_ballcup import physics
+
+    assert config_lib.default_config().task.backend == config_lib.Config().task.backend == physics.DEFAULT == "auto"
+    assert jax.default_backend() == "cpu" and physics.resolve("auto") == "c" and not physics.shardable("auto")
+    assert physics.resolve("mjx") == "mjx" and physics.resolve("c") == "c"
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    assert physics.resolve("auto") == "mjx" and physics.shardable("auto")
+    with pytest.raises(ValueError, match="unknown physics backend 'bullet'; known: auto, mjx, c"):
+        physics.resolve("bullet")

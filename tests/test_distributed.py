@@ -10,7 +10,10 @@ import sys
 
 import numpy as np
 import pytest
-from test_cli import TINY
+from test_cli import TINY as _TINY
+
+# MJX physics, whose batch splits over the processes' devices (the C backend runs the whole program in each process)
+TINY = _TINY + ["--task.backend", "mjx"]
 
 from mjx_ballcup import cli, distributed
 

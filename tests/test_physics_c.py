@@ -88,15 +88,17 @@ def test_an_unstable_c_simulation_is_reported_as_diverged(env):
 
 
 @pytest.mark.slow
-def test_the_pipeline_runs_on_the_c_backend_and_resumes_bit_for_bit(tmp_path, capsys, cut_run):
-    """``learn --task.backend c`` end to end at tiny sizes (two seeds as one vmapped program, phase (b) over two host
-    devices), then cut back to phase (b)'s checkpoint after iteration 1 and resumed: the same policy bit for bit."""
-    out = tmp_path / "c_run"
-    args = ["learn", "--checkpoint-every", "1", "--task.backend", "c", "--seeds", "2", "--phase-a.iterations", "2",
+def test_the_pipeline_runs_on_mjx_and_resumes_bit_for_bit(tmp_path, capsys, cut_run):
+    """``learn --task.backend mjx`` (the default on an accelerator; on the CPU the default is the C backend, which the
+    README's test command runs end to end in tests/test_cli.py) at tiny sizes: two seeds as one vmapped program,
+    phase (b) over two host devices, then cut back to phase (b)'s checkpoint after iteration 1 and resumed: the same
+    policy bit for bit."""
+    out = tmp_path / "mjx_run"
+    args = ["learn", "--checkpoint-every", "1", "--task.backend", "mjx", "--seeds", "2", "--phase-a.iterations", "2",
             "--phase-b.iterations", "2", "--phase-b.samples", "2", "--phase-b.conditions", "2", "--evaluation.num", "4",
             "--evaluation.noise-scales", "1"]
     assert cli.main(args[:1] + ["--out", str(out)] + args[1:]) == 0
-    assert json.loads((out / "config.json").read_text())["task"]["backend"] == "c"
+    assert json.loads((out / "config.json").read_text())["task"]["backend"] == "mjx"
     summary = json.loads((out / "summary.json").read_text())
     assert summary["phase_b"]["trials"] == 8
     cut = cut_run(out, tmp_path / "cut")

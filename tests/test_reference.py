@@ -25,7 +25,8 @@ def runs(env):
     coupled, params, _ = experiment.load_policy(POLICY)
     keys = jax.random.split(jax.random.key(1_000_003), 4)
     starts = [env_lib.reset(k, env, env_lib.noise(1.0)) for k in keys]
-    mjx_runs = [experiment.nominal_rollout(env, coupled, params, rollout_lib.RolloutConfig(), data0=d) for d in starts]
+    mjx_runs = [experiment.nominal_rollout(env, coupled, params, rollout_lib.RolloutConfig(), data0=d, backend="mjx")
+                for d in starts]
     ref = reference.CoupledPrimitiveNP(coupled, params)
     sub = round(coupled.control_dt / env.timestep)
     ref_runs = [reference.coupled_rollout(env, ref, np.asarray(d.qpos, np.float64), np.asarray(d.qvel, np.float64),

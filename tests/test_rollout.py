@@ -20,7 +20,7 @@ HORIZON = 100  # 1 s at 100 Hz
 def circle_batch(env):
     """A batch of 4 closed-loop rollouts of a 10 cm (diameter) vertical circle in 1 s (and smaller ones)."""
     cfg = rollout_lib.RolloutConfig(horizon=HORIZON)
-    ro = env_lib.make_rollout(env, env_lib.circle_policy(env, radius=0.05, period=1.0), cfg)
+    ro = env_lib.make_rollout(env, env_lib.circle_policy(env, radius=0.05, period=1.0), cfg, backend="mjx")
     fn = jax.jit(lambda p, d: rollout_lib.batch_rollout(ro, p, d))
     keys = jax.random.split(jax.random.key(3), 4)
     data = jax.vmap(lambda k: env_lib.reset(k, env))(keys)
@@ -165,8 +165,9 @@ def test_a_batch_of_1024_rollouts_equals_the_same_starts_in_small_chunks(env):
     cfg = rollout_lib.RolloutConfig(control_dt=coupled.control_dt)
     keys = jax.random.split(jax.random.key(5), 1024)
     task = env_lib.noise(3.0)
-    big = experiment.make_evaluator(env, coupled, cfg, sharding=rollout_lib.sharding_for(1024), chunk_size=256)
-    small = experiment.make_evaluator(env, coupled, cfg, sharding=None, chunk_size=8)
+    big = experiment.make_evaluator(env, coupled, cfg, sharding=rollout_lib.sharding_for(1024), chunk_size=256,
+                                    backend="mjx")
+    small = experiment.make_evaluator(env, coupled, cfg, sharding=None, chunk_size=8, backend="mjx")
     a = jax.device_get(big(params, keys, task))
     b = jax.device_get(jax.jit(lambda k: jax.lax.map(lambda kk: small(params, kk, task), k.reshape(128, 8)))(keys))
     b = jax.tree.map(lambda v: v.reshape((1024,) + v.shape[2:]), b)

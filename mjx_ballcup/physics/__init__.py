@@ -1,11 +1,27 @@
 """Physics backends behind :class:`mjx_ballcup.types.Physics`: ``mjx`` (:mod:`mjx_ballcup.physics.mjx`, the only
 module that touches MJX's private API; float32, runs on any JAX device) and ``c`` (:mod:`mjx_ballcup.physics.c`: C
 MuJoCo in float64 on MuJoCo's batched thread pool, reached from the compiled program by ``jax.pure_callback``).
-A backend is chosen in one place, :func:`make`."""
+A backend is chosen in one place, :func:`make`; ``"auto"`` (:data:`DEFAULT`) is C MuJoCo when JAX runs on the CPU and
+MJX on an accelerator (:func:`resolve`)."""
 
 from __future__ import annotations
 
 BACKENDS = ("mjx", "c")
+CHOICES = ("auto",) + BACKENDS  # what a configuration or a flag may name
+DEFAULT = "auto"
+SHIPPED = "mjx"  # the physics every result under results/ was computed with: the experiments' scripts keep it
+
+
+def resolve(name: str) -> str:
+    """The backend ``name`` stands for: ``"auto"`` is ``"c"`` where JAX's default backend is the CPU (C MuJoCo on all
+    cores steps this model about 4x faster per core than MJX, ``docs/benchmarks.md``), ``"mjx"`` on a GPU or TPU."""
+    if name == "auto":
+        import jax
+
+        return "c" if jax.default_backend() == "cpu" else "mjx"
+    if name not in BACKENDS:
+        raise ValueError(f"unknown physics backend {name!r}; known: {', '.join(CHOICES)}")
+    return name
 
 
 def shardable(name: str) -> bool:
@@ -17,11 +33,12 @@ def shardable(name: str) -> bool:
     hangs, one device finishes 1024 x 300). The C backend's physics runs on MuJoCo's own threads anyway: on one JAX
     device it measured 117k env-steps/s against 122k split over two (batch 256).
     """
-    return name != "c"
+    return resolve(name) != "c"
 
 
 def make(name: str, env, control_dt: float, *, reuse_kinematics: bool = True):
     """The physics backend ``name`` for a task ``env`` (:class:`mjx_ballcup.env.BallCup`) at ``control_dt``."""
+    name = resolve(name)
     if name == "mjx":
         from mjx_ballcup.physics import mjx as mjx_physics
 
@@ -32,4 +49,4 @@ def make(name: str, env, control_dt: float, *, reuse_kinematics: bool = True):
 
         return c_physics.make(env.mj_model, env.mjx_model, env.timestep, control_dt, site=env.cup_site,
                               body=env.cup_body, num_arm_dofs=env.num_arm_dofs)
-    raise ValueError(f"unknown physics backend {name!r}; known: {', '.join(BACKENDS)}")
+    raise AssertionError(name)
