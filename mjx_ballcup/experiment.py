@@ -737,6 +737,10 @@ def run(cfg: config_lib.Config | None = None, out: str = "runs/default", *, phas
     # "auto" physics becomes the backend it stands for here (C MuJoCo on the CPU), so that config.json names it and a
     # resume on another machine is refused rather than continued on other physics
     cfg = dataclasses.replace(cfg, task=dataclasses.replace(cfg.task, backend=physics_lib.resolve(cfg.task.backend)))
+    if distributed.process_count() > 1 and not physics_lib.shardable(cfg.task.backend):
+        raise config_lib.ConfigError(
+            f"task.backend {cfg.task.backend} runs on one JAX device and does not split over the "
+            f"{distributed.process_count()} processes (each would run the whole program): use --task.backend mjx")
     if phases not in ("a", "b", "both"):
         raise ValueError(f"phases must be a, b or both, got {phases!r}")
     out = distributed.run_folder(out)  # over several processes: process k > 0 writes out/process_k

@@ -26,10 +26,10 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _two_processes(out, *extra, timeout=900):
+def _two_processes(out, *extra, timeout=900, tiny=TINY, returncode=0):
     port = _free_port()
     cmd = [sys.executable, "-m", "mjx_ballcup", "learn", "--out", str(out), "--checkpoint-every", "1",
-           "--host-devices", "1", "--num-processes", "2", "--coordinator", f"localhost:{port}", *TINY, *extra]
+           "--host-devices", "1", "--num-processes", "2", "--coordinator", f"localhost:{port}", *tiny, *extra]
     procs = [subprocess.Popen(cmd + ["--process-id", str(k)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                               text=True) for k in range(2)]
     logs = []
@@ -40,7 +40,7 @@ def _two_processes(out, *extra, timeout=900):
         for p in procs:
             p.kill()
     for p, log in zip(procs, logs, strict=True):
-        assert p.returncode == 0, log[-3000:]
+        assert p.returncode == returncode, log[-3000:]
     return logs
 
 
@@ -112,6 +112,16 @@ def test_bad_multi_process_settings_are_named(args, message, tmp_path, capsys):
     assert cli.main(["learn", "--out", str(tmp_path / "x")] + args) == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+def test_the_c_backend_is_refused_over_several_processes(tmp_path):
+    """The C backend runs on one JAX device: over two processes each would run the whole program; both stop, saying
+    which backend splits, before writing anything."""
+    logs = _two_processes(tmp_path / "c", "--task.backend", "c", tiny=_TINY, returncode=2, timeout=300)
+    for log in logs:
+        assert "task.backend c runs on one JAX device and does not split over the 2 processes" in log, log[-2000:]
+        assert "use --task.backend mjx" in log
+    assert not (tmp_path / "c").exists()
 
 
 def test_one_process_helpers_are_plain():
