@@ -22,9 +22,6 @@ import os
 import sys
 import time
 
-POLICY = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "results", "robust",
-                      "policy_learned.npz")
-
 
 def parse(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -69,13 +66,13 @@ def main(argv=None):
     from mjx_ballcup import env as env_lib
     from mjx_ballcup import experiment, osc, physics, reference
     from mjx_ballcup import rollout as rollout_lib
-    from mjx_ballcup.bench import machine_meta, write_markdown
+    from mjx_ballcup.bench import LEARNED_POLICY, machine_meta, write_markdown
     from mjx_ballcup.physics import c as c_physics
 
     env = env_lib.load()
     m = env.mj_model
     meta = machine_meta(jax, mujoco, args)
-    coupled, params, _ = experiment.load_policy(POLICY)
+    coupled, params, _ = experiment.load_policy(LEARNED_POLICY)
     cfg = rollout_lib.RolloutConfig(horizon=args.horizon)
     sub = round(cfg.control_dt / env.timestep)
     threads = c_physics.default_threads()

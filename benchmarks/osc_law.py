@@ -21,9 +21,6 @@ import os
 import sys
 import time
 
-POLICY = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "results", "robust",
-                      "policy_learned.npz")
-
 
 def parse(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -83,11 +80,11 @@ def main(argv=None):
     from mjx_ballcup import env as env_lib
     from mjx_ballcup import experiment, osc, physics
     from mjx_ballcup import rollout as rollout_lib
-    from mjx_ballcup.bench import machine_meta, write_markdown
+    from mjx_ballcup.bench import LEARNED_POLICY, machine_meta, write_markdown
 
     env = env_lib.load()
     meta = machine_meta(jax, mujoco, args)
-    coupled, params, _ = experiment.load_policy(POLICY)
+    coupled, params, _ = experiment.load_policy(LEARNED_POLICY)
     cfg = rollout_lib.RolloutConfig(horizon=args.horizon)
     b = args.batch
     d0 = jax.vmap(lambda k: env_lib.reset(k, env, env_lib.noise(3.0)))(jax.random.split(jax.random.key(3), b))

@@ -13,33 +13,41 @@ import mujoco
 import numpy as np
 
 
-def osc_numpy(env, m, d, target_pos, target_vel, target_acc, gains):
-    """The law of mjx_ballcup.osc in NumPy on C MuJoCo's own Jacobians, Jdot, mass matrix and bias."""
-    n = 7
-    jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+def arm_kinematics_c(env, m, d, n: int = 7) -> dict:
+    """What the law reads, from C MuJoCo's own functions at ``d`` (positions and velocities computed), float64:
+    the cup's pos, rot, vel, omega, the (6, n) Jacobian (mj_jacSite), Jdot qdot (mj_jacDot), the arm's mass matrix
+    (mj_fullM), bias minus passive forces, q, qd: the fields of :class:`mjx_ballcup.types.ArmKinematics`."""
+    jp, jr, jdp, jdr = (np.zeros((3, m.nv)) for _ in range(4))
+    point = d.site_xpos[env.cup_site].copy()
     mujoco.mj_jacSite(m, d, jp, jr, env.cup_site)
-    jdp, jdr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
-    point = d.site_xpos[env.cup_site]
     mujoco.mj_jacDot(m, d, jdp, jdr, point, env.cup_body)
-    jac = np.vstack([jp, jr])[:, :n]
-    jdot = np.vstack([jdp, jdr])[:, :n]
     mass = np.zeros((m.nv, m.nv))
     mujoco.mj_fullM(m, d, mass)
-    mass = mass[:n, :n]
-    q, qd = d.qpos[:n], d.qvel[:n]
+    jac, qd = np.vstack([jp, jr])[:, :n], d.qvel[:n].copy()
     twist = jac @ qd
-    rot = d.site_xmat[env.cup_site].reshape(3, 3)
+    return dict(pos=point, rot=d.site_xmat[env.cup_site].reshape(3, 3).copy(), vel=twist[:3], omega=twist[3:],
+                jac=jac, jdot_qdot=np.vstack([jdp, jdr])[:, :n] @ qd, mass=mass[:n, :n],
+                bias=(d.qfrc_bias - d.qfrc_passive)[:n].copy(), q=d.qpos[:n].copy(), qd=qd)
+
+
+def osc_numpy(env, m, d, target_pos, target_vel, target_acc, gains, clip: bool = True):
+    """The law of mjx_ballcup.osc in NumPy on C MuJoCo's own Jacobians, Jdot, mass matrix and bias (``clip``: to the
+    torque limits, as the law does)."""
+    k = arm_kinematics_c(env, m, d)
+    jac, mass, q, qd, point = k["jac"], k["mass"], k["q"], k["qd"], k["pos"]
+    twist = np.r_[k["vel"], k["omega"]]
+    rot = k["rot"]
     rot_des = env.cup_home_rot.astype(np.float64)
     e_rot = 0.5 * np.sum(np.cross(rot.T, rot_des.T), axis=0)
     acc_lin = target_acc + gains.kp_pos * (target_pos - point) + gains.kd_pos * (target_vel - twist[:3])
     acc_rot = gains.kp_rot * e_rot - gains.kd_rot * twist[3:]
-    xdd = np.r_[acc_lin, acc_rot] - jdot @ qd
+    xdd = np.r_[acc_lin, acc_rot] - k["jdot_qdot"]
     minv_jt = np.linalg.solve(mass, jac.T)
     lam = np.linalg.inv(jac @ minv_jt + gains.reg * np.eye(6))
     jbar = minv_jt @ lam
     posture = mass @ (gains.kp_null * (env.arm_home - q) - gains.kd_null * qd)
-    tau = jac.T @ (lam @ xdd) + (d.qfrc_bias - d.qfrc_passive)[:n] + posture - jac.T @ (jbar.T @ posture)
-    return np.clip(tau, -env.torque_limit, env.torque_limit)
+    tau = jac.T @ (lam @ xdd) + k["bias"] + posture - jac.T @ (jbar.T @ posture)
+    return np.clip(tau, -env.torque_limit, env.torque_limit) if clip else tau
 
 
 def closed_loop_rollout(env, qpos, qvel, target_fn, horizon, substeps, gains):

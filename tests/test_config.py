@@ -87,9 +87,12 @@ def test_auto_physics_is_c_mujoco_on_the_cpu_and_mjx_elsewhere(monkeypatch):
     from mjx_ballcup import physics
 
     assert config_lib.default_config().task.backend == config_lib.Config().task.backend == physics.DEFAULT == "auto"
-    assert jax.default_backend() == "cpu" and physics.resolve("auto") == "c" and not physics.shardable("auto")
+    on_cpu = jax.default_backend() == "cpu"
+    assert physics.resolve("auto") == ("c" if on_cpu else "mjx") and physics.shardable("auto") != on_cpu
     assert physics.resolve("mjx") == "mjx" and physics.resolve("c") == "c"
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
     assert physics.resolve("auto") == "mjx" and physics.shardable("auto")
+    monkeypatch.setattr(jax, "default_backend", lambda: "cpu")
+    assert physics.resolve("auto") == "c" and not physics.shardable("auto")
     with pytest.raises(ValueError, match="unknown physics backend 'bullet'; known: auto, mjx, c"):
         physics.resolve("bullet")

@@ -11,7 +11,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from mjx_ballcup import cli
+from mjx_ballcup import cli, reference
 from mjx_ballcup import env as env_lib
 from mjx_ballcup import rollout as rollout_lib
 from mjx_ballcup.physics import c as c_physics
@@ -30,14 +30,8 @@ def test_c_kinematics_match_mujocos_own_functions(env):
     d = mujoco.MjData(m)
     d.qpos[:], d.qvel[:] = np.asarray(d0.qpos, np.float64), np.asarray(d0.qvel, np.float64)
     mujoco.mj_step1(m, d)
-    jp, jr, jdp, jdr = (np.zeros((3, m.nv)) for _ in range(4))
-    mujoco.mj_jacSite(m, d, jp, jr, env.cup_site)
-    mujoco.mj_jacDot(m, d, jdp, jdr, d.site_xpos[env.cup_site], env.cup_body)
-    mass = np.zeros((m.nv, m.nv))
-    mujoco.mj_fullM(m, d, mass)
-    want = dict(jac=np.vstack([jp, jr])[:, :7], jdot_qdot=np.vstack([jdp, jdr])[:, :7] @ d.qvel[:7],
-                mass=mass[:7, :7], bias=(d.qfrc_bias - d.qfrc_passive)[:7], pos=d.site_xpos[env.cup_site],
-                rot=d.site_xmat[env.cup_site].reshape(3, 3))
+    ref = reference.arm_kinematics_c(env, m, d)
+    want = {k: ref[k] for k in ("jac", "jdot_qdot", "mass", "bias", "pos", "rot")}
     for k, v in want.items():
         got = np.asarray(getattr(kin, k))
         scale = np.abs(v).max()
