@@ -177,6 +177,22 @@ def score(env: env_lib.BallCup, cup, ball):
     return total, inside & (excess == 0)
 
 
+def rim_miss(env: env_lib.BallCup, cup_pos, ball_pos, cup_rot=None) -> np.ndarray:
+    """Horizontal distance (m) between ball and cup where the ball first comes down through the rim plane, per
+    rollout; NaN where it never does. cup_pos, ball_pos (..., T, 3); cup_rot (..., T, 3, 3) (the rim plane is the
+    cup's) or None (an upright cup: the demonstration's kinematic cup). The distance is the task reward's, in the
+    world's x-y plane."""
+    cup_pos, ball_pos = np.asarray(cup_pos, np.float64), np.asarray(ball_pos, np.float64)
+    rel = ball_pos - cup_pos
+    local = rel if cup_rot is None else np.einsum("...ji,...j->...i", np.asarray(cup_rot, np.float64), rel)
+    height = local[..., 2] - env.geometry.cup_depth
+    crossed = (height[..., :-1] > 0) & (height[..., 1:] <= 0)
+    first = np.argmax(crossed, axis=-1)
+    dist = np.linalg.norm(rel[..., 1:, :2], axis=-1)
+    miss = np.take_along_axis(dist, first[..., None], axis=-1)[..., 0]
+    return np.where(crossed.any(axis=-1), miss, np.nan)
+
+
 def search(env: env_lib.BallCup, *, iterations: int = 20, population: int = 400, elite: int = 40, seed: int = 0,
            limit: float = 0.25, select: str = "near_miss", miss_range=(0.06, 0.10), log=print):
     """Cross-entropy search for the 8 spline numbers. Returns (params (8,), history list of dicts).
@@ -218,13 +234,8 @@ def search(env: env_lib.BallCup, *, iterations: int = 20, population: int = 400,
         cup, ball = kin.simulate(cmds)
         s, inside = score(env, cup, ball)
         if select == "near_miss":
-            g = env.geometry
-            height = ball[..., 2] - cup[..., 2] - g.cup_depth
-            crossed = (height[:, :-1] > 0) & (height[:, 1:] <= 0)
-            dist = np.sqrt(np.sum((cup[:, 1:, :2] - ball[:, 1:, :2]) ** 2, axis=-1))
-            first = np.where(crossed.any(1), np.argmax(crossed, axis=1), 0)
-            miss = dist[np.arange(len(cand)), first]
-            ok = crossed.any(1) & ~inside & (miss > miss_range[0]) & (miss < miss_range[1])
+            miss = rim_miss(env, cup, ball)
+            ok = ~np.isnan(miss) & ~inside & (miss > miss_range[0]) & (miss < miss_range[1])
             for i in np.flatnonzero(ok):
                 if s[i] > near_score:
                     near_score, near_params = float(s[i]), cand[i].copy()

@@ -62,3 +62,41 @@ def test_bad_demonstration_files(tmp_path):
     np.savez(tmp_path / "nometa.npz", time=t, cup=np.zeros((50, 3)), ball=np.zeros((50, 3)))
     with pytest.raises(DemonstrationError, match="not a readable"):
         demo_lib.load(str(tmp_path / "nometa.npz"))
+
+
+def test_rim_miss_against_hand_made_paths(env):
+    """The ball's distance from the cup where it first comes down through the rim plane, on paths made by hand."""
+    depth = env.geometry.cup_depth
+    t = np.linspace(0.0, 1.0, 101)
+    cup = np.zeros((101, 3))
+    ball = np.stack([np.full(101, 0.03), np.full(101, -0.04), depth + 0.2 - 0.4 * t], -1)  # straight down
+    assert demo_lib.rim_miss(env, cup, ball) == pytest.approx(0.05, abs=1e-12)
+    assert np.isnan(demo_lib.rim_miss(env, cup, ball[::-1]))  # coming up through the plane does not count
+    assert np.isnan(demo_lib.rim_miss(env, cup, ball + [0, 0, 1.0]))  # never reaches the rim
+    # the first downward crossing decides: down at 5 cm, up, then down again at the cup's centre
+    z = depth + 0.1 * np.cos(4 * np.pi * t)
+    x = np.where(t < 0.5, 0.05, 0.0)
+    path = np.stack([x, np.zeros(101), z], -1)
+    assert demo_lib.rim_miss(env, cup, path) == pytest.approx(0.05)
+    # batched, and a cup rotated upside down: the rim plane is the cup's, the distance the world's x-y
+    both = demo_lib.rim_miss(env, np.stack([cup, cup]), np.stack([ball, ball[::-1]]))
+    assert both[0] == pytest.approx(0.05) and np.isnan(both[1])
+    flip = np.broadcast_to(np.diag([1.0, -1.0, -1.0]), (101, 3, 3))
+    upside = np.stack([np.full(101, 0.03), np.full(101, -0.04), -(depth + 0.2 - 0.4 * t)], -1)  # down, cup frame
+    assert demo_lib.rim_miss(env, cup, upside, flip) == pytest.approx(0.05)
+
+
+def test_the_second_demonstration_misses_clearly():
+    """data/demonstration_far.npz: the teacher's ball comes down 15-25 cm from the cup (a clear miss, for phase (a)
+    from far, experiments/paper_protocol.py), made by the shipped search with its command recorded."""
+    from importlib import resources
+
+    from mjx_ballcup import env as env_lib
+
+    path = str(resources.files("mjx_ballcup") / "data" / "demonstration_far.npz")
+    demo = demo_lib.load(path)
+    miss = demo_lib.rim_miss(env_lib.load(), demo.cup, demo.ball)
+    assert 0.15 <= miss <= 0.25 and not demo.meta["ball_in_cup"]
+    assert demo.meta["search"]["miss_range"] == [0.18, 0.25]
+    note = (resources.files("mjx_ballcup") / "data" / "demonstration_far.md").read_text()
+    assert "make_demonstration.py --miss-range 0.18 0.25" in note

@@ -14,6 +14,7 @@ SCRIPTS = [
     "experiments/render_video.py",
     "experiments/robust.py",
     "experiments/compare_strategies.py",
+    "experiments/paper_protocol.py",
     "benchmarks/rollouts_per_second.py",
     "benchmarks/power_iteration.py",
     "benchmarks/c_backend.py",
@@ -66,6 +67,9 @@ def test_gpu_script_parses_and_refuses_the_cpu():
         ("experiments/robust.py", ["--seeds", "0"]),
         ("experiments/compare_strategies.py", ["--methods", "sgd"]),
         ("experiments/compare_strategies.py", ["--test-levels", "-1"]),
+        ("experiments/paper_protocol.py", ["--seeds", "0"]),
+        ("experiments/paper_protocol.py", ["--points", "0"]),
+        ("experiments/paper_protocol.py", ["--backend", "warp"]),
     ],
 )
 def test_bad_arguments(script, args):
@@ -224,5 +228,45 @@ def test_compare_strategies_tiny_end_to_end_one_program_per_method_and_a_rerun_t
               f"test/power/{best['value']:g}/seed100/phase_b/metrics.csv"):
         assert (out / f).exists(), f
     assert "| power |" in (out / "comparison.md").read_text()
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0 and "compiled in" not in res.stdout  # nothing left to run
+
+
+def _script_module(path):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(os.path.basename(path)[:-3], os.path.join(ROOT, path))
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_paper_protocol_counts_trials_to_first_and_consistent_success():
+    f = _script_module("experiments/paper_protocol.py").first_and_consistent
+    assert f([0, 0, 1, 1, 1]) == (3, 3)
+    assert f([0, 1, 0, 1, 1]) == (2, 4)  # a relapse: consistent only from the last failure on
+    assert f([1, 1, 1]) == (1, 1)
+    assert f([0, 1, 0]) == (2, None)  # ends failing: never consistent
+    assert f([0, 0, 0]) == (None, None)
+
+
+@pytest.mark.slow  # compiles phase (a) and phase (b) programs on the C backend (about 1 min here): the long set
+def test_paper_protocol_tiny_end_to_end_and_a_rerun_that_skips(tmp_path):
+    out = tmp_path / "pp"
+    cmd = [sys.executable, os.path.join(ROOT, "experiments/paper_protocol.py"), "--out", str(out), "--quick"]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+    assert res.returncode == 0, res.stderr[-3000:]
+    a = json.loads((out / "a.json").read_text())
+    assert set(a) == {"near", "far"}
+    for r in a.values():
+        assert not r["imitation_success"] and len(r["first"]) == len(r["consistent"]) == 2
+    assert a["far"]["teacher_miss_m"] > 0.15 > 0.1 > a["near"]["teacher_miss_m"]
+    b = json.loads((out / "b.json").read_text())
+    assert set(b) == {"tuned_pd", "paper"} and set(b["paper"]["points"]) == {"1", "2"}
+    last = b["paper"]["points"]["2"]
+    assert last["trials"] == 8 and {r["noise_scale"] for r in last["rows"]} == {1.0, 2.0}
+    assert (out / "b_paper" / "phase_b" / "metrics.csv").exists() and (out / "curves.png").exists()
+    report = (out / "report.md").read_text()
+    assert "| paper | 8 |" in report and "Phase (a)" in report
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0 and "compiled in" not in res.stdout  # nothing left to run
