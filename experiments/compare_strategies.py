@@ -31,6 +31,8 @@ import time
 
 import numpy as np
 
+from mjx_ballcup.cli import positive_int  # noqa: E402  (no jax: light module)
+
 VALIDATION_SEED = 1_000_003
 TEST_SEED = 20_261_217  # fresh: the robustness study's test seeds were 20261214 and 20261216
 BASE_POLICY = "results/reproduce/policy_a_hand.npz"
@@ -50,28 +52,21 @@ METHODS = {
 }
 
 
-def _positive(text):
-    v = int(text)
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
-    return v
-
-
 def parse(argv):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="results/compare")
     p.add_argument("--stages", nargs="+", choices=("tune", "test", "report"), default=["tune", "test", "report"])
     p.add_argument("--methods", nargs="+", choices=list(METHODS), default=list(METHODS))
     p.add_argument("--base-policy", default=BASE_POLICY)
-    p.add_argument("--iterations", type=_positive, default=None, help="default: the main job's phase (b)")
-    p.add_argument("--samples", type=_positive, default=None, help="samples per iteration (default: the main job's)")
-    p.add_argument("--conditions", type=_positive, default=None, help="starts per sample (default: the main job's)")
-    p.add_argument("--tune-seeds", type=_positive, default=2)
-    p.add_argument("--seeds", type=_positive, default=10)
-    p.add_argument("--dev-num", type=_positive, default=200)
+    p.add_argument("--iterations", type=positive_int, default=None, help="default: the main job's phase (b)")
+    p.add_argument("--samples", type=positive_int, default=None, help="samples per iteration (default: the main job's)")
+    p.add_argument("--conditions", type=positive_int, default=None, help="starts per sample (default: the main job's)")
+    p.add_argument("--tune-seeds", type=positive_int, default=2)
+    p.add_argument("--seeds", type=positive_int, default=10)
+    p.add_argument("--dev-num", type=positive_int, default=200)
     p.add_argument("--dev-levels", type=float, nargs="+", default=[3.0, 4.0, 5.0])
     p.add_argument("--test-seed", type=int, default=TEST_SEED)
-    p.add_argument("--test-num", type=_positive, default=1000)
+    p.add_argument("--test-num", type=positive_int, default=1000)
     p.add_argument("--test-levels", type=float, nargs="+", default=[1.0, 2.0, 3.0, 4.0, 5.0])
     p.add_argument("--quick", action="store_true", help="tiny sizes (smoke test)")
     args = p.parse_args(argv)

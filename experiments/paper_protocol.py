@@ -30,7 +30,8 @@ import time
 
 import numpy as np
 
-from mjx_ballcup.physics import CHOICES, DEFAULT  # noqa: E402  (no jax: light module)
+from mjx_ballcup.cli import positive_int  # noqa: E402  (no jax: light modules)
+from mjx_ballcup.physics import CHOICES, DEFAULT  # noqa: E402
 
 VALIDATION_SEED = 1_000_003  # the robustness study's validation starts (experiments/robust.py)
 BASE_POLICY = "results/reproduce/policy_a_hand.npz"  # phase (a)'s policy, ybar refitted (as experiments/robust.py)
@@ -48,27 +49,20 @@ VARIANTS = [
 ]
 
 
-def _positive(text):
-    v = int(text)
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
-    return v
-
-
 def parse(argv):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="results/paper_protocol")
     p.add_argument("--stages", nargs="+", choices=STAGES, default=list(STAGES))
     p.add_argument("--backend", choices=CHOICES, default=DEFAULT, help="physics (auto: C MuJoCo on the CPU)")
-    p.add_argument("--seeds", type=_positive, default=10)
-    p.add_argument("--iterations-a", type=_positive, default=150, help="phase (a): 1 trial per iteration")
+    p.add_argument("--seeds", type=positive_int, default=10)
+    p.add_argument("--iterations-a", type=positive_int, default=150, help="phase (a): 1 trial per iteration")
     p.add_argument("--demos", nargs="+", choices=DEMOS, default=list(DEMOS))
     p.add_argument("--base-policy", default=BASE_POLICY)
     p.add_argument("--tuned-pd", default=TUNED_PD_POLICY)
     p.add_argument("--variants", nargs="+", choices=[v[0] for v in VARIANTS], default=[v[0] for v in VARIANTS])
-    p.add_argument("--points", type=_positive, nargs="+", default=[25, 50, 100, 200, 500],
+    p.add_argument("--points", type=positive_int, nargs="+", default=[25, 50, 100, 200, 500],
                    help="phase (b) iterations (4 trials each) at which the mean policy is evaluated")
-    p.add_argument("--num", type=_positive, default=200, help="validation starts per level, seed and point")
+    p.add_argument("--num", type=positive_int, default=200, help="validation starts per level, seed and point")
     p.add_argument("--final-levels", type=float, nargs="+", default=[1.0, 2.0, 3.0])
     p.add_argument("--quick", action="store_true", help="tiny sizes (smoke test)")
     args = p.parse_args(argv)

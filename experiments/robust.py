@@ -35,6 +35,8 @@ import time
 
 import numpy as np
 
+from mjx_ballcup.cli import positive_int  # noqa: E402  (no jax: light module)
+
 VALIDATION_SEED = 1_000_003  # held-out starts development compared variants on (the default evaluation seed)
 TEST_SEED = 20_261_216  # fresh held-out starts, used once for the final tables
 # the first final recipe was tested on seed 20261214 (its results: ROUND1/); those starts have been seen, so the
@@ -98,13 +100,6 @@ def final_recipe() -> dict:
 STAGES = ("pd", "ablation", "final", "test", "creplay", "long", "report")
 
 
-def _positive(text):
-    v = int(text)
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
-    return v
-
-
 def parse(argv):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="results/robust")
@@ -112,23 +107,23 @@ def parse(argv):
     p.add_argument("--base-policy", default=BASE_POLICY, help="phase (a)'s policy with the refitted ybar")
     p.add_argument("--pd-seed", type=int, default=11, help="training starts of the PD search")
     p.add_argument("--pd-noise", type=float, default=4.0)
-    p.add_argument("--pd-iterations", type=_positive, default=8)
-    p.add_argument("--pd-candidates", type=_positive, default=24)
-    p.add_argument("--pd-starts", type=_positive, default=96)
-    p.add_argument("--seeds", type=_positive, default=10, help="seeds of the final recipe")
-    p.add_argument("--iterations", type=_positive, default=None, help="final recipe's iterations (default FINAL's)")
-    p.add_argument("--dev-seeds", type=_positive, default=2, help="seeds per ablation variant")
-    p.add_argument("--dev-iterations", type=_positive, default=15, help="iterations per ablation variant")
+    p.add_argument("--pd-iterations", type=positive_int, default=8)
+    p.add_argument("--pd-candidates", type=positive_int, default=24)
+    p.add_argument("--pd-starts", type=positive_int, default=96)
+    p.add_argument("--seeds", type=positive_int, default=10, help="seeds of the final recipe")
+    p.add_argument("--iterations", type=positive_int, default=None, help="final recipe's iterations (default FINAL's)")
+    p.add_argument("--dev-seeds", type=positive_int, default=2, help="seeds per ablation variant")
+    p.add_argument("--dev-iterations", type=positive_int, default=15, help="iterations per ablation variant")
     p.add_argument("--ablation", nargs="*", default=None, help="names of the ablation variants to run (default all)")
-    p.add_argument("--dev-num", type=_positive, default=200, help="validation starts per level and seed")
+    p.add_argument("--dev-num", type=positive_int, default=200, help="validation starts per level and seed")
     p.add_argument("--dev-levels", type=float, nargs="+", default=[3.0, 4.0, 5.0])
     p.add_argument("--test-seed", type=int, default=TEST_SEED)
-    p.add_argument("--test-num", type=_positive, default=1000)
+    p.add_argument("--test-num", type=positive_int, default=1000)
     p.add_argument("--test-levels", type=float, nargs="+", default=[0.0, 1.0, 2.0, 3.0, 4.0, 5.0])
-    p.add_argument("--creplay-num", type=_positive, default=1000, help="C MuJoCo replay: test starts per level")
+    p.add_argument("--creplay-num", type=positive_int, default=1000, help="C MuJoCo replay: test starts per level")
     p.add_argument("--creplay-levels", type=float, nargs="+", default=[3.0, 4.0, 5.0])
-    p.add_argument("--long-seeds", type=_positive, default=3, help="seeds of the long learning curves")
-    p.add_argument("--long-points", type=_positive, nargs="+", default=[5, 10, 20, 40, 84],
+    p.add_argument("--long-seeds", type=positive_int, default=3, help="seeds of the long learning curves")
+    p.add_argument("--long-points", type=positive_int, nargs="+", default=[5, 10, 20, 40, 84],
                    help="iterations at which the long runs are evaluated (84 x 240 = 20,160 trials)")
     p.add_argument("--quick", action="store_true", help="tiny sizes (smoke test)")
     args = p.parse_args(argv)

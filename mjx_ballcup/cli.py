@@ -28,7 +28,7 @@ def _add_backend_flag(parser) -> None:
                              "(c on the CPU, mjx on an accelerator)")
 
 
-def _positive_int(text):
+def positive_int(text):
     try:
         v = int(text)
     except ValueError:
@@ -122,11 +122,11 @@ def build_parser() -> argparse.ArgumentParser:
     learn.add_argument("--preset", default=None, help="named configuration: default, paper or batched")
     learn.add_argument("--phase", choices=["a", "b", "both"], default="both")
     learn.add_argument("--resume", action="store_true", help="continue from the run folder's checkpoints")
-    learn.add_argument("--checkpoint-every", type=_positive_int, default=10)
-    learn.add_argument("--host-devices", type=_positive_int, default=None,
+    learn.add_argument("--checkpoint-every", type=positive_int, default=10)
+    learn.add_argument("--host-devices", type=positive_int, default=None,
                        help="XLA CPU devices to shard over (default: one per core, at most 8)")
     dist = learn.add_argument_group("several processes (jax.distributed; every process runs the same command)")
-    dist.add_argument("--num-processes", type=_positive_int, default=1,
+    dist.add_argument("--num-processes", type=positive_int, default=1,
                       help="processes in the run (on one or several machines); process k > 0 writes OUT/process_k")
     dist.add_argument("--process-id", type=int, default=0, help="this process's index, 0 .. NUM_PROCESSES - 1")
     dist.add_argument("--coordinator", default=None, help="host:port of process 0 (reachable from every process)")
@@ -136,18 +136,18 @@ def build_parser() -> argparse.ArgumentParser:
                         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     ev.add_argument("--policy", required=True, help="a policy.npz written by learn")
     ev.add_argument("--out", required=True, help="folder for eval.json and meta.json")
-    ev.add_argument("--num", type=_positive_int, default=1000, help="held-out starts per row")
+    ev.add_argument("--num", type=positive_int, default=1000, help="held-out starts per row")
     ev.add_argument("--noise-scale", type=_nonneg_float, nargs="+", default=[1.0, 2.0],
                     help="multiples of the paper's training stds")
     ev.add_argument("--coupling", choices=["none", "hand", "learned"], nargs="+", default=["none", "hand", "learned"])
     ev.add_argument("--seed", type=int, default=1_000_003, help="held-out seed (never used in training)")
-    ev.add_argument("--horizon", type=_positive_int, default=200)
+    ev.add_argument("--horizon", type=positive_int, default=200)
     _add_backend_flag(ev)
     ev.add_argument("--hand-kp", type=_float, nargs="+", default=[20.0],
                     help="the PD coupling's position gain (hand rows): one for x and y, or three (x y z)")
     ev.add_argument("--hand-kd", type=_float, nargs="+", default=[4.0], help="its velocity gain (one or three)")
     ev.add_argument("--hand-t-on", type=_nonneg_float, default=0.0, help="its onset, s")
-    ev.add_argument("--host-devices", type=_positive_int, default=None)
+    ev.add_argument("--host-devices", type=positive_int, default=None)
 
     pl = sub.add_parser("plot", help="learning curves of every metrics.csv in a run folder")
     pl.add_argument("--run", required=True)
@@ -155,19 +155,19 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("rollout", help="batched closed-loop rollout of a fixed policy",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     r.add_argument("--out", required=True, help="run folder (created)")
-    r.add_argument("--batch", type=_positive_int, default=64, help="number of perturbed initial conditions")
-    r.add_argument("--horizon", type=_positive_int, default=200, help="control steps at 100 Hz (200 = 2 s)")
+    r.add_argument("--batch", type=positive_int, default=64, help="number of perturbed initial conditions")
+    r.add_argument("--horizon", type=positive_int, default=200, help="control steps at 100 Hz (200 = 2 s)")
     r.add_argument("--noise-scale", type=_nonneg_float, default=1.0, help="multiple of the paper's training stds")
     r.add_argument("--policy", choices=["circle", "hold"], default="circle")
     r.add_argument("--seed", type=int, default=0)
     _add_backend_flag(r)
-    r.add_argument("--host-devices", type=_positive_int, default=None)
+    r.add_argument("--host-devices", type=positive_int, default=None)
 
     d = sub.add_parser("make-demo", help="make the teacher demonstration",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     d.add_argument("--out", required=True, help="the .npz to write")
-    d.add_argument("--iterations", type=_positive_int, default=15)
-    d.add_argument("--population", type=_positive_int, default=400)
+    d.add_argument("--iterations", type=positive_int, default=15)
+    d.add_argument("--population", type=positive_int, default=400)
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--miss-range", type=_nonneg_float, nargs=2, default=[0.06, 0.10], metavar=("MIN", "MAX"),
                    help="how far (m) from the cup's centre the teacher's ball comes down (a near miss)")
