@@ -99,10 +99,6 @@ def main(argv=None):
     out = args.out
     os.makedirs(out, exist_ok=True)
     backend = physics.resolve(args.backend)
-    before = (experiment.read_json(os.path.join(out, "meta.json"), {}) or {}).get("physics")
-    if before not in (None, backend):
-        raise SystemExit(f"{out} holds results on the {before!r} physics and this run's is {backend!r}: name another "
-                         "--out, or --backend " + before)
     experiment.record_invocation(out, args.stages, args=vars(args), physics=backend)
     say = lambda m: print(m, flush=True)  # noqa: E731
     base = config_lib.override(config_lib.default_config(), {"task.backend": backend})
@@ -175,16 +171,10 @@ def main(argv=None):
                     continue
                 cfg = dataclasses.replace(base, seeds=args.seeds, phase_b=dataclasses.replace(
                     phase, iterations=n_it, chunk_size=experiment.chunk_for(phase.samples + 1, args.seeds)))
-                ck = os.path.join(folder, "phase_b", "checkpoints")
                 t0 = time.perf_counter()
-                with experiment.folder_lock(folder):
-                    config_lib.save(cfg, os.path.join(folder, "config.json"))
-                    experiment.write_meta(folder, variant=name, what=what, points=points)
-                    experiment.set_status(folder, "running", iterations=n_it)
-                    res = experiment.run_phase("b", folder, cfg, cfg.phase_b, env, coupled, w0, prim,
-                                               checkpoint_every=points[-1], resume=os.path.isdir(ck),
-                                               log=lambda m, n=name: say(f"b_{n}: {m}"))
-                    experiment.set_status(folder, "finished", iterations=n_it)
+                res = experiment.extend_program(folder, cfg, env, coupled, w0, prim, checkpoint_every=points[-1],
+                                                log=lambda m, n=name: say(f"b_{n}: {m}"), variant=name, what=what,
+                                                points=points)
                 learn_s = time.perf_counter() - t0
                 lv = levels if n_it == points[-1] else [1.0]
                 rows = success(res.all_params, lv)

@@ -388,10 +388,17 @@ def seed_table(rows: list[dict]) -> dict:
             for lvl, v in by.items()}
 
 
-def record_invocation(out: str, stages, **extra) -> None:
+def record_invocation(out: str, stages, *, physics: str | None = None, **extra) -> None:
     """``out/meta.json`` of a multi-stage experiment folder: the machine and versions of :func:`meta`, ``extra``, and
-    every invocation so far in order (date, commit, command, stages)."""
-    history = (read_json(os.path.join(out, "meta.json"), {}) or {}).get("invocations", [])
+    every invocation so far in order (date, commit, command, stages). ``physics`` (a resolved backend) is recorded,
+    and a folder whose results were computed on another physics is refused (SystemExit naming both)."""
+    before = read_json(os.path.join(out, "meta.json"), {}) or {}
+    if physics is not None:
+        if before.get("physics") not in (None, physics):
+            raise SystemExit(f"{out} holds results on the {before['physics']!r} physics and this run's is "
+                             f"{physics!r}: name another --out, or --backend {before['physics']}")
+        extra["physics"] = physics
+    history = before.get("invocations", [])
     m = meta()
     history.append(dict(date=m["date"], git_commit=m["git_commit"], command=m["command"], stages=list(stages)))
     write_meta(out, invocations=history, **extra)
@@ -663,6 +670,23 @@ def run_program(folder: str, cfg: config_lib.Config, phase_name: str, env, coupl
     return res
 
 
+def extend_program(folder: str, cfg: config_lib.Config, env, coupled, weights, primitive, *, checkpoint_every: int,
+                   log=print, **extra) -> PhaseResult:
+    """Phase (b) of ``cfg`` in its run folder, continued from the folder's last checkpoint when it has one: one run
+    extended on resume to each of a rising sequence of ``cfg.phase_b.iterations`` (learning curves evaluated at
+    points; with ``checkpoint_every`` the last point, the numbers are those of one run to the last point)."""
+    n_it = cfg.phase_b.iterations
+    with folder_lock(folder):
+        config_lib.save(cfg, os.path.join(folder, "config.json"))
+        write_meta(folder, **extra)
+        set_status(folder, "running", iterations=n_it)
+        res = run_phase("b", folder, cfg, cfg.phase_b, env, coupled, weights, primitive,
+                        checkpoint_every=checkpoint_every,
+                        resume=os.path.isdir(os.path.join(folder, "phase_b", "checkpoints")), log=log)
+        set_status(folder, "finished", iterations=n_it)
+    return res
+
+
 def load_phase_result(out: str, name: str, seeds: int, seed: int = 0) -> PhaseResult:
     """A finished phase read back from its run folder (policies, metrics.csv, the info in status.json)."""
     folder = os.path.join(out, f"phase_{name}")
@@ -676,7 +700,7 @@ def load_phase_result(out: str, name: str, seeds: int, seed: int = 0) -> PhaseRe
     for k in keys:
         a = np.zeros((len(its), seeds))
         for r in rows:
-            a[int(r["iteration"]) - 1, int(r.get("seed", seed) or seed) - seed] = float(r[k])
+            a[int(r["iteration"]) - 1, int(r["seed"]) if seeds > 1 else 0] = float(r[k])  # the seed's index
         metrics[k] = a if seeds > 1 else a[:, 0]
     info = (read_json(os.path.join(out, "status.json"), {}) or {}).get("info", {}).get(name, {})
     return PhaseResult(all_params[0], all_params, info, metrics)

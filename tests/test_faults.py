@@ -12,6 +12,8 @@ import pytest
 
 from mjx_ballcup import cli, experiment
 
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
 HOLD = """
 import sys, time
 from mjx_ballcup import experiment
@@ -234,3 +236,32 @@ def test_metrics_appended_after_a_resume_go_under_their_own_columns(tmp_path):
         ("1", "0", "0.25", "1.0"), ("1", "1", "0.5", "0.0"), ("2", "0", "0.25", "1.0"), ("2", "1", "0.5", "0.0")]
     with pytest.raises(ValueError, match="do not fit"):
         w.append(2, {"mean_return": np.array([0.0, 0.0]), "wall_s": np.array(1.0)})
+
+
+def test_a_finished_program_of_several_seeds_not_from_zero_reads_back_per_seed(tmp_path):
+    """run_program's rerun-skip reads a finished phase back: its metrics.csv's seed column is the seed's index
+    (0, 1, ...) whatever the program's first seed (the comparison's test runs start at seed 100)."""
+    import shutil
+
+    import numpy as np
+
+    folder = tmp_path / "phase_b"
+    folder.mkdir()
+    for name in ("policy.npz", "policy_seed101.npz"):
+        shutil.copy(os.path.join(ROOT, "results", "reproduce", "policy_a_hand.npz"), folder / name)
+    w = experiment.MetricsWriter(str(folder / "metrics.csv"), trials_per_iteration=4, seeds=2)
+    for it in range(3):
+        w.append(it, {"success_rate": np.array([0.1 * it, 0.5 + 0.1 * it]), "wall_s": np.array(1.0)})
+    res = experiment.load_phase_result(str(tmp_path), "b", seeds=2, seed=100)
+    np.testing.assert_allclose(res.metrics["success_rate"], [[0.0, 0.5], [0.1, 0.6], [0.2, 0.7]])
+    assert len(res.all_params) == 2
+
+
+def test_an_experiment_folder_refuses_results_of_another_physics(tmp_path):
+    out = str(tmp_path)
+    experiment.record_invocation(out, ["a"], physics="c")
+    experiment.record_invocation(out, ["b"], physics="c")  # the same physics: recorded again
+    with pytest.raises(SystemExit, match="'c' physics and this run's is 'mjx'"):
+        experiment.record_invocation(out, ["b"], physics="mjx")
+    meta = experiment.read_json(os.path.join(out, "meta.json"))
+    assert meta["physics"] == "c" and len(meta["invocations"]) == 2
