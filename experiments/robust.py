@@ -42,6 +42,7 @@ TEST_SEED = 20_261_216  # fresh held-out starts, used once for the final tables
 # the first final recipe was tested on seed 20261214 (its results: ROUND1/); those starts have been seen, so the
 # second final recipe was chosen on validation starts only and is tested on TEST_SEED
 ROUND1 = "round1"
+CURRICULUM_SEED_STRIDE = 1000  # a curriculum's stage k learns with seed s + 1000 k
 BASE_POLICY = "results/reproduce/policy_a_hand.npz"
 
 # the development recipe: phase (b) from the tuned PD, coupling only (w frozen), at the PD search's 4x noise, the
@@ -72,6 +73,8 @@ ABLATION = [
     ("adapt_variance", "variance adaptation", dict(adapt_variance=True)),
     ("noise_1x", "training noise 1x", dict(noise=1.0)),
     ("kernels_3", "3 coupling kernels", dict(kernels=3)),
+    ("curriculum", "training noise rising 2x -> 3x -> 4x (a third of the iterations each, each from the last mean)",
+     dict(curriculum=(2.0, 3.0, 4.0))),
     # from the first final recipe (sigma_kappa 300, 20 iterations): what settles its noisy last iterate
     ("first_final", "the first final recipe: sigma_kappa 300, sigma_delta 15, 20 iterations", FIRST_FINAL),
     ("first_final_decay", "first final + sigma decay 0.9 per iteration (to 0.12x at the end)",
@@ -113,7 +116,8 @@ def parse(argv):
     p.add_argument("--seeds", type=positive_int, default=10, help="seeds of the final recipe")
     p.add_argument("--iterations", type=positive_int, default=None, help="final recipe's iterations (default FINAL's)")
     p.add_argument("--dev-seeds", type=positive_int, default=2, help="seeds per ablation variant")
-    p.add_argument("--dev-iterations", type=positive_int, default=15, help="iterations per ablation variant")
+    p.add_argument("--dev-iterations", type=positive_int, default=None, help="iterations per ablation variant "
+                   "(default 15; --quick: 1)")
     p.add_argument("--ablation", nargs="*", default=None, help="names of the ablation variants to run (default all)")
     p.add_argument("--dev-num", type=positive_int, default=200, help="validation starts per level and seed")
     p.add_argument("--dev-levels", type=float, nargs="+", default=[3.0, 4.0, 5.0])
@@ -129,12 +133,25 @@ def parse(argv):
     args = p.parse_args(argv)
     if args.quick:
         args.pd_iterations, args.pd_candidates, args.pd_starts = 1, 4, 4
-        args.seeds, args.iterations, args.dev_seeds, args.dev_iterations = 2, 1, 2, 1
+        args.seeds, args.iterations, args.dev_seeds = 2, 1, 2
+        args.dev_iterations = args.dev_iterations or 1
         args.ablation = ["base", "start_zero"] if args.ablation is None else args.ablation
         args.dev_num, args.dev_levels, args.test_num, args.test_levels = 4, [3.0], 4, [0.0, 3.0]
         args.creplay_num, args.creplay_levels = 2, [3.0]
         args.long_seeds, args.long_points = 1, [1, 2]
+    args.dev_iterations = args.dev_iterations or DEV["iterations"]
     return args
+
+
+def curriculum_stages(recipe: dict, iterations: int) -> list[tuple[float, int]]:
+    """(training noise, iterations) of each consecutive program of a recipe: one at its noise, or with a
+    ``curriculum`` (rising noise levels) the iterations split as evenly as they go, the later stages longer."""
+    levels = tuple(recipe.get("curriculum") or (recipe["noise"],))
+    if iterations < len(levels):
+        raise SystemExit(f"a curriculum of {len(levels)} noise levels needs at least {len(levels)} iterations, "
+                         f"got {iterations}")
+    base, extra = divmod(iterations, len(levels))
+    return [(float(lv), base + (k >= len(levels) - extra)) for k, lv in enumerate(levels)]
 
 
 def recipe_config(base_cfg, recipe: dict, seeds: int, iterations: int):
@@ -212,13 +229,30 @@ def main(argv=None):
 
     def learn(name, recipe, seeds, iterations, cfg0):
         """Seeds one after another, each a single-seed program whose rollouts split over the host devices (the
-        compiled step is shared by the seeds; a seed-vmapped program kept ~1.15 of 2 cores busy here, this ~2)."""
+        compiled step is shared by the seeds; a seed-vmapped program kept ~1.15 of 2 cores busy here, this ~2).
+        A curriculum runs its noise levels as consecutive programs (run folders stage0_2x, stage1_3x, ... of the
+        seed), each from the last one's mean: PoWER over this iteration's samples (reuse_history off) and a
+        constant std carry nothing else, so this is the one run with a noise schedule. Stage k's random numbers
+        come from seed s + CURRICULUM_SEED_STRIDE * k (not the last stage's again)."""
         c, w0 = start_weights(recipe)
+        stages = curriculum_stages(recipe, iterations)
+        if len(stages) > 1 and (recipe["reuse_history"] or recipe["adapt_variance"] or recipe["sigma_decay"] != 1.0):
+            raise SystemExit(f"{name}: a curriculum carries only the mean from stage to stage; with reuse_history, "
+                             "adapt_variance or sigma_decay the strategy's state would be lost between the stages")
         results = []
         for s in range(seeds):
-            cfg = dataclasses.replace(recipe_config(cfg0, recipe, 1, iterations), seed=s)
-            results.append(experiment.run_program(os.path.join(out, name, f"seed{s}"), cfg, "b", env, c, w0, prim,
-                                                  log=lambda m, s=s: say(f"{name} seed {s}: {m}"), recipe=recipe))
+            w, trials, wall = w0, 0, 0.0
+            for k, (noise, n_it) in enumerate(stages):
+                cfg = dataclasses.replace(recipe_config(cfg0, recipe | dict(noise=noise), 1, n_it),
+                                          seed=s + CURRICULUM_SEED_STRIDE * k)
+                folder = (os.path.join(out, name, f"seed{s}") if len(stages) == 1 else
+                          os.path.join(out, name, f"seed{s}", f"stage{k}_{noise:g}x"))
+                res = experiment.run_program(folder, cfg, "b", env, c, w, prim, recipe=recipe, stage=k,
+                                             log=lambda m, s=s, k=k: say(f"{name} seed {s}"
+                                                                         + (f" stage {k}" if len(stages) > 1 else "")
+                                                                         + f": {m}"))
+                w, trials, wall = res.params.weights, trials + res.info["trials"], wall + res.info["wall_s"]
+            results.append(res._replace(info=res.info | dict(trials=trials, wall_s=wall, stages=stages)))
         return c, results
 
     def success(c, params_list, levels, num, seed):
@@ -299,17 +333,11 @@ def main(argv=None):
                 if tag in done:
                     continue
                 cfg = dataclasses.replace(recipe_config(base_cfg, FINAL, 1, n_it), seed=s)
-                ck = os.path.join(folder, "phase_b", "checkpoints")
-                with experiment.folder_lock(folder):
-                    config_lib.save(cfg, os.path.join(folder, "config.json"))
-                    experiment.write_meta(folder, recipe=FINAL, points=points)
-                    experiment.set_status(folder, "running", iterations=n_it)
-                    res = experiment.run_phase("b", folder, cfg, cfg.phase_b, env, c, w0, prim,
-                                               checkpoint_every=points[-1], resume=os.path.isdir(ck),
-                                               log=lambda m, s=s: say(f"long seed {s}: {m}"))
-                    experiment.save_policy(os.path.join(folder, f"policy_it{n_it}.npz"), c, res.params,
-                                           dict(coupling="learned", recipe=FINAL, iterations=n_it, seed=s))
-                    experiment.set_status(folder, "finished", iterations=n_it)
+                res = experiment.extend_program(folder, cfg, env, c, w0, prim, checkpoint_every=points[-1],
+                                                log=lambda m, s=s: say(f"long seed {s}: {m}"), recipe=FINAL,
+                                                points=points)
+                experiment.save_policy(os.path.join(folder, f"policy_it{n_it}.npz"), c, res.params,
+                                       dict(coupling="learned", recipe=FINAL, iterations=n_it, seed=s))
                 rows = success(c, [res.params], args.dev_levels, args.dev_num, VALIDATION_SEED)
                 done[tag] = dict(seed=s, iterations=n_it, trials=res.info.get("trials"),
                                  validation={f"{r['noise_scale']:g}": r["success_rate"] for r in rows})

@@ -270,3 +270,14 @@ def test_paper_protocol_tiny_end_to_end_and_a_rerun_that_skips(tmp_path):
     assert "| paper | 8 |" in report and "Phase (a)" in report
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0 and "compiled in" not in res.stdout  # nothing left to run
+
+
+def test_robust_curriculum_splits_the_iterations_over_its_noise_levels():
+    f = _script_module("experiments/robust.py").curriculum_stages
+    cur = dict(noise=4.0, curriculum=(2.0, 3.0, 4.0))
+    assert f(cur, 15) == [(2.0, 5), (3.0, 5), (4.0, 5)]
+    assert f(cur, 16) == [(2.0, 5), (3.0, 5), (4.0, 6)]  # the later stages longer
+    assert f(cur, 3) == [(2.0, 1), (3.0, 1), (4.0, 1)]
+    assert f(dict(noise=4.0), 15) == [(4.0, 15)]  # no curriculum: one program at the recipe's noise
+    with pytest.raises(SystemExit, match="at least 3 iterations, got 2"):
+        f(cur, 2)

@@ -84,3 +84,12 @@ def test_robust_script_tiny_end_to_end_and_a_rerun_that_skips(tmp_path):
     assert res.returncode == 0, res.stderr[-3000:]
     assert res.stdout.count("finished earlier, skipped") == 2  # the two seeds of the final recipe
     assert (out / "test.json").read_text() == before
+    # a curriculum: consecutive programs at rising noise, one iteration each here, each its own run folder
+    res = subprocess.run(cmd + ["--stages", "ablation", "--ablation", "curriculum", "--dev-iterations", "3"],
+                         capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    abl = json.loads((out / "ablation.json").read_text())
+    assert abl["curriculum"]["trials"] == 3 * abl["base"]["trials"]  # base: 1 iteration at --quick
+    for k, lv in enumerate((2, 3, 4)):
+        c = json.loads((out / f"ablation/curriculum/seed1/stage{k}_{lv}x/config.json").read_text())
+        assert (c["phase_b"]["noise_scale"], c["phase_b"]["iterations"], c["seed"]) == (lv, 1, 1 + 1000 * k)
