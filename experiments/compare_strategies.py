@@ -3,19 +3,21 @@
 Every method learns the perceptual coupling (kappa, delta: 198 gains; w frozen) from the main job's start (phase
 (a)'s shipped policy results/reproduce/policy_a_hand.npz with the tuned PD coupling of mjx_ballcup.config), at the
 main job's training noise, with the same samples x starts per iteration and the same number of iterations, so
-the same number of trials; each behind the same Strategy interface in the same compiled iteration:
+the same number of trials; each behind the same Strategy interface in the same compiled iteration, all the seeds
+of a run as one vmapped program:
 
-  tune    each method's main hyper-parameter over a grid (METHODS), --tune-seeds seeds per value, measured on
-          VALIDATION starts (seed 1000003) at --dev-levels; the value with the best median mean success is kept.
-          The grid's values are traced numbers: one compiled program per method serves the whole grid
-  test    the chosen value, --seeds seeds, on TEST starts of a fresh seed (--test-seed), --test-num per level,
-          with the tuned PD coupling (the start) on the same starts as the reference; medians and ranges over
-          seeds, Wilson intervals per seed
+  tune    each method's main hyper-parameter over a grid (METHODS), --tune-seeds seeds per value (seeds 0, 1, ...),
+          measured on VALIDATION starts (seed 1000003) at --dev-levels; the value with the best median mean success
+          is kept. The grid's values are traced numbers: one compiled program per method serves the whole grid
+  test    the chosen value, --seeds seeds (100, 101, ...: never a tuning run), on TEST starts of a fresh seed
+          (--test-seed), --test-num per level, with the tuned PD coupling (the start) on the same starts as the
+          reference; medians and ranges over seeds, Wilson intervals per seed
   report  comparison.md and learning_curves.png (median success of each iteration's samples, on training
           starts at the training noise, against trials, per method; the tuned PD's test success at that noise as
           a line)
 
-Every learning program is a run folder under --out (config.json, meta.json, status.json, phase_b/metrics.csv with
+The physics is --backend's (default auto: C MuJoCo on the CPU; meta.json records it and a folder of another physics
+is refused). Every learning program is a run folder under --out (config.json, meta.json, status.json, phase_b/metrics.csv with
 measured seconds per iteration, policies); a rerun skips finished programs and stages whose output exists.
 Tiny sizes for a smoke test:
   python experiments/compare_strategies.py --out /tmp/cs --quick
@@ -31,7 +33,8 @@ import time
 
 import numpy as np
 
-from mjx_ballcup.cli import positive_int  # noqa: E402  (no jax: light module)
+from mjx_ballcup.cli import positive_int  # noqa: E402  (no jax: light modules)
+from mjx_ballcup.physics import CHOICES, DEFAULT  # noqa: E402
 
 VALIDATION_SEED = 1_000_003
 TEST_SEED = 20_261_217  # fresh: the robustness study's test seeds were 20261214 and 20261216
@@ -39,16 +42,19 @@ BASE_POLICY = "results/reproduce/policy_a_hand.npz"
 TEST_SEED_OFFSET = 100  # learning seeds of the test stage: 100, 101, ... (tuning used 0, 1, ...)
 
 # method -> (fixed settings of its Config, the main hyper-parameter, its grid). "sigma_scale" multiplies the main
-# job's exploration std (0, 300, 15) (w, kappa, delta); the others are Config fields, sigma at 1x.
+# job's exploration std (0, 300, 15) (w, kappa, delta); the others are Config fields, sigma at 1x. Each grid is
+# centred on the pilot's choice (results/compare_pilot/, validation starts: five methods chose an edge of its
+# grid (0.5, 1, 2), (0.03, 0.1, 0.3) or (5, 20, 80) there) with a factor of 2 (4 for RWR's beta) on either side;
+# a choice at an edge again is flagged in the report.
 METHODS = {
     "power": (dict(buffer_size=10, reuse_history=False), "sigma_scale", (0.5, 1.0, 2.0)),
-    "cem": (dict(elite_fraction=0.1), "sigma_scale", (0.5, 1.0, 2.0)),
+    "cem": (dict(elite_fraction=0.1), "sigma_scale", (0.25, 0.5, 1.0)),
     "cmaes": ({}, "sigma_scale", (0.5, 1.0, 2.0)),
-    "snes": ({}, "sigma_scale", (0.5, 1.0, 2.0)),
-    "pibb": (dict(eliteness=10.0), "sigma_scale", (0.5, 1.0, 2.0)),
-    "reinforce": (dict(optimizer="adam", utility="rank"), "learning_rate", (0.03, 0.1, 0.3)),
-    "enac": (dict(optimizer="adam", utility="rank", ridge=0.1), "learning_rate", (0.03, 0.1, 0.3)),
-    "rwr": (dict(utility="return"), "beta", (5.0, 20.0, 80.0)),
+    "snes": ({}, "sigma_scale", (0.25, 0.5, 1.0)),
+    "pibb": (dict(eliteness=10.0), "sigma_scale", (0.25, 0.5, 1.0)),
+    "reinforce": (dict(optimizer="adam", utility="rank"), "learning_rate", (0.01, 0.03, 0.1)),
+    "enac": (dict(optimizer="adam", utility="rank", ridge=0.1), "learning_rate", (0.01, 0.03, 0.1)),
+    "rwr": (dict(utility="return"), "beta", (20.0, 80.0, 320.0)),
 }
 
 
@@ -57,6 +63,7 @@ def parse(argv):
     p.add_argument("--out", default="results/compare")
     p.add_argument("--stages", nargs="+", choices=("tune", "test", "report"), default=["tune", "test", "report"])
     p.add_argument("--methods", nargs="+", choices=list(METHODS), default=list(METHODS))
+    p.add_argument("--backend", choices=CHOICES, default=DEFAULT, help="physics (auto: C MuJoCo on the CPU)")
     p.add_argument("--base-policy", default=BASE_POLICY)
     p.add_argument("--iterations", type=positive_int, default=None, help="default: the main job's phase (b)")
     p.add_argument("--samples", type=positive_int, default=None, help="samples per iteration (default: the main job's)")
@@ -74,12 +81,12 @@ def parse(argv):
         p.error("noise levels must be >= 0")
     if args.quick:
         args.iterations, args.samples, args.conditions = 1, 2, 2
-        args.tune_seeds, args.seeds, args.dev_num, args.test_num = 1, 1, 4, 4
+        args.tune_seeds, args.seeds, args.dev_num, args.test_num = 1, 2, 4, 4
         args.dev_levels, args.test_levels = [3.0], [3.0]
     return args
 
 
-def phase_config(base_cfg, method: str, value: float, args):
+def phase_config(base_cfg, method: str, value: float, args, seeds: int):
     from mjx_ballcup import experiment, strategies
 
     ref = base_cfg.phase_b
@@ -94,7 +101,7 @@ def phase_config(base_cfg, method: str, value: float, args):
                                 conditions=args.conditions or ref.conditions,
                                 strategy=strategies.config_class(method)(sigma=sigma, **kw))
     phase = dataclasses.replace(phase, chunk_size=experiment.chunk_for(
-        phase.samples * phase.conditions + phase.conditions, 1))
+        phase.samples * phase.conditions + phase.conditions, seeds))
     return phase
 
 
@@ -108,10 +115,11 @@ def main(argv=None):
 
     out = args.out
     os.makedirs(out, exist_ok=True)
-    experiment.record_invocation(out, args.stages, args=vars(args), methods={
+    backend = physics.resolve(args.backend)
+    experiment.record_invocation(out, args.stages, physics=backend, args=vars(args), methods={
         k: dict(settings=v[0], hp=v[1], grid=v[2]) for k, v in METHODS.items()})
     say = lambda msg: print(msg, flush=True)  # noqa: E731
-    base_cfg = config_lib.override(config_lib.default_config(), {"task.backend": physics.SHIPPED})  # results/' physics
+    base_cfg = config_lib.override(config_lib.default_config(), {"task.backend": backend})
     env = experiment.load_env(base_cfg)
     coupled, params_a, _ = experiment.load_policy(args.base_policy)
     prim = params_a.primitive
@@ -119,20 +127,17 @@ def main(argv=None):
     tuned_pd = coupling.PolicyParams(start, prim)
 
     def learn(tag, method, value, seeds):
-        """Seeds one after another (a single-seed program splits its rollouts over the host devices); the test
-        stage's seeds start at TEST_SEED_OFFSET, so none of its runs repeats a tuning run."""
-        res = []
+        """All seeds as one vmapped program; the test stage's seeds start at TEST_SEED_OFFSET, so none of its runs
+        repeats a tuning run."""
         first = TEST_SEED_OFFSET if tag == "test" else 0
-        for s in range(first, first + seeds):
-            cfg = dataclasses.replace(base_cfg, seeds=1, seed=s, phase_b=phase_config(base_cfg, method, value, args))
-            res.append(experiment.run_program(os.path.join(out, tag, method, f"{value:g}", f"seed{s}"), cfg, "b", env,
-                                              coupled, start, prim, log=lambda msg, s=s: say(
-                                                  f"{method} {METHODS[method][1]}={value:g} seed {s}: {msg}")))
-        return res
+        cfg = dataclasses.replace(base_cfg, seeds=seeds, seed=first,
+                                  phase_b=phase_config(base_cfg, method, value, args, seeds))
+        return experiment.run_program(os.path.join(out, tag, method, f"{value:g}"), cfg, "b", env, coupled, start,
+                                      prim, log=lambda msg: say(f"{tag} {method} {METHODS[method][1]}={value:g}: {msg}"))
 
     def success(params_list, levels, num, seed):
         return experiment.success_by_level(env, coupled, base_cfg.rollout, params_list, levels, num, seed,
-                                           backend=base_cfg.task.backend)
+                                           backend=backend)
 
     table = experiment.seed_table
 
@@ -147,12 +152,12 @@ def main(argv=None):
                 if key in tune:
                     continue
                 res = learn("tune", method, value, args.tune_seeds)
-                t = table(success([r.params for r in res], args.dev_levels, args.dev_num, VALIDATION_SEED))
+                t = table(success(res.all_params, args.dev_levels, args.dev_num, VALIDATION_SEED))
                 score = float(np.median([np.mean([t[lvl]["per_seed"][i] for lvl in args.dev_levels])
                                          for i in range(args.tune_seeds)]))
                 tune[key] = dict(method=method, hp=hp, value=value, validation=t, score=score,
-                                 trials=res[0].info["trials"], wall_s=[r.info["wall_s"] for r in res],
-                                 compile_s=[r.info["compile_s"] for r in res])
+                                 trials=res.info["trials"], seeds=args.tune_seeds, wall_s=res.info["wall_s"],
+                                 compile_s=res.info["compile_s"])
                 experiment.write_json(tune_path, tune)
                 say(f"{method} {hp}={value:g}: validation " + ", ".join(
                     f"{k:g}x {100 * v['median']:.1f} %" for k, v in t.items()) + f" (score {100 * score:.1f})")
@@ -176,11 +181,12 @@ def main(argv=None):
             best = chosen(method)
             t0 = time.perf_counter()
             res = learn("test", method, best["value"], args.seeds)
-            rows = success([r.params for r in res], args.test_levels, args.test_num, args.test_seed)
+            learn_s = time.perf_counter() - t0
+            rows = success(res.all_params, args.test_levels, args.test_num, args.test_seed)
             test[method] = dict(hp=best["hp"], value=best["value"], table=table(rows), rows=rows,
-                                trials=res[0].info["trials"], wall_s=[r.info["wall_s"] for r in res],
-                                compile_s=[r.info["compile_s"] for r in res], seconds=time.perf_counter() - t0,
-                                seed=args.test_seed, num=args.test_num)
+                                trials=res.info["trials"], seeds=args.seeds, wall_s=res.info["wall_s"],
+                                compile_s=res.info["compile_s"], learn_s=learn_s,
+                                seconds=time.perf_counter() - t0, seed=args.test_seed, num=args.test_num)
             experiment.write_json(test_path, test)
             say(f"{method} (test, {best['hp']}={best['value']:g}): " + ", ".join(
                 f"{k:g}x {100 * v['median']:.1f} %" for k, v in test[method]["table"].items()))
@@ -204,15 +210,21 @@ def report(out, args, tune, test, train_noise: float):
 
     meta = experiment.read_json(os.path.join(out, "meta.json"), {}) or {}
     lines = ["# Policy-search methods on Ball-in-a-Cup phase (b), equal budgets", "",
-             f"Machine: {meta.get('processor', '?')}, {len(meta.get('devices', []))} XLA host devices; jax "
-             f"{meta.get('jax', '?')}. Commands, in order (meta.json):", ""]
+             f"Machine: {meta.get('processor', '?')}, {meta.get('cpu_count', '?')} cores, "
+             f"{len(meta.get('devices', []))} XLA host devices; jax {meta.get('jax', '?')}; physics "
+             f"{meta.get('physics', 'mjx (not recorded)')}. Commands, in order (meta.json):", ""]
     lines += [f"    {' '.join(inv.get('command') or [])}" for inv in meta.get("invocations", [])] + [""]
     if methods:
         levels = list(test[methods[0]]["table"])
-        lines += [f"Test starts of seed {test[methods[0]]['seed']}, {test[methods[0]]['num']} per level; median "
-                  f"(min, max) over {len(test[methods[0]]['wall_s'])} seeds; {test[methods[0]]['trials']} trials per "
-                  "seed; hyper-parameter chosen on validation starts (tune.json); a choice at the edge of its "
-                  "grid says the grid should be extended before the result counts.", "",
+        first = test[methods[0]]
+        nseeds = first.get("seeds", len(np.atleast_1d(first["wall_s"])))
+        lines += [f"Test starts of seed {first['seed']}, {first['num']} per level; median (min, max) over {nseeds} "
+                  f"seeds; {first['trials']} trials per seed; hyper-parameter chosen on validation starts (tune.json);"
+                  " a choice at the edge of its grid says the grid should be extended before the result counts. "
+                  "Learning s: the measured wall-clock of the learning iterations (compile excluded), per seed "
+                  "(the seeds ran as one program: its time / seeds); the methods ran one after another with the same "
+                  "rollouts, so a drift of the machine's speed shows in this column: a method's own update cost is "
+                  "benchmarks/strategy_update.py's.", "",
                   "| method | chosen | " + " | ".join(f"{float(lvl):g}x" for lvl in levels)
                   + " | learning s per seed |",
                   "|---|---|" + "---|" * len(levels) + "---|"]
@@ -225,8 +237,9 @@ def report(out, args, tune, test, train_noise: float):
                      for lvl in levels]
             grid = METHODS[m][2]
             edge = " (grid edge)" if test[m]["value"] in (min(grid), max(grid)) else ""
+            per_seed = np.sum(test[m]["wall_s"]) / test[m].get("seeds", len(np.atleast_1d(test[m]["wall_s"])))
             lines.append(f"| {m} | {test[m]['hp']} {test[m]['value']:g}{edge} | " + " | ".join(cells)
-                         + f" | {np.median(test[m]['wall_s']):.0f} |")
+                         + f" | {per_seed:.0f} |")
     if tune:
         lines += ["", "Validation (tune.json): median over seeds of the mean success at "
                   + ", ".join(f"{lvl:g}x" for lvl in args.dev_levels), "",
@@ -235,28 +248,31 @@ def report(out, args, tune, test, train_noise: float):
             lines.append(f"| {v['method']} | {v['hp']} | {v['value']:g} | {100 * v['score']:.1f} |")
     with open(os.path.join(out, "comparison.md"), "w") as f:
         f.write("\n".join(lines) + "\n")
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    fig, (ax, ax_m) = plt.subplots(1, 2, figsize=(12, 4.5), sharey=True)
     for m in methods:
-        curves = []
-        for s in range(TEST_SEED_OFFSET, TEST_SEED_OFFSET + len(test[m]["wall_s"])):
-            path = os.path.join(out, "test", m, f"{test[m]['value']:g}", f"seed{s}", "phase_b", "metrics.csv")
-            if os.path.exists(path):
-                with open(path) as fh:
-                    rows = list(csv.DictReader(fh))
-                curves.append([(int(r["trials"]), float(r["success_rate"])) for r in rows])
-        if curves:
-            n = min(len(c) for c in curves)
-            x = [c[0] for c in curves[0][:n]]
-            y = np.median([[c[1] for c in cur[:n]] for cur in curves], axis=0)
-            ax.plot(x, 100 * y, label=m)
+        path = os.path.join(out, "test", m, f"{test[m]['value']:g}", "phase_b", "metrics.csv")
+        if os.path.exists(path):
+            with open(path) as fh:
+                rows = list(csv.DictReader(fh))
+            samples, mean_pol = {}, {}
+            for r in rows:  # one row per iteration and seed (a seed column with seeds > 1)
+                samples.setdefault(int(r["trials"]), []).append(float(r["success_rate"]))
+                mean_pol.setdefault(int(r["trials"]), []).append(float(r["mean_policy_success"]))
+            x = sorted(samples)
+            line, = ax.plot(x, [100 * np.median(samples[t]) for t in x], label=m)
+            ax_m.plot(x, [100 * np.mean(mean_pol[t]) for t in x], label=m, color=line.get_color())
     pd = test.get("tuned_pd", {}).get("table", {})
     train_level = next((k for k in pd if float(k) == train_noise), None)  # JSON keys: "4.0" (or "4")
-    if train_level is not None:
-        ax.axhline(100 * pd[train_level]["median"], color="k", ls="--", lw=1, label=f"tuned PD ({train_noise:g}x test)")
-    ax.set_xlabel("trials")
-    ax.set_ylabel("success of the iteration's samples (%)")
-    ax.set_title("Phase (b) at the training noise, median over seeds")
-    ax.legend(fontsize=8)
+    for a in (ax, ax_m):
+        if train_level is not None:
+            a.axhline(100 * pd[train_level]["median"], color="k", ls="--", lw=1,
+                      label=f"tuned PD ({train_noise:g}x test)")
+        a.set_xlabel("trials")
+    ax.set_ylabel("success (%)")
+    ax.set_title("the iteration's samples (exploring), median over seeds", fontsize=10)
+    ax_m.set_title("the mean policy on the iteration's starts, pooled over seeds", fontsize=10)
+    ax_m.legend(fontsize=8)
+    fig.suptitle(f"Phase (b) at the training noise ({train_noise:g}x)")
     fig.tight_layout()
     fig.savefig(os.path.join(out, "learning_curves.png"), dpi=120)
     plt.close(fig)

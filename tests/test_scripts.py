@@ -20,6 +20,7 @@ SCRIPTS = [
     "benchmarks/c_backend.py",
     "benchmarks/callback_shard_map_hang.py",
     "benchmarks/optimisations.py",
+    "benchmarks/strategy_update.py",
     "benchmarks/run_all.py",
 ]
 
@@ -177,6 +178,25 @@ def test_render_video_skips_cleanly_without_opengl(tmp_path):
     assert "none-such" in (tmp_path / "catch_skipped.txt").read_text()
 
 
+@pytest.mark.slow  # compiles eight strategies' updates (about 30 s)
+def test_strategy_update_benchmark_times_every_method(tmp_path):
+    res = subprocess.run(
+        [sys.executable, os.path.join(ROOT, "benchmarks/strategy_update.py"), "--out", str(tmp_path), "--seeds", "2",
+         "--samples", "4", "--conditions", "2", "--horizon", "10", "--calls", "2", "--repeats", "2",
+         "--iteration-s", "1.0"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert res.returncode == 0, res.stderr[-3000:]
+    out = json.loads((tmp_path / "strategy_update.json").read_text())
+    assert set(out["rows"]) == {"power", "cem", "cmaes", "snes", "pibb", "reinforce", "enac", "rwr"}
+    for r in out["rows"].values():
+        assert len(r["times"]) == 2 and r["ms"] > 0 and r["compile_s"] > 0
+    table = (tmp_path / "strategy_update.md").read_text()
+    assert "share of one learning iteration" in table and table.count("\n| ") == 9  # header + 8 methods
+
+
 @pytest.mark.slow  # compiles every benchmark's programs (about 3.5 min on a 2-core AMD EPYC): the long set
 def test_benchmarks_run_all_quick(tmp_path):
     res = subprocess.run(
@@ -215,17 +235,20 @@ def test_compare_strategies_tiny_end_to_end_one_program_per_method_and_a_rerun_t
            "--methods", "power", "reinforce"]
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=1200)
     assert res.returncode == 0, res.stderr[-3000:]
-    # the grid's values are traced numbers: each method compiles once, its other values reuse the program
-    assert res.stdout.count("compiled in") == 2, res.stdout[-3000:]
-    assert res.stdout.count("compiled earlier in this process, reused") == 2 * 2 + 2  # the grid's rest + test
+    # the grid's values are traced numbers: each method compiles one program per seed count (tuning: 1 seed,
+    # test: 2 seeds as one vmapped program), its grid's other values reuse the tuning program
+    assert res.stdout.count("compiled in") == 4, res.stdout[-3000:]
+    assert res.stdout.count("compiled earlier in this process, reused") == 2 * 2
     tune = json.loads((out / "tune.json").read_text())
-    assert set(tune) == {"power/0.5", "power/1", "power/2", "reinforce/0.03", "reinforce/0.1", "reinforce/0.3"}
+    assert set(tune) == {"power/0.5", "power/1", "power/2", "reinforce/0.01", "reinforce/0.03", "reinforce/0.1"}
     test = json.loads((out / "test.json").read_text())
     assert set(test) == {"tuned_pd", "power", "reinforce"}
     best = max((v for v in tune.values() if v["method"] == "power"), key=lambda v: v["score"])
     assert test["power"]["value"] == best["value"] and test["power"]["trials"] == 4
+    assert len(test["power"]["table"]["3.0"]["per_seed"]) == 2  # both seeds of the one program evaluated
+    assert json.loads((out / "meta.json").read_text())["physics"] == "c"  # the default physics on the CPU
     for f in ("meta.json", "comparison.md", "learning_curves.png",
-              f"test/power/{best['value']:g}/seed100/phase_b/metrics.csv"):
+              f"test/power/{best['value']:g}/phase_b/metrics.csv", f"test/power/{best['value']:g}/phase_b/policy_seed101.npz"):
         assert (out / f).exists(), f
     assert "| power |" in (out / "comparison.md").read_text()
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
