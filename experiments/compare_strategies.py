@@ -45,7 +45,8 @@ TEST_SEED_OFFSET = 100  # learning seeds of the test stage: 100, 101, ... (tunin
 # job's exploration std (0, 300, 15) (w, kappa, delta); the others are Config fields, sigma at 1x. Each grid is
 # centred on the pilot's choice (results/compare_pilot/, validation starts: five methods chose an edge of its
 # grid (0.5, 1, 2), (0.03, 0.1, 0.3) or (5, 20, 80) there) with a factor of 2 (4 for RWR's beta) on either side;
-# a choice at an edge again is flagged in the report.
+# a choice at an edge is extended: the tune stage tries the grid's next value beyond it (the grid's ratio, once more
+# per --extend-edges) until the choice lies inside the values tried; one still at an edge is flagged in the report.
 METHODS = {
     "power": (dict(buffer_size=10, reuse_history=False), "sigma_scale", (0.5, 1.0, 2.0)),
     "cem": (dict(elite_fraction=0.1), "sigma_scale", (0.25, 0.5, 1.0)),
@@ -69,6 +70,8 @@ def parse(argv):
     p.add_argument("--samples", type=positive_int, default=None, help="samples per iteration (default: the main job's)")
     p.add_argument("--conditions", type=positive_int, default=None, help="starts per sample (default: the main job's)")
     p.add_argument("--tune-seeds", type=positive_int, default=2)
+    p.add_argument("--extend-edges", type=int, default=2, help="values tried beyond a grid's edge while the choice "
+                   "lies at an edge of those tried (per method; 0: the grid only)")
     p.add_argument("--seeds", type=positive_int, default=10)
     p.add_argument("--dev-num", type=positive_int, default=200)
     p.add_argument("--dev-levels", type=float, nargs="+", default=[3.0, 4.0, 5.0])
@@ -77,6 +80,8 @@ def parse(argv):
     p.add_argument("--test-levels", type=float, nargs="+", default=[1.0, 2.0, 3.0, 4.0, 5.0])
     p.add_argument("--quick", action="store_true", help="tiny sizes (smoke test)")
     args = p.parse_args(argv)
+    if args.extend_edges < 0:
+        p.error(f"--extend-edges must be >= 0, got {args.extend_edges}")
     if any(not v >= 0 for v in args.dev_levels + args.test_levels):
         p.error("noise levels must be >= 0")
     if args.quick:
@@ -84,6 +89,18 @@ def parse(argv):
         args.tune_seeds, args.seeds, args.dev_num, args.test_num = 1, 2, 4, 4
         args.dev_levels, args.test_levels = [3.0], [3.0]
     return args
+
+
+def beyond_edge(scores: dict, grid) -> float | None:
+    """The next value to try for a method whose tried values (value -> validation score) have their best at an edge:
+    one grid step (the geometric grid's ratio) beyond that edge, or None when the best lies inside the values tried
+    (the first value tried wins a tie, as in the choice)."""
+    tried = sorted(scores)
+    best = max(scores, key=lambda v: (scores[v], -list(scores).index(v)))
+    if len(tried) < 2 or tried[0] < best < tried[-1]:
+        return None
+    ratio = grid[1] / grid[0]
+    return float(best * ratio) if best == tried[-1] else float(best / ratio)
 
 
 def phase_config(base_cfg, method: str, value: float, args, seeds: int):
@@ -144,23 +161,36 @@ def main(argv=None):
     # ------------------------------------------------------------------------------------------------- tune
     tune_path = os.path.join(out, "tune.json")
     tune = experiment.read_json(tune_path, {}) or {}
+
+    def tune_one(method, value, extension=False):
+        key = f"{method}/{value:g}"
+        if key in tune:
+            return
+        _, hp, _ = METHODS[method]
+        res = learn("tune", method, value, args.tune_seeds)
+        t = table(success(res.all_params, args.dev_levels, args.dev_num, VALIDATION_SEED))
+        score = float(np.median([np.mean([t[lvl]["per_seed"][i] for lvl in args.dev_levels])
+                                 for i in range(args.tune_seeds)]))
+        tune[key] = dict(method=method, hp=hp, value=value, validation=t, score=score, extension=extension,
+                         trials=res.info["trials"], seeds=args.tune_seeds, wall_s=res.info["wall_s"],
+                         compile_s=res.info["compile_s"])
+        experiment.write_json(tune_path, tune)
+        say(f"{method} {hp}={value:g}{' (beyond the grid)' if extension else ''}: validation " + ", ".join(
+            f"{k:g}x {100 * v['median']:.1f} %" for k, v in t.items()) + f" (score {100 * score:.1f})")
+
+    def scores(method):
+        return {v["value"]: v["score"] for v in tune.values() if v["method"] == method}
+
     if "tune" in args.stages:
         for method in args.methods:
-            _, hp, grid = METHODS[method]
+            grid = METHODS[method][2]
             for value in grid:
-                key = f"{method}/{value:g}"
-                if key in tune:
-                    continue
-                res = learn("tune", method, value, args.tune_seeds)
-                t = table(success(res.all_params, args.dev_levels, args.dev_num, VALIDATION_SEED))
-                score = float(np.median([np.mean([t[lvl]["per_seed"][i] for lvl in args.dev_levels])
-                                         for i in range(args.tune_seeds)]))
-                tune[key] = dict(method=method, hp=hp, value=value, validation=t, score=score,
-                                 trials=res.info["trials"], seeds=args.tune_seeds, wall_s=res.info["wall_s"],
-                                 compile_s=res.info["compile_s"])
-                experiment.write_json(tune_path, tune)
-                say(f"{method} {hp}={value:g}: validation " + ", ".join(
-                    f"{k:g}x {100 * v['median']:.1f} %" for k, v in t.items()) + f" (score {100 * score:.1f})")
+                tune_one(method, value)
+            for _ in range(args.extend_edges):
+                value = beyond_edge(scores(method), grid)
+                if value is None:
+                    break
+                tune_one(method, value, extension=True)
 
     def chosen(method):
         cands = [v for v in tune.values() if v["method"] == method]
@@ -176,9 +206,12 @@ def main(argv=None):
             test["tuned_pd"] = dict(table=table(success([tuned_pd], args.test_levels, args.test_num, args.test_seed)))
             experiment.write_json(test_path, test)
         for method in args.methods:
-            if method in test:
-                continue
             best = chosen(method)
+            if method in test and test[method]["value"] == best["value"]:
+                continue
+            if method in test:
+                say(f"{method}: the choice moved from {test[method]['value']:g} to {best['value']:g} (grid extended):"
+                    " testing it again")
             t0 = time.perf_counter()
             res = learn("test", method, best["value"], args.seeds)
             learn_s = time.perf_counter() - t0
@@ -206,6 +239,9 @@ def report(out, args, tune, test, train_noise: float):
     import matplotlib.pyplot as plt
 
     methods = [m for m in METHODS if m in test]
+
+    def by_level(tbl):  # a table by noise level: float keys, whether it was read back from JSON ("4.0") or not
+        return {float(k): v for k, v in tbl.items()}
     from mjx_ballcup import experiment
 
     meta = experiment.read_json(os.path.join(out, "meta.json"), {}) or {}
@@ -215,12 +251,13 @@ def report(out, args, tune, test, train_noise: float):
              f"{meta.get('physics', 'mjx (not recorded)')}. Commands, in order (meta.json):", ""]
     lines += [f"    {' '.join(inv.get('command') or [])}" for inv in meta.get("invocations", [])] + [""]
     if methods:
-        levels = list(test[methods[0]]["table"])
+        levels = list(by_level(test[methods[0]]["table"]))
         first = test[methods[0]]
         nseeds = first.get("seeds", len(np.atleast_1d(first["wall_s"])))
         lines += [f"Test starts of seed {first['seed']}, {first['num']} per level; median (min, max) over {nseeds} "
                   f"seeds; {first['trials']} trials per seed; hyper-parameter chosen on validation starts (tune.json);"
-                  " a choice at the edge of its grid says the grid should be extended before the result counts. "
+                  " a choice at an edge of its grid was extended beyond it (--extend-edges); one still at an edge of the "
+                  "values tried may be short of its best. "
                   "Learning s: the measured wall-clock of the learning iterations (compile excluded), per seed "
                   "(the seeds ran as one program: its time / seeds); the methods ran one after another with the same "
                   "rollouts, so a drift of the machine's speed shows in this column: a method's own update cost is "
@@ -228,15 +265,15 @@ def report(out, args, tune, test, train_noise: float):
                   "| method | chosen | " + " | ".join(f"{float(lvl):g}x" for lvl in levels)
                   + " | learning s per seed |",
                   "|---|---|" + "---|" * len(levels) + "---|"]
-        pd = test.get("tuned_pd", {}).get("table", {})
+        pd = by_level(test.get("tuned_pd", {}).get("table", {}))
         lines.append("| tuned PD (start) | - | " + " | ".join(
             f"{100 * pd[lvl]['median']:.1f}" if lvl in pd else "-" for lvl in levels) + " | - |")
         for m in methods:
-            t = test[m]["table"]
+            t = by_level(test[m]["table"])
             cells = [f"{100 * t[lvl]['median']:.1f} ({100 * t[lvl]['min']:.1f}, {100 * t[lvl]['max']:.1f})"
                      for lvl in levels]
-            grid = METHODS[m][2]
-            edge = " (grid edge)" if test[m]["value"] in (min(grid), max(grid)) else ""
+            tried = [v["value"] for v in tune.values() if v["method"] == m] or list(METHODS[m][2])
+            edge = " (edge of the values tried)" if test[m]["value"] in (min(tried), max(tried)) else ""
             per_seed = np.sum(test[m]["wall_s"]) / test[m].get("seeds", len(np.atleast_1d(test[m]["wall_s"])))
             lines.append(f"| {m} | {test[m]['hp']} {test[m]['value']:g}{edge} | " + " | ".join(cells)
                          + f" | {per_seed:.0f} |")
@@ -245,7 +282,8 @@ def report(out, args, tune, test, train_noise: float):
                   + ", ".join(f"{lvl:g}x" for lvl in args.dev_levels), "",
                   "| method | hp | value | score % |", "|---|---|---|---|"]
         for v in tune.values():
-            lines.append(f"| {v['method']} | {v['hp']} | {v['value']:g} | {100 * v['score']:.1f} |")
+            lines.append(f"| {v['method']} | {v['hp']} | {v['value']:g}{' (beyond the grid)' if v.get('extension') else ''}"
+                         f" | {100 * v['score']:.1f} |")
     with open(os.path.join(out, "comparison.md"), "w") as f:
         f.write("\n".join(lines) + "\n")
     fig, (ax, ax_m) = plt.subplots(1, 2, figsize=(12, 4.5), sharey=True)
@@ -261,11 +299,10 @@ def report(out, args, tune, test, train_noise: float):
             x = sorted(samples)
             line, = ax.plot(x, [100 * np.median(samples[t]) for t in x], label=m)
             ax_m.plot(x, [100 * np.mean(mean_pol[t]) for t in x], label=m, color=line.get_color())
-    pd = test.get("tuned_pd", {}).get("table", {})
-    train_level = next((k for k in pd if float(k) == train_noise), None)  # JSON keys: "4.0" (or "4")
+    pd = by_level(test.get("tuned_pd", {}).get("table", {}))
     for a in (ax, ax_m):
-        if train_level is not None:
-            a.axhline(100 * pd[train_level]["median"], color="k", ls="--", lw=1,
+        if train_noise in pd:
+            a.axhline(100 * pd[train_noise]["median"], color="k", ls="--", lw=1,
                       label=f"tuned PD ({train_noise:g}x test)")
         a.set_xlabel("trials")
     ax.set_ylabel("success (%)")

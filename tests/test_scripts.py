@@ -233,7 +233,7 @@ def test_compare_strategies_tiny_end_to_end_one_program_per_method_and_a_rerun_t
     out = tmp_path / "cs"
     cmd = [sys.executable, os.path.join(ROOT, "experiments/compare_strategies.py"), "--out", str(out), "--quick",
            "--methods", "power", "reinforce"]
-    res = subprocess.run(cmd, capture_output=True, text=True, timeout=1200)
+    res = subprocess.run(cmd + ["--extend-edges", "0"], capture_output=True, text=True, timeout=1200)
     assert res.returncode == 0, res.stderr[-3000:]
     # the grid's values are traced numbers: each method compiles one program per seed count (tuning: 1 seed,
     # test: 2 seeds as one vmapped program), its grid's other values reuse the tuning program
@@ -251,8 +251,25 @@ def test_compare_strategies_tiny_end_to_end_one_program_per_method_and_a_rerun_t
               f"test/power/{best['value']:g}/phase_b/metrics.csv", f"test/power/{best['value']:g}/phase_b/policy_seed101.npz"):
         assert (out / f).exists(), f
     assert "| power |" in (out / "comparison.md").read_text()
-    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    res = subprocess.run(cmd + ["--extend-edges", "0"], capture_output=True, text=True, timeout=600)
     assert res.returncode == 0 and "compiled in" not in res.stdout  # nothing left to run
+    # a choice at an edge of its grid: one more value beyond it, and the test again where the choice moved
+    res = subprocess.run(cmd + ["--extend-edges", "1"], capture_output=True, text=True, timeout=1200)
+    assert res.returncode == 0, res.stderr[-3000:]
+    tune2, test2 = json.loads((out / "tune.json").read_text()), json.loads((out / "test.json").read_text())
+    mod = _script_module("experiments/compare_strategies.py")
+    for m in ("power", "reinforce"):
+        grid = mod.METHODS[m][2]
+        before = {v["value"]: v["score"] for v in tune.values() if v["method"] == m}
+        after = {v["value"]: v["score"] for v in tune2.values() if v["method"] == m}
+        want = mod.beyond_edge(before, grid)
+        assert set(after) == set(before) | ({want} if want is not None else set())
+        assert want is None or tune2[f"{m}/{want:g}"]["extension"]
+        best = max((v for v in tune2.values() if v["method"] == m), key=lambda v: v["score"])
+        assert test2[m]["value"] == best["value"]
+        moved = best["value"] != test[m]["value"]
+        assert (f"{m}: the choice moved" in res.stdout) == moved
+        assert (out / f"test/{m}/{best['value']:g}/phase_b/metrics.csv").exists()
 
 
 def _script_module(path):
@@ -262,6 +279,18 @@ def _script_module(path):
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
+
+
+def test_compare_strategies_extends_a_grid_beyond_the_edge_it_chose():
+    f = _script_module("experiments/compare_strategies.py").beyond_edge
+    grid = (0.5, 1.0, 2.0)
+    assert f({0.5: 0.8, 1.0: 0.9, 2.0: 0.7}, grid) is None  # inside: done
+    assert f({0.5: 0.8, 1.0: 0.85, 2.0: 0.9}, grid) == 4.0  # the top: one ratio above
+    assert f({0.5: 0.9, 1.0: 0.85, 2.0: 0.8}, grid) == 0.25  # the bottom: one ratio below
+    assert f({0.5: 0.8, 1.0: 0.9, 2.0: 0.7, 0.25: 0.95}, grid) == 0.125  # still at the (new) edge
+    assert f({0.5: 0.9, 1.0: 0.9, 2.0: 0.9}, grid) == 0.25  # a tie: the first tried wins, as in the choice
+    assert f({20.0: 0.8, 80.0: 0.85, 320.0: 0.9}, (20.0, 80.0, 320.0)) == 1280.0  # the grid's own ratio
+    assert f({1.0: 0.5}, grid) is None  # one value: nothing to extend from
 
 
 def test_paper_protocol_counts_trials_to_first_and_consistent_success():
