@@ -8,17 +8,20 @@ of a run as one vmapped program:
 
   tune    each method's main hyper-parameter over a grid (METHODS), --tune-seeds seeds per value (seeds 0, 1, ...),
           measured on VALIDATION starts (seed 1000003) at --dev-levels; the value with the best median mean success
-          is kept. The grid's values are traced numbers: one compiled program per method serves the whole grid
+          is kept. The grid's values are traced numbers: one compiled program per method serves the whole grid.
+          A best value at an edge of the values tried gets the next one beyond it (one grid ratio), up to
+          --extend-edges times; the test stage runs again for a method whose choice moved
   test    the chosen value, --seeds seeds (100, 101, ...: never a tuning run), on TEST starts of a fresh seed
           (--test-seed), --test-num per level, with the tuned PD coupling (the start) on the same starts as the
           reference; medians and ranges over seeds, Wilson intervals per seed
-  report  comparison.md and learning_curves.png (median success of each iteration's samples, on training
-          starts at the training noise, against trials, per method; the tuned PD's test success at that noise as
-          a line)
+  report  comparison.md and learning_curves.png (per method against trials, on the training starts at the
+          training noise: the median over seeds of each iteration's samples' success, and the mean policy's
+          success pooled over seeds; the tuned PD's test success at that noise as a line)
 
 The physics is --backend's (default auto: C MuJoCo on the CPU; meta.json records it and a folder of another physics
-is refused). Every learning program is a run folder under --out (config.json, meta.json, status.json, phase_b/metrics.csv with
-measured seconds per iteration, policies); a rerun skips finished programs and stages whose output exists.
+is refused). Every learning program is a run folder under --out (config.json, meta.json, status.json,
+phase_b/metrics.csv with measured seconds per iteration, policies); a rerun skips finished programs and stages
+whose output exists.
 Tiny sizes for a smoke test:
   python experiments/compare_strategies.py --out /tmp/cs --quick
 """
@@ -150,7 +153,8 @@ def main(argv=None):
         cfg = dataclasses.replace(base_cfg, seeds=seeds, seed=first,
                                   phase_b=phase_config(base_cfg, method, value, args, seeds))
         return experiment.run_program(os.path.join(out, tag, method, f"{value:g}"), cfg, "b", env, coupled, start,
-                                      prim, log=lambda msg: say(f"{tag} {method} {METHODS[method][1]}={value:g}: {msg}"))
+                                      prim,
+                                      log=lambda msg: say(f"{tag} {method} {METHODS[method][1]}={value:g}: {msg}"))
 
     def success(params_list, levels, num, seed):
         return experiment.success_by_level(env, coupled, base_cfg.rollout, params_list, levels, num, seed,
@@ -256,8 +260,8 @@ def report(out, args, tune, test, train_noise: float):
         nseeds = first.get("seeds", len(np.atleast_1d(first["wall_s"])))
         lines += [f"Test starts of seed {first['seed']}, {first['num']} per level; median (min, max) over {nseeds} "
                   f"seeds; {first['trials']} trials per seed; hyper-parameter chosen on validation starts (tune.json);"
-                  " a choice at an edge of its grid was extended beyond it (--extend-edges); one still at an edge of the "
-                  "values tried may be short of its best. "
+                  " a choice at an edge of its grid was extended beyond it (--extend-edges); one still at an edge"
+                  " of the values tried may be short of its best. "
                   "Learning s: the measured wall-clock of the learning iterations (compile excluded), per seed "
                   "(the seeds ran as one program: its time / seeds); the methods ran one after another with the same "
                   "rollouts, so a drift of the machine's speed shows in this column: a method's own update cost is "
@@ -282,8 +286,8 @@ def report(out, args, tune, test, train_noise: float):
                   + ", ".join(f"{lvl:g}x" for lvl in args.dev_levels), "",
                   "| method | hp | value | score % |", "|---|---|---|---|"]
         for v in tune.values():
-            lines.append(f"| {v['method']} | {v['hp']} | {v['value']:g}{' (beyond the grid)' if v.get('extension') else ''}"
-                         f" | {100 * v['score']:.1f} |")
+            beyond = " (beyond the grid)" if v.get("extension") else ""
+            lines.append(f"| {v['method']} | {v['hp']} | {v['value']:g}{beyond} | {100 * v['score']:.1f} |")
     with open(os.path.join(out, "comparison.md"), "w") as f:
         f.write("\n".join(lines) + "\n")
     fig, (ax, ax_m) = plt.subplots(1, 2, figsize=(12, 4.5), sharey=True)

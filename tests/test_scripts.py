@@ -248,7 +248,8 @@ def test_compare_strategies_tiny_end_to_end_one_program_per_method_and_a_rerun_t
     assert len(test["power"]["table"]["3.0"]["per_seed"]) == 2  # both seeds of the one program evaluated
     assert json.loads((out / "meta.json").read_text())["physics"] == "c"  # the default physics on the CPU
     for f in ("meta.json", "comparison.md", "learning_curves.png",
-              f"test/power/{best['value']:g}/phase_b/metrics.csv", f"test/power/{best['value']:g}/phase_b/policy_seed101.npz"):
+              f"test/power/{best['value']:g}/phase_b/metrics.csv",
+              f"test/power/{best['value']:g}/phase_b/policy_seed101.npz"):
         assert (out / f).exists(), f
     assert "| power |" in (out / "comparison.md").read_text()
     res = subprocess.run(cmd + ["--extend-edges", "0"], capture_output=True, text=True, timeout=600)
