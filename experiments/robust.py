@@ -11,7 +11,10 @@ hand-tuned one does, and beyond. This script measures it against a baseline tune
   final     the final recipe FINAL (DEV with the changes that helped on validation), --seeds seeds, one after another
   test      none / default-gain PD / tuned PD / every final seed on TEST starts of a fresh seed (--test-seed),
             --test-num starts per noise level (0x is the nominal start: n = 1); per-seed medians and ranges,
-            Wilson intervals; the median seed's policy is shipped as policy_learned.npz
+            Wilson intervals; the median seed's policy is shipped as policy_learned.npz. A rerun with more
+            --test-levels evaluates the missing levels only and keeps the shipped seed
+  paper     the paper-protocol policies of experiments/paper_protocol.py (--paper-protocol: its phase (b) variants
+            --paper-variants, every seed at 2,000 trials) on the same test starts, --paper-num per seed and level
   creplay   the tuned PD and the shipped learned policy replayed in C MuJoCo with a converged solver (float64)
             on --creplay-num of the same test starts per level, against MJX on the same starts
   long      the final recipe continued to --long-points iterations (20,160 trials at 84) for --long-seeds seeds, one
@@ -100,7 +103,10 @@ def final_recipe() -> dict:
                       common_starts=ph.common_starts)
 
 
-STAGES = ("pd", "ablation", "final", "test", "creplay", "long", "report")
+STAGES = ("pd", "ablation", "final", "test", "paper", "creplay", "long", "report")
+# the test table's noise levels: 0, 0.5, ..., 5 x the paper's stds
+TEST_LEVELS = [0.5 * k for k in range(11)]
+PAPER_PROTOCOL = "results/paper_protocol"  # experiments/paper_protocol.py's folder (its b stage's run folders)
 
 
 def parse(argv):
@@ -122,8 +128,13 @@ def parse(argv):
     p.add_argument("--dev-num", type=positive_int, default=200, help="validation starts per level and seed")
     p.add_argument("--dev-levels", type=float, nargs="+", default=[3.0, 4.0, 5.0])
     p.add_argument("--test-seed", type=int, default=TEST_SEED)
-    p.add_argument("--test-num", type=positive_int, default=1000)
-    p.add_argument("--test-levels", type=float, nargs="+", default=[0.0, 1.0, 2.0, 3.0, 4.0, 5.0])
+    p.add_argument("--test-num", type=positive_int, default=None, help="test starts per level (1000; --quick: 4)")
+    p.add_argument("--test-levels", type=float, nargs="+", default=None,
+                   help="default 0, 0.5, ..., 5 (--quick: 0 and 3)")
+    p.add_argument("--paper-protocol", default=PAPER_PROTOCOL, help="experiments/paper_protocol.py's --out")
+    p.add_argument("--paper-variants", nargs="+", default=["paper", "sigma_300"],
+                   help="its phase (b) variants to test (b_NAME/phase_b/policy*.npz)")
+    p.add_argument("--paper-num", type=positive_int, default=200, help="test starts per level and paper-protocol seed")
     p.add_argument("--creplay-num", type=positive_int, default=1000, help="C MuJoCo replay: test starts per level")
     p.add_argument("--creplay-levels", type=float, nargs="+", default=[3.0, 4.0, 5.0])
     p.add_argument("--long-seeds", type=positive_int, default=3, help="seeds of the long learning curves")
@@ -136,10 +147,12 @@ def parse(argv):
         args.seeds, args.iterations, args.dev_seeds = 2, 1, 2
         args.dev_iterations = args.dev_iterations or 1
         args.ablation = ["base", "start_zero"] if args.ablation is None else args.ablation
-        args.dev_num, args.dev_levels, args.test_num, args.test_levels = 4, [3.0], 4, [0.0, 3.0]
+        args.dev_num, args.dev_levels, args.paper_num = 4, [3.0], 4
+        args.test_num, args.test_levels = args.test_num or 4, args.test_levels or [0.0, 3.0]
         args.creplay_num, args.creplay_levels = 2, [3.0]
         args.long_seeds, args.long_points = 1, [1, 2]
     args.dev_iterations = args.dev_iterations or DEV["iterations"]
+    args.test_num, args.test_levels = args.test_num or 1000, args.test_levels or TEST_LEVELS
     return args
 
 
@@ -293,25 +306,88 @@ def main(argv=None):
             raise SystemExit(f"the searched gains ({pd_path}) differ from mjx_ballcup.config.TUNED_PD: copy them there "
                              "so that the main job starts from the same PD coupling")
         c, res = learn("final", FINAL, args.seeds, iterations, base_cfg)
-    if "test" in args.stages and not os.path.exists(test_path):
-        say(f"test: {args.test_num} starts of seed {args.test_seed} per level and policy")
-        t0 = time.perf_counter()
+    if "test" in args.stages:
+        test = experiment.read_json(test_path)
         default_pd = coupling.PolicyParams(coupling.hand_tuned(coupled0, prim, w_a, **default_gains), prim)
         none = coupling.PolicyParams(coupling.zero_coupling(coupled0, w_a), prim)
-        base_rows = {k: success(coupled0, [p], args.test_levels, args.test_num, args.test_seed)
-                     for k, p in (("none", none), ("default_pd", default_pd), ("tuned_pd", tuned_pd))}
-        learned_rows = success(c, [r.params for r in res], args.test_levels, args.test_num, args.test_seed)
-        per = table(learned_rows)
-        hard = [lvl for lvl in per if lvl >= 3] or list(per)
-        score = [np.mean([per[lvl]["per_seed"][i] for lvl in hard]) for i in range(args.seeds)]
-        median_seed = int(np.argsort(score)[(len(score) - 1) // 2])  # the lower median of the hard-level score
-        experiment.save_policy(os.path.join(out, "policy_learned.npz"), c, res[median_seed].params,
-                               dict(coupling="learned", seed=base_cfg.seed + median_seed, recipe=FINAL,
-                                    chosen="median seed by mean test success at >= 3x", program="final"))
-        experiment.write_json(test_path, dict(seed=args.test_seed, num=args.test_num, train_noise=FINAL["noise"],
-                                              recipe=FINAL, baselines=base_rows,
-                                              learned=learned_rows, learned_table=per, median_seed=median_seed,
-                                              seconds=time.perf_counter() - t0))
+        baselines = (("none", none), ("default_pd", default_pd), ("tuned_pd", tuned_pd))
+        if test is None:
+            say(f"test: {args.test_num} starts of seed {args.test_seed} per level and policy")
+            t0 = time.perf_counter()
+            base_rows = {k: success(coupled0, [p], args.test_levels, args.test_num, args.test_seed)
+                         for k, p in baselines}
+            learned_rows = success(c, [r.params for r in res], args.test_levels, args.test_num, args.test_seed)
+            per = table(learned_rows)
+            hard = [lvl for lvl in per if lvl >= 3] or list(per)
+            score = [np.mean([per[lvl]["per_seed"][i] for lvl in hard]) for i in range(args.seeds)]
+            median_seed = int(np.argsort(score)[(len(score) - 1) // 2])  # the lower median of the hard-level score
+            experiment.save_policy(os.path.join(out, "policy_learned.npz"), c, res[median_seed].params,
+                                   dict(coupling="learned", seed=base_cfg.seed + median_seed, recipe=FINAL,
+                                        chosen="median seed by mean test success at >= 3x", program="final"))
+            experiment.write_json(test_path, dict(seed=args.test_seed, num=args.test_num, train_noise=FINAL["noise"],
+                                                  recipe=FINAL, baselines=base_rows,
+                                                  learned=learned_rows, learned_table=per, median_seed=median_seed,
+                                                  seconds=time.perf_counter() - t0))
+        elif (test["seed"], test["num"], len(res)) != (args.test_seed, args.test_num, len(test["learned_table"][
+                next(iter(test["learned_table"]))]["per_seed"])):
+            raise SystemExit(f"{test_path} was measured with --test-seed {test['seed']} --test-num {test['num']} "
+                             "and another number of seeds: name another --out to test otherwise")
+        elif missing_levels(test["learned"], args.test_levels):
+            # more levels on the same starts and policies; the shipped seed was chosen once and stays
+            levels = missing_levels(test["learned"], args.test_levels)
+            say(f"test: levels {', '.join(f'{lv:g}x' for lv in levels)} added, {args.test_num} starts of seed "
+                f"{args.test_seed} per level and policy")
+            t0 = time.perf_counter()
+            for k, p in baselines:
+                test["baselines"][k] = by_level(test["baselines"][k]
+                                                + success(coupled0, [p], levels, args.test_num, args.test_seed))
+            test["learned"] = by_level(test["learned"]
+                                       + success(c, [r.params for r in res], levels, args.test_num, args.test_seed))
+            test["learned_table"] = table(test["learned"])
+            test.setdefault("added", []).append(dict(levels=levels, seconds=time.perf_counter() - t0,
+                                                     date=experiment.meta()["date"]))
+            experiment.write_json(test_path, test)
+
+    # ------------------------------------------------------------------- the paper protocol on test starts
+    paper_path = os.path.join(out, "paper_test.json")
+    if "paper" in args.stages:
+        done = experiment.read_json(paper_path, {}) or {}
+        pp = experiment.read_json(os.path.join(args.paper_protocol, "b.json"))
+        if pp is None:
+            raise SystemExit(f"{args.paper_protocol}/b.json is missing: run `python experiments/paper_protocol.py "
+                             f"--out {args.paper_protocol}` first, or name its folder with --paper-protocol")
+        for name in args.paper_variants:
+            if name not in pp:
+                raise SystemExit(f"--paper-variants {name}: {args.paper_protocol}/b.json has {sorted(pp)}")
+            entry = done.get(name, dict(rows=[]))
+            if entry["rows"] and (entry["num"], entry["seed"]) != (args.paper_num, args.test_seed):
+                raise SystemExit(f"{paper_path}: {name} was measured with --paper-num {entry['num']} --test-seed "
+                                 f"{entry['seed']}: name another --out to test otherwise")
+            levels = missing_levels(entry["rows"], args.test_levels)
+            if not levels:
+                continue
+            folder = os.path.join(args.paper_protocol, f"b_{name}")
+            cfg_b = experiment.read_json(os.path.join(folder, "config.json"))
+            seeds = cfg_b["seeds"]
+            files = [os.path.join(folder, "phase_b", "policy.npz" if i == 0 else f"policy_seed{cfg_b['seed'] + i}.npz")
+                     for i in range(seeds)]
+            loaded = [experiment.load_policy(f) for f in files]
+            if any(lc != coupled0 for lc, _, _ in loaded):
+                raise SystemExit(f"{folder}: its policies' coupling shape differs from the shipped phase (a) policy's")
+            say(f"paper protocol {name}: {seeds} seeds, {args.paper_num} test starts per level and seed, levels "
+                + ", ".join(f"{lv:g}x" for lv in levels))
+            t0 = time.perf_counter()
+            rows = by_level(entry["rows"] + success(coupled0, [p for _, p, _ in loaded], levels, args.paper_num,
+                                                    args.test_seed))
+            last = max(pp[name]["points"], key=int)
+            done[name] = dict(what=pp[name]["what"], seeds=seeds, trials=pp[name]["points"][last]["trials"],
+                              num=args.paper_num, seed=args.test_seed, physics_learned=(experiment.read_json(
+                                  os.path.join(args.paper_protocol, "meta.json"), {}) or {}).get("physics"),
+                              rows=rows, table=table(rows),
+                              seconds=entry.get("seconds", 0.0) + time.perf_counter() - t0)
+            experiment.write_json(paper_path, done)
+            say(f"paper protocol {name}: test medians " + ", ".join(
+                f"{lv:g}x {100 * t['median']:.1f} %" for lv, t in table(rows).items()))
 
     # ------------------------------------------------------------------------------------ C MuJoCo replay
     creplay_path = os.path.join(out, "creplay.json")
@@ -348,6 +424,17 @@ def main(argv=None):
     if "report" in args.stages:
         report(out, args)
     return 0
+
+
+def missing_levels(rows: list[dict], levels) -> list[float]:
+    """The levels of ``levels`` that no row of ``rows`` (success_by_level's) was measured at."""
+    have = {float(r["noise_scale"]) for r in rows}
+    return [float(lv) for lv in levels if float(lv) not in have]
+
+
+def by_level(rows: list[dict]) -> list[dict]:
+    """Rows sorted by noise level, then policy (a stable order for merged measurements)."""
+    return sorted(rows, key=lambda r: (float(r["noise_scale"]), r.get("policy", 0)))
 
 
 def converged_model(env):
@@ -429,6 +516,7 @@ def report(out, args):
 
     read = lambda n: json.load(open(os.path.join(out, n))) if os.path.exists(os.path.join(out, n)) else None  # noqa
     pd, abl, test, crep = read("pd_search.json"), read("ablation.json"), read("test.json"), read("creplay.json")
+    paper = read("paper_test.json") or {}
     lines = ["# Robustness: learned coupling vs a tuned PD coupling", "",
              f"Command: `python experiments/robust.py --out {out}` (machine and versions in meta.json).", ""]
     if pd:
@@ -455,7 +543,17 @@ def report(out, args):
         t = {float(k): v for k, v in test["learned_table"].items()}
         lines.append(f"| **learned**: median of {len(t[levels[0]]['per_seed'])} seeds [min, max] | " + " | ".join(
             f"{100 * t[lv]['median']:.1f} [{100 * t[lv]['min']:.1f}, {100 * t[lv]['max']:.1f}]" for lv in levels) + " |")
+        paper_t = {name: {float(k): v for k, v in e["table"].items()} for name, e in paper.items()}
+        for name, e in paper.items():
+            lines.append(f"| learned, paper protocol ({name}: {e['trials']} trials): median of {e['seeds']} seeds "
+                         f"[min, max], {e['num']} starts each | " + " | ".join(
+                             f"{100 * paper_t[name][lv]['median']:.1f} [{100 * paper_t[name][lv]['min']:.1f}, "
+                             f"{100 * paper_t[name][lv]['max']:.1f}]" if lv in paper_t[name] else "-"
+                             for lv in levels) + " |")
         lines += ["", f"Shipped learned policy: seed index {test['median_seed']} (median by mean success at >= 3x).", ""]
+        for name, e in paper.items():
+            lines += [f"Paper protocol `{name}` (experiments/paper_protocol.py, learned on the {e['physics_learned']} "
+                      f"physics, tested here on the same starts as the rows above): {e['what']}.", ""]
         rec = test.get("recipe", {})
         lines += ["Learning recipe (chosen on validation starts): " + ", ".join(f"{k} {v}" for k, v in rec.items())
                   + ".", ""]
@@ -466,9 +564,13 @@ def report(out, args):
         med, lo, hi = ([100 * t[lv][k] for lv in levels] for k in ("median", "min", "max"))
         ax.plot(levels, med, "o-", color="k", label="learned (median of seeds)")
         ax.fill_between(levels, lo, hi, color="k", alpha=0.15, label="learned (range of seeds)")
+        for name in paper_t:
+            lv_p = [lv for lv in levels if lv in paper_t[name]]
+            ax.plot(lv_p, [100 * paper_t[name][lv]["median"] for lv in lv_p], "s--",
+                    label=f"learned, paper protocol {name} (median of seeds)")
         ax.set_xlabel("start noise (x the paper's training stds)")
         ax.set_ylabel("success on test starts (%)")
-        ax.legend()
+        ax.legend(fontsize=7)
         fig.tight_layout()
         fig.savefig(os.path.join(out, "robustness.png"), dpi=120)
         plt.close(fig)

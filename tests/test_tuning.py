@@ -84,6 +84,24 @@ def test_robust_script_tiny_end_to_end_and_a_rerun_that_skips(tmp_path):
     assert res.returncode == 0, res.stderr[-3000:]
     assert res.stdout.count("finished earlier, skipped") == 2  # the two seeds of the final recipe
     assert (out / "test.json").read_text() == before
+    # the paper protocol's shipped policies (10 seeds each) on the same test starts
+    paper = json.loads((out / "paper_test.json").read_text())
+    assert set(paper) == {"paper", "sigma_300"} and all(e["seeds"] == 10 and e["num"] == 4 for e in paper.values())
+    assert {r["noise_scale"] for r in paper["paper"]["rows"]} == {0.0, 3.0} and "paper protocol (paper" in report
+    # a level added later: only it is evaluated, merged in order, and the shipped learned policy stays
+    shipped = (out / "policy_learned.npz").read_bytes()
+    res = subprocess.run(cmd + ["--stages", "test", "--test-levels", "0", "1", "3"], capture_output=True, text=True,
+                         timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "test: levels 1x added" in res.stdout
+    test = json.loads((out / "test.json").read_text())
+    assert [r["noise_scale"] for r in test["learned"]] == [0.0, 0.0, 1.0, 1.0, 3.0, 3.0]  # 2 seeds each
+    assert [r["noise_scale"] for r in test["baselines"]["tuned_pd"]] == [0.0, 1.0, 3.0]
+    assert set(test["learned_table"]) == {"0.0", "1.0", "3.0"} and test["added"][0]["levels"] == [1.0]
+    assert (out / "policy_learned.npz").read_bytes() == shipped
+    res = subprocess.run(cmd + ["--stages", "test", "--test-levels", "2", "--test-num", "8"], capture_output=True,
+                         text=True, timeout=600)
+    assert res.returncode != 0 and "--test-num 4" in res.stderr  # other starts: refused, not merged
     # a curriculum: consecutive programs at rising noise, one iteration each here, each its own run folder
     res = subprocess.run(cmd + ["--stages", "ablation", "--ablation", "curriculum", "--dev-iterations", "3"],
                          capture_output=True, text=True, timeout=600)
