@@ -107,6 +107,7 @@ STAGES = ("pd", "ablation", "final", "test", "paper", "creplay", "long", "report
 # the test table's noise levels: 0, 0.5, ..., 5 x the paper's stds
 TEST_LEVELS = [0.5 * k for k in range(11)]
 PAPER_PROTOCOL = "results/paper_protocol"  # experiments/paper_protocol.py's folder (its b stage's run folders)
+PHYSICS_NAMES = {"c": "C MuJoCo", "mjx": "MJX"}
 
 
 def parse(argv):
@@ -552,12 +553,13 @@ def report(out, args):
                              for lv in levels) + " |")
         lines += ["", f"Shipped learned policy: seed index {test['median_seed']} (median by mean success at >= 3x).", ""]
         for name, e in paper.items():
-            lines += [f"Paper protocol `{name}` (experiments/paper_protocol.py, learned on the {e['physics_learned']} "
-                      f"physics, tested here on the same starts as the rows above): {e['what']}.", ""]
+            lines += [f"Paper protocol `{name}` (experiments/paper_protocol.py, learned on the "
+                      f"{PHYSICS_NAMES.get(e['physics_learned'], e['physics_learned'])} physics, tested here on the "
+                      f"same starts and physics as the rows above): {e['what']}.", ""]
         rec = test.get("recipe", {})
         lines += ["Learning recipe (chosen on validation starts): " + ", ".join(f"{k} {v}" for k, v in rec.items())
                   + ".", ""]
-        fig, ax = plt.subplots(figsize=(6, 4))
+        fig, ax = plt.subplots(figsize=(9, 4))
         for name, rows in test["baselines"].items():
             ax.plot(levels, [100 * next(r for r in rows if r["noise_scale"] == lv)["success_rate"] for lv in levels],
                     "o-", label=labels.get(name, name).replace("**", ""))
@@ -568,9 +570,9 @@ def report(out, args):
             lv_p = [lv for lv in levels if lv in paper_t[name]]
             ax.plot(lv_p, [100 * paper_t[name][lv]["median"] for lv in lv_p], "s--",
                     label=f"learned, paper protocol {name} (median of seeds)")
+        ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
         ax.set_xlabel("start noise (x the paper's training stds)")
         ax.set_ylabel("success on test starts (%)")
-        ax.legend(fontsize=7)
         fig.tight_layout()
         fig.savefig(os.path.join(out, "robustness.png"), dpi=120)
         plt.close(fig)
