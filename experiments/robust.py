@@ -370,9 +370,8 @@ def main(argv=None):
             folder = os.path.join(args.paper_protocol, f"b_{name}")
             cfg_b = experiment.read_json(os.path.join(folder, "config.json"))
             seeds = cfg_b["seeds"]
-            files = [os.path.join(folder, "phase_b", "policy.npz" if i == 0 else f"policy_seed{cfg_b['seed'] + i}.npz")
-                     for i in range(seeds)]
-            loaded = [experiment.load_policy(f) for f in files]
+            loaded = [experiment.load_policy(experiment.policy_file(os.path.join(folder, "phase_b"), i, cfg_b["seed"]))
+                      for i in range(seeds)]
             if any(lc != coupled0 for lc, _, _ in loaded):
                 raise SystemExit(f"{folder}: its policies' coupling shape differs from the shipped phase (a) policy's")
             say(f"paper protocol {name}: {seeds} seeds, {args.paper_num} test starts per level and seed, levels "

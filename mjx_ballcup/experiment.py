@@ -625,8 +625,7 @@ def run_phase(name: str, out: str, cfg: config_lib.Config, phase: config_lib.Pha
     means = means.reshape(nseeds, -1)
     all_params = [coupling.PolicyParams(unravel(jnp.asarray(m)), primitive) for m in means]
     for i, p in enumerate(all_params):
-        fname = "policy.npz" if i == 0 else f"policy_seed{cfg.seed + i}.npz"
-        save_policy(os.path.join(folder, fname), coupled, p,
+        save_policy(policy_file(folder, i, cfg.seed), coupled, p,
                     dict(phase=name, iterations=phase.iterations, seed=cfg.seed + i, strategy=strategy.name))
     succ = np.asarray(metrics["mean_policy_success"]).reshape(len(metrics["mean_policy_success"]), -1)  # (it, seeds)
     firsts = [int(np.argmax(col >= 1.0)) + 1 if np.any(col >= 1.0) else None for col in succ.T]
@@ -687,11 +686,15 @@ def extend_program(folder: str, cfg: config_lib.Config, env, coupled, weights, p
     return res
 
 
+def policy_file(folder: str, index: int, seed: int) -> str:
+    """The policy file of a phase folder's ``index``-th seed of a program whose first seed is ``seed``."""
+    return os.path.join(folder, "policy.npz" if index == 0 else f"policy_seed{seed + index}.npz")
+
+
 def load_phase_result(out: str, name: str, seeds: int, seed: int = 0) -> PhaseResult:
     """A finished phase read back from its run folder (policies, metrics.csv, the info in status.json)."""
     folder = os.path.join(out, f"phase_{name}")
-    all_params = [load_policy(os.path.join(folder, "policy.npz" if i == 0 else f"policy_seed{seed + i}.npz"))[1]
-                  for i in range(seeds)]
+    all_params = [load_policy(policy_file(folder, i, seed))[1] for i in range(seeds)]
     with open(os.path.join(folder, "metrics.csv")) as f:
         rows = list(csv.DictReader(f))
     keys = [k for k in rows[0] if k not in ("iteration", "trials", "seed")]
