@@ -19,6 +19,7 @@ SCRIPTS = [
     "benchmarks/power_iteration.py",
     "benchmarks/c_backend.py",
     "benchmarks/callback_shard_map_hang.py",
+    "benchmarks/jax_39103.py",
     "benchmarks/optimisations.py",
     "benchmarks/strategy_update.py",
     "benchmarks/run_all.py",
