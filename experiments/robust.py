@@ -104,8 +104,9 @@ def final_recipe() -> dict:
 
 
 STAGES = ("pd", "ablation", "final", "test", "paper", "creplay", "long", "report")
-# the test table's noise levels: 0, 0.5, ..., 5 x the paper's stds
-TEST_LEVELS = [0.5 * k for k in range(11)]
+# the test table's noise levels: 0, 0.5, ..., 5 x the paper's stds, then 6x and 8x (twice the 4x training noise: the
+# paper's "double the standard deviations seen in the reinforcement learning process")
+TEST_LEVELS = [0.5 * k for k in range(11)] + [6.0, 8.0]
 PAPER_PROTOCOL = "results/paper_protocol"  # experiments/paper_protocol.py's folder (its b stage's run folders)
 PHYSICS_NAMES = {"c": "C MuJoCo", "mjx": "MJX"}
 
@@ -131,7 +132,7 @@ def parse(argv):
     p.add_argument("--test-seed", type=int, default=TEST_SEED)
     p.add_argument("--test-num", type=positive_int, default=None, help="test starts per level (1000; --quick: 4)")
     p.add_argument("--test-levels", type=float, nargs="+", default=None,
-                   help="default 0, 0.5, ..., 5 (--quick: 0 and 3)")
+                   help="default 0, 0.5, ..., 5, 6, 8 (--quick: 0 and 3)")
     p.add_argument("--paper-protocol", default=PAPER_PROTOCOL, help="experiments/paper_protocol.py's --out")
     p.add_argument("--paper-variants", nargs="+", default=["paper", "sigma_300"],
                    help="its phase (b) variants to test (b_NAME/phase_b/policy*.npz)")
