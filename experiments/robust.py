@@ -313,41 +313,36 @@ def main(argv=None):
         default_pd = coupling.PolicyParams(coupling.hand_tuned(coupled0, prim, w_a, **default_gains), prim)
         none = coupling.PolicyParams(coupling.zero_coupling(coupled0, w_a), prim)
         baselines = (("none", none), ("default_pd", default_pd), ("tuned_pd", tuned_pd))
-        if test is None:
-            say(f"test: {args.test_num} starts of seed {args.test_seed} per level and policy")
-            t0 = time.perf_counter()
-            base_rows = {k: success(coupled0, [p], args.test_levels, args.test_num, args.test_seed)
-                         for k, p in baselines}
-            learned_rows = success(c, [r.params for r in res], args.test_levels, args.test_num, args.test_seed)
-            per = table(learned_rows)
-            hard = [lvl for lvl in per if lvl >= 3] or list(per)
-            score = [np.mean([per[lvl]["per_seed"][i] for lvl in hard]) for i in range(args.seeds)]
-            median_seed = int(np.argsort(score)[(len(score) - 1) // 2])  # the lower median of the hard-level score
-            experiment.save_policy(os.path.join(out, "policy_learned.npz"), c, res[median_seed].params,
-                                   dict(coupling="learned", seed=base_cfg.seed + median_seed, recipe=FINAL,
-                                        chosen="median seed by mean test success at >= 3x", program="final"))
-            experiment.write_json(test_path, dict(seed=args.test_seed, num=args.test_num, train_noise=FINAL["noise"],
-                                                  recipe=FINAL, baselines=base_rows,
-                                                  learned=learned_rows, learned_table=per, median_seed=median_seed,
-                                                  seconds=time.perf_counter() - t0))
-        elif (test["seed"], test["num"], len(res)) != (args.test_seed, args.test_num, len(test["learned_table"][
-                next(iter(test["learned_table"]))]["per_seed"])):
+        if test is not None and (test["seed"], test["num"], len(res)) != (
+                args.test_seed, args.test_num, len(next(iter(test["learned_table"].values()))["per_seed"])):
             raise SystemExit(f"{test_path} was measured with --test-seed {test['seed']} --test-num {test['num']} "
                              "and another number of seeds: name another --out to test otherwise")
-        elif missing_levels(test["learned"], args.test_levels):
-            # more levels on the same starts and policies; the shipped seed was chosen once and stays
-            levels = missing_levels(test["learned"], args.test_levels)
-            say(f"test: levels {', '.join(f'{lv:g}x' for lv in levels)} added, {args.test_num} starts of seed "
-                f"{args.test_seed} per level and policy")
+        # a first run measures every level; a later one only the levels test.json lacks, on the same starts and
+        # policies (the shipped seed was chosen once and stays)
+        levels = args.test_levels if test is None else missing_levels(test["learned"], args.test_levels)
+        if levels:
+            say("test: " + ("" if test is None else f"levels {', '.join(f'{lv:g}x' for lv in levels)} added, ")
+                + f"{args.test_num} starts of seed {args.test_seed} per level and policy")
             t0 = time.perf_counter()
-            for k, p in baselines:
-                test["baselines"][k] = by_level(test["baselines"][k]
-                                                + success(coupled0, [p], levels, args.test_num, args.test_seed))
-            test["learned"] = by_level(test["learned"]
-                                       + success(c, [r.params for r in res], levels, args.test_num, args.test_seed))
+            base_rows = {k: success(coupled0, [p], levels, args.test_num, args.test_seed) for k, p in baselines}
+            learned_rows = success(c, [r.params for r in res], levels, args.test_num, args.test_seed)
+            if test is None:
+                per = table(learned_rows)
+                hard = [lvl for lvl in per if lvl >= 3] or list(per)
+                score = [np.mean([per[lvl]["per_seed"][i] for lvl in hard]) for i in range(args.seeds)]
+                median_seed = int(np.argsort(score)[(len(score) - 1) // 2])  # the lower median of the hard levels
+                experiment.save_policy(os.path.join(out, "policy_learned.npz"), c, res[median_seed].params,
+                                       dict(coupling="learned", seed=base_cfg.seed + median_seed, recipe=FINAL,
+                                            chosen="median seed by mean test success at >= 3x", program="final"))
+                test = dict(seed=args.test_seed, num=args.test_num, train_noise=FINAL["noise"], recipe=FINAL,
+                            baselines=base_rows, learned=learned_rows, median_seed=median_seed,
+                            seconds=time.perf_counter() - t0)
+            else:
+                test["baselines"] = {k: by_level(test["baselines"][k] + base_rows[k]) for k in base_rows}
+                test["learned"] = by_level(test["learned"] + learned_rows)
+                test.setdefault("added", []).append(dict(levels=levels, seconds=time.perf_counter() - t0,
+                                                         date=experiment.meta()["date"]))
             test["learned_table"] = table(test["learned"])
-            test.setdefault("added", []).append(dict(levels=levels, seconds=time.perf_counter() - t0,
-                                                     date=experiment.meta()["date"]))
             experiment.write_json(test_path, test)
 
     # ------------------------------------------------------------------- the paper protocol on test starts
