@@ -76,16 +76,6 @@ def _number(x) -> float | None:
     return None if np.isnan(x) else float(x)
 
 
-def first_and_consistent(success: np.ndarray) -> tuple[int | None, int | None]:
-    """(iteration of the first success, iteration from which every later one succeeds), 1-based; None: never."""
-    ok = np.asarray(success) >= 1
-    first = int(np.argmax(ok)) + 1 if ok.any() else None
-    if not ok[-1]:
-        return first, None
-    fails = np.flatnonzero(~ok)
-    return first, (int(fails[-1]) + 2 if len(fails) else 1)
-
-
 def main(argv=None):
     args = parse(argv)
     import mjx_ballcup as mb
@@ -126,7 +116,7 @@ def main(argv=None):
             res = experiment.run_program(os.path.join(out, f"a_{demo}"), cfg, "a", env, coupled, weights, prim,
                                          log=lambda m, d=demo: say(f"a_{d}: {m}"))
             succ = np.asarray(res.metrics["mean_policy_success"]).reshape(args.iterations_a, -1).T  # (seeds, its)
-            per = [first_and_consistent(r) for r in succ]
+            per = [experiment.first_and_consistent(r) for r in succ]
             wall = np.asarray(res.metrics["wall_s"]).reshape(args.iterations_a, -1)[:, 0]
             done[demo] = dict(demonstration=path or "shipped", teacher_miss_m=teacher,
                               imitation_success=bool(sig0.success), imitation_miss_m=miss0,

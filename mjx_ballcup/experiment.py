@@ -379,6 +379,16 @@ def success_by_level(env, coupled, rollout_cfg, params_list, levels, num: int, s
     return rows
 
 
+def first_and_consistent(success: np.ndarray) -> tuple[int | None, int | None]:
+    """(iteration of the first success, iteration from which every later one succeeds), 1-based; None: never."""
+    ok = np.asarray(success) >= 1
+    first = int(np.argmax(ok)) + 1 if ok.any() else None
+    if not ok[-1]:
+        return first, None
+    fails = np.flatnonzero(~ok)
+    return first, (int(fails[-1]) + 2 if len(fails) else 1)
+
+
 def seed_table(rows: list[dict]) -> dict:
     """{noise level: median, min, max and per-policy success rates} of :func:`success_by_level`'s rows."""
     by = {}
@@ -535,24 +545,51 @@ class PhaseResult(NamedTuple):
     metrics: dict  # metric name -> (iterations,) or (iterations, seeds)
 
 
+def check_sweep(phases) -> None:
+    """A sweep's phases differ only in their strategy's traced numbers (one program serves them all), else
+    ValueError naming the first field that differs."""
+    def structure(ph):
+        return dataclasses.replace(ph, strategy=None), strategies.program_key(ph.strategy)
+
+    ref = structure(phases[0])
+    for ph in phases[1:]:
+        got = structure(ph)
+        if got != ref:
+            diff = [f.name for f in dataclasses.fields(ph) if f.name != "strategy"
+                    and getattr(ph, f.name) != getattr(phases[0], f.name)] or ["strategy (a field that is not traced, "
+                                                                               "or which groups are searched)"]
+            raise ValueError(f"a sweep's phases must differ only in their strategy's traced numbers; {diff[0]} "
+                             "differs")
+
+
 def run_phase(name: str, out: str, cfg: config_lib.Config, phase: config_lib.PhaseConfig, env, coupled, weights,
               primitive, *, checkpoint_every: int = 10, resume: bool = False, log=print, key_tag: int | None = None,
-              host_sharding: bool = True) -> PhaseResult:
+              host_sharding: bool = True, sweep=None) -> PhaseResult:
     """One learning phase into ``out/phase_NAME``: PoWER (or the configured strategy) over ``weights``.
 
     With ``cfg.seeds`` > 1 the seeds run as one vmapped program (split over the host devices), stepped one
     compiled iteration at a time (checkpoints, progress); with one seed the batch of rollouts is split instead.
+    ``sweep`` (PhaseConfigs differing from ``phase`` only in their strategy's traced numbers, ``phase`` first):
+    every value x every seed as runs of the one vmapped program, the hyper-parameters batched with the states;
+    run r is value r // cfg.seeds with seed cfg.seed + r % cfg.seeds (the same keys for every value); the
+    result's all_params, metrics and per-run info are in that order (:func:`split_sweep` cuts them per value).
     """
     folder = os.path.join(out, f"phase_{name}")
     os.makedirs(folder, exist_ok=True)
     ndev = len(jax.devices())
     nseeds = cfg.seeds
+    values = list(sweep) if sweep else [phase]
+    if sweep:
+        if values[0] != phase:
+            raise ValueError("a sweep's first phase must be the phase run")
+        check_sweep(values)
+    runs = len(values) * nseeds
     host_sharding = host_sharding and physics_lib.shardable(cfg.task.backend)
     # the compiled step closes over the primitive's numbers: one per (structure, numbers), reused in this process
     # (the strategy's traced numbers, e.g. a learning rate of a sweep, are arguments: they share the program)
     program_key = (id(env), coupled, cfg.rollout, cfg.task.backend, cfg.task.alpha, dataclasses.replace(
         phase, iterations=1, strategy=None), strategies.program_key(phase.strategy), nseeds, ndev, host_sharding,
-        _digest((weights, primitive)))
+        _digest((weights, primitive)), len(values) if sweep and runs > 1 else None)
     cached = _PROGRAMS.get(program_key)
     if cached is None:
         problem, theta0, unravel = make_problem(env, coupled, primitive, weights, cfg.rollout, cfg.task.backend)
@@ -560,8 +597,11 @@ def run_phase(name: str, out: str, cfg: config_lib.Config, phase: config_lib.Pha
     else:
         problem, theta0, unravel, strategy, step = cached
     sz = sizes(phase)
-    hp = hyper_params(make_strategy(phase, problem, theta0.size), phase, cfg.task.alpha)  # this phase's numbers
-    if nseeds == 1:
+    hps = [hyper_params(make_strategy(v, problem, theta0.size), v, cfg.task.alpha) for v in values]  # the numbers
+    batched = bool(sweep) and runs > 1  # the hyper-parameters carry the runs' axis
+    hp = jax.tree.map(lambda *a: jnp.stack([x for x in a for _ in range(nseeds)]), *hps) if batched else hps[0]
+    hp_axis = 0 if batched else None
+    if runs == 1:
         sharding = rollout_lib.sharding_for(sz.batch_size) if host_sharding else None
         iteration = train.make_iteration(problem, sz, strategy, sharding=sharding)
         state = train.init_learner(strategy, theta0, phase_key(cfg.seed, name, key_tag), hp.strategy)
@@ -574,27 +614,32 @@ def run_phase(name: str, out: str, cfg: config_lib.Config, phase: config_lib.Pha
         step_fn = iteration
     else:
         iteration = train.make_iteration(problem, sz, strategy, sharding=None)
-        keys = jnp.stack([phase_key(cfg.seed + i, name, key_tag) for i in range(nseeds)])
-        state = jax.vmap(lambda k: train.init_learner(strategy, theta0, k, hp.strategy))(keys)
-        step_fn = jax.vmap(iteration, in_axes=(0, None))
-        seed_sh = rollout_lib.batch_sharding(ndev) if host_sharding and ndev > 1 and nseeds % ndev == 0 else None
+        keys = jnp.stack([phase_key(cfg.seed + i % nseeds, name, key_tag) for i in range(runs)])
+        state = jax.vmap(lambda k, h: train.init_learner(strategy, theta0, k, h), in_axes=(0, hp_axis))(
+            keys, hp.strategy)
+        step_fn = jax.vmap(iteration, in_axes=(0, hp_axis))
+        seed_sh = rollout_lib.batch_sharding(ndev) if host_sharding and ndev > 1 and runs % ndev == 0 else None
         if seed_sh is not None:
             spec, rep = jax.sharding.PartitionSpec("batch"), jax.sharding.PartitionSpec()
-            step_fn = jax.shard_map(step_fn, mesh=seed_sh.mesh, in_specs=(spec, rep), out_specs=spec, check_vma=False)
+            step_fn = jax.shard_map(step_fn, mesh=seed_sh.mesh, in_specs=(spec, spec if batched else rep),
+                                    out_specs=spec, check_vma=False)
             state = distributed.put(state, seed_sh)
+            if batched:
+                hp = distributed.put(hp, seed_sh)
             place = lambda st: distributed.put(st, seed_sh)
         else:
             place = None
     log(f"phase ({name}): {strategy.name}, {theta0.size} parameters, {sz.rollouts_per_iteration} rollouts per "
         f"iteration (+{sz.batch_size - sz.rollouts_per_iteration} for the mean policy), {phase.iterations} "
-        f"iterations, {nseeds} seed(s), noise {env_lib.describe_noise(phase.noise_scale)}; compiling ...")
+        f"iterations, {nseeds} seed(s){f' x {len(values)} hyper-parameter value' + 's' * (len(values) > 1) if sweep else ''}, noise "
+        f"{env_lib.describe_noise(phase.noise_scale)}; compiling ...")
     t0 = time.perf_counter()
     if cached is None:
         step = jax.jit(step_fn).lower(state, hp).compile()
         _PROGRAMS[program_key] = (problem, theta0, unravel, strategy, step)
     compile_s = time.perf_counter() - t0
     log(f"compiled in {compile_s:.1f} s" if cached is None else "compiled earlier in this process, reused")
-    writer = MetricsWriter(os.path.join(folder, "metrics.csv"), sz.rollouts_per_iteration, nseeds)
+    writer = MetricsWriter(os.path.join(folder, "metrics.csv"), sz.rollouts_per_iteration, runs)
     hist = None
     if resume:
         try:
@@ -616,27 +661,30 @@ def run_phase(name: str, out: str, cfg: config_lib.Config, phase: config_lib.Pha
 
     t0 = time.perf_counter()
     state, metrics = train.run_loop(step, state, hp, phase.iterations, rollouts_per_iteration=sz.rollouts_per_iteration
-                                    * nseeds, checkpoint_dir=os.path.join(folder, "checkpoints"),
+                                    * runs, checkpoint_dir=os.path.join(folder, "checkpoints"),
                                     checkpoint_every=checkpoint_every, resume=resume, log=log,
                                     on_iteration=on_iteration, place=place)
     wall = time.perf_counter() - t0
-    means = np.asarray(distributed.to_host(jax.vmap(strategy.mean)(state.strategy) if nseeds > 1
+    means = np.asarray(distributed.to_host(jax.vmap(strategy.mean)(state.strategy) if runs > 1
                                            else strategy.mean(state.strategy)))
-    means = means.reshape(nseeds, -1)
+    means = means.reshape(runs, -1)
     all_params = [coupling.PolicyParams(unravel(jnp.asarray(m)), primitive) for m in means]
     for i, p in enumerate(all_params):
-        save_policy(policy_file(folder, i, cfg.seed), coupled, p,
-                    dict(phase=name, iterations=phase.iterations, seed=cfg.seed + i, strategy=strategy.name))
+        save_policy(policy_file(folder, i, cfg.seed, nseeds if sweep else None), coupled, p,
+                    dict(phase=name, iterations=phase.iterations, seed=cfg.seed + i % nseeds, strategy=strategy.name)
+                    | (dict(value_index=i // nseeds) if sweep else {}))
     succ = np.asarray(metrics["mean_policy_success"]).reshape(len(metrics["mean_policy_success"]), -1)  # (it, seeds)
     firsts = [int(np.argmax(col >= 1.0)) + 1 if np.any(col >= 1.0) else None for col in succ.T]
     per = sz.rollouts_per_iteration
     info = dict(iterations=phase.iterations, rollouts_per_iteration=per, trials=phase.iterations * per,
                 compile_s=compile_s, wall_s=wall, seeds=nseeds,
-                first_iteration_mean_policy_all_success=firsts[0] if nseeds == 1 else firsts,
-                trials_to_first_all_success=(None if firsts[0] is None else firsts[0] * per) if nseeds == 1 else
+                first_iteration_mean_policy_all_success=firsts[0] if runs == 1 else firsts,
+                trials_to_first_all_success=(None if firsts[0] is None else firsts[0] * per) if runs == 1 else
                 [None if f is None else f * per for f in firsts],
-                final_mean_policy_success=(float(succ[-1, 0]) if nseeds == 1 else succ[-1].tolist()) if len(succ)
+                final_mean_policy_success=(float(succ[-1, 0]) if runs == 1 else succ[-1].tolist()) if len(succ)
                 else None)
+    if sweep:
+        info["sweep_values"] = len(values)
     return PhaseResult(all_params[0], all_params, info, metrics)
 
 
@@ -647,16 +695,22 @@ def chunk_for(batch: int, seeds: int, per_device: int = 256) -> int:
     return max(1, min(batch, per_device // max(1, runs)))
 
 
+def is_finished_program(folder: str, cfg: config_lib.Config) -> bool:
+    """Whether ``folder`` holds a finished run of ``cfg`` (its config.json read with today's defaults: a field added
+    since the run, at its default, is the same program)."""
+    status = read_json(os.path.join(folder, "status.json"), {}) or {}
+    try:
+        same = config_lib.load(os.path.join(folder, "config.json")) == cfg
+    except (OSError, config_lib.ConfigError):
+        same = False
+    return status.get("state") == "finished" and same
+
+
 def run_program(folder: str, cfg: config_lib.Config, phase_name: str, env, coupled, weights, primitive, *,
                 log=print, **extra) -> PhaseResult:
     """One learning phase of ``cfg`` (all its seeds as one program) in a run folder of its own, or, when the folder
     holds a finished run of the same config, its result read back (a rerun skips finished programs)."""
-    status = read_json(os.path.join(folder, "status.json"), {}) or {}
-    try:  # read with today's defaults: a field added since the run (at its default) is the same program
-        same = config_lib.load(os.path.join(folder, "config.json")) == cfg
-    except (OSError, config_lib.ConfigError):
-        same = False
-    if status.get("state") == "finished" and same:
+    if is_finished_program(folder, cfg):
         log(f"finished earlier, skipped (delete {folder} to run it again)")
         return load_phase_result(folder, phase_name, cfg.seeds, cfg.seed)
     with folder_lock(folder):
@@ -667,6 +721,54 @@ def run_program(folder: str, cfg: config_lib.Config, phase_name: str, env, coupl
                         primitive, checkpoint_every=0, log=log)
         set_status(folder, "finished", info={phase_name: res.info})
     return res
+
+
+def split_sweep(res: PhaseResult, values: int, seeds: int) -> list[PhaseResult]:
+    """A sweep's result (:func:`run_phase` with ``sweep``) cut per value: each as a program of ``seeds`` seeds
+    would return it (metrics (iterations, seeds), or (iterations,) with one seed; per-run info lists likewise)."""
+    out = []
+    for v in range(values):
+        sl = slice(v * seeds, (v + 1) * seeds)
+        metrics = {}
+        for k, a in res.metrics.items():
+            a2 = np.asarray(a).reshape(len(a), -1)
+            if a2.shape[1] != values * seeds:  # one number per iteration for all runs (wall_s)
+                metrics[k] = np.asarray(a)
+            else:
+                metrics[k] = a2[:, sl] if seeds > 1 else a2[:, sl.start]
+        info = {k: (x[sl] if seeds > 1 else x[sl.start]) if isinstance(x, list) and len(x) == values * seeds else x
+                for k, x in res.info.items()}
+        params = res.all_params[sl]
+        out.append(PhaseResult(params[0], params, info, metrics))
+    return out
+
+
+def run_sweep(folder: str, cfg: config_lib.Config, phase_name: str, phases, env, coupled, weights, primitive, *,
+              log=print, **extra) -> list[PhaseResult]:
+    """:func:`run_program` for a hyper-parameter sweep: phase ``phase_name`` of ``cfg`` at each of ``phases`` (the
+    phase configs of the values, differing only in traced numbers) x ``cfg.seeds`` seeds, ONE vmapped program in
+    one run folder (config.json: the first value's; sweep.json: every value's phase), or its finished result
+    read back; one PhaseResult per value."""
+    phases = list(phases)
+    check_sweep(phases)
+    cfg = dataclasses.replace(cfg, **{f"phase_{phase_name}": phases[0]})
+    sweep_path = os.path.join(folder, "sweep.json")
+    want = [dataclasses.asdict(ph) for ph in phases]
+    if is_finished_program(folder, cfg) and (read_json(sweep_path, {}) or {}).get("phases") == json.loads(
+            json.dumps(want)):
+        log(f"finished earlier, skipped (delete {folder} to run it again)")
+        res = load_phase_result(folder, phase_name, len(phases) * cfg.seeds, cfg.seed, sweep_seeds=cfg.seeds)
+    else:
+        with folder_lock(folder):
+            config_lib.save(cfg, os.path.join(folder, "config.json"))
+            write_json(sweep_path, dict(phases=want, runs="value-major: run r is value r // seeds, seed seed + r % "
+                                        "seeds (metrics.csv's seed column is r)"))
+            write_meta(folder, **extra)
+            set_status(folder, "running")
+            res = run_phase(phase_name, folder, cfg, phases[0], env, coupled, weights, primitive, checkpoint_every=0,
+                            log=log, sweep=phases)
+            set_status(folder, "finished", info={phase_name: res.info})
+    return split_sweep(res, len(phases), cfg.seeds)
 
 
 def extend_program(folder: str, cfg: config_lib.Config, env, coupled, weights, primitive, *, checkpoint_every: int,
@@ -686,15 +788,19 @@ def extend_program(folder: str, cfg: config_lib.Config, env, coupled, weights, p
     return res
 
 
-def policy_file(folder: str, index: int, seed: int) -> str:
-    """The policy file of a phase folder's ``index``-th seed of a program whose first seed is ``seed``."""
+def policy_file(folder: str, index: int, seed: int, sweep_seeds: int | None = None) -> str:
+    """The policy file of a phase folder's ``index``-th run of a program whose first seed is ``seed``: the seed's,
+    or with ``sweep_seeds`` (a sweep of that many seeds per value) value index // sweep_seeds's."""
+    if sweep_seeds:
+        return os.path.join(folder, f"policy_value{index // sweep_seeds}_seed{seed + index % sweep_seeds}.npz")
     return os.path.join(folder, "policy.npz" if index == 0 else f"policy_seed{seed + index}.npz")
 
 
-def load_phase_result(out: str, name: str, seeds: int, seed: int = 0) -> PhaseResult:
-    """A finished phase read back from its run folder (policies, metrics.csv, the info in status.json)."""
+def load_phase_result(out: str, name: str, seeds: int, seed: int = 0, sweep_seeds: int | None = None) -> PhaseResult:
+    """A finished phase read back from its run folder (policies, metrics.csv, the info in status.json); ``seeds``:
+    its runs (a sweep's: values x ``sweep_seeds``)."""
     folder = os.path.join(out, f"phase_{name}")
-    all_params = [load_policy(policy_file(folder, i, seed))[1] for i in range(seeds)]
+    all_params = [load_policy(policy_file(folder, i, seed, sweep_seeds))[1] for i in range(seeds)]
     with open(os.path.join(folder, "metrics.csv")) as f:
         rows = list(csv.DictReader(f))
     keys = [k for k in rows[0] if k not in ("iteration", "trials", "seed")]

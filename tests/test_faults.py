@@ -265,3 +265,45 @@ def test_an_experiment_folder_refuses_results_of_another_physics(tmp_path):
         experiment.record_invocation(out, ["b"], physics="mjx")
     meta = experiment.read_json(os.path.join(out, "meta.json"))
     assert meta["physics"] == "c" and len(meta["invocations"]) == 2
+
+
+def test_a_hyper_parameter_sweep_is_one_program_whose_runs_equal_separate_programs(tmp_path, env):
+    """run_sweep: 2 values x 2 seeds as ONE vmapped program (the hyper-parameters batched with the states) give,
+    per value, the policies and metrics of that value's own program of 2 seeds; a rerun reads it back; phases
+    that differ in more than traced numbers are refused."""
+    import dataclasses
+
+    import numpy as np
+
+    from mjx_ballcup import config as config_lib
+    from mjx_ballcup import coupling
+    from mjx_ballcup.strategies import power
+
+    coupled, params_a, _ = experiment.load_policy(os.path.join(ROOT, "results", "reproduce", "policy_a_hand.npz"))
+    base = config_lib.override(config_lib.default_config(), {"task.backend": "c", "seeds": 2})
+    start = coupling.hand_tuned(coupled, params_a.primitive, params_a.weights.w, **experiment.hand_gains(base))
+    phases = [dataclasses.replace(base.phase_b, iterations=2, samples=2, conditions=1, chunk_size=8,
+                                  strategy=power.Config(sigma=(0.0, 300.0 * k, 15.0 * k), buffer_size=4))
+              for k in (1.0, 0.5)]
+    logs = []
+    swept = experiment.run_sweep(str(tmp_path / "sweep"), base, "b", phases, env, coupled, start,
+                                 params_a.primitive, log=logs.append)
+    assert sum("compiled in" in m for m in logs) == 1 and any("x 2 hyper-parameter values" in m for m in logs)
+    for ph, got in zip(phases, swept):
+        own = experiment.run_program(str(tmp_path / f"own_{ph.strategy.sigma[1]:g}"),
+                                     dataclasses.replace(base, phase_b=ph), "b", env, coupled, start,
+                                     params_a.primitive, log=lambda m: None)
+        for a, b in zip(got.all_params, own.all_params):
+            np.testing.assert_allclose(np.asarray(a.weights.kappa), np.asarray(b.weights.kappa), rtol=1e-5, atol=1e-3)
+        for k in ("mean_return", "mean_policy_return", "success_rate"):
+            assert got.metrics[k].shape == (2, 2)
+            np.testing.assert_allclose(got.metrics[k], own.metrics[k], rtol=1e-4, atol=1e-6)
+    assert not np.allclose(np.asarray(swept[0].all_params[0].weights.kappa),
+                           np.asarray(swept[1].all_params[0].weights.kappa))  # the values differ
+    again = experiment.run_sweep(str(tmp_path / "sweep"), base, "b", phases, env, coupled, start,
+                                 params_a.primitive, log=logs.append)
+    assert "finished earlier" in logs[-1]
+    np.testing.assert_array_equal(np.asarray(again[1].all_params[1].weights.kappa),
+                                  np.asarray(swept[1].all_params[1].weights.kappa))
+    with pytest.raises(ValueError, match="samples differs"):
+        experiment.check_sweep([phases[0], dataclasses.replace(phases[1], samples=3)])
