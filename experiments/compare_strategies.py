@@ -8,15 +8,23 @@ of a run as one vmapped program:
 
   tune    each method's main hyper-parameter over a grid (METHODS), --tune-seeds seeds per value (seeds 0, 1, ...),
           measured on VALIDATION starts (seed 1000003) at --dev-levels; the value with the best median mean success
-          is kept. The grid's values are traced numbers: one compiled program per method serves the whole grid.
+          is kept. The grid's values are traced numbers: the grid x the tuning seeds run as ONE vmapped program
+          (the hyper-parameter batched with the learner states, experiment.run_sweep), no recompilation.
           A best value at an edge of the values tried gets the next one beyond it (one grid ratio), up to
           --extend-edges times; the test stage runs again for a method whose choice moved
   test    the chosen value, --seeds seeds (100, 101, ...: never a tuning run), on TEST starts of a fresh seed
           (--test-seed), --test-num per level, with the tuned PD coupling (the start) on the same starts as the
-          reference; medians and ranges over seeds, Wilson intervals per seed
+          reference; medians and ranges over seeds, Wilson intervals per seed. A rerun with other test starts
+          (--test-num, --test-seed) or more --test-levels measures what test.json lacks on the policies learned
+          before (never relearned; a table of other starts is kept under "earlier")
+  a       phase (a), the few-rollouts protocol (METHODS_A): from the imitation of a demonstration (--a-demo) at the
+          nominal start, --a-samples rollouts per iteration for --a-iterations; each method's hyper-parameter tuned
+          in the same way on the tuning seeds (the score: iterations to consistent nominal success, then the last
+          nominal log-return), then --seeds test seeds; a.json
   report  comparison.md and learning_curves.png (per method against trials, on the training starts at the
           training noise: the median over seeds of each iteration's samples' success, and the mean policy's
-          success pooled over seeds; the tuned PD's test success at that noise as a line)
+          success pooled over seeds; the tuned PD's test success at that noise as a line); with a.json, phase (a)'s
+          section of comparison.md and a_learning_curves.png
 
 The physics is --backend's (default auto: C MuJoCo on the CPU; meta.json records it and a folder of another physics
 is refused). Every learning program is a run folder under --out (config.json, meta.json, status.json,
@@ -62,10 +70,30 @@ METHODS = {
 }
 
 
+# Phase (a), the few-rollouts protocol: from the imitation of a demonstration (--a-demo; default the clear miss, 17 cm,
+# as the near miss's 2-5 trials leave nothing to compare), the nominal start, --a-samples rollouts per iteration,
+# w searched (sigma_w 5, the main job's phase (a)), the coupling off. PoWER as in the main job's phase (a)
+# (importance sampling over the best 10 of the history); RWR on ranks (the nominal returns exp(log R) underflow
+# before the first catch, so exp(beta R) carries no signal); CEM's elite the best quarter (2 of 8 samples).
+METHODS_A = {
+    "power": (dict(buffer_size=10, reuse_history=True), "sigma_scale", (0.5, 1.0, 2.0)),
+    "cem": (dict(elite_fraction=0.25), "sigma_scale", (0.5, 1.0, 2.0)),
+    "cmaes": ({}, "sigma_scale", (0.5, 1.0, 2.0)),
+    "snes": ({}, "sigma_scale", (0.5, 1.0, 2.0)),
+    "pibb": (dict(eliteness=10.0), "sigma_scale", (0.5, 1.0, 2.0)),
+    "reinforce": (dict(optimizer="adam", utility="rank"), "learning_rate", (0.03, 0.1, 0.3)),
+    "enac": (dict(optimizer="adam", utility="rank", ridge=0.1), "learning_rate", (0.03, 0.1, 0.3)),
+    "rwr": (dict(utility="rank"), "beta", (5.0, 20.0, 80.0)),
+}
+DEMOS = {"far": "demonstration_far.npz", "near": None}  # None: the shipped demonstration (the package's default)
+STAGES = ("tune", "test", "a", "report")
+
+
 def parse(argv):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="results/compare")
-    p.add_argument("--stages", nargs="+", choices=("tune", "test", "report"), default=["tune", "test", "report"])
+    p.add_argument("--stages", nargs="+", choices=STAGES, default=list(STAGES),
+                   help="tune and test: phase (b); a: phase (a), tuned and tested; report: both")
     p.add_argument("--methods", nargs="+", choices=list(METHODS), default=list(METHODS))
     p.add_argument("--backend", choices=CHOICES, default=DEFAULT, help="physics (auto: C MuJoCo on the CPU)")
     p.add_argument("--base-policy", default=BASE_POLICY)
@@ -81,6 +109,10 @@ def parse(argv):
     p.add_argument("--test-seed", type=int, default=TEST_SEED)
     p.add_argument("--test-num", type=positive_int, default=1000)
     p.add_argument("--test-levels", type=float, nargs="+", default=[1.0, 2.0, 3.0, 4.0, 5.0])
+    p.add_argument("--a-demo", choices=list(DEMOS), default="far", help="phase (a)'s demonstration")
+    p.add_argument("--a-samples", type=positive_int, default=8, help="phase (a): rollouts per iteration")
+    p.add_argument("--a-iterations", type=positive_int, default=30, help="phase (a): iterations (the budget: "
+                   "--a-samples x --a-iterations trials)")
     p.add_argument("--quick", action="store_true", help="tiny sizes (smoke test)")
     args = p.parse_args(argv)
     if args.extend_edges < 0:
@@ -91,6 +123,7 @@ def parse(argv):
         args.iterations, args.samples, args.conditions = 1, 2, 2
         args.tune_seeds, args.seeds, args.dev_num, args.test_num = 1, 2, 4, 4
         args.dev_levels, args.test_levels = [3.0], [3.0]
+        args.a_samples, args.a_iterations = 2, 2
     return args
 
 
@@ -106,23 +139,65 @@ def beyond_edge(scores: dict, grid) -> float | None:
     return float(best * ratio) if best == tried[-1] else float(best / ratio)
 
 
-def phase_config(base_cfg, method: str, value: float, args, seeds: int):
+def test_levels_to_measure(entry: dict | None, args) -> list[float]:
+    """The test levels an entry of test.json lacks on the requested starts (--test-seed, --test-num): all of them when
+    it was measured on other starts (or not at all), else those not measured yet."""
+    if entry is None or (entry.get("seed"), entry.get("num")) != (args.test_seed, args.test_num):
+        return list(args.test_levels)
+    have = {float(k) for k in entry["table"]}
+    return [v for v in args.test_levels if float(v) not in have]
+
+
+def merge_test(entry: dict | None, rows: list[dict], args, learned: dict) -> dict:
+    """The test.json entry with the new rows: added to it when they are on its starts; otherwise a new entry, the
+    old one's table (another seed or number of starts) kept under "earlier" so nothing measured is lost."""
+    from mjx_ballcup import experiment
+
+    same = entry is not None and (entry.get("seed"), entry.get("num")) == (args.test_seed, args.test_num)
+    if same:
+        added = sorted({float(r["noise_scale"]) for r in rows})
+        new = dict(entry) | dict(added=entry.get("added", []) + [added])
+        rows = entry.get("rows", []) + rows
+    else:
+        new = dict(learned)
+        if entry is not None:
+            earlier = entry.get("earlier", []) + [{k: entry[k] for k in ("seed", "num", "table") if k in entry}]
+            new["earlier"] = earlier
+            new |= {k: entry[k] for k in ("learn_s", "seconds") if k in entry and k not in new}
+    rows = sorted(rows, key=lambda r: (r["noise_scale"], r["policy"]))
+    return new | dict(table=experiment.seed_table(rows), rows=rows, seed=args.test_seed, num=args.test_num)
+
+
+def phase_config(base_cfg, method: str, value: float, args, seeds: int, phase: str = "b"):
+    """Phase ``phase``'s PhaseConfig for ``method`` at hyper-parameter ``value``: the main job's phase with this
+    comparison's sizes (phase (b): --iterations, --samples, --conditions; phase (a): --a-iterations, --a-samples)."""
     from mjx_ballcup import experiment, strategies
 
-    ref = base_cfg.phase_b
-    settings, hp, _ = METHODS[method]
+    ref = getattr(base_cfg, f"phase_{phase}")
+    settings, hp, _ = (METHODS if phase == "b" else METHODS_A)[method]
     sigma = tuple(float(s) for s in ref.strategy.sigma)
     kw = dict(settings)
     if hp == "sigma_scale":
         sigma = tuple(value * s for s in sigma)
     else:
         kw[hp] = value
-    phase = dataclasses.replace(ref, iterations=args.iterations or ref.iterations, samples=args.samples or ref.samples,
-                                conditions=args.conditions or ref.conditions,
-                                strategy=strategies.config_class(method)(sigma=sigma, **kw))
-    phase = dataclasses.replace(phase, chunk_size=experiment.chunk_for(
-        phase.samples * phase.conditions + phase.conditions, seeds))
-    return phase
+    if phase == "b":
+        sizes = dict(iterations=args.iterations or ref.iterations, samples=args.samples or ref.samples,
+                     conditions=args.conditions or ref.conditions)
+    else:
+        sizes = dict(iterations=args.a_iterations, samples=args.a_samples, conditions=1)
+    phase_cfg = dataclasses.replace(ref, **sizes, strategy=strategies.config_class(method)(sigma=sigma, **kw))
+    return dataclasses.replace(phase_cfg, chunk_size=experiment.chunk_for(
+        phase_cfg.samples * phase_cfg.conditions + phase_cfg.conditions, seeds))
+
+
+def a_score(consistent: list, final_log_return: list, budget_iterations: int) -> list:
+    """Phase (a)'s validation score of a hyper-parameter value, higher better, compared in order: minus the median
+    over seeds of the iterations to consistent nominal success (a seed never consistent counts as the budget + 1),
+    then the median of the final policy's nominal log-return (which separates values none of whose seeds got
+    there: the return exp(log R) underflows before a catch)."""
+    its = [budget_iterations + 1 if c is None else c for c in consistent]
+    return [-float(np.median(its)), float(np.median(final_log_return))]
 
 
 def main(argv=None):
@@ -132,12 +207,14 @@ def main(argv=None):
     mb.setup_host_devices()
     from mjx_ballcup import config as config_lib
     from mjx_ballcup import coupling, experiment, physics
+    from mjx_ballcup import demonstration as demo_lib
 
     out = args.out
     os.makedirs(out, exist_ok=True)
     backend = physics.resolve(args.backend)
     experiment.record_invocation(out, args.stages, physics=backend, args=vars(args), methods={
-        k: dict(settings=v[0], hp=v[1], grid=v[2]) for k, v in METHODS.items()})
+        k: dict(settings=v[0], hp=v[1], grid=v[2]) for k, v in METHODS.items()}, methods_a={
+        k: dict(settings=v[0], hp=v[1], grid=v[2]) for k, v in METHODS_A.items()})
     say = lambda msg: print(msg, flush=True)  # noqa: E731
     base_cfg = config_lib.override(config_lib.default_config(), {"task.backend": backend})
     env = experiment.load_env(base_cfg)
@@ -145,16 +222,45 @@ def main(argv=None):
     prim = params_a.primitive
     start = coupling.hand_tuned(coupled, prim, params_a.weights.w, **experiment.hand_gains(base_cfg))  # tuned PD
     tuned_pd = coupling.PolicyParams(start, prim)
+    demo_path = DEMOS[args.a_demo] and os.path.join(os.path.dirname(demo_lib.__file__), "data", DEMOS[args.a_demo])
+    a_cfg = config_lib.override(base_cfg, {"task.demonstration": demo_path})
+    a_coupled = experiment.coupled_config(a_cfg)
+    a_weights, a_prim = experiment.imitate(a_coupled, demo_lib.load(demo_path))
 
-    def learn(tag, method, value, seeds):
-        """All seeds as one vmapped program; the test stage's seeds start at TEST_SEED_OFFSET, so none of its runs
-        repeats a tuning run."""
-        first = TEST_SEED_OFFSET if tag == "test" else 0
+    def learn(tag, method, value, seeds, finished=False):
+        """A test run: all seeds as one vmapped program, seeds from TEST_SEED_OFFSET on (none repeats a tuning run).
+        ``finished``: the program must be in its folder already (read back, never relearned). Tag a_test: phase (a)
+        from the demonstration's imitation; test: phase (b)."""
+        first = TEST_SEED_OFFSET
+        folder = os.path.join(out, tag, method, f"{value:g}")
+        if tag.startswith("a_"):
+            cfg = dataclasses.replace(a_cfg, seeds=seeds, seed=first,
+                                      phase_a=phase_config(a_cfg, method, value, args, seeds, phase="a"))
+            return experiment.run_program(folder, cfg, "a", env, a_coupled, a_weights, a_prim,
+                                          log=lambda msg: say(f"{tag} {method} {METHODS_A[method][1]}={value:g}: "
+                                                              f"{msg}"))
         cfg = dataclasses.replace(base_cfg, seeds=seeds, seed=first,
                                   phase_b=phase_config(base_cfg, method, value, args, seeds))
-        return experiment.run_program(os.path.join(out, tag, method, f"{value:g}"), cfg, "b", env, coupled, start,
-                                      prim,
+        if finished and not experiment.is_finished_program(folder, cfg):
+            raise SystemExit(f"{folder} holds no finished run of this program (its config.json differs from this "
+                             "run's flags: --iterations, --samples, --conditions, --seeds): new test starts are "
+                             "measured on the policies tested before, so give the flags of that run")
+        return experiment.run_program(folder, cfg, "b", env, coupled, start, prim,
                                       log=lambda msg: say(f"{tag} {method} {METHODS[method][1]}={value:g}: {msg}"))
+
+    def sweep(tag, method, values, seeds):
+        """The tuning runs: every value of ``values`` x ``seeds`` seeds (0, 1, ...) as ONE vmapped program (the
+        hyper-parameter batched with the states; experiment.run_sweep), a folder named by the values; per value
+        a PhaseResult, as its own program of ``seeds`` seeds would give it (tests/test_faults.py)."""
+        phase = "a" if tag.startswith("a_") else "b"
+        cfg0, table_ = (a_cfg, METHODS_A) if phase == "a" else (base_cfg, METHODS)
+        runs = len(values) * seeds
+        phases = [phase_config(cfg0, method, v, args, runs, phase=phase) for v in values]
+        folder = os.path.join(out, tag, method, "+".join(f"{v:g}" for v in values))
+        what = f"{tag} {method} {table_[method][1]}=" + ",".join(f"{v:g}" for v in values)
+        w, pr = (a_weights, a_prim) if phase == "a" else (start, prim)
+        return experiment.run_sweep(folder, dataclasses.replace(cfg0, seeds=seeds, seed=0), phase, phases, env,
+                                    a_coupled if phase == "a" else coupled, w, pr, log=lambda m: say(f"{what}: {m}"))
 
     def success(params_list, levels, num, seed):
         return experiment.success_by_level(env, coupled, base_cfg.rollout, params_list, levels, num, seed,
@@ -166,21 +272,22 @@ def main(argv=None):
     tune_path = os.path.join(out, "tune.json")
     tune = experiment.read_json(tune_path, {}) or {}
 
-    def tune_one(method, value, extension=False):
-        key = f"{method}/{value:g}"
-        if key in tune:
+    def tune_values(method, values, extension=False):
+        values = [v for v in values if f"{method}/{v:g}" not in tune]
+        if not values:
             return
         _, hp, _ = METHODS[method]
-        res = learn("tune", method, value, args.tune_seeds)
-        t = table(success(res.all_params, args.dev_levels, args.dev_num, VALIDATION_SEED))
-        score = float(np.median([np.mean([t[lvl]["per_seed"][i] for lvl in args.dev_levels])
-                                 for i in range(args.tune_seeds)]))
-        tune[key] = dict(method=method, hp=hp, value=value, validation=t, score=score, extension=extension,
-                         trials=res.info["trials"], seeds=args.tune_seeds, wall_s=res.info["wall_s"],
-                         compile_s=res.info["compile_s"])
-        experiment.write_json(tune_path, tune)
-        say(f"{method} {hp}={value:g}{' (beyond the grid)' if extension else ''}: validation " + ", ".join(
-            f"{k:g}x {100 * v['median']:.1f} %" for k, v in t.items()) + f" (score {100 * score:.1f})")
+        for value, res in zip(values, sweep("tune", method, values, args.tune_seeds)):
+            t = table(success(res.all_params, args.dev_levels, args.dev_num, VALIDATION_SEED))
+            score = float(np.median([np.mean([t[lvl]["per_seed"][i] for lvl in args.dev_levels])
+                                     for i in range(args.tune_seeds)]))
+            tune[f"{method}/{value:g}"] = dict(
+                method=method, hp=hp, value=value, validation=t, score=score, extension=extension,
+                trials=res.info["trials"], seeds=args.tune_seeds, wall_s=res.info["wall_s"],
+                compile_s=res.info["compile_s"], program_values=len(values))
+            experiment.write_json(tune_path, tune)
+            say(f"{method} {hp}={value:g}{' (beyond the grid)' if extension else ''}: validation " + ", ".join(
+                f"{k:g}x {100 * v['median']:.1f} %" for k, v in t.items()) + f" (score {100 * score:.1f})")
 
     def scores(method):
         return {v["value"]: v["score"] for v in tune.values() if v["method"] == method}
@@ -188,13 +295,12 @@ def main(argv=None):
     if "tune" in args.stages:
         for method in args.methods:
             grid = METHODS[method][2]
-            for value in grid:
-                tune_one(method, value)
+            tune_values(method, grid)  # the grid as one program
             for _ in range(args.extend_edges):
                 value = beyond_edge(scores(method), grid)
                 if value is None:
                     break
-                tune_one(method, value, extension=True)
+                tune_values(method, [value], extension=True)
 
     def chosen(method):
         cands = [v for v in tune.values() if v["method"] == method]
@@ -206,30 +312,102 @@ def main(argv=None):
     test_path = os.path.join(out, "test.json")
     test = experiment.read_json(test_path, {}) or {}
     if "test" in args.stages:
-        if "tuned_pd" not in test:
-            test["tuned_pd"] = dict(table=table(success([tuned_pd], args.test_levels, args.test_num, args.test_seed)))
+        pd_entry = test.get("tuned_pd")
+        todo = test_levels_to_measure(pd_entry, args)
+        if todo:
+            rows = success([tuned_pd], todo, args.test_num, args.test_seed)
+            test["tuned_pd"] = merge_test(pd_entry, rows, args, dict())
             experiment.write_json(test_path, test)
         for method in args.methods:
             best = chosen(method)
-            if method in test and test[method]["value"] == best["value"]:
-                continue
-            if method in test:
-                say(f"{method}: the choice moved from {test[method]['value']:g} to {best['value']:g} (grid extended):"
+            entry = test.get(method)
+            if entry is not None and entry["value"] != best["value"]:
+                say(f"{method}: the choice moved from {entry['value']:g} to {best['value']:g} (grid extended):"
                     " testing it again")
+                entry = None
+            todo = test_levels_to_measure(entry, args)
+            if not todo:
+                continue
+            if entry is not None:
+                say(f"{method}: measuring {', '.join(f'{v:g}x' for v in todo)} on {args.test_num} starts of seed "
+                    f"{args.test_seed} (the learned policies read back)")
             t0 = time.perf_counter()
-            res = learn("test", method, best["value"], args.seeds)
+            res = learn("test", method, best["value"], args.seeds, finished=entry is not None)
             learn_s = time.perf_counter() - t0
-            rows = success(res.all_params, args.test_levels, args.test_num, args.test_seed)
-            test[method] = dict(hp=best["hp"], value=best["value"], table=table(rows), rows=rows,
-                                trials=res.info["trials"], seeds=args.seeds, wall_s=res.info["wall_s"],
-                                compile_s=res.info["compile_s"], learn_s=learn_s,
-                                seconds=time.perf_counter() - t0, seed=args.test_seed, num=args.test_num)
+            rows = success(res.all_params, todo, args.test_num, args.test_seed)
+            learned = dict(hp=best["hp"], value=best["value"], trials=res.info["trials"], seeds=args.seeds,
+                           wall_s=res.info["wall_s"], compile_s=res.info["compile_s"])
+            if entry is None:
+                learned |= dict(learn_s=learn_s, seconds=time.perf_counter() - t0)
+            else:
+                learned |= dict(eval_s=time.perf_counter() - t0)  # the policies read back, then evaluated
+            test[method] = merge_test(entry, rows, args, learned)
             experiment.write_json(test_path, test)
             say(f"{method} (test, {best['hp']}={best['value']:g}): " + ", ".join(
                 f"{k:g}x {100 * v['median']:.1f} %" for k, v in test[method]["table"].items()))
 
+    # ------------------------------------------------------------------------------------------------- phase (a)
+    a_path = os.path.join(out, "a.json")
+    a_res = experiment.read_json(a_path, {}) or {}
+    a_res.setdefault("tune", {})
+    a_res.setdefault("test", {})
+
+    def a_record(res, seeds):
+        """Per seed: iterations to the first and to consistent nominal success of the mean policy; the final
+        policy's nominal log-return (one rollout: the start is the nominal one; log R, as R underflows before a
+        catch)."""
+        n_it = args.a_iterations
+        succ = np.asarray(res.metrics["mean_policy_success"]).reshape(n_it, -1).T  # (seeds, iterations)
+        per = [experiment.first_and_consistent(r) for r in succ]
+        log_ret = [float(experiment.nominal_rollout(env, a_coupled, p, base_cfg.rollout, backend=backend)[1].log_ret)
+                   for p in res.all_params]
+        return dict(first=[f for f, _ in per], consistent=[c for _, c in per], final_log_return=log_ret,
+                    final_success=succ[:, -1].tolist(), trials_per_iteration=args.a_samples, iterations=n_it,
+                    seeds=seeds, wall_s=res.info["wall_s"], compile_s=res.info["compile_s"])
+
+    def a_tune_values(method, values, extension=False):
+        values = [v for v in values if f"{method}/{v:g}" not in a_res["tune"]]
+        if not values:
+            return
+        for value, res in zip(values, sweep("a_tune", method, values, args.tune_seeds)):
+            rec = a_record(res, args.tune_seeds)
+            rec |= dict(method=method, hp=METHODS_A[method][1], value=value, extension=extension,
+                        score=a_score(rec["consistent"], rec["final_log_return"], args.a_iterations),
+                        program_values=len(values))
+            a_res["tune"][f"{method}/{value:g}"] = rec
+            experiment.write_json(a_path, a_res)
+            say(f"phase (a) {method} {rec['hp']}={value:g}{' (beyond the grid)' if extension else ''}: iterations "
+                f"to consistent success {rec['consistent']} (score {rec['score']})")
+
+    if "a" in args.stages:
+        sizes = dict(demo=args.a_demo, samples=args.a_samples, iterations=args.a_iterations)
+        if a_res.get("sizes", sizes) != sizes:
+            raise SystemExit(f"{a_path} holds phase (a) runs of {a_res['sizes']}, this run asks for {sizes}: give "
+                             "those flags (--a-demo, --a-samples, --a-iterations) or another --out")
+        a_res["sizes"] = sizes
+        for method in args.methods:
+            grid = METHODS_A[method][2]
+            a_tune_values(method, grid)
+            for _ in range(args.extend_edges):
+                sc = {v["value"]: v["score"] for v in a_res["tune"].values() if v["method"] == method}
+                value = beyond_edge(sc, grid)
+                if value is None:
+                    break
+                a_tune_values(method, [value], extension=True)
+            best = max((v for v in a_res["tune"].values() if v["method"] == method), key=lambda v: v["score"])
+            if a_res["test"].get(method, {}).get("value") == best["value"]:
+                continue
+            t0 = time.perf_counter()
+            rec = a_record(learn("a_test", method, best["value"], args.seeds), args.seeds)
+            a_res["test"][method] = rec | dict(hp=best["hp"], value=best["value"], seconds=time.perf_counter() - t0)
+            experiment.write_json(a_path, a_res)
+            say(f"phase (a) {method} (test, {best['hp']}={best['value']:g}): trials to consistent success "
+                + str([None if c is None else c * args.a_samples for c in rec["consistent"]]))
+
     if "report" in args.stages:
         report(out, args, tune, test, base_cfg.phase_b.noise_scale)
+        if a_res["test"]:
+            report_a(out, a_res)
     return 0
 
 
@@ -255,7 +433,7 @@ def report(out, args, tune, test, train_noise: float):
              f"{meta.get('physics', 'mjx (not recorded)')}. Commands, in order (meta.json):", ""]
     lines += [f"    {' '.join(inv.get('command') or [])}" for inv in meta.get("invocations", [])] + [""]
     if methods:
-        levels = list(by_level(test[methods[0]]["table"]))
+        levels = sorted({lvl for m in methods for lvl in by_level(test[m]["table"])})
         first = test[methods[0]]
         nseeds = first.get("seeds", len(np.atleast_1d(first["wall_s"])))
         lines += [f"Test starts of seed {first['seed']}, {first['num']} per level; median (min, max) over {nseeds} "
@@ -265,17 +443,29 @@ def report(out, args, tune, test, train_noise: float):
                   "Learning s: the measured wall-clock of the learning iterations (compile excluded), per seed "
                   "(the seeds ran as one program: its time / seeds); the methods ran one after another with the same "
                   "rollouts, so a drift of the machine's speed shows in this column: a method's own update cost is "
-                  "benchmarks/strategy_update.py's.", "",
+                  "benchmarks/strategy_update.py's. Each seed's rate has its 95 % Wilson interval in test.json "
+                  f"(rows' ci95; with {first['num']} starts at most +-"
+                  f"{100 * max(experiment.wilson_interval(first['num'] // 2, first['num'])[1] - 0.5, 0):.1f} points).",
+                  "",
                   "| method | chosen | " + " | ".join(f"{float(lvl):g}x" for lvl in levels)
                   + " | learning s per seed |",
                   "|---|---|" + "---|" * len(levels) + "---|"]
         pd = by_level(test.get("tuned_pd", {}).get("table", {}))
-        lines.append("| tuned PD (start) | - | " + " | ".join(
-            f"{100 * pd[lvl]['median']:.1f}" if lvl in pd else "-" for lvl in levels) + " | - |")
+        pd_ci = {float(r["noise_scale"]): r["ci95"] for r in test.get("tuned_pd", {}).get("rows", [])}
+
+        def pd_cell(lvl):
+            if lvl not in pd:
+                return "-"
+            ci = pd_ci.get(lvl)
+            return f"{100 * pd[lvl]['median']:.1f}" + (f" [{100 * ci[0]:.1f}, {100 * ci[1]:.1f}]" if ci else "")
+        lines.append("| tuned PD (start) [95 % Wilson] | - | " + " | ".join(pd_cell(lvl) for lvl in levels)
+                     + " | - |")
         for m in methods:
             t = by_level(test[m]["table"])
             cells = [f"{100 * t[lvl]['median']:.1f} ({100 * t[lvl]['min']:.1f}, {100 * t[lvl]['max']:.1f})"
-                     for lvl in levels]
+                     if lvl in t else "-" for lvl in levels]
+            if test[m].get("num") != first["num"]:
+                cells[-1] += f" ({test[m].get('num')} starts)"
             tried = [v["value"] for v in tune.values() if v["method"] == m] or list(METHODS[m][2])
             edge = " (edge of the values tried)" if test[m]["value"] in (min(tried), max(tried)) else ""
             per_seed = np.sum(test[m]["wall_s"]) / test[m].get("seeds", len(np.atleast_1d(test[m]["wall_s"])))
@@ -318,6 +508,87 @@ def report(out, args, tune, test, train_noise: float):
     fig.savefig(os.path.join(out, "learning_curves.png"), dpi=120)
     plt.close(fig)
     print(f"wrote {out}/comparison.md and learning_curves.png", flush=True)
+
+
+def trials_summary(iterations: list, per_iteration: int, budget: int) -> str:
+    """Median (min, max) of trials per seed; a seed that never got there counts as beyond the budget."""
+    t = np.array([np.inf if i is None else i * per_iteration for i in iterations], float)
+
+    def fmt(x):
+        return f"> {budget}" if np.isinf(x) else f"{x:g}"
+    return f"{fmt(np.median(t))} ({fmt(t.min())}, {fmt(t.max())})"
+
+
+def report_a(out, a_res):
+    """Phase (a)'s section of comparison.md and a_learning_curves.png from a.json and the a_test runs' metrics."""
+    import csv
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from mjx_ballcup import experiment
+
+    sz = a_res["sizes"]
+    per_it, n_it = sz["samples"], sz["iterations"]
+    budget = per_it * n_it
+    methods = [m for m in METHODS_A if m in a_res["test"]]
+    first = a_res["test"][methods[0]]
+    lines = ["", f"## Phase (a): from the imitation of the {sz['demo']} demonstration, the nominal start", "",
+             f"{per_it} rollouts per iteration, {n_it} iterations ({budget} trials per seed), w searched (the "
+             "coupling off); hyper-parameter chosen on tuning seeds 0, 1, ... (tune in a.json: the median iterations "
+             f"to consistent success, then the last nominal log-return), tested on {first['seeds']} other seeds (100, ...)."
+             " Consistent: the mean policy's nominal rollout succeeds at that iteration and every later one within "
+             "the budget; a seed that never gets there counts as beyond the budget. Median (min, max) over seeds.", "",
+             "| method | chosen | trials to consistent success | seeds consistent | trials to the first success | "
+             "learning s per seed |", "|---|---|---|---|---|---|"]
+    for m in methods:
+        r = a_res["test"][m]
+        tried = [v["value"] for v in a_res["tune"].values() if v["method"] == m]
+        edge = " (edge of the values tried)" if tried and r["value"] in (min(tried), max(tried)) else ""
+        ok = sum(c is not None for c in r["consistent"])
+        lines.append(f"| {m} | {r['hp']} {r['value']:g}{edge} | {trials_summary(r['consistent'], per_it, budget)} "
+                     f"| {ok} of {len(r['consistent'])} | {trials_summary(r['first'], per_it, budget)} | "
+                     f"{np.sum(r['wall_s']) / r['seeds']:.1f} |")
+    pp = experiment.read_json(os.path.join(os.path.dirname(os.path.abspath(out)), "paper_protocol", "a.json"), {})
+    if pp and sz["demo"] in pp:
+        ref = pp[sz["demo"]]
+        lines += ["", f"Reference, results/paper_protocol/a.json (PoWER in the paper's protocol, 1 rollout per "
+                  f"iteration, {ref['iterations']} trials, the same demonstration): trials to consistent success "
+                  f"{trials_summary(ref['consistent'], 1, ref['iterations'])} over {len(ref['consistent'])} seeds."]
+    lines += ["", "Validation (a.json's tune): iterations to consistent success per tuning seed", "",
+              "| method | hp | value | per seed | score |", "|---|---|---|---|---|"]
+    for v in a_res["tune"].values():
+        beyond = " (beyond the grid)" if v.get("extension") else ""
+        lines.append(f"| {v['method']} | {v['hp']} | {v['value']:g}{beyond} | {v['consistent']} | "
+                     f"{-v['score'][0]:g} iterations, log-return {v['score'][1]:.4g} |")
+    with open(os.path.join(out, "comparison.md"), "a") as f:
+        f.write("\n".join(lines) + "\n")
+    fig, (ax, ax_r) = plt.subplots(1, 2, figsize=(12, 4.5))
+    for m in methods:
+        path = os.path.join(out, "a_test", m, f"{a_res['test'][m]['value']:g}", "phase_a", "metrics.csv")
+        if not os.path.exists(path):
+            continue
+        with open(path) as fh:
+            rows = list(csv.DictReader(fh))
+        succ, samples = {}, {}
+        for r in rows:
+            succ.setdefault(int(r["trials"]), []).append(float(r["mean_policy_success"]))
+            samples.setdefault(int(r["trials"]), []).append(float(r["success_rate"]))
+        x = sorted(succ)
+        line, = ax.plot(x, [100 * np.mean(succ[t]) for t in x], label=m)
+        ax_r.plot(x, [100 * np.mean(samples[t]) for t in x], label=m, color=line.get_color())
+    ax.set_ylabel("seeds whose mean policy catches the ball (%)")
+    ax_r.set_ylabel("the iteration's samples that catch it (%), over seeds")
+    for a in (ax, ax_r):
+        a.set_xlabel("trials")
+    ax_r.legend(fontsize=8)
+    fig.suptitle(f"Phase (a) from the {sz['demo']} demonstration, {per_it} rollouts per iteration")
+    fig.tight_layout()
+    fig.savefig(os.path.join(out, "a_learning_curves.png"), dpi=120)
+    plt.close(fig)
+    print(f"wrote phase (a) into {out}/comparison.md and a_learning_curves.png", flush=True)
 
 
 if __name__ == "__main__":

@@ -236,10 +236,11 @@ def test_compare_strategies_tiny_end_to_end_one_program_per_method_and_a_rerun_t
            "--methods", "power", "reinforce"]
     res = subprocess.run(cmd + ["--extend-edges", "0"], capture_output=True, text=True, timeout=1200)
     assert res.returncode == 0, res.stderr[-3000:]
-    # the grid's values are traced numbers: each method compiles one program per seed count (tuning: 1 seed,
-    # test: 2 seeds as one vmapped program), its grid's other values reuse the tuning program
-    assert res.stdout.count("compiled in") == 4, res.stdout[-3000:]
-    assert res.stdout.count("compiled earlier in this process, reused") == 2 * 2
+    # the grid's values are traced numbers: each method's grid x its tuning seed is ONE vmapped program, its test
+    # (2 seeds) another, for phase (b) and phase (a): 4 programs per method
+    assert res.stdout.count("compiled in") == 8, res.stdout[-3000:]
+    assert res.stdout.count("1 seed(s) x 3 hyper-parameter values") == 4
+    assert "compiled earlier in this process, reused" not in res.stdout
     tune = json.loads((out / "tune.json").read_text())
     assert set(tune) == {"power/0.5", "power/1", "power/2", "reinforce/0.01", "reinforce/0.03", "reinforce/0.1"}
     test = json.loads((out / "test.json").read_text())
@@ -253,6 +254,12 @@ def test_compare_strategies_tiny_end_to_end_one_program_per_method_and_a_rerun_t
               f"test/power/{best['value']:g}/phase_b/policy_seed101.npz"):
         assert (out / f).exists(), f
     assert "| power |" in (out / "comparison.md").read_text()
+    a = json.loads((out / "a.json").read_text())
+    assert a["sizes"] == dict(demo="far", samples=2, iterations=2) and set(a["test"]) == {"power", "reinforce"}
+    assert set(a["tune"]) == {"power/0.5", "power/1", "power/2", "reinforce/0.03", "reinforce/0.1", "reinforce/0.3"}
+    best_a = max((v for v in a["tune"].values() if v["method"] == "power"), key=lambda v: v["score"])
+    assert a["test"]["power"]["value"] == best_a["value"] and len(a["test"]["power"]["consistent"]) == 2
+    assert "## Phase (a)" in (out / "comparison.md").read_text() and (out / "a_learning_curves.png").exists()
     res = subprocess.run(cmd + ["--extend-edges", "0"], capture_output=True, text=True, timeout=600)
     assert res.returncode == 0 and "compiled in" not in res.stdout  # nothing left to run
     # a choice at an edge of its grid: one more value beyond it, and the test again where the choice moved
@@ -295,8 +302,31 @@ def test_compare_strategies_extends_a_grid_beyond_the_edge_it_chose():
     assert f({1.0: 0.5}, grid) is None  # one value: nothing to extend from
 
 
+def test_compare_strategies_measures_only_what_test_json_lacks_and_keeps_earlier_starts():
+    mod = _script_module("experiments/compare_strategies.py")
+    args = mod.parse(["--test-seed", "7", "--test-num", "10", "--test-levels", "1", "2", "3"])
+
+    def rows(levels, rate):
+        return [dict(noise_scale=float(v), policy=i, success_rate=rate) for v in levels for i in range(2)]
+
+    assert mod.test_levels_to_measure(None, args) == [1.0, 2.0, 3.0]
+    first = mod.merge_test(None, rows([2, 3], 0.5), args, dict(value=1.0))
+    assert first["seed"] == 7 and first["num"] == 10 and first["value"] == 1.0 and "earlier" not in first
+    assert mod.test_levels_to_measure(first, args) == [1.0]  # the same starts: only the level it lacks
+    both = mod.merge_test(first, rows([1], 0.9), args, dict(value=1.0))
+    assert sorted(both["table"]) == [1.0, 2.0, 3.0] and both["added"] == [[1.0]]
+    assert both["table"][1.0]["per_seed"] == [0.9, 0.9] and both["table"][3.0]["median"] == 0.5
+    assert mod.test_levels_to_measure(both, args) == []
+    more = mod.parse(["--test-seed", "7", "--test-num", "40", "--test-levels", "1", "2", "3"])
+    assert mod.test_levels_to_measure(both, more) == [1.0, 2.0, 3.0]  # other starts: every level again
+    again = mod.merge_test(both, rows([1, 2, 3], 0.7), more, dict(value=1.0, learn_s=3.0))
+    assert again["num"] == 40 and again["table"][2.0]["per_seed"] == [0.7, 0.7] and "added" not in again
+    assert again["earlier"] == [dict(seed=7, num=10, table=both["table"])]  # the 10-start table is kept
+
+
 def test_paper_protocol_counts_trials_to_first_and_consistent_success():
-    f = _script_module("experiments/paper_protocol.py").first_and_consistent
+    from mjx_ballcup.experiment import first_and_consistent as f
+
     assert f([0, 0, 1, 1, 1]) == (3, 3)
     assert f([0, 1, 0, 1, 1]) == (2, 4)  # a relapse: consistent only from the last failure on
     assert f([1, 1, 1]) == (1, 1)
