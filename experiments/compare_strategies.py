@@ -411,6 +411,19 @@ def main(argv=None):
     return 0
 
 
+def permutation_p(a, b, draws: int = 20_000, seed: int = 0) -> float:
+    """Two-sided permutation p-value of the difference of the means of samples a and b (labels shuffled ``draws``
+    times with a fixed seed; the observed labelling counted once, so p > 0)."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    pooled = np.concatenate([a, b])
+    obs = abs(a.mean() - b.mean())
+    rng = np.random.default_rng(seed)
+    idx = np.argsort(rng.random((draws, pooled.size)), axis=1)
+    perm = pooled[idx]
+    diff = np.abs(perm[:, :a.size].mean(1) - perm[:, a.size:].mean(1))
+    return float((np.sum(diff >= obs - 1e-12) + 1) / (draws + 1))
+
+
 def report(out, args, tune, test, train_noise: float):
     """comparison.md and learning_curves.png from tune.json, test.json and the test runs' metrics.csv."""
     import csv
@@ -471,6 +484,24 @@ def report(out, args, tune, test, train_noise: float):
             per_seed = np.sum(test[m]["wall_s"]) / test[m].get("seeds", len(np.atleast_1d(test[m]["wall_s"])))
             lines.append(f"| {m} | {test[m]['hp']} {test[m]['value']:g}{edge} | " + " | ".join(cells)
                          + f" | {per_seed:.0f} |")
+        top = [lvl for lvl in levels[-2:] if all(lvl in by_level(test[m]["table"]) for m in methods)]
+        if "power" in methods and top and len(methods) > 1:
+            lines += ["", "Each method against PoWER on its per-seed rates: the difference of the medians (points) and "
+                      "a two-sided permutation test of the difference of the means (the seeds of the two methods "
+                      "pooled and relabelled, 20,000 draws; p < 0.05 says the seeds separate the two)", "",
+                      "| method | " + " | ".join(f"{lvl:g}x: median diff, p" for lvl in top) + " |",
+                      "|---|" + "---|" * len(top)]
+            for m in methods:
+                if m == "power":
+                    continue
+                cells = []
+                for lvl in top:
+                    a = by_level(test[m]["table"])[lvl]["per_seed"]
+                    b = by_level(test["power"]["table"])[lvl]["per_seed"]
+                    pv = permutation_p(a, b)
+                    cells.append(f"{100 * (np.median(a) - np.median(b)):+.1f}, "
+                                 + (f"{pv:.3f}" if pv >= 0.001 else "< 0.001"))
+                lines.append(f"| {m} | " + " | ".join(cells) + " |")
     if tune:
         lines += ["", "Validation (tune.json): median over seeds of the mean success at "
                   + ", ".join(f"{lvl:g}x" for lvl in args.dev_levels), "",
@@ -540,16 +571,25 @@ def report_a(out, a_res):
              "coupling off); hyper-parameter chosen on tuning seeds 0, 1, ... (tune in a.json: the median iterations "
              f"to consistent success, then the last nominal log-return), tested on {first['seeds']} other seeds (100, ...)."
              " Consistent: the mean policy's nominal rollout succeeds at that iteration and every later one within "
-             "the budget; a seed that never gets there counts as beyond the budget. Median (min, max) over seeds.", "",
+             "the budget; a seed that never gets there counts as beyond the budget. Median (min, max) over seeds; against "
+             "PoWER: the permutation test of the phase (b) table on the trials to consistent success (a seed never "
+             "consistent counted as one iteration beyond the budget).", "",
              "| method | chosen | trials to consistent success | seeds consistent | trials to the first success | "
-             "learning s per seed |", "|---|---|---|---|---|---|"]
+             "against PoWER: p | learning s per seed |", "|---|---|---|---|---|---|---|"]
+
+    def trials_or_beyond(r):  # per seed; one never consistent counts as one iteration beyond the budget
+        return [budget + per_it if c is None else c * per_it for c in r["consistent"]]
     for m in methods:
         r = a_res["test"][m]
         tried = [v["value"] for v in a_res["tune"].values() if v["method"] == m]
         edge = " (edge of the values tried)" if tried and r["value"] in (min(tried), max(tried)) else ""
         ok = sum(c is not None for c in r["consistent"])
+        pv = "-"
+        if m != "power" and "power" in a_res["test"]:
+            p = permutation_p(trials_or_beyond(r), trials_or_beyond(a_res["test"]["power"]))
+            pv = f"{p:.3f}" if p >= 0.001 else "< 0.001"
         lines.append(f"| {m} | {r['hp']} {r['value']:g}{edge} | {trials_summary(r['consistent'], per_it, budget)} "
-                     f"| {ok} of {len(r['consistent'])} | {trials_summary(r['first'], per_it, budget)} | "
+                     f"| {ok} of {len(r['consistent'])} | {trials_summary(r['first'], per_it, budget)} | {pv} | "
                      f"{np.sum(r['wall_s']) / r['seeds']:.1f} |")
     pp = experiment.read_json(os.path.join(os.path.dirname(os.path.abspath(out)), "paper_protocol", "a.json"), {})
     if pp and sz["demo"] in pp:

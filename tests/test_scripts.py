@@ -365,3 +365,19 @@ def test_robust_curriculum_splits_the_iterations_over_its_noise_levels():
     assert f(dict(noise=4.0), 15) == [(4.0, 15)]  # no curriculum: one program at the recipe's noise
     with pytest.raises(SystemExit, match="at least 3 iterations, got 2"):
         f(cur, 2)
+
+
+def test_compare_strategies_permutation_test_against_an_exact_enumeration():
+    from itertools import combinations
+
+    import numpy as np
+
+    f = _script_module("experiments/compare_strategies.py").permutation_p
+    a, b = [0.91, 0.93, 0.95, 0.90], [0.85, 0.88, 0.92, 0.86]
+    pooled = np.array(a + b)
+    obs = abs(np.mean(a) - np.mean(b))
+    exact = np.mean([abs(pooled[list(c)].mean() - np.delete(pooled, list(c)).mean()) >= obs - 1e-12
+                     for c in combinations(range(8), 4)])  # all 70 relabellings
+    assert abs(f(a, b) - exact) < 0.01
+    assert f([0.5] * 5, [0.5] * 5) == 1.0  # no difference: every relabelling as extreme
+    assert f([1.0] * 10, [0.0] * 10) < 0.001
