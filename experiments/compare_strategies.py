@@ -227,40 +227,37 @@ def main(argv=None):
     a_coupled = experiment.coupled_config(a_cfg)
     a_weights, a_prim = experiment.imitate(a_coupled, demo_lib.load(demo_path))
 
+    # phase -> (base config, method table, coupled config, start weights, primitive)
+    setup = {"a": (a_cfg, METHODS_A, a_coupled, a_weights, a_prim), "b": (base_cfg, METHODS, coupled, start, prim)}
+
+    def program(tag, method, values, seeds, first):
+        """The run folder, config, phase configs of ``values`` and log of a program of ``tag`` (a_tune, a_test:
+        phase (a) from the demonstration's imitation; tune, test: phase (b))."""
+        phase = "a" if tag.startswith("a_") else "b"
+        cfg0, table_, *task = setup[phase]
+        runs = len(values) * seeds
+        phases = [phase_config(cfg0, method, v, args, runs, phase=phase) for v in values]
+        cfg = dataclasses.replace(cfg0, seeds=seeds, seed=first, **{f"phase_{phase}": phases[0]})
+        folder = os.path.join(out, tag, method, "+".join(f"{v:g}" for v in values))
+        what = f"{tag} {method} {table_[method][1]}=" + ",".join(f"{v:g}" for v in values)
+        return folder, cfg, phase, phases, task, lambda m: say(f"{what}: {m}")
+
     def learn(tag, method, value, seeds, finished=False):
         """A test run: all seeds as one vmapped program, seeds from TEST_SEED_OFFSET on (none repeats a tuning run).
-        ``finished``: the program must be in its folder already (read back, never relearned). Tag a_test: phase (a)
-        from the demonstration's imitation; test: phase (b)."""
-        first = TEST_SEED_OFFSET
-        folder = os.path.join(out, tag, method, f"{value:g}")
-        if tag.startswith("a_"):
-            cfg = dataclasses.replace(a_cfg, seeds=seeds, seed=first,
-                                      phase_a=phase_config(a_cfg, method, value, args, seeds, phase="a"))
-            return experiment.run_program(folder, cfg, "a", env, a_coupled, a_weights, a_prim,
-                                          log=lambda msg: say(f"{tag} {method} {METHODS_A[method][1]}={value:g}: "
-                                                              f"{msg}"))
-        cfg = dataclasses.replace(base_cfg, seeds=seeds, seed=first,
-                                  phase_b=phase_config(base_cfg, method, value, args, seeds))
+        ``finished``: the program must be in its folder already (read back, never relearned)."""
+        folder, cfg, phase, _, task, log = program(tag, method, [value], seeds, TEST_SEED_OFFSET)
         if finished and not experiment.is_finished_program(folder, cfg):
             raise SystemExit(f"{folder} holds no finished run of this program (its config.json differs from this "
                              "run's flags: --iterations, --samples, --conditions, --seeds): new test starts are "
                              "measured on the policies tested before, so give the flags of that run")
-        return experiment.run_program(folder, cfg, "b", env, coupled, start, prim,
-                                      log=lambda msg: say(f"{tag} {method} {METHODS[method][1]}={value:g}: {msg}"))
+        return experiment.run_program(folder, cfg, phase, env, *task, log=log)
 
     def sweep(tag, method, values, seeds):
         """The tuning runs: every value of ``values`` x ``seeds`` seeds (0, 1, ...) as ONE vmapped program (the
         hyper-parameter batched with the states; experiment.run_sweep), a folder named by the values; per value
         a PhaseResult, as its own program of ``seeds`` seeds would give it (tests/test_faults.py)."""
-        phase = "a" if tag.startswith("a_") else "b"
-        cfg0, table_ = (a_cfg, METHODS_A) if phase == "a" else (base_cfg, METHODS)
-        runs = len(values) * seeds
-        phases = [phase_config(cfg0, method, v, args, runs, phase=phase) for v in values]
-        folder = os.path.join(out, tag, method, "+".join(f"{v:g}" for v in values))
-        what = f"{tag} {method} {table_[method][1]}=" + ",".join(f"{v:g}" for v in values)
-        w, pr = (a_weights, a_prim) if phase == "a" else (start, prim)
-        return experiment.run_sweep(folder, dataclasses.replace(cfg0, seeds=seeds, seed=0), phase, phases, env,
-                                    a_coupled if phase == "a" else coupled, w, pr, log=lambda m: say(f"{what}: {m}"))
+        folder, cfg, phase, phases, task, log = program(tag, method, values, seeds, 0)
+        return experiment.run_sweep(folder, cfg, phase, phases, env, *task, log=log)
 
     def success(params_list, levels, num, seed):
         return experiment.success_by_level(env, coupled, base_cfg.rollout, params_list, levels, num, seed,

@@ -707,18 +707,29 @@ def is_finished_program(folder: str, cfg: config_lib.Config) -> bool:
 
 
 def run_program(folder: str, cfg: config_lib.Config, phase_name: str, env, coupled, weights, primitive, *,
-                log=print, **extra) -> PhaseResult:
+                log=print, sweep=None, **extra) -> PhaseResult:
     """One learning phase of ``cfg`` (all its seeds as one program) in a run folder of its own, or, when the folder
-    holds a finished run of the same config, its result read back (a rerun skips finished programs)."""
-    if is_finished_program(folder, cfg):
+    holds a finished run of the same config, its result read back (a rerun skips finished programs). ``sweep``:
+    the phase configs of a hyper-parameter sweep (:func:`run_phase`; config.json holds the first value's,
+    sweep.json every value's), its runs in run_phase's order."""
+    phases = list(sweep) if sweep else None
+    if phases:
+        cfg = dataclasses.replace(cfg, **{f"phase_{phase_name}": phases[0]})
+        want = json.loads(json.dumps([dataclasses.asdict(ph) for ph in phases]))
+    sweep_path = os.path.join(folder, "sweep.json")
+    if is_finished_program(folder, cfg) and (not phases or (read_json(sweep_path, {}) or {}).get("phases") == want):
         log(f"finished earlier, skipped (delete {folder} to run it again)")
-        return load_phase_result(folder, phase_name, cfg.seeds, cfg.seed)
+        return load_phase_result(folder, phase_name, len(phases or [0]) * cfg.seeds, cfg.seed,
+                                 sweep_seeds=cfg.seeds if phases else None)
     with folder_lock(folder):
         config_lib.save(cfg, os.path.join(folder, "config.json"))
+        if phases:
+            write_json(sweep_path, dict(phases=want, runs="value-major: run r is value r // seeds, seed seed + r % "
+                                        "seeds (metrics.csv's seed column is r)"))
         write_meta(folder, **extra)
         set_status(folder, "running")
         res = run_phase(phase_name, folder, cfg, getattr(cfg, f"phase_{phase_name}"), env, coupled, weights,
-                        primitive, checkpoint_every=0, log=log)
+                        primitive, checkpoint_every=0, log=log, sweep=phases)
         set_status(folder, "finished", info={phase_name: res.info})
     return res
 
@@ -745,29 +756,11 @@ def split_sweep(res: PhaseResult, values: int, seeds: int) -> list[PhaseResult]:
 
 def run_sweep(folder: str, cfg: config_lib.Config, phase_name: str, phases, env, coupled, weights, primitive, *,
               log=print, **extra) -> list[PhaseResult]:
-    """:func:`run_program` for a hyper-parameter sweep: phase ``phase_name`` of ``cfg`` at each of ``phases`` (the
-    phase configs of the values, differing only in traced numbers) x ``cfg.seeds`` seeds, ONE vmapped program in
-    one run folder (config.json: the first value's; sweep.json: every value's phase), or its finished result
-    read back; one PhaseResult per value."""
+    """A hyper-parameter sweep: phase ``phase_name`` of ``cfg`` at each of ``phases`` (the phase configs of the
+    values, differing only in traced numbers) x ``cfg.seeds`` seeds, ONE vmapped program in one run folder
+    (:func:`run_program` with ``sweep``); one PhaseResult per value."""
     phases = list(phases)
-    check_sweep(phases)
-    cfg = dataclasses.replace(cfg, **{f"phase_{phase_name}": phases[0]})
-    sweep_path = os.path.join(folder, "sweep.json")
-    want = [dataclasses.asdict(ph) for ph in phases]
-    if is_finished_program(folder, cfg) and (read_json(sweep_path, {}) or {}).get("phases") == json.loads(
-            json.dumps(want)):
-        log(f"finished earlier, skipped (delete {folder} to run it again)")
-        res = load_phase_result(folder, phase_name, len(phases) * cfg.seeds, cfg.seed, sweep_seeds=cfg.seeds)
-    else:
-        with folder_lock(folder):
-            config_lib.save(cfg, os.path.join(folder, "config.json"))
-            write_json(sweep_path, dict(phases=want, runs="value-major: run r is value r // seeds, seed seed + r % "
-                                        "seeds (metrics.csv's seed column is r)"))
-            write_meta(folder, **extra)
-            set_status(folder, "running")
-            res = run_phase(phase_name, folder, cfg, phases[0], env, coupled, weights, primitive, checkpoint_every=0,
-                            log=log, sweep=phases)
-            set_status(folder, "finished", info={phase_name: res.info})
+    res = run_program(folder, cfg, phase_name, env, coupled, weights, primitive, log=log, sweep=phases, **extra)
     return split_sweep(res, len(phases), cfg.seeds)
 
 
