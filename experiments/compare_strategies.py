@@ -6,7 +6,10 @@ main job's training noise, with the same samples x starts per iteration and the 
 the same number of trials; each behind the same Strategy interface in the same compiled iteration, all the seeds
 of a run as one vmapped program:
 
-  tune    each method's main hyper-parameter over a grid (METHODS), --tune-seeds seeds per value (seeds 0, 1, ...),
+  --protocol batched (the main job's: many rollouts per iteration; METHODS) or few (8 rollouts per iteration on one
+          start, 120 iterations, the same 960 trials; PoWER with importance sampling over the history; METHODS_FEW),
+          one protocol and one set of phase-(b) sizes per --out (phase_b.json)
+  tune    each method's main hyper-parameter over a grid (METHODS or METHODS_FEW), --tune-seeds seeds per value (seeds 0, 1, ...),
           measured on VALIDATION starts (seed 1000003) at --dev-levels; the value with the best median mean success
           is kept. The grid's values are traced numbers: the grid x the tuning seeds run as ONE vmapped program
           (the hyper-parameter batched with the learner states, experiment.run_sweep), no recompilation.
@@ -85,6 +88,25 @@ METHODS_A = {
     "enac": (dict(optimizer="adam", utility="rank", ridge=0.1), "learning_rate", (0.03, 0.1, 0.3)),
     "rwr": (dict(utility="rank"), "beta", (5.0, 20.0, 80.0)),
 }
+# Phase (b) in the few-rollouts protocol (--protocol few): --samples 8 rollouts per iteration on one start each
+# (conditions 1: the 8 samples share the iteration's start), 120 iterations, the same 960 trials as the batched
+# protocol's 24 x 4 x 10. PoWER as in the paper (importance sampling over the best 10 of the whole history: with 8
+# rollouts an iteration's own are too few); CEM's elite the best quarter (2 of 8), as in phase (a); each grid centred
+# on the batched protocol's choice (results/compare/tune.json) with the same ratios.
+METHODS_FEW = {
+    "power": (dict(buffer_size=10, reuse_history=True), "sigma_scale", (0.5, 1.0, 2.0)),
+    "cem": (dict(elite_fraction=0.25), "sigma_scale", (0.25, 0.5, 1.0)),
+    "cmaes": ({}, "sigma_scale", (0.5, 1.0, 2.0)),
+    "snes": ({}, "sigma_scale", (0.5, 1.0, 2.0)),
+    "pibb": (dict(eliteness=10.0), "sigma_scale", (0.25, 0.5, 1.0)),
+    "reinforce": (dict(optimizer="adam", utility="rank"), "learning_rate", (0.01, 0.03, 0.1)),
+    "enac": (dict(optimizer="adam", utility="rank", ridge=0.1), "learning_rate", (0.01, 0.03, 0.1)),
+    "rwr": (dict(utility="return"), "beta", (320.0, 1280.0, 5120.0)),
+}
+# phase (b)'s protocols: the method table and the sizes --iterations, --samples, --conditions default to (None: the
+# main job's phase (b))
+PROTOCOLS = {"batched": (METHODS, dict(iterations=None, samples=None, conditions=None)),
+             "few": (METHODS_FEW, dict(iterations=120, samples=8, conditions=1))}
 DEMOS = {"far": "demonstration_far.npz", "near": None}  # None: the shipped demonstration (the package's default)
 STAGES = ("tune", "test", "a", "report")
 
@@ -95,6 +117,9 @@ def parse(argv):
     p.add_argument("--stages", nargs="+", choices=STAGES, default=list(STAGES),
                    help="tune and test: phase (b); a: phase (a), tuned and tested; report: both")
     p.add_argument("--methods", nargs="+", choices=list(METHODS), default=list(METHODS))
+    p.add_argument("--protocol", choices=list(PROTOCOLS), default="batched",
+                   help="phase (b)'s protocol: batched (the main job's: many rollouts per iteration) or few (8 per "
+                   "iteration, 120 iterations, importance sampling for PoWER: METHODS_FEW); a folder holds one")
     p.add_argument("--backend", choices=CHOICES, default=DEFAULT, help="physics (auto: C MuJoCo on the CPU)")
     p.add_argument("--base-policy", default=BASE_POLICY)
     p.add_argument("--iterations", type=positive_int, default=None, help="default: the main job's phase (b)")
@@ -119,6 +144,9 @@ def parse(argv):
         p.error(f"--extend-edges must be >= 0, got {args.extend_edges}")
     if any(not v >= 0 for v in args.dev_levels + args.test_levels):
         p.error("noise levels must be >= 0")
+    for k, v in PROTOCOLS[args.protocol][1].items():
+        if getattr(args, k) is None:
+            setattr(args, k, v)
     if args.quick:
         args.iterations, args.samples, args.conditions = 1, 2, 2
         args.tune_seeds, args.seeds, args.dev_num, args.test_num = 1, 2, 4, 4
@@ -174,7 +202,7 @@ def phase_config(base_cfg, method: str, value: float, args, seeds: int, phase: s
     from mjx_ballcup import experiment, strategies
 
     ref = getattr(base_cfg, f"phase_{phase}")
-    settings, hp, _ = (METHODS if phase == "b" else METHODS_A)[method]
+    settings, hp, _ = (PROTOCOLS[args.protocol][0] if phase == "b" else METHODS_A)[method]
     sigma = tuple(float(s) for s in ref.strategy.sigma)
     kw = dict(settings)
     if hp == "sigma_scale":
@@ -189,6 +217,21 @@ def phase_config(base_cfg, method: str, value: float, args, seeds: int, phase: s
     phase_cfg = dataclasses.replace(ref, **sizes, strategy=strategies.config_class(method)(sigma=sigma, **kw))
     return dataclasses.replace(phase_cfg, chunk_size=experiment.chunk_for(
         phase_cfg.samples * phase_cfg.conditions + phase_cfg.conditions, seeds))
+
+
+def hold_phase_b(out: str, args) -> dict:
+    """The folder's phase-(b) protocol and sizes (phase_b.json), written by its first tune or test run; a run of
+    another protocol or other sizes is refused (its tune.json and test folders would mix two budgets)."""
+    from mjx_ballcup import experiment
+
+    sizes = dict(protocol=args.protocol, iterations=args.iterations, samples=args.samples, conditions=args.conditions)
+    path = os.path.join(out, "phase_b.json")
+    held = experiment.read_json(path, None)
+    if held is not None and held != sizes:
+        raise SystemExit(f"{out} holds phase (b) runs of {held}, this run asks for {sizes}: give those flags "
+                         "(--protocol, --iterations, --samples, --conditions) or another --out")
+    experiment.write_json(path, sizes)
+    return sizes
 
 
 def a_score(consistent: list, final_log_return: list, budget_iterations: int) -> list:
@@ -213,10 +256,13 @@ def main(argv=None):
     os.makedirs(out, exist_ok=True)
     backend = physics.resolve(args.backend)
     experiment.record_invocation(out, args.stages, physics=backend, args=vars(args), methods={
-        k: dict(settings=v[0], hp=v[1], grid=v[2]) for k, v in METHODS.items()}, methods_a={
+        k: dict(settings=v[0], hp=v[1], grid=v[2]) for k, v in PROTOCOLS[args.protocol][0].items()}, methods_a={
         k: dict(settings=v[0], hp=v[1], grid=v[2]) for k, v in METHODS_A.items()})
     say = lambda msg: print(msg, flush=True)  # noqa: E731
     base_cfg = config_lib.override(config_lib.default_config(), {"task.backend": backend})
+    for k in ("iterations", "samples", "conditions"):  # the main job's phase (b) where neither flag nor protocol says
+        if getattr(args, k) is None:
+            setattr(args, k, getattr(base_cfg.phase_b, k))
     env = experiment.load_env(base_cfg)
     coupled, params_a, _ = experiment.load_policy(args.base_policy)
     prim = params_a.primitive
@@ -228,7 +274,10 @@ def main(argv=None):
     a_weights, a_prim = experiment.imitate(a_coupled, demo_lib.load(demo_path))
 
     # phase -> (base config, method table, coupled config, start weights, primitive)
-    setup = {"a": (a_cfg, METHODS_A, a_coupled, a_weights, a_prim), "b": (base_cfg, METHODS, coupled, start, prim)}
+    methods_b = PROTOCOLS[args.protocol][0]
+    setup = {"a": (a_cfg, METHODS_A, a_coupled, a_weights, a_prim), "b": (base_cfg, methods_b, coupled, start, prim)}
+    if {"tune", "test"} & set(args.stages):
+        hold_phase_b(out, args)
 
     def program(tag, method, values, seeds, first):
         """The run folder, config, phase configs of ``values`` and log of a program of ``tag`` (a_tune, a_test:
@@ -273,7 +322,7 @@ def main(argv=None):
         values = [v for v in values if f"{method}/{v:g}" not in tune]
         if not values:
             return
-        _, hp, _ = METHODS[method]
+        _, hp, _ = methods_b[method]
         for value, res in zip(values, sweep("tune", method, values, args.tune_seeds)):
             t = table(success(res.all_params, args.dev_levels, args.dev_num, VALIDATION_SEED))
             score = float(np.median([np.mean([t[lvl]["per_seed"][i] for lvl in args.dev_levels])
@@ -291,7 +340,7 @@ def main(argv=None):
 
     if "tune" in args.stages:
         for method in args.methods:
-            grid = METHODS[method][2]
+            grid = methods_b[method][2]
             tune_values(method, grid)  # the grid as one program
             for _ in range(args.extend_edges):
                 value = beyond_edge(scores(method), grid)
@@ -430,14 +479,19 @@ def report(out, args, tune, test, train_noise: float):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    methods = [m for m in METHODS if m in test]
+    table_b = PROTOCOLS[args.protocol][0]
+    methods = [m for m in table_b if m in test]
 
     def by_level(tbl):  # a table by noise level: float keys, whether it was read back from JSON ("4.0") or not
         return {float(k): v for k, v in tbl.items()}
     from mjx_ballcup import experiment
 
     meta = experiment.read_json(os.path.join(out, "meta.json"), {}) or {}
-    lines = ["# Policy-search methods on Ball-in-a-Cup phase (b), equal budgets", "",
+    protocol = {"batched": "the batched protocol: many rollouts per iteration",
+                "few": "the few-rollouts protocol: importance sampling for PoWER (METHODS_FEW)"}[args.protocol]
+    lines = [f"# Policy-search methods on Ball-in-a-Cup phase (b), equal budgets ({protocol})", "",
+             f"Phase (b): {args.iterations} iterations x {args.samples} samples x {args.conditions} starts per "
+             "sample.", "",
              f"Machine: {meta.get('processor', '?')}, {meta.get('cpu_count', '?')} cores, "
              f"{len(meta.get('devices', []))} XLA host devices; jax {meta.get('jax', '?')}; physics "
              f"{meta.get('physics', 'mjx (not recorded)')}. Commands, in order (meta.json):", ""]
@@ -476,7 +530,7 @@ def report(out, args, tune, test, train_noise: float):
                      if lvl in t else "-" for lvl in levels]
             if test[m].get("num") != first["num"]:
                 cells[-1] += f" ({test[m].get('num')} starts)"
-            tried = [v["value"] for v in tune.values() if v["method"] == m] or list(METHODS[m][2])
+            tried = [v["value"] for v in tune.values() if v["method"] == m] or list(table_b[m][2])
             edge = " (edge of the values tried)" if test[m]["value"] in (min(tried), max(tried)) else ""
             per_seed = np.sum(test[m]["wall_s"]) / test[m].get("seeds", len(np.atleast_1d(test[m]["wall_s"])))
             lines.append(f"| {m} | {test[m]['hp']} {test[m]['value']:g}{edge} | " + " | ".join(cells)

@@ -381,3 +381,29 @@ def test_compare_strategies_permutation_test_against_an_exact_enumeration():
     assert abs(f(a, b) - exact) < 0.01
     assert f([0.5] * 5, [0.5] * 5) == 1.0  # no difference: every relabelling as extreme
     assert f([1.0] * 10, [0.0] * 10) < 0.001
+
+
+def test_compare_strategies_few_rollouts_protocol_sizes_tables_and_one_protocol_per_folder(tmp_path):
+    from mjx_ballcup import config as config_lib
+    from mjx_ballcup.strategies import power
+
+    mod = _script_module("experiments/compare_strategies.py")
+    base = config_lib.default_config()
+    few = mod.parse(["--protocol", "few"])
+    assert (few.iterations, few.samples, few.conditions) == (120, 8, 1)  # the batched run's 960 trials, 8 at a time
+    ph = mod.phase_config(base, "power", 2.0, few, seeds=2)
+    assert (ph.iterations, ph.samples, ph.conditions, ph.noise_scale) == (120, 8, 1, base.phase_b.noise_scale)
+    assert isinstance(ph.strategy, power.Config) and ph.strategy.reuse_history and ph.strategy.buffer_size == 10
+    assert ph.strategy.sigma == tuple(2.0 * s for s in base.phase_b.strategy.sigma)
+    assert mod.phase_config(base, "cem", 0.5, few, seeds=2).strategy.elite_fraction == 0.25
+    batched = mod.parse(["--samples", "24", "--conditions", "4", "--iterations", "10"])
+    ph = mod.phase_config(base, "power", 1.0, batched, seeds=2)
+    assert (ph.samples, ph.conditions, ph.iterations) == (24, 4, 10) and not ph.strategy.reuse_history
+    assert mod.parse(["--protocol", "few", "--samples", "4"]).samples == 4  # a flag beats the protocol's size
+    assert set(mod.METHODS_FEW) == set(mod.METHODS)  # the same eight methods in both protocols
+    # one protocol per folder: a second run of other sizes or the other protocol is refused, the same one is not
+    assert mod.hold_phase_b(str(tmp_path), few)["protocol"] == "few"
+    assert mod.hold_phase_b(str(tmp_path), mod.parse(["--protocol", "few"])) == mod.hold_phase_b(str(tmp_path), few)
+    for other in (batched, mod.parse(["--protocol", "few", "--iterations", "60"])):
+        with pytest.raises(SystemExit, match="holds phase \\(b\\) runs of"):
+            mod.hold_phase_b(str(tmp_path), other)
