@@ -9,6 +9,8 @@ of a run as one vmapped program:
   --protocol batched (the main job's: many rollouts per iteration; METHODS) or few (8 rollouts per iteration on one
           start, 120 iterations, the same 960 trials; PoWER with importance sampling over the history; METHODS_FEW),
           one protocol and one set of phase-(b) sizes per --out (phase_b.json)
+  --set   METHOD.FIELD=VALUE replaces one of a method's fixed settings in phase (b)'s table (a variant, e.g.
+          power.reuse_history=false power.buffer_size=3: PoWER without importance sampling), into its own --out
   tune    each method's main hyper-parameter over a grid (METHODS or METHODS_FEW), --tune-seeds seeds per value (seeds 0, 1, ...),
           measured on VALIDATION starts (seed 1000003) at --dev-levels; the value with the best median mean success
           is kept. The grid's values are traced numbers: the grid x the tuning seeds run as ONE vmapped program
@@ -120,6 +122,10 @@ def parse(argv):
     p.add_argument("--protocol", choices=list(PROTOCOLS), default="batched",
                    help="phase (b)'s protocol: batched (the main job's: many rollouts per iteration) or few (8 per "
                    "iteration, 120 iterations, importance sampling for PoWER: METHODS_FEW); a folder holds one")
+    p.add_argument("--set", dest="set_items", action="append", default=[], metavar="METHOD.FIELD=VALUE",
+                   help="phase (b): replace one of a method's fixed settings in the protocol's table, e.g. "
+                   "power.reuse_history=false (repeatable; the value read as JSON, else as a string; a folder holds "
+                   "one set: phase_b.json)")
     p.add_argument("--backend", choices=CHOICES, default=DEFAULT, help="physics (auto: C MuJoCo on the CPU)")
     p.add_argument("--base-policy", default=BASE_POLICY)
     p.add_argument("--iterations", type=positive_int, default=None, help="default: the main job's phase (b)")
@@ -140,6 +146,7 @@ def parse(argv):
                    "--a-samples x --a-iterations trials)")
     p.add_argument("--quick", action="store_true", help="tiny sizes (smoke test)")
     args = p.parse_args(argv)
+    args.settings = {}  # main() reads --set into {method: {field: value}} (parse_settings)
     if args.extend_edges < 0:
         p.error(f"--extend-edges must be >= 0, got {args.extend_edges}")
     if any(not v >= 0 for v in args.dev_levels + args.test_levels):
@@ -153,6 +160,38 @@ def parse(argv):
         args.dev_levels, args.test_levels = [3.0], [3.0]
         args.a_samples, args.a_iterations = 2, 2
     return args
+
+
+def parse_settings(items: list[str], table: dict) -> dict:
+    """``--set METHOD.FIELD=VALUE`` items -> {method: {field: value}}, each checked against the method's Config
+    (a field it has, not the swept hyper-parameter; the value read as JSON, else as a string)."""
+    import json
+
+    from mjx_ballcup import strategies
+
+    out: dict = {}
+    for item in items:
+        key, eq, raw = item.partition("=")
+        method, dot, field = key.partition(".")
+        if not (eq and dot and method and field):
+            raise ValueError(f"--set {item!r}: expected METHOD.FIELD=VALUE, e.g. power.reuse_history=false")
+        if method not in table:
+            raise ValueError(f"--set {item!r}: unknown method {method!r} (one of {', '.join(table)})")
+        fields = {f.name for f in dataclasses.fields(strategies.config_class(method))} - {"sigma"}
+        if field not in fields or field == table[method][1]:
+            raise ValueError(f"--set {item!r}: {method} has no fixed setting {field!r} (its settings: "
+                             f"{', '.join(sorted(fields - {table[method][1]}))}; {table[method][1]} is swept)")
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        out.setdefault(method, {})[field] = value
+    for method, kw in out.items():  # a value the method's Config refuses is named here, before anything runs
+        try:
+            strategies.config_class(method)(**(table[method][0] | kw))
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"--set {method}: {kw} refused: {e}") from None
+    return out
 
 
 def beyond_edge(scores: dict, grid) -> float | None:
@@ -204,7 +243,7 @@ def phase_config(base_cfg, method: str, value: float, args, seeds: int, phase: s
     ref = getattr(base_cfg, f"phase_{phase}")
     settings, hp, _ = (PROTOCOLS[args.protocol][0] if phase == "b" else METHODS_A)[method]
     sigma = tuple(float(s) for s in ref.strategy.sigma)
-    kw = dict(settings)
+    kw = dict(settings) | (args.settings.get(method, {}) if phase == "b" else {})
     if hp == "sigma_scale":
         sigma = tuple(value * s for s in sigma)
     else:
@@ -225,11 +264,13 @@ def hold_phase_b(out: str, args) -> dict:
     from mjx_ballcup import experiment
 
     sizes = dict(protocol=args.protocol, iterations=args.iterations, samples=args.samples, conditions=args.conditions)
+    if args.settings:  # only where given: the folders written before --set existed hold the table's own settings
+        sizes["settings"] = args.settings
     path = os.path.join(out, "phase_b.json")
     held = experiment.read_json(path, None)
     if held is not None and held != sizes:
         raise SystemExit(f"{out} holds phase (b) runs of {held}, this run asks for {sizes}: give those flags "
-                         "(--protocol, --iterations, --samples, --conditions) or another --out")
+                         "(--protocol, --iterations, --samples, --conditions, --set) or another --out")
     experiment.write_json(path, sizes)
     return sizes
 
@@ -248,6 +289,10 @@ def main(argv=None):
     import mjx_ballcup as mb
 
     mb.setup_host_devices()
+    try:  # after the host devices: it reads the strategies' configs (jax)
+        args.settings = parse_settings(args.set_items, PROTOCOLS[args.protocol][0])
+    except ValueError as e:
+        raise SystemExit(f"compare_strategies.py: error: {e}") from None
     from mjx_ballcup import config as config_lib
     from mjx_ballcup import coupling, experiment, physics
     from mjx_ballcup import demonstration as demo_lib
@@ -491,7 +536,7 @@ def report(out, args, tune, test, train_noise: float):
                 "few": "the few-rollouts protocol: importance sampling for PoWER (METHODS_FEW)"}[args.protocol]
     lines = [f"# Policy-search methods on Ball-in-a-Cup phase (b), equal budgets ({protocol})", "",
              f"Phase (b): {args.iterations} iterations x {args.samples} samples x {args.conditions} starts per "
-             "sample.", "",
+             "sample." + "".join(f" {m}'s settings replaced (--set): {kw}." for m, kw in args.settings.items()), "",
              f"Machine: {meta.get('processor', '?')}, {meta.get('cpu_count', '?')} cores, "
              f"{len(meta.get('devices', []))} XLA host devices; jax {meta.get('jax', '?')}; physics "
              f"{meta.get('physics', 'mjx (not recorded)')}. Commands, in order (meta.json):", ""]

@@ -407,3 +407,24 @@ def test_compare_strategies_few_rollouts_protocol_sizes_tables_and_one_protocol_
     for other in (batched, mod.parse(["--protocol", "few", "--iterations", "60"])):
         with pytest.raises(SystemExit, match="holds phase \\(b\\) runs of"):
             mod.hold_phase_b(str(tmp_path), other)
+
+
+def test_compare_strategies_set_replaces_a_fixed_setting_and_names_a_bad_one():
+    from mjx_ballcup import config as config_lib
+
+    mod = _script_module("experiments/compare_strategies.py")
+    args = mod.parse(["--protocol", "few"])
+    args.settings = mod.parse_settings(["power.reuse_history=false", "power.buffer_size=3", "rwr.utility=rank"],
+                                       mod.METHODS_FEW)
+    assert args.settings == dict(power=dict(reuse_history=False, buffer_size=3), rwr=dict(utility="rank"))
+    base = config_lib.default_config()
+    st = mod.phase_config(base, "power", 0.5, args, seeds=2).strategy
+    assert (st.reuse_history, st.buffer_size) == (False, 3)
+    assert mod.phase_config(base, "rwr", 320.0, args, seeds=2).strategy.utility == "rank"
+    assert mod.phase_config(base, "cem", 1.0, args, seeds=2).strategy.elite_fraction == 0.25  # the others as before
+    assert mod.phase_config(base, "power", 0.5, args, seeds=2, phase="a").strategy.reuse_history  # phase (b) only
+    for bad, says in [("power.reuse_history", "METHOD.FIELD=VALUE"), ("sgd.beta=1", "unknown method 'sgd'"),
+                      ("power.no_such=1", "no fixed setting 'no_such'"), ("rwr.beta=5", "beta is swept"),
+                      ("rwr.utility=cubic", "refused: rwr: utility must be one of")]:
+        with pytest.raises(ValueError, match=says):
+            mod.parse_settings([bad], mod.METHODS_FEW)
