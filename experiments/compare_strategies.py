@@ -162,6 +162,11 @@ def parse(argv):
     return args
 
 
+def table_b(args) -> dict:
+    """Phase (b)'s method table of ``args.protocol`` (METHODS or METHODS_FEW)."""
+    return PROTOCOLS[args.protocol][0]
+
+
 def parse_settings(items: list[str], table: dict) -> dict:
     """``--set METHOD.FIELD=VALUE`` items -> {method: {field: value}}, each checked against the method's Config
     (a field it has, not the swept hyper-parameter; the value read as JSON, else as a string)."""
@@ -241,7 +246,7 @@ def phase_config(base_cfg, method: str, value: float, args, seeds: int, phase: s
     from mjx_ballcup import experiment, strategies
 
     ref = getattr(base_cfg, f"phase_{phase}")
-    settings, hp, _ = (PROTOCOLS[args.protocol][0] if phase == "b" else METHODS_A)[method]
+    settings, hp, _ = (table_b(args) if phase == "b" else METHODS_A)[method]
     sigma = tuple(float(s) for s in ref.strategy.sigma)
     kw = dict(settings) | (args.settings.get(method, {}) if phase == "b" else {})
     if hp == "sigma_scale":
@@ -290,7 +295,7 @@ def main(argv=None):
 
     mb.setup_host_devices()
     try:  # after the host devices: it reads the strategies' configs (jax)
-        args.settings = parse_settings(args.set_items, PROTOCOLS[args.protocol][0])
+        args.settings = parse_settings(args.set_items, table_b(args))
     except ValueError as e:
         raise SystemExit(f"compare_strategies.py: error: {e}") from None
     from mjx_ballcup import config as config_lib
@@ -301,7 +306,7 @@ def main(argv=None):
     os.makedirs(out, exist_ok=True)
     backend = physics.resolve(args.backend)
     experiment.record_invocation(out, args.stages, physics=backend, args=vars(args), methods={
-        k: dict(settings=v[0], hp=v[1], grid=v[2]) for k, v in PROTOCOLS[args.protocol][0].items()}, methods_a={
+        k: dict(settings=v[0], hp=v[1], grid=v[2]) for k, v in table_b(args).items()}, methods_a={
         k: dict(settings=v[0], hp=v[1], grid=v[2]) for k, v in METHODS_A.items()})
     say = lambda msg: print(msg, flush=True)  # noqa: E731
     base_cfg = config_lib.override(config_lib.default_config(), {"task.backend": backend})
@@ -319,7 +324,7 @@ def main(argv=None):
     a_weights, a_prim = experiment.imitate(a_coupled, demo_lib.load(demo_path))
 
     # phase -> (base config, method table, coupled config, start weights, primitive)
-    methods_b = PROTOCOLS[args.protocol][0]
+    methods_b = table_b(args)
     setup = {"a": (a_cfg, METHODS_A, a_coupled, a_weights, a_prim), "b": (base_cfg, methods_b, coupled, start, prim)}
     if {"tune", "test"} & set(args.stages):
         hold_phase_b(out, args)
@@ -524,8 +529,7 @@ def report(out, args, tune, test, train_noise: float):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    table_b = PROTOCOLS[args.protocol][0]
-    methods = [m for m in table_b if m in test]
+    methods = [m for m in table_b(args) if m in test]
 
     def by_level(tbl):  # a table by noise level: float keys, whether it was read back from JSON ("4.0") or not
         return {float(k): v for k, v in tbl.items()}
@@ -575,7 +579,7 @@ def report(out, args, tune, test, train_noise: float):
                      if lvl in t else "-" for lvl in levels]
             if test[m].get("num") != first["num"]:
                 cells[-1] += f" ({test[m].get('num')} starts)"
-            tried = [v["value"] for v in tune.values() if v["method"] == m] or list(table_b[m][2])
+            tried = [v["value"] for v in tune.values() if v["method"] == m] or list(table_b(args)[m][2])
             edge = " (edge of the values tried)" if test[m]["value"] in (min(tried), max(tried)) else ""
             per_seed = np.sum(test[m]["wall_s"]) / test[m].get("seeds", len(np.atleast_1d(test[m]["wall_s"])))
             lines.append(f"| {m} | {test[m]['hp']} {test[m]['value']:g}{edge} | " + " | ".join(cells)
