@@ -11,7 +11,8 @@ of a run as one vmapped program:
           one protocol and one set of phase-(b) sizes per --out (phase_b.json)
   --set   METHOD.FIELD=VALUE replaces one of a method's fixed settings in phase (b)'s table (a variant, e.g.
           power.reuse_history=false power.buffer_size=3: PoWER without importance sampling), into its own --out
-  tune    each method's main hyper-parameter over a grid (METHODS or METHODS_FEW), --tune-seeds seeds per value (seeds 0, 1, ...),
+  tune    each method's main hyper-parameter over a grid (METHODS or METHODS_FEW), --tune-seeds seeds per value
+          (seeds 0, 1, ...),
           measured on VALIDATION starts (seed 1000003) at --dev-levels; the value with the best median mean success
           is kept. The grid's values are traced numbers: the grid x the tuning seeds run as ONE vmapped program
           (the hyper-parameter batched with the learner states, experiment.run_sweep), no recompilation.
