@@ -10,7 +10,8 @@ of a run as one vmapped program:
           start, 120 iterations, the same 960 trials; PoWER with importance sampling over the history; METHODS_FEW),
           one protocol and one set of phase-(b) sizes per --out (phase_b.json)
   --set   METHOD.FIELD=VALUE replaces one of a method's fixed settings in phase (b)'s table (a variant, e.g.
-          power.reuse_history=false power.buffer_size=3: PoWER without importance sampling), into its own --out
+          power.reuse_history=false power.buffer_size=3: PoWER without importance sampling; METHOD.sigma_scale=X
+          multiplies the exploration std of a method that sweeps another hyper-parameter), into its own --out
   tune    each method's main hyper-parameter over a grid (METHODS or METHODS_FEW), --tune-seeds seeds per value
           (seeds 0, 1, ...),
           measured on VALIDATION starts (seed 1000003) at --dev-levels; the value with the best median mean success
@@ -44,6 +45,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import os
 import sys
 import time
@@ -183,7 +185,7 @@ def parse_settings(items: list[str], table: dict) -> dict:
             raise ValueError(f"--set {item!r}: expected METHOD.FIELD=VALUE, e.g. power.reuse_history=false")
         if method not in table:
             raise ValueError(f"--set {item!r}: unknown method {method!r} (one of {', '.join(table)})")
-        fields = {f.name for f in dataclasses.fields(strategies.config_class(method))} - {"sigma"}
+        fields = {f.name for f in dataclasses.fields(strategies.config_class(method))} - {"sigma"} | {"sigma_scale"}
         if field not in fields or field == table[method][1]:
             raise ValueError(f"--set {item!r}: {method} has no fixed setting {field!r} (its settings: "
                              f"{', '.join(sorted(fields - {table[method][1]}))}; {table[method][1]} is swept)")
@@ -191,10 +193,14 @@ def parse_settings(items: list[str], table: dict) -> dict:
             value = json.loads(raw)
         except json.JSONDecodeError:
             value = raw
+        if field == "sigma_scale" and not (isinstance(value, (int, float)) and not isinstance(value, bool)
+                                           and 0 < value < math.inf):
+            raise ValueError(f"--set {item!r}: sigma_scale must be a positive finite number, got {raw!r}")
         out.setdefault(method, {})[field] = value
     for method, kw in out.items():  # a value the method's Config refuses is named here, before anything runs
+        fixed = {k: v for k, v in kw.items() if k != "sigma_scale"}
         try:
-            strategies.config_class(method)(**(table[method][0] | kw))
+            strategies.config_class(method)(**(table[method][0] | fixed))
         except (TypeError, ValueError) as e:
             raise ValueError(f"--set {method}: {kw} refused: {e}") from None
     return out
@@ -250,6 +256,8 @@ def phase_config(base_cfg, method: str, value: float, args, seeds: int, phase: s
     settings, hp, _ = (table_b(args) if phase == "b" else METHODS_A)[method]
     sigma = tuple(float(s) for s in ref.strategy.sigma)
     kw = dict(settings) | (args.settings.get(method, {}) if phase == "b" else {})
+    scale = kw.pop("sigma_scale", 1.0)  # --set METHOD.sigma_scale: a fixed std for a method that sweeps another
+    sigma = tuple(scale * s for s in sigma)
     if hp == "sigma_scale":
         sigma = tuple(value * s for s in sigma)
     else:

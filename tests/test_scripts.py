@@ -423,8 +423,18 @@ def test_compare_strategies_set_replaces_a_fixed_setting_and_names_a_bad_one():
     assert mod.phase_config(base, "rwr", 320.0, args, seeds=2).strategy.utility == "rank"
     assert mod.phase_config(base, "cem", 1.0, args, seeds=2).strategy.elite_fraction == 0.25  # the others as before
     assert mod.phase_config(base, "power", 0.5, args, seeds=2, phase="a").strategy.reuse_history  # phase (b) only
+    # a fixed std for a method that sweeps another hyper-parameter: the main job's std times the scale
+    args.settings = mod.parse_settings(["rwr.sigma_scale=0.25", "rwr.adapt_std=true"], mod.METHODS_FEW)
+    st = mod.phase_config(base, "rwr", 320.0, args, seeds=2).strategy
+    assert st.sigma == tuple(0.25 * s for s in base.phase_b.strategy.sigma) and st.adapt_std and st.beta == 320.0
+    assert mod.phase_config(base, "cem", 0.5, args, seeds=2).strategy.sigma == tuple(
+        0.5 * s for s in base.phase_b.strategy.sigma)
     for bad, says in [("power.reuse_history", "METHOD.FIELD=VALUE"), ("sgd.beta=1", "unknown method 'sgd'"),
                       ("power.no_such=1", "no fixed setting 'no_such'"), ("rwr.beta=5", "beta is swept"),
-                      ("rwr.utility=cubic", "refused: rwr: utility must be one of")]:
+                      ("rwr.utility=cubic", "refused: rwr: utility must be one of"),
+                      ("power.sigma_scale=0.5", "sigma_scale is swept"),
+                      ("rwr.sigma_scale=0", "sigma_scale must be a positive finite number"),
+                      ("rwr.sigma_scale=true", "sigma_scale must be a positive finite number"),
+                      ("rwr.sigma_scale=small", "sigma_scale must be a positive finite number")]:
         with pytest.raises(ValueError, match=says):
             mod.parse_settings([bad], mod.METHODS_FEW)
