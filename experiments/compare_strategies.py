@@ -512,6 +512,15 @@ def main(argv=None):
     if "report" in args.stages:
         report(out, args, tune, test, base_cfg.phase_b.noise_scale)
         if a_res["test"]:
+            if "tuned_pd" not in a_res:  # phase (a)'s reference: the imitation, the coupling off and the tuned PD
+                a_res["tuned_pd"] = {}
+                gains = experiment.hand_gains(base_cfg)
+                for which in ("none", "hand"):
+                    w = coupling.PolicyParams(experiment.coupling_variant(a_coupled, a_prim, a_weights, which, **gains),
+                                              a_prim)
+                    _, sig = experiment.nominal_rollout(env, a_coupled, w, base_cfg.rollout, backend=backend)
+                    a_res["tuned_pd"][which] = dict(success=bool(sig.success), log_return=float(sig.log_ret))
+                experiment.write_json(a_path, a_res)
             report_a(out, a_res)
     return 0
 
@@ -706,6 +715,14 @@ def report_a(out, a_res):
         lines += ["", f"Reference, results/paper_protocol/a.json (PoWER in the paper's protocol, 1 rollout per "
                   f"iteration, {ref['iterations']} trials, the same demonstration): trials to consistent success "
                   f"{trials_summary(ref['consistent'], 1, ref['iterations'])} over {len(ref['consistent'])} seeds."]
+    ref = a_res.get("tuned_pd")
+    if ref:
+        def nominal(r):
+            return f"{'catches' if r['success'] else 'misses'} (log R {r['log_return']:.4g})"
+        lines += ["", f"Reference (a.json's tuned_pd): at the nominal start the imitation {nominal(ref['none'])} with "
+                  f"the coupling off and {nominal(ref['hand'])} with the tuned PD coupling of phase (b) (the dashed "
+                  "line of a_learning_curves.png)" + ("." if ref["hand"]["success"] else
+                                                       ": the PD coupling alone does not make the catch.")]
     lines += ["", "Validation (a.json's tune): iterations to consistent success per tuning seed", "",
               "| method | hp | value | per seed | score |", "|---|---|---|---|---|"]
     for v in a_res["tune"].values():
@@ -728,6 +745,9 @@ def report_a(out, a_res):
         x = sorted(succ)
         line, = ax.plot(x, [100 * np.mean(succ[t]) for t in x], label=m)
         ax_r.plot(x, [100 * np.mean(samples[t]) for t in x], label=m, color=line.get_color())
+    if ref:
+        ax.axhline(100 * ref["hand"]["success"], color="k", ls="--", lw=1, label="tuned PD (imitation, nominal start)")
+        ax.legend(fontsize=8)
     ax.set_ylabel("seeds whose mean policy catches the ball (%)")
     ax_r.set_ylabel("the iteration's samples that catch it (%), over seeds")
     for a in (ax, ax_r):

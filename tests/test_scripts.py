@@ -260,6 +260,9 @@ def test_compare_strategies_tiny_end_to_end_one_program_per_method_and_a_rerun_t
     best_a = max((v for v in a["tune"].values() if v["method"] == "power"), key=lambda v: v["score"])
     assert a["test"]["power"]["value"] == best_a["value"] and len(a["test"]["power"]["consistent"]) == 2
     assert "## Phase (a)" in (out / "comparison.md").read_text() and (out / "a_learning_curves.png").exists()
+    # phase (a)'s reference: the imitation at the nominal start, coupling off and tuned PD (the far demo misses)
+    assert set(a["tuned_pd"]) == {"none", "hand"} and not a["tuned_pd"]["none"]["success"]
+    assert "Reference (a.json's tuned_pd)" in (out / "comparison.md").read_text()
     res = subprocess.run(cmd + ["--extend-edges", "0"], capture_output=True, text=True, timeout=600)
     assert res.returncode == 0 and "compiled in" not in res.stdout  # nothing left to run
     # a choice at an edge of its grid: one more value beyond it, and the test again where the choice moved
