@@ -97,7 +97,9 @@ METHODS_A = {
 # (conditions 1: the 8 samples share the iteration's start), 120 iterations, the same 960 trials as the batched
 # protocol's 24 x 4 x 10. PoWER as in the paper (importance sampling over the best 10 of the whole history: with 8
 # rollouts an iteration's own are too few); CEM's elite the best quarter (2 of 8), as in phase (a); each grid centred
-# on the batched protocol's choice (results/compare/tune.json) with the same ratios.
+# on the batched protocol's choice (results/compare/tune.json) with the same ratios. RWR's exploration std
+# x0.0625 (sigma_scale, fixed; its beta swept): chosen on validation starts over x1, x0.125, ..., x0.0078125 and the
+# EM std refit (results/compare_few_rwr_*/tune.json, docs/strategies.md); at x1 its mean random-walks away.
 METHODS_FEW = {
     "power": (dict(buffer_size=10, reuse_history=True), "sigma_scale", (0.5, 1.0, 2.0)),
     "cem": (dict(elite_fraction=0.25), "sigma_scale", (0.25, 0.5, 1.0)),
@@ -106,7 +108,7 @@ METHODS_FEW = {
     "pibb": (dict(eliteness=10.0), "sigma_scale", (0.25, 0.5, 1.0)),
     "reinforce": (dict(optimizer="adam", utility="rank"), "learning_rate", (0.01, 0.03, 0.1)),
     "enac": (dict(optimizer="adam", utility="rank", ridge=0.1), "learning_rate", (0.01, 0.03, 0.1)),
-    "rwr": (dict(utility="return"), "beta", (320.0, 1280.0, 5120.0)),
+    "rwr": (dict(utility="return", sigma_scale=0.0625), "beta", (320.0, 1280.0, 5120.0)),
 }
 # phase (b)'s protocols: the method table and the sizes --iterations, --samples, --conditions default to (None: the
 # main job's phase (b))
@@ -198,9 +200,9 @@ def parse_settings(items: list[str], table: dict) -> dict:
             raise ValueError(f"--set {item!r}: sigma_scale must be a positive finite number, got {raw!r}")
         out.setdefault(method, {})[field] = value
     for method, kw in out.items():  # a value the method's Config refuses is named here, before anything runs
-        fixed = {k: v for k, v in kw.items() if k != "sigma_scale"}
+        fixed = {k: v for k, v in (table[method][0] | kw).items() if k != "sigma_scale"}
         try:
-            strategies.config_class(method)(**(table[method][0] | fixed))
+            strategies.config_class(method)(**fixed)
         except (TypeError, ValueError) as e:
             raise ValueError(f"--set {method}: {kw} refused: {e}") from None
     return out
@@ -274,18 +276,27 @@ def phase_config(base_cfg, method: str, value: float, args, seeds: int, phase: s
 
 def hold_phase_b(out: str, args) -> dict:
     """The folder's phase-(b) protocol and sizes (phase_b.json), written by its first tune or test run; a run of
-    another protocol or other sizes is refused (its tune.json and test folders would mix two budgets)."""
+    another protocol or other sizes is refused (its tune.json and test folders would mix two budgets), and so is one
+    whose method table gives a method other fixed settings (METHODS_FEW edited since, or other --set items)."""
     from mjx_ballcup import experiment
 
     sizes = dict(protocol=args.protocol, iterations=args.iterations, samples=args.samples, conditions=args.conditions)
     if args.settings:  # only where given: the folders written before --set existed hold the table's own settings
         sizes["settings"] = args.settings
+    table = {m: dict(v[0]) | args.settings.get(m, {}) for m, v in table_b(args).items()}
     path = os.path.join(out, "phase_b.json")
     held = experiment.read_json(path, None)
-    if held is not None and held != sizes:
-        raise SystemExit(f"{out} holds phase (b) runs of {held}, this run asks for {sizes}: give those flags "
-                         "(--protocol, --iterations, --samples, --conditions, --set) or another --out")
-    experiment.write_json(path, sizes)
+    if held is not None:
+        if {k: v for k, v in held.items() if k != "table"} != sizes:
+            raise SystemExit(f"{out} holds phase (b) runs of {held}, this run asks for {sizes}: give those flags "
+                             "(--protocol, --iterations, --samples, --conditions, --set) or another --out")
+        # a folder written before phase_b.json held the table adopts this one (its runs' tables are in meta.json)
+        moved = {m: (held["table"].get(m), kw) for m, kw in table.items() if held.get("table", table).get(m) != kw}
+        if moved:
+            raise SystemExit(f"{out} holds phase (b) runs with other fixed settings: "
+                             + "; ".join(f"{m} {a} there, {b} now" for m, (a, b) in moved.items())
+                             + ": another --out (or remove that method's entries from tune.json and test.json)")
+    experiment.write_json(path, sizes | dict(table=table))
     return sizes
 
 

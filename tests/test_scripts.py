@@ -386,7 +386,7 @@ def test_compare_strategies_permutation_test_against_an_exact_enumeration():
     assert f([1.0] * 10, [0.0] * 10) < 0.001
 
 
-def test_compare_strategies_few_rollouts_protocol_sizes_tables_and_one_protocol_per_folder(tmp_path):
+def test_compare_strategies_few_rollouts_protocol_sizes_tables_and_one_protocol_per_folder(tmp_path, monkeypatch):
     from mjx_ballcup import config as config_lib
     from mjx_ballcup.strategies import power
 
@@ -410,6 +410,17 @@ def test_compare_strategies_few_rollouts_protocol_sizes_tables_and_one_protocol_
     for other in (batched, mod.parse(["--protocol", "few", "--iterations", "60"])):
         with pytest.raises(SystemExit, match="holds phase \\(b\\) runs of"):
             mod.hold_phase_b(str(tmp_path), other)
+    # the folder holds the table's fixed settings: a method's settings edited since is refused, naming it
+    held = json.loads((tmp_path / "phase_b.json").read_text())
+    assert held["table"]["rwr"] == dict(utility="return", sigma_scale=0.0625)
+    monkeypatch.setitem(mod.METHODS_FEW, "cem", (dict(elite_fraction=0.5),) + mod.METHODS_FEW["cem"][1:])
+    with pytest.raises(SystemExit, match="other fixed settings: cem {'elite_fraction': 0.25} there, "
+                                         "{'elite_fraction': 0.5} now"):
+        mod.hold_phase_b(str(tmp_path), few)
+    # a folder written before the table was held adopts the current one
+    (tmp_path / "phase_b.json").write_text(json.dumps({k: v for k, v in held.items() if k != "table"}))
+    mod.hold_phase_b(str(tmp_path), few)
+    assert json.loads((tmp_path / "phase_b.json").read_text())["table"]["cem"] == dict(elite_fraction=0.5)
 
 
 def test_compare_strategies_set_replaces_a_fixed_setting_and_names_a_bad_one():
