@@ -283,19 +283,20 @@ def hold_phase_b(out: str, args) -> dict:
     sizes = dict(protocol=args.protocol, iterations=args.iterations, samples=args.samples, conditions=args.conditions)
     if args.settings:  # only where given: the folders written before --set existed hold the table's own settings
         sizes["settings"] = args.settings
-    table = {m: dict(v[0]) | args.settings.get(m, {}) for m, v in table_b(args).items()}
+    table = {m: dict(table_b(args)[m][0]) | args.settings.get(m, {}) for m in args.methods}  # this run's methods
     path = os.path.join(out, "phase_b.json")
     held = experiment.read_json(path, None)
     if held is not None:
         if {k: v for k, v in held.items() if k != "table"} != sizes:
             raise SystemExit(f"{out} holds phase (b) runs of {held}, this run asks for {sizes}: give those flags "
                              "(--protocol, --iterations, --samples, --conditions, --set) or another --out")
-        # a folder written before phase_b.json held the table adopts this one (its runs' tables are in meta.json)
-        moved = {m: (held["table"].get(m), kw) for m, kw in table.items() if held.get("table", table).get(m) != kw}
+        # a method first run here before phase_b.json held the table adopts this one (meta.json has the run's)
+        moved = {m: (held["table"][m], kw) for m, kw in table.items() if held.get("table", {}).get(m, kw) != kw}
         if moved:
             raise SystemExit(f"{out} holds phase (b) runs with other fixed settings: "
                              + "; ".join(f"{m} {a} there, {b} now" for m, (a, b) in moved.items())
                              + ": another --out (or remove that method's entries from tune.json and test.json)")
+    table = ((held or {}).get("table") or {}) | table
     experiment.write_json(path, sizes | dict(table=table))
     return sizes
 

@@ -417,6 +417,8 @@ def test_compare_strategies_few_rollouts_protocol_sizes_tables_and_one_protocol_
     with pytest.raises(SystemExit, match="other fixed settings: cem {'elite_fraction': 0.25} there, "
                                          "{'elite_fraction': 0.5} now"):
         mod.hold_phase_b(str(tmp_path), few)
+    mod.hold_phase_b(str(tmp_path), mod.parse(["--protocol", "few", "--methods", "power"]))  # cem not run: held
+    assert json.loads((tmp_path / "phase_b.json").read_text())["table"]["cem"] == dict(elite_fraction=0.25)
     # a folder written before the table was held adopts the current one
     (tmp_path / "phase_b.json").write_text(json.dumps({k: v for k, v in held.items() if k != "table"}))
     mod.hold_phase_b(str(tmp_path), few)
