@@ -99,7 +99,7 @@ METHODS_A = {
 # rollouts an iteration's own are too few); CEM's elite the best quarter (2 of 8), as in phase (a); each grid centred
 # on the batched protocol's choice (results/compare/tune.json) with the same ratios. RWR's exploration std
 # x0.0625 (sigma_scale, fixed; its beta swept): chosen on validation starts over x1, x0.125, ..., x0.0078125 and the
-# EM std refit (results/compare_few_rwr_*/tune.json, docs/strategies.md); at x1 its mean random-walks away.
+# EM std refit (results/compare_few_rwr_std/*/tune.json, docs/strategies.md); at x1 its mean random-walks away.
 METHODS_FEW = {
     "power": (dict(buffer_size=10, reuse_history=True), "sigma_scale", (0.5, 1.0, 2.0)),
     "cem": (dict(elite_fraction=0.25), "sigma_scale", (0.25, 0.5, 1.0)),
@@ -612,6 +612,8 @@ def report(out, args, tune, test, train_noise: float):
             tried = [v["value"] for v in tune.values() if v["method"] == m] or list(table_b(args)[m][2])
             edge = " (edge of the values tried)" if test[m]["value"] in (min(tried), max(tried)) else ""
             per_seed = np.sum(test[m]["wall_s"]) / test[m].get("seeds", len(np.atleast_1d(test[m]["wall_s"])))
+            fixed = (table_b(args)[m][0] | args.settings.get(m, {})).get("sigma_scale")  # a fixed std, not swept
+            edge += f", sigma x{fixed:g}" if fixed is not None else ""
             lines.append(f"| {m} | {test[m]['hp']} {test[m]['value']:g}{edge} | " + " | ".join(cells)
                          + f" | {per_seed:.0f} |")
         top = [lvl for lvl in levels[-2:] if all(lvl in by_level(test[m]["table"]) for m in methods)]
@@ -699,11 +701,11 @@ def report_a(out, a_res):
     lines = ["", f"## Phase (a): from the imitation of the {sz['demo']} demonstration, the nominal start", "",
              f"{per_it} rollouts per iteration, {n_it} iterations ({budget} trials per seed), w searched (the "
              "coupling off); hyper-parameter chosen on tuning seeds 0, 1, ... (tune in a.json: the median iterations "
-             f"to consistent success, then the last nominal log-return), tested on {first['seeds']} other seeds (100, ...)."
-             " Consistent: the mean policy's nominal rollout succeeds at that iteration and every later one within "
-             "the budget; a seed that never gets there counts as beyond the budget. Median (min, max) over seeds; against "
-             "PoWER: the permutation test of the phase (b) table on the trials to consistent success (a seed never "
-             "consistent counted as one iteration beyond the budget).", "",
+             f"to consistent success, then the last nominal log-return), tested on {first['seeds']} other seeds "
+             "(100, ...). Consistent: the mean policy's nominal rollout succeeds at that iteration and every later one "
+             "within the budget; a seed that never gets there counts as beyond the budget. Median (min, max) over "
+             "seeds; against PoWER: the permutation test of the phase (b) table on the trials to consistent success "
+             "(a seed never consistent counted as one iteration beyond the budget).", "",
              "| method | chosen | trials to consistent success | seeds consistent | trials to the first success | "
              "against PoWER: p | learning s per seed |", "|---|---|---|---|---|---|---|"]
 
@@ -727,14 +729,14 @@ def report_a(out, a_res):
         lines += ["", f"Reference, results/paper_protocol/a.json (PoWER in the paper's protocol, 1 rollout per "
                   f"iteration, {ref['iterations']} trials, the same demonstration): trials to consistent success "
                   f"{trials_summary(ref['consistent'], 1, ref['iterations'])} over {len(ref['consistent'])} seeds."]
-    ref = a_res.get("tuned_pd")
-    if ref:
+    pd_ref = a_res.get("tuned_pd")
+    if pd_ref:
         def nominal(r):
             return f"{'catches' if r['success'] else 'misses'} (log R {r['log_return']:.4g})"
-        lines += ["", f"Reference (a.json's tuned_pd): at the nominal start the imitation {nominal(ref['none'])} with "
-                  f"the coupling off and {nominal(ref['hand'])} with the tuned PD coupling of phase (b) (the dashed "
-                  "line of a_learning_curves.png)" + ("." if ref["hand"]["success"] else
-                                                       ": the PD coupling alone does not make the catch.")]
+        lines += ["", f"Reference (a.json's tuned_pd): at the nominal start the imitation {nominal(pd_ref['none'])} "
+                  f"with the coupling off and {nominal(pd_ref['hand'])} with the tuned PD coupling of phase (b) (the "
+                  "dashed line of a_learning_curves.png)" + ("." if pd_ref["hand"]["success"] else
+                                                             ": the PD coupling alone does not make the catch.")]
     lines += ["", "Validation (a.json's tune): iterations to consistent success per tuning seed", "",
               "| method | hp | value | per seed | score |", "|---|---|---|---|---|"]
     for v in a_res["tune"].values():
@@ -757,8 +759,9 @@ def report_a(out, a_res):
         x = sorted(succ)
         line, = ax.plot(x, [100 * np.mean(succ[t]) for t in x], label=m)
         ax_r.plot(x, [100 * np.mean(samples[t]) for t in x], label=m, color=line.get_color())
-    if ref:
-        ax.axhline(100 * ref["hand"]["success"], color="k", ls="--", lw=1, label="tuned PD (imitation, nominal start)")
+    if pd_ref:
+        ax.axhline(100 * pd_ref["hand"]["success"], color="k", ls="--", lw=1,
+                   label="tuned PD (imitation, nominal start)")
         ax.legend(fontsize=8)
     ax.set_ylabel("seeds whose mean policy catches the ball (%)")
     ax_r.set_ylabel("the iteration's samples that catch it (%), over seeds")
