@@ -18,6 +18,7 @@ SCRIPTS = [
     "benchmarks/rollouts_per_second.py",
     "benchmarks/power_iteration.py",
     "benchmarks/c_backend.py",
+    "benchmarks/c_breakdown.py",
     "benchmarks/callback_shard_map_hang.py",
     "benchmarks/jax_39103.py",
     "benchmarks/optimisations.py",
@@ -63,6 +64,7 @@ def test_gpu_script_parses_and_refuses_the_cpu():
         ("benchmarks/power_iteration.py", ["--out", "x", "--samples", "0"]),
         ("benchmarks/power_iteration.py", ["--out", "x", "--backends", "warp"]),
         ("benchmarks/c_backend.py", ["--out", "x", "--batch-sizes", "0"]),
+        ("benchmarks/c_breakdown.py", ["--out", "x", "--horizon", "1"]),
         ("benchmarks/optimisations.py", ["--out", "x", "--batch", "0"]),
         ("experiments/make_demonstration.py", ["--iterations", "0"]),
         ("experiments/robust.py", ["--stages", "nope"]),
@@ -79,6 +81,17 @@ def test_bad_arguments(script, args):
         [sys.executable, os.path.join(ROOT, script)] + args, capture_output=True, text=True, timeout=120
     )
     assert out.returncode == 2 and "error" in out.stderr
+
+
+def test_c_breakdown_tiny_writes_its_four_rows(tmp_path):
+    res = subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks/c_breakdown.py"), "--out", str(tmp_path),
+                          "--batch", "4", "--horizon", "3", "--repeats", "1"], capture_output=True, text=True,
+                         timeout=300)
+    assert res.returncode == 0, res.stderr[-3000:]
+    rows = json.loads((tmp_path / "c_breakdown.json").read_text())["rows"]
+    assert [r["kind"] for r in rows] == ["open_loop", "host_calls", "closed_loop", "cached"]
+    assert rows[0]["vs_open_loop"] == 1.0 and all(r["env_steps_per_s"] > 0 and r["batch"] == 4 for r in rows)
+    assert (tmp_path / "c_breakdown.md").exists()
 
 
 def test_make_demonstration_tiny(tmp_path):

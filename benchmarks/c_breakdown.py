@@ -1,0 +1,133 @@
+"""Where the C backend's closed loop spends its time, measured side by side in one run at one batch size.
+
+Rows, each the same B perturbed starts (3x the paper's noise, seed 3), 2 s (200 control steps of 5 x 2 ms), the
+shipped learned coupling:
+  open_loop     ``mujoco.rollout`` on all cores replaying the closed loop's torques: C MuJoCo alone, same work
+  host_calls    the backend's host side alone, from Python: one ``mujoco.batch`` call per control step (the
+                substeps, then the position and velocity stages at the new state for the law) and the state and
+                outputs copied out, the same torques; no JAX
+  closed_loop   the compiled closed loop (JAX policy + OSC, C physics through ``jax.pure_callback``)
+  cached        the same compiled program with the host side answering every control step from a cache (no
+                physics): the JAX side and the callback's round trip alone (the law runs on one state, so its
+                arithmetic is the closed loop's)
+Each row: the best of --repeats warm runs after a first one. What the closed loop adds to the open loop splits
+into host_calls - open_loop (the batch API's extra stage pass and copies) and closed_loop - host_calls (the JAX
+side, the callback, and their interplay with the physics threads); cached bounds the JAX side plus callback.
+
+Writes ``<out>/c_breakdown.json`` and ``.md``. Example:
+  python benchmarks/c_breakdown.py --out benchmarks/results/c_breakdown
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+
+def parse(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", required=True)
+    p.add_argument("--batch", type=int, default=256)
+    p.add_argument("--horizon", type=int, default=200, help="control steps of 10 ms")
+    p.add_argument("--repeats", type=int, default=3)
+    args = p.parse_args(argv)
+    if min(args.batch, args.horizon - 1, args.repeats) < 1:
+        p.error("batch and repeats must be >= 1 and horizon >= 2")
+    return args
+
+
+def best_of(fn, repeats):
+    fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return min(times)
+
+
+def main(argv=None):
+    args = parse(argv)
+    import jax
+    import mujoco
+    import numpy as np
+    from mujoco import rollout as mj_rollout
+
+    from mjx_ballcup import env as env_lib
+    from mjx_ballcup import experiment
+    from mjx_ballcup import rollout as rollout_lib
+    from mjx_ballcup.bench import LEARNED_POLICY, machine_meta, write_markdown
+    from mjx_ballcup.physics import c as c_physics
+
+    env = env_lib.load()
+    m, b, h = env.mj_model, args.batch, args.horizon
+    meta = machine_meta(jax, mujoco, args)
+    coupled, params, _ = experiment.load_policy(LEARNED_POLICY)
+    cfg = rollout_lib.RolloutConfig(horizon=h)
+    sub = round(cfg.control_dt / env.timestep)
+    threads = c_physics.default_threads()
+    d0 = jax.vmap(lambda k: env_lib.reset(k, env, env_lib.noise(3.0)))(jax.random.split(jax.random.key(3), b))
+    single = experiment.policy_rollout(env, coupled, cfg, "c")
+    fn = jax.jit(lambda d: rollout_lib.map_batch(lambda x: single(params, x)[0].torque, d))
+    torque = np.asarray(fn(d0))
+    t = {"closed_loop": best_of(lambda: jax.block_until_ready(fn(d0)), args.repeats)}
+
+    full = int(mujoco.mjtState.mjSTATE_FULLPHYSICS)
+    init = np.zeros((b, mujoco.mj_stateSize(m, full)))
+    d = mujoco.MjData(m)
+    for i in range(b):
+        d.qpos[:], d.qvel[:] = np.asarray(d0.qpos[i], np.float64), np.asarray(d0.qvel[i], np.float64)
+        mujoco.mj_getState(m, d, init[i], full)
+    ctrl = np.repeat(np.asarray(torque, np.float64), sub, axis=1)
+    pool = mj_rollout.Rollout(nthread=threads)
+    datas = [mujoco.MjData(m) for _ in range(threads)]
+    t["open_loop"] = best_of(lambda: pool.rollout(m, datas, init, ctrl), args.repeats)
+    pool.close()
+
+    host = c_physics.host_for(m, env.cup_site, sub, threads)  # the closed loop's own host side
+    start = (np.asarray(d0.time, np.float64), np.asarray(d0.qpos, np.float64), np.asarray(d0.qvel, np.float64),
+             np.asarray(d0.qacc_warmstart, np.float64))
+    tau = np.asarray(torque, np.float64)
+
+    def host_loop():
+        rows, _ = host.run(None, None, start)
+        for k in range(h):
+            rows, _ = host.run(rows, tau[:, k])
+    t["host_calls"] = best_of(host_loop, args.repeats)
+
+    answers = {}
+    real = host.run
+
+    def cached(state, tau_, start_=None):  # the first answer of each kind, copied as the real call copies
+        kind = start_ is not None
+        if kind not in answers:
+            answers[kind] = real(state, tau_, start_)
+        rows, outs = answers[kind]
+        return rows.copy(), [o.copy() for o in outs]
+    host.run = cached
+    try:
+        t["cached"] = best_of(lambda: jax.block_until_ready(fn(d0)), args.repeats)
+    finally:
+        del host.run
+
+    steps = b * h * sub
+    rows = [dict(kind=k, batch=b, threads=threads, best_s=t[k], env_steps_per_s=steps / t[k],
+                 ms_per_control_step=1000 * t[k] / h, vs_open_loop=t["open_loop"] / t[k])
+            for k in ("open_loop", "host_calls", "closed_loop", "cached")]
+    os.makedirs(args.out, exist_ok=True)
+    with open(os.path.join(args.out, "c_breakdown.json"), "w") as f:
+        json.dump(dict(meta=meta, rows=rows), f, indent=1)
+    lines = [f"{meta.get('cpu_model', meta['machine'])}, {meta['cpu_count']} cores, {threads} physics threads, one JAX "
+             f"device, jax {meta['jax']}, mujoco {meta['mujoco']}; B = {b}, {h} control steps x {sub} physics steps; "
+             f"best of {args.repeats} warm runs", "",
+             "| row | s | env-steps/s | ms per control step | vs open loop |", "|---|---|---|---|---|"]
+    lines += [f"| {r['kind']} | {r['best_s']:.3f} | {r['env_steps_per_s']:.0f} | {r['ms_per_control_step']:.2f} | "
+              f"{r['vs_open_loop']:.2f} |" for r in rows]
+    write_markdown(args.out, "c_breakdown", lines)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
