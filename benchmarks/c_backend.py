@@ -20,7 +20,6 @@ import argparse
 import json
 import os
 import sys
-import time
 
 
 def parse(argv=None):
@@ -36,18 +35,6 @@ def parse(argv=None):
     if min(args.batch_sizes + [args.horizon - 1, args.repeats, args.host_devices, args.python_rollouts + 1]) < 1:
         p.error("batch sizes, repeats, host-devices must be >= 1 and horizon >= 2")
     return args
-
-
-def best_of(fn, repeats):
-    t0 = time.perf_counter()
-    fn()
-    first = time.perf_counter() - t0
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return first, min(times)
 
 
 def main(argv=None):
@@ -66,7 +53,7 @@ def main(argv=None):
     from mjx_ballcup import env as env_lib
     from mjx_ballcup import experiment, osc, physics, reference
     from mjx_ballcup import rollout as rollout_lib
-    from mjx_ballcup.bench import LEARNED_POLICY, machine_meta, write_markdown
+    from mjx_ballcup.bench import LEARNED_POLICY, best_of, machine_meta, open_loop_inputs, write_markdown
     from mjx_ballcup.physics import c as c_physics
 
     env = env_lib.load()
@@ -77,7 +64,6 @@ def main(argv=None):
     sub = round(cfg.control_dt / env.timestep)
     threads = c_physics.default_threads()
     rows = []
-    full = int(mujoco.mjtState.mjSTATE_FULLPHYSICS)
     pool = mj_rollout.Rollout(nthread=threads)
     datas = [mujoco.MjData(m) for _ in range(threads)]
     for b in args.batch_sizes:
@@ -88,12 +74,7 @@ def main(argv=None):
             lambda x: experiment.policy_rollout(env, coupled, cfg, "c")(params, x)[0].torque, d))(d0)
         # open loop: C MuJoCo alone from the same starts with the torques the C closed loop applied (held for each
         # control step's substeps): the same trajectories, contacts and solver work, without the control law
-        init = np.zeros((b, mujoco.mj_stateSize(m, full)))
-        d = mujoco.MjData(m)
-        for i in range(b):
-            d.qpos[:], d.qvel[:] = np.asarray(d0.qpos[i], np.float64), np.asarray(d0.qvel[i], np.float64)
-            mujoco.mj_getState(m, d, init[i], full)
-        ctrl = np.repeat(np.asarray(torque, np.float64), sub, axis=1)
+        init, ctrl = open_loop_inputs(m, d0, torque, sub)
         first, best = best_of(lambda init=init, ctrl=ctrl: pool.rollout(m, datas, init, ctrl), args.repeats)
         rows.append(dict(kind="open_loop", batch=b, threads=threads, devices=0, first_s=first, best_s=best,
                          env_steps_per_s=steps / best))

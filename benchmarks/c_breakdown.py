@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import time
 
 
 def parse(argv=None):
@@ -38,16 +37,6 @@ def parse(argv=None):
     return args
 
 
-def best_of(fn, repeats):
-    fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
-
-
 def main(argv=None):
     args = parse(argv)
     import jax
@@ -58,7 +47,7 @@ def main(argv=None):
     from mjx_ballcup import env as env_lib
     from mjx_ballcup import experiment
     from mjx_ballcup import rollout as rollout_lib
-    from mjx_ballcup.bench import LEARNED_POLICY, machine_meta, write_markdown
+    from mjx_ballcup.bench import LEARNED_POLICY, best_of, machine_meta, open_loop_inputs, write_markdown
     from mjx_ballcup.physics import c as c_physics
 
     env = env_lib.load()
@@ -72,18 +61,12 @@ def main(argv=None):
     single = experiment.policy_rollout(env, coupled, cfg, "c")
     fn = jax.jit(lambda d: rollout_lib.map_batch(lambda x: single(params, x)[0].torque, d))
     torque = np.asarray(fn(d0))
-    t = {"closed_loop": best_of(lambda: jax.block_until_ready(fn(d0)), args.repeats)}
+    t = {"closed_loop": best_of(lambda: jax.block_until_ready(fn(d0)), args.repeats)[1]}
 
-    full = int(mujoco.mjtState.mjSTATE_FULLPHYSICS)
-    init = np.zeros((b, mujoco.mj_stateSize(m, full)))
-    d = mujoco.MjData(m)
-    for i in range(b):
-        d.qpos[:], d.qvel[:] = np.asarray(d0.qpos[i], np.float64), np.asarray(d0.qvel[i], np.float64)
-        mujoco.mj_getState(m, d, init[i], full)
-    ctrl = np.repeat(np.asarray(torque, np.float64), sub, axis=1)
+    init, ctrl = open_loop_inputs(m, d0, torque, sub)
     pool = mj_rollout.Rollout(nthread=threads)
     datas = [mujoco.MjData(m) for _ in range(threads)]
-    t["open_loop"] = best_of(lambda: pool.rollout(m, datas, init, ctrl), args.repeats)
+    t["open_loop"] = best_of(lambda: pool.rollout(m, datas, init, ctrl), args.repeats)[1]
     pool.close()
 
     host = c_physics.host_for(m, env.cup_site, sub, threads)  # the closed loop's own host side
@@ -95,7 +78,7 @@ def main(argv=None):
         rows, _ = host.run(None, None, start)
         for k in range(h):
             rows, _ = host.run(rows, tau[:, k])
-    t["host_calls"] = best_of(host_loop, args.repeats)
+    t["host_calls"] = best_of(host_loop, args.repeats)[1]
 
     answers = {}
     real = host.run
@@ -108,7 +91,7 @@ def main(argv=None):
         return rows.copy(), [o.copy() for o in outs]
     host.run = cached
     try:
-        t["cached"] = best_of(lambda: jax.block_until_ready(fn(d0)), args.repeats)
+        t["cached"] = best_of(lambda: jax.block_until_ready(fn(d0)), args.repeats)[1]
     finally:
         del host.run
 

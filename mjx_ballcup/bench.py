@@ -23,6 +23,34 @@ def machine_meta(jax, mujoco, args):
     return meta
 
 
+def best_of(fn, repeats):
+    """(first call s, best of ``repeats`` later calls s) of ``fn()``: the first compiles or warms, the rest time."""
+    t0 = time.perf_counter()
+    fn()
+    first = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return first, min(times)
+
+
+def open_loop_inputs(m, d0, torque, substeps: int):
+    """``mujoco.rollout``'s initial states (full physics rows) from the batch of starts ``d0`` and its controls:
+    ``torque`` (B, T, nu) per control step held for ``substeps`` physics steps, float64."""
+    import mujoco
+    import numpy as np
+
+    full = int(mujoco.mjtState.mjSTATE_FULLPHYSICS)
+    init = np.zeros((len(d0.qpos), mujoco.mj_stateSize(m, full)))
+    d = mujoco.MjData(m)
+    for i in range(len(init)):
+        d.qpos[:], d.qvel[:] = np.asarray(d0.qpos[i], np.float64), np.asarray(d0.qvel[i], np.float64)
+        mujoco.mj_getState(m, d, init[i], full)
+    return init, np.repeat(np.asarray(torque, np.float64), substeps, axis=1)
+
+
 def write_markdown(out, name, lines) -> None:
     """``<out>/<name>.md`` from table lines, also printed."""
     with open(os.path.join(out, f"{name}.md"), "w") as f:
