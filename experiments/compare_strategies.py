@@ -172,6 +172,11 @@ def table_b(args) -> dict:
     return PROTOCOLS[args.protocol][0]
 
 
+def fixed_b(args, method: str) -> dict:
+    """``method``'s fixed phase-(b) settings: the protocol's table entry with this run's --set items over it."""
+    return dict(table_b(args)[method][0]) | args.settings.get(method, {})
+
+
 def parse_settings(items: list[str], table: dict) -> dict:
     """``--set METHOD.FIELD=VALUE`` items -> {method: {field: value}}, each checked against the method's Config
     (a field it has, not the swept hyper-parameter; the value read as JSON, else as a string)."""
@@ -257,7 +262,7 @@ def phase_config(base_cfg, method: str, value: float, args, seeds: int, phase: s
     ref = getattr(base_cfg, f"phase_{phase}")
     settings, hp, _ = (table_b(args) if phase == "b" else METHODS_A)[method]
     sigma = tuple(float(s) for s in ref.strategy.sigma)
-    kw = dict(settings) | (args.settings.get(method, {}) if phase == "b" else {})
+    kw = fixed_b(args, method) if phase == "b" else dict(settings)
     scale = kw.pop("sigma_scale", 1.0)  # --set METHOD.sigma_scale: a fixed std for a method that sweeps another
     sigma = tuple(scale * s for s in sigma)
     if hp == "sigma_scale":
@@ -283,7 +288,7 @@ def hold_phase_b(out: str, args) -> dict:
     sizes = dict(protocol=args.protocol, iterations=args.iterations, samples=args.samples, conditions=args.conditions)
     if args.settings:  # only where given: the folders written before --set existed hold the table's own settings
         sizes["settings"] = args.settings
-    table = {m: dict(table_b(args)[m][0]) | args.settings.get(m, {}) for m in args.methods}  # this run's methods
+    table = {m: fixed_b(args, m) for m in args.methods}  # this run's methods
     path = os.path.join(out, "phase_b.json")
     held = experiment.read_json(path, None)
     if held is not None:
@@ -612,7 +617,7 @@ def report(out, args, tune, test, train_noise: float):
             tried = [v["value"] for v in tune.values() if v["method"] == m] or list(table_b(args)[m][2])
             edge = " (edge of the values tried)" if test[m]["value"] in (min(tried), max(tried)) else ""
             per_seed = np.sum(test[m]["wall_s"]) / test[m].get("seeds", len(np.atleast_1d(test[m]["wall_s"])))
-            fixed = (table_b(args)[m][0] | args.settings.get(m, {})).get("sigma_scale")  # a fixed std, not swept
+            fixed = fixed_b(args, m).get("sigma_scale")  # a fixed std, not swept
             edge += f", sigma x{fixed:g}" if fixed is not None else ""
             lines.append(f"| {m} | {test[m]['hp']} {test[m]['value']:g}{edge} | " + " | ".join(cells)
                          + f" | {per_seed:.0f} |")
