@@ -77,6 +77,7 @@ def meta(command: list[str] | None = None) -> dict:
     import mujoco
 
     import mjx_ballcup
+    from mjx_ballcup.physics import c as c_physics
     from mjx_ballcup.physics import mjx as mjx_physics
 
     try:
@@ -90,7 +91,7 @@ def meta(command: list[str] | None = None) -> dict:
                 python=platform.python_version(), machine=platform.machine(), processor=_cpu_model(),
                 cpu_count=os.cpu_count(), devices=[str(d) for d in jax.devices()],
                 process=dict(index=jax.process_index(), count=jax.process_count()),
-                xla_flags=os.environ.get("XLA_FLAGS", ""),
+                xla_flags=os.environ.get("XLA_FLAGS", ""), c_engine=c_physics.engine(),
                 date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
                 command=list(sys.argv if command is None else command))
 

@@ -1,5 +1,6 @@
 """The C MuJoCo backend (mjx_ballcup.physics.c) inside the compiled rollout: its kinematics against C MuJoCo's own
-functions, an unstable simulation reported as diverged; in the long set determinism whatever the batch or the
+functions, its two engines (the native FFI step and the Python host) against each other bit for bit, the engine's
+choice and its failures, an unstable simulation reported as diverged by both; in the long set determinism whatever the batch or the
 devices, the one-device guard, the pipeline resumed bit for bit. (Its closed loop against the NumPy/C reference loop
 and against the MJX backend: tests/test_reference.py.)"""
 
@@ -69,16 +70,82 @@ def test_c_physics_is_exact_per_instance_whatever_the_batch_and_the_devices(env)
     assert np.unique(batched, axis=0).shape[0] == 8  # eight different starts, eight different states
 
 
-def test_an_unstable_c_simulation_is_reported_as_diverged(env):
-    """C MuJoCo resets a simulation with a bad qvel and goes on silently; the backend returns NaN for it instead."""
-    policy = env_lib.hold_policy(env)
-    ro = env_lib.make_rollout(env, policy, rollout_lib.RolloutConfig(horizon=5), backend="c")
-    bad = env.mjx_data0.replace(qvel=env.mjx_data0.qvel.at[env.ball_dof].set(1e11))
-    traj, _ = jax.jit(ro)(jnp.zeros(3), bad)
-    assert bool(env_lib.signals(env, traj).diverged)
-    traj, _ = jax.jit(ro)(jnp.zeros(3), env.mjx_data0)
-    sig = env_lib.signals(env, traj)
-    assert not bool(sig.diverged) and np.isfinite(np.asarray(traj.ball_pos)).all()
+def _c_rollout(env, policy, cfg, engine):
+    phys = c_physics.make(env.mj_model, env.mjx_model, env.timestep, cfg.control_dt, site=env.cup_site,
+                          body=env.cup_body, num_arm_dofs=7, engine_name=engine)
+    return rollout_lib.make_rollout(phys, env_lib.make_task(env), policy, cfg)
+
+
+@pytest.mark.parametrize("engine", ["ffi", "python"])
+def test_an_unstable_c_simulation_is_reported_as_diverged(env, engine):
+    """C MuJoCo resets a simulation with a bad qvel and goes on silently; the backend returns NaN for it instead,
+    with either engine, and the instance beside it in the batch is untouched; a good start later in the same slot
+    steps normally."""
+    ro = _c_rollout(env, env_lib.hold_policy(env), rollout_lib.RolloutConfig(horizon=5), engine)
+    run = jax.jit(jax.vmap(ro, in_axes=(None, 0)))
+    d0 = env.mjx_data0
+    pair = jax.tree.map(lambda a, b: jnp.stack([a, b]), d0.replace(qvel=d0.qvel.at[env.ball_dof].set(1e11)), d0)
+    traj, last = run(jnp.zeros(3), pair)
+    sig = jax.vmap(lambda t: env_lib.signals(env, t))(traj)
+    assert np.asarray(sig.diverged).tolist() == [True, False]
+    assert np.isnan(np.asarray(last.qpos[0])).all() and np.isfinite(np.asarray(traj.ball_pos[1])).all()
+    traj, _ = run(jnp.zeros(3), jax.tree.map(lambda a: jnp.stack([a, a]), d0))
+    assert not np.asarray(jax.vmap(lambda t: env_lib.signals(env, t))(traj).diverged).any()
+
+
+def test_the_native_step_equals_the_python_host_bit_for_bit(env):
+    """The native FFI engine against the Python host (``mujoco.batch``), the learned coupling over 2 s at 4x the
+    training noise (the arm swinging, the ball in flight and caught): the same trajectories and final states bit for
+    bit, on a batch of 6, then on other starts in the same slots (every row set afresh), and under a second vmap axis
+    (2 x 3)."""
+    from mjx_ballcup import coupling, experiment
+
+    coupled, params, _ = experiment.load_policy("results/robust/policy_learned.npz")
+    policy = coupling.make_policy(coupled, env_lib.external_variable)
+    cfg = rollout_lib.RolloutConfig()
+    runs = {e: jax.jit(jax.vmap(lambda d, ro=_c_rollout(env, policy, cfg, e): ro(params, d)))
+            for e in ("ffi", "python")}
+    caught = 0
+    for seed in (11, 12):
+        d0 = jax.vmap(lambda k: env_lib.reset(k, env, env_lib.noise(4.0)))(jax.random.split(jax.random.key(seed), 6))
+        (ta, la), (tb, lb) = (runs[e](d0) for e in ("ffi", "python"))
+        for x, y in zip(jax.tree.leaves((ta, la)), jax.tree.leaves((tb, lb)), strict=True):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+        caught += int(np.asarray(jax.vmap(lambda t: env_lib.signals(env, t))(ta).success).sum())
+    assert caught > 0  # balls land in the cup: the contacts act over the last part of the rollouts
+    two = jax.tree.map(lambda a: a.reshape((2, 3) + a.shape[1:]), d0)
+    nested = jax.jit(jax.vmap(runs["ffi"]))(two)
+    np.testing.assert_array_equal(np.asarray(nested[1].bits).reshape(6, -1), np.asarray(la.bits))
+
+
+def test_the_c_engine_is_chosen_and_its_failures_named(monkeypatch, tmp_path):
+    from mjx_ballcup.physics import c_ffi
+
+    with pytest.raises(ValueError, match="unknown C backend engine 'gpu'.*auto, ffi, python"):
+        c_physics.engine("gpu")
+    monkeypatch.setenv(c_physics.ENGINE_ENV, "python")
+    assert c_physics.engine() == "python"
+    monkeypatch.setenv(c_physics.ENGINE_ENV, "nope")
+    with pytest.raises(ValueError, match="'nope' \\(from MJX_BALLCUP_C_ENGINE"):
+        c_physics.engine()
+    # a machine without a compiler: the build names it; auto falls back to the Python host and says so
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    monkeypatch.setenv("CXX", "no-such-compiler-xyz")
+    with pytest.raises(c_ffi.BuildError, match="no C\\+\\+ compiler 'no-such-compiler-xyz'"):
+        c_ffi.library_path()
+    monkeypatch.setenv("CXX", "false")  # a compiler that fails: its command is named
+    with pytest.raises(c_ffi.BuildError, match="building .*c_step.cc failed \\(false "):
+        c_ffi.library_path()
+
+    def unavailable():
+        raise c_ffi.BuildError("no compiler here")
+    monkeypatch.setattr(c_ffi, "register", unavailable)
+    monkeypatch.setattr(c_physics, "_ENGINE", {})
+    monkeypatch.delenv(c_physics.ENGINE_ENV)
+    with pytest.warns(RuntimeWarning, match="native step is not available, using the Python host.*no compiler here"):
+        assert c_physics.engine() == "python"
+    with pytest.raises(c_ffi.BuildError, match="no compiler here"):
+        c_physics.engine("ffi")
 
 
 @pytest.mark.slow

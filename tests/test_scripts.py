@@ -65,6 +65,7 @@ def test_gpu_script_parses_and_refuses_the_cpu():
         ("benchmarks/power_iteration.py", ["--out", "x", "--backends", "warp"]),
         ("benchmarks/c_backend.py", ["--out", "x", "--batch-sizes", "0"]),
         ("benchmarks/c_breakdown.py", ["--out", "x", "--horizon", "1"]),
+        ("benchmarks/c_breakdown.py", ["--out", "x", "--rounds", "0"]),
         ("benchmarks/optimisations.py", ["--out", "x", "--batch", "0"]),
         ("experiments/make_demonstration.py", ["--iterations", "0"]),
         ("experiments/robust.py", ["--stages", "nope"]),
@@ -83,13 +84,16 @@ def test_bad_arguments(script, args):
     assert out.returncode == 2 and "error" in out.stderr
 
 
-def test_c_breakdown_tiny_writes_its_four_rows(tmp_path):
+def test_c_breakdown_tiny_writes_its_rows(tmp_path):
     res = subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks/c_breakdown.py"), "--out", str(tmp_path),
-                          "--batch", "4", "--horizon", "3", "--repeats", "1"], capture_output=True, text=True,
-                         timeout=300)
+                          "--batch", "4", "--horizon", "3", "--repeats", "1", "--rounds", "2"], capture_output=True,
+                         text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-3000:]
-    rows = json.loads((tmp_path / "c_breakdown.json").read_text())["rows"]
-    assert [r["kind"] for r in rows] == ["open_loop", "host_calls", "closed_loop", "cached"]
+    assert "round 2/2" in res.stdout
+    out = json.loads((tmp_path / "c_breakdown.json").read_text())
+    rows = out["rows"]
+    assert [r["kind"] for r in rows] == ["open_loop", "host_calls", "closed_loop", "closed_loop_python", "cached"]
+    assert out["meta"]["engine"] == "ffi"
     assert rows[0]["vs_open_loop"] == 1.0 and all(r["env_steps_per_s"] > 0 and r["batch"] == 4 for r in rows)
     assert (tmp_path / "c_breakdown.md").exists()
 

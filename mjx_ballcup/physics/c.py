@@ -20,6 +20,12 @@ continues exactly where the last one ended, and an instance's physics depends on
 not on the batch, the thread count or which device calls. A simulation that MuJoCo finds unstable (a bad qpos,
 qvel or qacc: C MuJoCo then silently resets it) comes back as NaN, which the task counts as diverged, as MJX's NaN.
 
+Two engines answer the control step, with the same numbers: ``"ffi"`` (:mod:`mjx_ballcup.physics.c_ffi`), a native
+XLA FFI handler stepping the batch on its own threads with no Python in the loop, and ``"python"``, MuJoCo's
+``mujoco.batch`` reached through ``jax.pure_callback``. :func:`engine` chooses (``MJX_BALLCUP_C_ENGINE``: ``auto``,
+the default, takes ``ffi`` where it builds and says so otherwise; ``ffi``; ``python``). The start state's stages
+always come from the Python host (one call per rollout).
+
 Under ``vmap`` the callback sees the whole batch (``vmap_method="broadcast_all"``); sharded over several host
 devices (:func:`mjx_ballcup.rollout.map_batch`) each device calls it with its shard, on a batch of its own from a
 free list, so the JAX work of one device (policy, OSC) overlaps with the physics of the other.
@@ -58,6 +64,40 @@ class CData(NamedTuple):
     subtree_com: jax.Array  # (nbody, 3)
     mass_csr: jax.Array  # (nC,) MuJoCo's sparse inertia M
     bias: jax.Array  # (nv,) qfrc_bias - qfrc_passive
+
+
+ENGINES = ("auto", "ffi", "python")
+ENGINE_ENV = "MJX_BALLCUP_C_ENGINE"
+_ENGINE: dict = {}
+
+
+def engine(name: str | None = None) -> str:
+    """The engine ``name`` (default: ``$MJX_BALLCUP_C_ENGINE``, else ``auto``) stands for: ``"ffi"`` or ``"python"``.
+
+    ``auto`` builds and registers the native handler once per process and falls back to ``"python"`` with a
+    warning naming the reason; ``ffi`` raises :class:`mjx_ballcup.physics.c_ffi.BuildError` where it cannot build."""
+    name = os.environ.get(ENGINE_ENV, "auto") if name is None else name
+    if name not in ENGINES:
+        raise ValueError(f"unknown C backend engine {name!r} (from {ENGINE_ENV} or the caller); known: "
+                         f"{', '.join(ENGINES)}")
+    if name == "python":
+        return name
+    from mjx_ballcup.physics import c_ffi
+
+    if name == "ffi":
+        c_ffi.register()
+        return name
+    if "auto" not in _ENGINE:
+        try:
+            c_ffi.register()
+            _ENGINE["auto"] = "ffi"
+        except c_ffi.BuildError as e:
+            import warnings
+
+            warnings.warn(f"the C backend's native step is not available, using the Python host (the same numbers, "
+                          f"slower): {e}", RuntimeWarning, stacklevel=2)
+            _ENGINE["auto"] = "python"
+    return _ENGINE["auto"]
 
 
 def default_threads() -> int:
@@ -107,7 +147,9 @@ class _Host:
         nsim = (state if state is not None else start[1]).shape[0]
         b = self._acquire(nsim)
         try:
-            before = b.warning[:, _BAD_WARNINGS, 1].copy()
+            # counted afresh each call: MuJoCo's reset after an instability clears the counts it had, so a count
+            # compared with the one before could come back equal (a NaN row re-entering would then pass as reset)
+            b.warning[:, _BAD_WARNINGS, 1] = 0
             vel = int(mujoco.mjtStage.mjSTAGE_VEL)
             if start is not None:
                 b.state[:] = 0.0
@@ -120,7 +162,7 @@ class _Host:
                 b.step(nstep=self.substeps, stage=vel)
             rows = b.state.copy()
             outs = [b.bind(name).copy() for name in _OUTPUTS]
-            bad = np.any(b.warning[:, _BAD_WARNINGS, 1] != before, axis=1)
+            bad = np.any(b.warning[:, _BAD_WARNINGS, 1] > 0, axis=1)
         finally:
             self._release(b)
         if bad.any():  # MuJoCo reset these after an instability: report them as diverged, as MJX's NaN
@@ -145,12 +187,14 @@ def host_for(mj_model, site: int, substeps: int, threads: int | None = None) -> 
 
 
 def make(mj_model, mjx_model, timestep: float, control_dt: float, *, site: int, body: int, num_arm_dofs: int,
-         threads: int | None = None) -> Physics:
-    """C MuJoCo behind :class:`mjx_ballcup.types.Physics` (``mjx_model``: only its static tree, for the Jacobians)."""
+         threads: int | None = None, engine_name: str | None = None) -> Physics:
+    """C MuJoCo behind :class:`mjx_ballcup.types.Physics` (``mjx_model``: only its static tree, for the Jacobians);
+    ``engine_name``: see :func:`engine`."""
     from mjx_ballcup.physics.mjx import effector_kinematics, substeps_for
 
     substeps = substeps_for(timestep, control_dt)
     host = host_for(mj_model, site, substeps, threads)
+    native = engine(engine_name) == "ffi"
     m, n = mj_model, num_arm_dofs
     nq, nv, nstate = m.nq, m.nv, host.nstate
     arm_index = dense_index(m)[:n, :n]
@@ -193,8 +237,15 @@ def make(mj_model, mjx_model, timestep: float, control_dt: float, *, site: int, 
         mass = jnp.concatenate([d.mass_csr, jnp.zeros((1,), d.mass_csr.dtype)])[arm_index]
         return effector_kinematics(mjx_model, d, d.site_xpos[site], d.site_xmat, body, n, mass, d.bias[:n])
 
+    def native_step(bits, tau):
+        from mjx_ballcup.physics import c_ffi
+
+        call = jax.ffi.ffi_call(c_ffi.TARGET, tuple(shapes), vmap_method="broadcast_all")
+        return CData(*call(bits, tau.astype(jnp.float32), model=np.int64(m._address), substeps=np.int64(substeps),
+                           site=np.int64(site), nthread=np.int64(host.threads)))
+
     def advance(d, dk, tau):
-        return callback(host_step, dk.bits, tau)
+        return native_step(dk.bits, tau) if native else callback(host_step, dk.bits, tau)
 
     return Physics(prepare=init, kinematics=kinematics, advance=advance, substeps=substeps, timestep=timestep,
                    init=init)

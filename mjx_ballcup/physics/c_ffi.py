@@ -1,0 +1,99 @@
+"""The C backend's control step as a native XLA FFI handler (``c_step.cc``), built on first use.
+
+The handler steps a batch of C MuJoCo simulations on native threads from inside the compiled program: no Python, no
+GIL and no NumPy copies per control step, where ``jax.pure_callback`` costs about 0.1 ms per call before any data
+moves and a few tenths more for the batch's inputs and outputs (``benchmarks/c_breakdown.py``). It computes the same
+numbers as the Python host (``mujoco.batch`` through ``jax.pure_callback``), which stays the fallback and the
+reference (``tests/test_physics_c.py``).
+
+The library is compiled with the C++ compiler (``$CXX``, else ``g++``) against jaxlib's FFI headers and the mujoco
+wheel's headers and library, into ``<cache>/ffi/<hash>/`` (the hash of the source, the compiler command and the
+versions), once per machine; a failed build raises :class:`BuildError` with the compiler's message.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import glob
+import hashlib
+import os
+import shlex
+import shutil
+import subprocess
+import tempfile
+import threading
+
+TARGET = "mjx_ballcup_c_step"
+SOURCE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "c_step.cc")
+_LOCK = threading.Lock()
+_REGISTERED: list = []  # the loaded library, kept alive once registered
+
+
+class BuildError(RuntimeError):
+    """The native handler could not be built or loaded."""
+
+
+def _mujoco_paths():
+    import mujoco
+
+    root = os.path.dirname(mujoco.__file__)
+    libs = sorted(glob.glob(os.path.join(root, "libmujoco.so*")))
+    include = os.path.join(root, "include")
+    if not libs or not os.path.isdir(include):
+        raise BuildError(f"the mujoco package at {root} ships no libmujoco.so or include/ to build against")
+    return root, include, libs[0]
+
+
+def build_command(out: str) -> list[str]:
+    """The compiler command that builds the handler into ``out``."""
+    import jax
+
+    root, include, lib = _mujoco_paths()
+    cxx = shlex.split(os.environ.get("CXX", "g++"))
+    return [*cxx, "-O2", "-std=c++17", "-shared", "-fPIC", "-pthread", f"-I{jax.ffi.include_dir()}", f"-I{include}",
+            SOURCE, "-o", out, f"-L{root}", f"-l:{os.path.basename(lib)}", f"-Wl,-rpath,{root}"]
+
+
+def library_path() -> str:
+    """The built library, compiled now if this machine has none for this source and these versions."""
+    import jax
+    import jaxlib
+    import mujoco
+
+    from mjx_ballcup import _xla
+
+    with open(SOURCE, "rb") as f:
+        source = f.read()
+    probe = build_command("OUT")
+    key = hashlib.sha256(source + " ".join(probe).encode() + f"{jax.__version__} {jaxlib.__version__} "
+                         f"{mujoco.__version__}".encode()).hexdigest()[:16]
+    folder = os.path.join(os.path.dirname(_xla.cache_dir()), "ffi", key)
+    path = os.path.join(folder, "libmjx_ballcup_c_step.so")
+    if os.path.exists(path):
+        return path
+    if shutil.which(probe[0]) is None:
+        raise BuildError(f"no C++ compiler {probe[0]!r} on PATH (set CXX) to build the C backend's native step")
+    os.makedirs(folder, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=folder) as tmp:
+        tmp_out = os.path.join(tmp, "lib.so")
+        res = subprocess.run(build_command(tmp_out), capture_output=True, text=True)
+        if res.returncode != 0:
+            raise BuildError(f"building {SOURCE} failed ({' '.join(build_command(tmp_out))}):\n{res.stderr[-4000:]}")
+        os.replace(tmp_out, path)  # atomic: a concurrent build leaves one complete library
+    return path
+
+
+def register() -> None:
+    """Build (if needed), load and register the handler with XLA's CPU platform; idempotent."""
+    import jax
+
+    with _LOCK:
+        if _REGISTERED:
+            return
+        path = library_path()
+        try:
+            lib = ctypes.cdll.LoadLibrary(path)
+        except OSError as e:
+            raise BuildError(f"loading {path} failed: {e}") from e
+        jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(lib.MjxBallcupCStep), platform="cpu")
+        _REGISTERED.append(lib)

@@ -1,0 +1,254 @@
+// One control step of the C backend for a batch, as an XLA FFI handler: no Python, no GIL, no copies through NumPy.
+//
+// Per instance (its mjSTATE_INTEGRATION row in, as float64 bits): set the state, the torques (held for `substeps`
+// calls), step, and compute the position and velocity stages at the new state (mj_step1), which the control law
+// reads. This is the split step of the NumPy/C reference loop (mj_step1 -> law -> mj_step2), batched over
+// `nthread` native threads that take instances one at a time (no fixed partition, so a slow instance does not hold
+// a whole share back). Each instance slot keeps its MjData and the row it returned last: when the next call's row
+// is that row bit for bit (the common case, a rollout continuing), mj_step1's stages are already in the MjData and
+// the step goes straight to mj_step2; any other row is set afresh and its stages computed first. Either way the
+// numbers are those of mj_step1 then mj_step2 from the row, so an instance's result depends on its own row and
+// torques only, never on the batch, the thread count or the slot's history.
+//
+// A simulation that MuJoCo finds unstable (a bad qpos, qvel or qacc warning during the call: MuJoCo then resets
+// it) comes back as NaN everywhere, the row included.
+//
+// Built on first use by mjx_ballcup.physics.c_ffi (g++, jaxlib's FFI headers, the mujoco wheel's headers and
+// library); the Python host (mujoco.batch through jax.pure_callback) computes the same numbers without it.
+
+#include <atomic>
+#include <condition_variable>
+#include <functional>
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <limits>
+#include <map>
+#include <memory>
+#include <mutex>
+#include <thread>
+#include <vector>
+
+#include <unistd.h>
+
+#include <mujoco/mujoco.h>
+
+#include "xla/ffi/api/ffi.h"
+
+namespace ffi = xla::ffi;
+
+namespace {
+
+constexpr int kSig = mjSTATE_INTEGRATION;
+
+// Native worker threads that live as long as the process: a call hands them one job and waits (the calling XLA
+// thread does no physics itself), as mujoco.batch's pool does.
+class Pool {
+ public:
+  explicit Pool(int n) {
+    for (int t = 0; t < n; ++t) threads_.emplace_back([this] { Loop(); });
+  }
+  int size() const { return static_cast<int>(threads_.size()); }
+  void Run(const std::function<void()>& job) {
+    std::unique_lock<std::mutex> lock(mu_);
+    job_ = &job;
+    pending_ = size();
+    ++generation_;
+    cv_.notify_all();
+    done_.wait(lock, [this] { return pending_ == 0; });
+    job_ = nullptr;
+  }
+
+ private:
+  void Loop() {
+    int64_t seen = 0;
+    for (;;) {
+      const std::function<void()>* job;
+      {
+        std::unique_lock<std::mutex> lock(mu_);
+        cv_.wait(lock, [&] { return generation_ != seen; });
+        seen = generation_;
+        job = job_;
+      }
+      (*job)();
+      std::lock_guard<std::mutex> lock(mu_);
+      if (--pending_ == 0) done_.notify_one();
+    }
+  }
+  std::vector<std::thread> threads_;
+  std::mutex mu_;
+  std::condition_variable cv_, done_;
+  const std::function<void()>* job_ = nullptr;
+  int pending_ = 0;
+  int64_t generation_ = 0;
+};
+
+// One pool per thread count, never destroyed (its threads outlive every call). A forked child has none of its
+// parent's threads: it makes its own.
+Pool* PoolOf(int n) {
+  static std::mutex mu;
+  static auto* pools = new std::map<std::pair<pid_t, int>, Pool*>();
+  std::lock_guard<std::mutex> lock(mu);
+  auto key = std::make_pair(getpid(), n);
+  auto it = pools->find(key);
+  if (it == pools->end()) it = pools->emplace(key, new Pool(n)).first;
+  return it->second;
+}
+
+struct Slot {
+  mjData* d = nullptr;
+  std::vector<double> row;  // the row this slot returned last (empty: none)
+};
+
+struct Host {
+  const mjModel* m;
+  int nstate;
+  std::vector<Slot> slots;
+  std::mutex mu;  // one call at a time per model
+  explicit Host(const mjModel* model) : m(model), nstate(mj_stateSize(model, kSig)) {}
+  ~Host() {
+    for (Slot& s : slots) {
+      if (s.d) mj_deleteData(s.d);
+    }
+  }
+};
+
+std::mutex hosts_mu;
+std::map<const mjModel*, std::unique_ptr<Host>>& Hosts() {
+  static auto* hosts = new std::map<const mjModel*, std::unique_ptr<Host>>();
+  return *hosts;
+}
+
+Host* HostFor(const mjModel* m) {
+  std::lock_guard<std::mutex> lock(hosts_mu);
+  auto& hosts = Hosts();
+  auto it = hosts.find(m);
+  if (it == hosts.end()) it = hosts.emplace(m, std::make_unique<Host>(m)).first;
+  return it->second.get();
+}
+
+constexpr int kBad[] = {mjWARN_BADQPOS, mjWARN_BADQVEL, mjWARN_BADQACC};
+
+void ClearBad(mjData* d) {
+  for (int w : kBad) d->warning[w].number = 0;
+}
+
+bool AnyBad(const mjData* d) {
+  for (int w : kBad) {
+    if (d->warning[w].number) return true;
+  }
+  return false;
+}
+
+struct Out {
+  uint32_t* bits;
+  float *time, *qpos, *qvel, *site_xpos, *site_xmat, *cdof, *cdof_dot, *cvel, *subtree_com, *mass, *bias;
+};
+
+void StepOne(const mjModel* m, Slot& s, int nstate, const double* row, const float* tau, int substeps, int site,
+             const Out& o, int64_t i) {
+  mjData* d = s.d;
+  int nq = m->nq, nv = m->nv;
+  bool same = s.row.size() == static_cast<size_t>(nstate) && std::memcmp(s.row.data(), row, nstate * 8) == 0;
+  ClearBad(d);  // counted afresh: MuJoCo's reset after an instability may clear the counts it had
+  if (!same) {
+    mj_setState(m, d, row, kSig);
+    mj_step1(m, d);
+  }
+  for (int j = 0; j < m->nu; ++j) d->ctrl[j] = static_cast<double>(tau[j]);
+  mj_step2(m, d);
+  for (int k = 1; k < substeps; ++k) mj_step(m, d);
+  mj_step1(m, d);
+  double* out_row = reinterpret_cast<double*>(o.bits + i * 2 * nstate);
+  mj_getState(m, d, out_row, kSig);
+  bool bad = AnyBad(d);
+  if (bad) {
+    for (int k = 0; k < nstate; ++k) out_row[k] = std::numeric_limits<double>::quiet_NaN();
+    s.row.clear();
+  } else {
+    s.row.assign(out_row, out_row + nstate);
+  }
+  const float nan = std::numeric_limits<float>::quiet_NaN();
+  auto put = [bad, nan](float* dst, const mjtNum* src, int n) {
+    for (int k = 0; k < n; ++k) dst[k] = bad ? nan : static_cast<float>(src[k]);
+  };
+  put(o.time + i, &d->time, 1);
+  put(o.qpos + i * nq, d->qpos, nq);
+  put(o.qvel + i * nv, d->qvel, nv);
+  put(o.site_xpos + i * 3 * m->nsite, d->site_xpos, 3 * m->nsite);
+  put(o.site_xmat + i * 9, d->site_xmat + 9 * site, 9);
+  put(o.cdof + i * 6 * nv, d->cdof, 6 * nv);
+  put(o.cdof_dot + i * 6 * nv, d->cdof_dot, 6 * nv);
+  put(o.cvel + i * 6 * m->nbody, d->cvel, 6 * m->nbody);
+  put(o.subtree_com + i * 3 * m->nbody, d->subtree_com, 3 * m->nbody);
+  put(o.mass + i * m->nC, d->M, m->nC);
+  float* b = o.bias + i * nv;
+  for (int k = 0; k < nv; ++k) b[k] = bad ? nan : static_cast<float>(d->qfrc_bias[k] - d->qfrc_passive[k]);
+}
+
+ffi::Error StepImpl(ffi::Buffer<ffi::U32> bits, ffi::Buffer<ffi::F32> tau, ffi::ResultBuffer<ffi::U32> bits_out,
+                    ffi::ResultBuffer<ffi::F32> time, ffi::ResultBuffer<ffi::F32> qpos,
+                    ffi::ResultBuffer<ffi::F32> qvel, ffi::ResultBuffer<ffi::F32> site_xpos,
+                    ffi::ResultBuffer<ffi::F32> site_xmat, ffi::ResultBuffer<ffi::F32> cdof,
+                    ffi::ResultBuffer<ffi::F32> cdof_dot, ffi::ResultBuffer<ffi::F32> cvel,
+                    ffi::ResultBuffer<ffi::F32> subtree_com, ffi::ResultBuffer<ffi::F32> mass,
+                    ffi::ResultBuffer<ffi::F32> bias, int64_t model, int64_t substeps, int64_t site,
+                    int64_t nthread) {
+  const mjModel* m = reinterpret_cast<const mjModel*>(model);
+  Host* host = HostFor(m);
+  int nstate = host->nstate;
+  if (bits.element_count() % (2 * nstate) != 0 || tau.element_count() % m->nu != 0) {
+    return ffi::Error::InvalidArgument("c_step: the state rows or the torques do not match the model");
+  }
+  int64_t n = bits.element_count() / (2 * nstate);
+  if (static_cast<int64_t>(tau.element_count() / m->nu) != n) {
+    return ffi::Error::InvalidArgument("c_step: as many torque rows as state rows are needed");
+  }
+  if (substeps < 1 || site < 0 || site >= m->nsite) return ffi::Error::InvalidArgument("c_step: bad substeps or site");
+  Out o{bits_out->typed_data(), time->typed_data(),      qpos->typed_data(),        qvel->typed_data(),
+        site_xpos->typed_data(), site_xmat->typed_data(), cdof->typed_data(),        cdof_dot->typed_data(),
+        cvel->typed_data(),      subtree_com->typed_data(), mass->typed_data(),      bias->typed_data()};
+  std::lock_guard<std::mutex> lock(host->mu);
+  if (static_cast<int64_t>(host->slots.size()) < n) host->slots.resize(n);
+  for (int64_t i = 0; i < n; ++i) {
+    if (!host->slots[i].d) {
+      host->slots[i].d = mj_makeData(m);
+      if (!host->slots[i].d) return ffi::Error::Internal("c_step: mj_makeData failed");
+    }
+  }
+  const double* rows = reinterpret_cast<const double*>(bits.typed_data());
+  const float* taus = tau.typed_data();
+  std::atomic<int64_t> next{0};
+  std::function<void()> work = [&]() {
+    for (int64_t i = next++; i < n; i = next++) {
+      StepOne(m, host->slots[i], nstate, rows + i * nstate, taus + i * m->nu, static_cast<int>(substeps),
+              static_cast<int>(site), o, i);
+    }
+  };
+  PoolOf(static_cast<int>(std::max<int64_t>(1, nthread)))->Run(work);
+  return ffi::Error::Success();
+}
+
+}  // namespace
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(MjxBallcupCStep, StepImpl,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::U32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::U32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Attr<int64_t>("model")
+                                  .Attr<int64_t>("substeps")
+                                  .Attr<int64_t>("site")
+                                  .Attr<int64_t>("nthread"));
+
