@@ -49,12 +49,17 @@ class Pool {
     for (int t = 0; t < n; ++t) threads_.emplace_back([this] { Loop(); });
   }
   int size() const { return static_cast<int>(threads_.size()); }
+  // Runs job on every pool thread and on the calling thread; returns when all are done.
   void Run(const std::function<void()>& job) {
-    std::unique_lock<std::mutex> lock(mu_);
-    job_ = &job;
-    pending_ = size();
-    ++generation_;
+    {
+      std::lock_guard<std::mutex> lock(mu_);
+      job_ = &job;
+      pending_ = size();
+      ++generation_;
+    }
     cv_.notify_all();
+    job();
+    std::unique_lock<std::mutex> lock(mu_);
     done_.wait(lock, [this] { return pending_ == 0; });
     job_ = nullptr;
   }
@@ -225,7 +230,7 @@ ffi::Error StepImpl(ffi::Buffer<ffi::U32> bits, ffi::Buffer<ffi::F32> tau, ffi::
               static_cast<int>(site), o, i);
     }
   };
-  PoolOf(static_cast<int>(std::max<int64_t>(1, nthread)))->Run(work);
+  PoolOf(static_cast<int>(std::max<int64_t>(1, nthread)) - 1)->Run(work);
   return ffi::Error::Success();
 }
 
