@@ -8,7 +8,9 @@ steps of 2 ms):
   python      the plain loop a user would write: the same DMP, coupling and OSC in NumPy on C MuJoCo
               (mjx_ballcup.reference, float64, mj_step1 / mj_step2), one rollout per task on a pool of Python threads
               (``mj_step`` releases the GIL), --python-rollouts of the same starts
-Each row: the best of ``--repeats`` warm runs after a first (compiling) one; threads and devices stated.
+Each row: the best of ``--repeats`` warm runs after a first (compiling) one; the open loop and the c row take turns
+over ``--rounds`` rounds and keep their best (this VM's speed drifts within minutes; the two are compared side by
+side); threads and devices stated; the c row's engine (``mjx_ballcup.physics.c.engine``) in the header.
 
 Writes ``<out>/c_backend.json`` and ``.md``. Example:
   python benchmarks/c_backend.py --out benchmarks/results/c_backend
@@ -28,12 +30,15 @@ def parse(argv=None):
     p.add_argument("--batch-sizes", type=int, nargs="+", default=[64, 256, 1024])
     p.add_argument("--horizon", type=int, default=200, help="control steps of 10 ms")
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--rounds", type=int, default=3, help="rounds in which the open loop and the c row take turns "
+                   "(each keeps its best round; the mjx row runs in the first)")
     p.add_argument("--host-devices", type=int, default=2)
     p.add_argument("--skip-mjx", action="store_true", help="no MJX rows (they take most of the time)")
     p.add_argument("--python-rollouts", type=int, default=32, help="rollouts of the python row (0: none)")
     args = p.parse_args(argv)
-    if min(args.batch_sizes + [args.horizon - 1, args.repeats, args.host_devices, args.python_rollouts + 1]) < 1:
-        p.error("batch sizes, repeats, host-devices must be >= 1 and horizon >= 2")
+    if min(args.batch_sizes + [args.horizon - 1, args.repeats, args.rounds, args.host_devices,
+                               args.python_rollouts + 1]) < 1:
+        p.error("batch sizes, repeats, rounds, host-devices must be >= 1 and horizon >= 2")
     return args
 
 
@@ -75,21 +80,36 @@ def main(argv=None):
         # open loop: C MuJoCo alone from the same starts with the torques the C closed loop applied (held for each
         # control step's substeps): the same trajectories, contacts and solver work, without the control law
         init, ctrl = open_loop_inputs(m, d0, torque, sub)
-        first, best = best_of(lambda init=init, ctrl=ctrl: pool.rollout(m, datas, init, ctrl), args.repeats)
-        rows.append(dict(kind="open_loop", batch=b, threads=threads, devices=0, first_s=first, best_s=best,
-                         env_steps_per_s=steps / best))
+        timed = {}  # kind -> (first s, best s, success): open_loop and c take turns over --rounds, MJX runs once
+        fns = {}
         for backend in ("c",) + (() if args.skip_mjx else ("mjx",)):
             shard = rollout_lib.sharding_for(b) if physics.shardable(backend) else None  # C: one JAX device
             dd = jax.device_put(d0, shard) if shard is not None else d0
             single = experiment.policy_rollout(env, coupled, cfg, backend)
             fn = jax.jit(lambda d, single=single, shard=shard: jax.vmap(lambda t: env_lib.signals(env, t))(
                 rollout_lib.map_batch(lambda x: single(params, x)[0], d, sharding=shard)).success)
+            fns[backend] = (fn, dd, shard)
+
+        def measure(kind):
+            if kind == "open_loop":
+                first, best = best_of(lambda: pool.rollout(m, datas, init, ctrl), args.repeats)
+                return first, best, None
+            fn, dd, _ = fns[kind]
             out = {}
-            first, best = best_of(lambda fn=fn, out=out, dd=dd: out.update(s=jax.block_until_ready(fn(dd))),
-                                  args.repeats)
-            rows.append(dict(kind=backend, batch=b, threads=threads if backend == "c" else 0,
-                             devices=shard.mesh.size if shard is not None else 1, first_s=first, best_s=best,
-                             env_steps_per_s=steps / best, success_rate=float(np.mean(out["s"]))))
+            first, best = best_of(lambda: out.update(s=jax.block_until_ready(fn(dd))), args.repeats)
+            return first, best, float(np.mean(out["s"]))
+
+        for r in range(args.rounds):
+            for kind in ("open_loop", "c") + (("mjx",) if "mjx" in fns and r == 0 else ()):
+                first, best, succ = measure(kind)
+                old = timed.get(kind)
+                timed[kind] = (old[0] if old else first, min(best, old[1]) if old else best, succ)
+        for kind, (first, best, succ) in timed.items():
+            shard = fns[kind][2] if kind in fns else None
+            row = dict(kind=kind, batch=b, threads=threads if kind in ("open_loop", "c") else 0,
+                       devices=0 if kind == "open_loop" else (shard.mesh.size if shard is not None else 1),
+                       first_s=first, best_s=best, env_steps_per_s=steps / best)
+            rows.append(row | ({} if succ is None else dict(success_rate=succ)))
         open_rate = next(r for r in rows if r["batch"] == b and r["kind"] == "open_loop")["env_steps_per_s"]
         for r in rows:
             if r["batch"] == b:
@@ -120,8 +140,9 @@ def main(argv=None):
     with open(os.path.join(args.out, "c_backend.json"), "w") as f:
         json.dump(dict(meta=meta, rows=rows), f, indent=1)
     lines = [f"{meta.get('cpu_model', meta['machine'])}, {meta['cpu_count']} cores, jax {meta['jax']}, mujoco "
-             f"{meta['mujoco']}; horizon {args.horizon} control steps x {sub} physics steps; best of {args.repeats} "
-             f"warm runs", "",
+             f"{meta['mujoco']}; horizon {args.horizon} control steps x {sub} physics steps; the c row's engine: "
+             f"{meta['c_engine']}; best of {args.repeats} warm runs (open loop and c: in each of {args.rounds} "
+             "rounds, taking turns)", "",
              "| rows | B | threads | JAX devices | env-steps/s | vs open loop | first run s (compile) | success |",
              "|---|---|---|---|---|---|---|---|"]
     for r in rows:

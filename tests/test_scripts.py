@@ -64,6 +64,7 @@ def test_gpu_script_parses_and_refuses_the_cpu():
         ("benchmarks/power_iteration.py", ["--out", "x", "--samples", "0"]),
         ("benchmarks/power_iteration.py", ["--out", "x", "--backends", "warp"]),
         ("benchmarks/c_backend.py", ["--out", "x", "--batch-sizes", "0"]),
+        ("benchmarks/c_backend.py", ["--out", "x", "--rounds", "0"]),
         ("benchmarks/c_breakdown.py", ["--out", "x", "--horizon", "1"]),
         ("benchmarks/c_breakdown.py", ["--out", "x", "--rounds", "0"]),
         ("benchmarks/optimisations.py", ["--out", "x", "--batch", "0"]),
@@ -82,6 +83,17 @@ def test_bad_arguments(script, args):
         [sys.executable, os.path.join(ROOT, script)] + args, capture_output=True, text=True, timeout=120
     )
     assert out.returncode == 2 and "error" in out.stderr
+
+
+def test_c_backend_tiny_writes_its_rows(tmp_path):
+    res = subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks/c_backend.py"), "--out", str(tmp_path),
+                          "--batch-sizes", "4", "--horizon", "3", "--repeats", "1", "--rounds", "2", "--skip-mjx",
+                          "--python-rollouts", "2"], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-3000:]
+    out = json.loads((tmp_path / "c_backend.json").read_text())
+    assert [(r["kind"], r["batch"]) for r in out["rows"]] == [("open_loop", 4), ("c", 4), ("python", 2)]
+    assert out["meta"]["c_engine"] == "ffi" and out["rows"][1]["success_rate"] >= 0
+    assert "the c row's engine: ffi" in (tmp_path / "c_backend.md").read_text()
 
 
 def test_c_breakdown_tiny_writes_its_rows(tmp_path):
