@@ -1,6 +1,6 @@
 """Physics backends behind :class:`mjx_ballcup.types.Physics`: ``mjx`` (:mod:`mjx_ballcup.physics.mjx`, the only
 module that touches MJX's private API; float32, runs on any JAX device) and ``c`` (:mod:`mjx_ballcup.physics.c`: C
-MuJoCo in float64 on MuJoCo's batched thread pool, reached from the compiled program by ``jax.pure_callback``).
+MuJoCo in float64, reached from the compiled program by a native XLA FFI handler or ``jax.pure_callback``).
 A backend is chosen in one place, :func:`make`; ``"auto"`` (:data:`DEFAULT`) is C MuJoCo when JAX runs on the CPU and
 MJX on an accelerator (:func:`resolve`)."""
 

@@ -1,7 +1,7 @@
-"""C MuJoCo as the physics backend, reached from inside the compiled rollout through ``jax.pure_callback``.
+"""C MuJoCo as the physics backend, reached from inside the compiled rollout once per control step.
 
 The policy, the task and the operational-space law stay in JAX (float32, batched by ``vmap``); the physics is C
-MuJoCo in float64, stepped by MuJoCo's own batched thread pool (``mujoco.batch.Batch``, native threads, no GIL).
+MuJoCo in float64, stepped on native threads (the engines below).
 One callback per control step takes the batch's states and torques and, per instance, holds the torques for
 ``substeps`` calls of ``mj_step``, then computes the position and velocity stages at the new state (``mj_step1``'s
 stages, ``mjSTAGE_VEL``). A persistent batch continues the next call's first step from those stages, so the
