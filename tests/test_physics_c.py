@@ -118,6 +118,23 @@ def test_the_native_step_equals_the_python_host_bit_for_bit(env):
     np.testing.assert_array_equal(np.asarray(nested[1].bits).reshape(6, -1), np.asarray(la.bits))
 
 
+def test_the_native_step_names_its_model_by_content(env):
+    """A compiled program names its model by a hash of the model's content (the same in every process, so a program
+    from the persistent cache finds this process's copy); a key no model holds is an error naming it."""
+    from mjx_ballcup.physics import c_ffi
+
+    key = c_ffi.register_model(env.mj_model)
+    assert key == c_ffi.model_key(env_lib.load().mj_model)  # another copy of the same model: the same key
+    assert key != c_ffi.model_key(env_lib.load(solver_iterations=3).mj_model)
+    phys = c_physics.make(env.mj_model, env.mjx_model, env.timestep, 0.01, site=env.cup_site, body=env.cup_body,
+                          num_arm_dofs=7, engine_name="ffi")
+    d = jax.jit(phys.init)(env.mjx_data0)
+    call = jax.ffi.ffi_call(c_ffi.TARGET, tuple(jax.ShapeDtypeStruct(x.shape, x.dtype) for x in d))
+    with pytest.raises(Exception, match="no model registered under key 12345"):
+        jax.block_until_ready(call(d.bits, jnp.zeros(7, jnp.float32), model=np.int64(12345), substeps=np.int64(5),
+                                   site=np.int64(env.cup_site), nthread=np.int64(1)))
+
+
 def test_the_c_engine_is_chosen_and_its_failures_named(monkeypatch, tmp_path):
     from mjx_ballcup.physics import c_ffi
 

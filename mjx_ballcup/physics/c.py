@@ -195,6 +195,10 @@ def make(mj_model, mjx_model, timestep: float, control_dt: float, *, site: int, 
     substeps = substeps_for(timestep, control_dt)
     host = host_for(mj_model, site, substeps, threads)
     native = engine(engine_name) == "ffi"
+    if native:
+        from mjx_ballcup.physics import c_ffi
+
+        model_key = c_ffi.register_model(mj_model)  # the program names the model by its content, not its address
     m, n = mj_model, num_arm_dofs
     nq, nv, nstate = m.nq, m.nv, host.nstate
     arm_index = dense_index(m)[:n, :n]
@@ -238,10 +242,8 @@ def make(mj_model, mjx_model, timestep: float, control_dt: float, *, site: int, 
         return effector_kinematics(mjx_model, d, d.site_xpos[site], d.site_xmat, body, n, mass, d.bias[:n])
 
     def native_step(bits, tau):
-        from mjx_ballcup.physics import c_ffi
-
         call = jax.ffi.ffi_call(c_ffi.TARGET, tuple(shapes), vmap_method="broadcast_all")
-        return CData(*call(bits, tau.astype(jnp.float32), model=np.int64(m._address), substeps=np.int64(substeps),
+        return CData(*call(bits, tau.astype(jnp.float32), model=np.int64(model_key), substeps=np.int64(substeps),
                            site=np.int64(site), nthread=np.int64(host.threads)))
 
     def advance(d, dk, tau):

@@ -83,6 +83,30 @@ def library_path() -> str:
     return path
 
 
+def model_key(mj_model) -> int:
+    """A key of the model's content (the first 8 bytes of the SHA-256 of its compiled binary, as a signed int64):
+    what a compiled program names its model by, the same in every process that loads the same model."""
+    import mujoco
+    import numpy as np
+
+    buf = np.zeros(mujoco.mj_sizeModel(mj_model), np.uint8)
+    mujoco.mj_saveModel(mj_model, None, buf)
+    return int(np.frombuffer(hashlib.sha256(buf.tobytes()).digest()[:8], np.int64)[0])
+
+
+def register_model(mj_model) -> int:
+    """Make ``mj_model`` known to the native step under :func:`model_key` and return the key. The caller keeps the
+    model alive and unchanged for the process's lifetime (:func:`mjx_ballcup.physics.c.host_for` holds it); where
+    another live model of the same content holds the key already, that one serves it (the same physics)."""
+    register()
+    key = model_key(mj_model)
+    fn = _REGISTERED[0].MjxBallcupCRegisterModel
+    fn.argtypes, fn.restype = [ctypes.c_int64, ctypes.c_void_p], ctypes.c_int
+    with _LOCK:
+        fn(key, mj_model._address)
+    return key
+
+
 def register() -> None:
     """Build (if needed), load and register the handler with XLA's CPU platform; idempotent."""
     import jax

@@ -26,6 +26,7 @@
 #include <map>
 #include <memory>
 #include <mutex>
+#include <string>
 #include <thread>
 #include <vector>
 
@@ -124,6 +125,21 @@ std::map<const mjModel*, std::unique_ptr<Host>>& Hosts() {
   return *hosts;
 }
 
+// Models by a key of their content (a hash of the compiled model, mjx_ballcup.physics.c_ffi.model_key): a compiled
+// program names its model by that key, never by an address, so a program loaded from JAX's persistent cache in
+// another process finds that process's copy of the same model, or fails with an error naming the key.
+std::mutex models_mu;
+std::map<int64_t, const mjModel*>& Models() {
+  static auto* models = new std::map<int64_t, const mjModel*>();
+  return *models;
+}
+
+const mjModel* ModelFor(int64_t key) {
+  std::lock_guard<std::mutex> lock(models_mu);
+  auto it = Models().find(key);
+  return it == Models().end() ? nullptr : it->second;
+}
+
 Host* HostFor(const mjModel* m) {
   std::lock_guard<std::mutex> lock(hosts_mu);
   auto& hosts = Hosts();
@@ -199,7 +215,8 @@ ffi::Error StepImpl(ffi::Buffer<ffi::U32> bits, ffi::Buffer<ffi::F32> tau, ffi::
                     ffi::ResultBuffer<ffi::F32> subtree_com, ffi::ResultBuffer<ffi::F32> mass,
                     ffi::ResultBuffer<ffi::F32> bias, int64_t model, int64_t substeps, int64_t site,
                     int64_t nthread) {
-  const mjModel* m = reinterpret_cast<const mjModel*>(model);
+  const mjModel* m = ModelFor(model);
+  if (!m) return ffi::Error::InvalidArgument("c_step: no model registered under key " + std::to_string(model));
   Host* host = HostFor(m);
   int nstate = host->nstate;
   if (bits.element_count() % (2 * nstate) != 0 || tau.element_count() % m->nu != 0) {
@@ -252,8 +269,18 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(MjxBallcupCStep, StepImpl,
                                   .Ret<ffi::Buffer<ffi::F32>>()
                                   .Ret<ffi::Buffer<ffi::F32>>()
                                   .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Attr<int64_t>("model")
+                                  .Attr<int64_t>("model")  // the model's key (MjxBallcupCRegisterModel)
                                   .Attr<int64_t>("substeps")
                                   .Attr<int64_t>("site")
                                   .Attr<int64_t>("nthread"));
 
+
+// Registers model m under key (the caller keeps m alive for the process's lifetime). Returns 0, or 1 where the key
+// already names another model.
+extern "C" int MjxBallcupCRegisterModel(int64_t key, const mjModel* m) {
+  std::lock_guard<std::mutex> lock(models_mu);
+  auto it = Models().find(key);
+  if (it != Models().end()) return it->second == m ? 0 : 1;
+  Models().emplace(key, m);
+  return 0;
+}
