@@ -26,9 +26,10 @@ XLA FFI handler stepping the batch on its own threads with no Python in the loop
 the default, takes ``ffi`` where it builds and says so otherwise; ``ffi``; ``python``). The start state's stages
 always come from the Python host (one call per rollout).
 
-Under ``vmap`` the callback sees the whole batch (``vmap_method="broadcast_all"``); sharded over several host
-devices (:func:`mjx_ballcup.rollout.map_batch`) each device calls it with its shard, on a batch of its own from a
-free list, so the JAX work of one device (policy, OSC) overlaps with the physics of the other.
+Under ``vmap`` either engine sees the whole batch (``vmap_method="broadcast_all"``). Sharded over several host
+devices (:func:`mjx_ballcup.rollout.map_batch`; not used, :func:`mjx_ballcup.physics.shardable`) each device calls
+with its shard: the Python engine on a batch of its own from a free list; the native engine one call at a time per
+model (a probe at B = 512 over two devices finished, with the same physics, at half the speed of one device).
 """
 
 from __future__ import annotations
