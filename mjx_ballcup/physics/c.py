@@ -29,7 +29,7 @@ always come from the Python host (one call per rollout).
 Under ``vmap`` either engine sees the whole batch (``vmap_method="broadcast_all"``). Sharded over several host
 devices (:func:`mjx_ballcup.rollout.map_batch`; not used, :func:`mjx_ballcup.physics.shardable`) each device calls
 with its shard: the Python engine on a batch of its own from a free list; the native engine one call at a time per
-model (a probe at B = 512 over two devices finished, with the same physics, at half the speed of one device).
+model (a probe at B = 512 over two devices finished, at half the speed of one device).
 """
 
 from __future__ import annotations
