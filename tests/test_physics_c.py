@@ -118,6 +118,28 @@ def test_the_native_step_equals_the_python_host_bit_for_bit(env):
     np.testing.assert_array_equal(np.asarray(nested[1].bits).reshape(6, -1), np.asarray(la.bits))
 
 
+@pytest.mark.parametrize("engine", ["ffi", "python"])
+def test_a_mujoco_error_in_a_step_is_raised_not_fatal(env, engine, tmp_path):
+    """A MuJoCo error inside a step (here the arena too small for the contacts of a ball dropped into the cup) comes
+    back as an exception naming it, from either engine; the process goes on (MuJoCo's own handler would end it on
+    the native engine's threads)."""
+    xml = (env_lib.resources.files("mjx_ballcup") / "assets" / env_lib.DEFAULT_XML).read_text()
+    assert '<size memory="1M"/>' in xml
+    path = tmp_path / "small_arena.xml"
+    path.write_text(xml.replace('<size memory="1M"/>', '<size memory="6K"/>'))
+    small = env_lib.load(str(path))
+    ro = _c_rollout(small, env_lib.hold_policy(small), rollout_lib.RolloutConfig(horizon=60), engine)
+    d = mujoco.MjData(small.mj_model)
+    mujoco.mj_forward(small.mj_model, d)
+    drop = d.site_xpos[small.cup_site] + np.array([0.0, 0.0, 0.02])
+    d0 = small.mjx_data0.replace(qpos=small.mjx_data0.qpos.at[small.ball_dof:small.ball_dof + 3].set(
+        jnp.asarray(drop, jnp.float32)))
+    with pytest.raises(Exception, match="out of memory"):
+        jax.block_until_ready(jax.jit(ro)(jnp.zeros(3), d0))
+    traj, _ = jax.jit(ro)(jnp.zeros(3), small.mjx_data0)  # the hanging ball needs no contacts: it steps
+    assert np.isfinite(np.asarray(traj.ball_pos)).all()
+
+
 def test_the_native_step_names_its_model_by_content(env):
     """A compiled program names its model by a hash of the model's content (the same in every process, so a program
     from the persistent cache finds this process's copy); a key no model holds is an error naming it."""

@@ -18,6 +18,8 @@
 
 #include <atomic>
 #include <condition_variable>
+#include <exception>
+#include <stdexcept>
 #include <functional>
 #include <cmath>
 #include <cstdint>
@@ -38,7 +40,35 @@
 
 namespace ffi = xla::ffi;
 
+// MuJoCo's thread-local log handler (exported for this use, as mujoco.batch's and mj_loadXML's own): without it a
+// MuJoCo error on one of these threads would print and end the process.
+extern "C" {
+MJAPI mjfLogHandler _mjPRIVATE_setTlsLogHandler(mjfLogHandler handler);
+}
+
 namespace {
+
+struct MujocoError : std::runtime_error {
+  using std::runtime_error::runtime_error;
+};
+
+// On the step's threads: an error becomes a C++ exception (caught per instance, reported as the call's error); any
+// other message goes to the process's handler as before.
+void StepLogHandler(const mjLogMessage* msg) {
+  if (msg->level >= mjLOG_ERROR) {
+    throw MujocoError(std::string(msg->subject) + (msg->body ? std::string("\n") + msg->body : std::string()));
+  }
+  mjfLogHandler mine = _mjPRIVATE_setTlsLogHandler(nullptr);
+  mju_warning("%s", msg->subject);
+  _mjPRIVATE_setTlsLogHandler(mine);
+}
+
+// Installs StepLogHandler on the calling thread for the scope's lifetime.
+struct ScopedLogHandler {
+  mjfLogHandler previous;
+  ScopedLogHandler() : previous(_mjPRIVATE_setTlsLogHandler(StepLogHandler)) {}
+  ~ScopedLogHandler() { _mjPRIVATE_setTlsLogHandler(previous); }
+};
 
 constexpr int kSig = mjSTATE_INTEGRATION;
 
@@ -59,7 +89,10 @@ class Pool {
       ++generation_;
     }
     cv_.notify_all();
-    job();
+    {
+      ScopedLogHandler log;
+      job();
+    }
     std::unique_lock<std::mutex> lock(mu_);
     done_.wait(lock, [this] { return pending_ == 0; });
     job_ = nullptr;
@@ -67,6 +100,7 @@ class Pool {
 
  private:
   void Loop() {
+    ScopedLogHandler log;
     int64_t seen = 0;
     for (;;) {
       const std::function<void()>* job;
@@ -207,6 +241,13 @@ void StepOne(const mjModel* m, Slot& s, int nstate, const double* row, const flo
   for (int k = 0; k < nv; ++k) b[k] = bad ? nan : static_cast<float>(d->qfrc_bias[k] - d->qfrc_passive[k]);
 }
 
+// A slot whose step failed part-way: its mjData (its arena's stack included) is made afresh at the next call.
+void Discard(Slot& s) {
+  if (s.d) mj_deleteData(s.d);
+  s.d = nullptr;
+  s.row.clear();
+}
+
 ffi::Error StepImpl(ffi::Buffer<ffi::U32> bits, ffi::Buffer<ffi::F32> tau, ffi::ResultBuffer<ffi::U32> bits_out,
                     ffi::ResultBuffer<ffi::F32> time, ffi::ResultBuffer<ffi::F32> qpos,
                     ffi::ResultBuffer<ffi::F32> qvel, ffi::ResultBuffer<ffi::F32> site_xpos,
@@ -241,13 +282,26 @@ ffi::Error StepImpl(ffi::Buffer<ffi::U32> bits, ffi::Buffer<ffi::F32> tau, ffi::
   const double* rows = reinterpret_cast<const double*>(bits.typed_data());
   const float* taus = tau.typed_data();
   std::atomic<int64_t> next{0};
+  std::mutex error_mu;
+  std::string error;  // the first failure (a MuJoCo error raised as an exception by the Python bindings' handler)
   std::function<void()> work = [&]() {
     for (int64_t i = next++; i < n; i = next++) {
-      StepOne(m, host->slots[i], nstate, rows + i * nstate, taus + i * m->nu, static_cast<int>(substeps),
-              static_cast<int>(site), o, i);
+      try {
+        StepOne(m, host->slots[i], nstate, rows + i * nstate, taus + i * m->nu, static_cast<int>(substeps),
+                static_cast<int>(site), o, i);
+      } catch (const std::exception& e) {
+        std::lock_guard<std::mutex> lock(error_mu);
+        if (error.empty()) error = "instance " + std::to_string(i) + ": " + e.what();
+        Discard(host->slots[i]);
+      } catch (...) {
+        std::lock_guard<std::mutex> lock(error_mu);
+        if (error.empty()) error = "instance " + std::to_string(i) + ": unknown error";
+        Discard(host->slots[i]);
+      }
     }
   };
   PoolOf(static_cast<int>(std::max<int64_t>(1, nthread)) - 1)->Run(work);
+  if (!error.empty()) return ffi::Error::Internal("c_step: MuJoCo failed on " + error);
   return ffi::Error::Success();
 }
 
