@@ -90,7 +90,7 @@ def main(argv=None):
                 rollout_lib.map_batch(lambda x: single(params, x)[0], d, sharding=shard)).success)
             fns[backend] = (fn, dd, shard)
 
-        def measure(kind):
+        def measure(kind, init=init, ctrl=ctrl, fns=fns):
             if kind == "open_loop":
                 first, best = best_of(lambda: pool.rollout(m, datas, init, ctrl), args.repeats)
                 return first, best, None

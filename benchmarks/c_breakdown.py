@@ -49,8 +49,8 @@ def main(argv=None):
     import numpy as np
     from mujoco import rollout as mj_rollout
 
-    from mjx_ballcup import env as env_lib
     from mjx_ballcup import coupling, experiment
+    from mjx_ballcup import env as env_lib
     from mjx_ballcup import rollout as rollout_lib
     from mjx_ballcup.bench import LEARNED_POLICY, best_of, machine_meta, open_loop_inputs, write_markdown
     from mjx_ballcup.physics import c as c_physics

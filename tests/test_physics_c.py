@@ -1,8 +1,8 @@
 """The C MuJoCo backend (mjx_ballcup.physics.c) inside the compiled rollout: its kinematics against C MuJoCo's own
 functions, its two engines (the native FFI step and the Python host) against each other bit for bit, the engine's
-choice and its failures, an unstable simulation reported as diverged by both; in the long set determinism whatever the batch or the
-devices, the one-device guard, the pipeline resumed bit for bit. (Its closed loop against the NumPy/C reference loop
-and against the MJX backend: tests/test_reference.py.)"""
+choice and its failures, an unstable simulation reported as diverged by both, a MuJoCo error raised by both; in
+the long set determinism whatever the batch or the devices, the one-device guard, the pipeline resumed bit for bit.
+(Its closed loop against the NumPy/C reference loop and against the MJX backend: tests/test_reference.py.)"""
 
 import json
 
@@ -103,8 +103,10 @@ def test_the_native_step_equals_the_python_host_bit_for_bit(env):
     coupled, params, _ = experiment.load_policy("results/robust/policy_learned.npz")
     policy = coupling.make_policy(coupled, env_lib.external_variable)
     cfg = rollout_lib.RolloutConfig()
-    runs = {e: jax.jit(jax.vmap(lambda d, ro=_c_rollout(env, policy, cfg, e): ro(params, d)))
-            for e in ("ffi", "python")}
+    runs = {}
+    for e in ("ffi", "python"):
+        ro = _c_rollout(env, policy, cfg, e)
+        runs[e] = jax.jit(jax.vmap(lambda d, ro=ro: ro(params, d)))
     caught = 0
     for seed in (11, 12):
         d0 = jax.vmap(lambda k: env_lib.reset(k, env, env_lib.noise(4.0)))(jax.random.split(jax.random.key(seed), 6))
