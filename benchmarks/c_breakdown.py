@@ -67,9 +67,7 @@ def main(argv=None):
     engine = c_physics.engine()
     fns = {}
     for row, name in (("closed_loop", engine), ("closed_loop_python", "python")):
-        phys = c_physics.make(m, env.mjx_model, env.timestep, cfg.control_dt, site=env.cup_site, body=env.cup_body,
-                              num_arm_dofs=env.num_arm_dofs, threads=threads, engine_name=name)
-        ro = rollout_lib.make_rollout(phys, env_lib.make_task(env), policy, cfg)
+        ro = env_lib.make_rollout(env, policy, cfg, backend="c", c_engine=name)
         fns[row] = jax.jit(lambda d, ro=ro: rollout_lib.map_batch(lambda x: ro(params, x)[0].torque, d))
     torque = np.asarray(fns["closed_loop"](d0))
     if not np.array_equal(torque, np.asarray(fns["closed_loop_python"](d0))):

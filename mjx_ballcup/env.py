@@ -373,12 +373,12 @@ def circle_policy(env: BallCup, radius: float = 0.05, period: float = 1.0):
 
 
 def make_rollout(env: BallCup, policy, config=None, *, backend: str | None = None, record_qpos: bool = False,
-                 reuse_kinematics: bool = True):
+                 reuse_kinematics: bool = True, c_engine: str | None = None):
     """The closed-loop rollout of ``policy`` on this task with the chosen physics backend (one instance; None: the
-    default, :data:`mjx_ballcup.physics.DEFAULT`)."""
+    default, :data:`mjx_ballcup.physics.DEFAULT`; ``c_engine``: the C backend's engine)."""
     from mjx_ballcup import physics, rollout
 
     backend = physics.DEFAULT if backend is None else backend
     config = rollout.RolloutConfig() if config is None else config
-    phys = physics.make(backend, env, config.control_dt, reuse_kinematics=reuse_kinematics)
+    phys = physics.make(backend, env, config.control_dt, reuse_kinematics=reuse_kinematics, c_engine=c_engine)
     return rollout.make_rollout(phys, make_task(env, record_qpos=record_qpos), policy, config)

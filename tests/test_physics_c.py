@@ -71,9 +71,7 @@ def test_c_physics_is_exact_per_instance_whatever_the_batch_and_the_devices(env)
 
 
 def _c_rollout(env, policy, cfg, engine):
-    phys = c_physics.make(env.mj_model, env.mjx_model, env.timestep, cfg.control_dt, site=env.cup_site,
-                          body=env.cup_body, num_arm_dofs=7, engine_name=engine)
-    return rollout_lib.make_rollout(phys, env_lib.make_task(env), policy, cfg)
+    return env_lib.make_rollout(env, policy, cfg, backend="c", c_engine=engine)
 
 
 @pytest.mark.parametrize("engine", ["ffi", "python"])

@@ -36,8 +36,9 @@ def shardable(name: str) -> bool:
     return resolve(name) != "c"
 
 
-def make(name: str, env, control_dt: float, *, reuse_kinematics: bool = True):
-    """The physics backend ``name`` for a task ``env`` (:class:`mjx_ballcup.env.BallCup`) at ``control_dt``."""
+def make(name: str, env, control_dt: float, *, reuse_kinematics: bool = True, c_engine: str | None = None):
+    """The physics backend ``name`` for a task ``env`` (:class:`mjx_ballcup.env.BallCup`) at ``control_dt``
+    (``c_engine``: the C backend's engine, :func:`mjx_ballcup.physics.c.engine`)."""
     name = resolve(name)
     if name == "mjx":
         from mjx_ballcup.physics import mjx as mjx_physics
@@ -48,5 +49,5 @@ def make(name: str, env, control_dt: float, *, reuse_kinematics: bool = True):
         from mjx_ballcup.physics import c as c_physics
 
         return c_physics.make(env.mj_model, env.mjx_model, env.timestep, control_dt, site=env.cup_site,
-                              body=env.cup_body, num_arm_dofs=env.num_arm_dofs)
+                              body=env.cup_body, num_arm_dofs=env.num_arm_dofs, engine_name=c_engine)
     raise AssertionError(name)
