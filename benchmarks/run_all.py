@@ -54,6 +54,8 @@ QUICK = {
         "1",
         "--variants",
         "baseline",
+        "--task-starts",
+        "4",
     ],
     "osc_law.py": ["--batch", "2", "--horizon", "10", "--repeats", "1", "--skip-mjx"],
 }

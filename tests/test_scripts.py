@@ -68,6 +68,8 @@ def test_gpu_script_parses_and_refuses_the_cpu():
         ("benchmarks/c_breakdown.py", ["--out", "x", "--horizon", "1"]),
         ("benchmarks/c_breakdown.py", ["--out", "x", "--rounds", "0"]),
         ("benchmarks/optimisations.py", ["--out", "x", "--batch", "0"]),
+        ("benchmarks/optimisations.py", ["--out", "x", "--task-starts", "-1"]),
+        ("benchmarks/optimisations.py", ["--out", "x", "--policy", "no_such_policy.npz"]),
         ("experiments/make_demonstration.py", ["--iterations", "0"]),
         ("experiments/robust.py", ["--stages", "nope"]),
         ("experiments/robust.py", ["--seeds", "0"]),
@@ -227,6 +229,55 @@ def test_strategy_update_benchmark_times_every_method(tmp_path):
     assert "share of one learning iteration" in table and table.count("\n| ") == 9  # header + 8 methods
 
 
+def test_optimisations_model_variants_change_what_they_say_and_nothing_else():
+    """benchmarks/optimisations.py's MJCF variants: each loads as the task and differs from the shipped model in its
+    one change (the capsule walls' inner side at the boxes' inner radius); a model without the text it changes is
+    refused by name."""
+    import mujoco
+    import numpy as np
+
+    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    import optimisations
+
+    from mjx_ballcup import env as env_lib
+
+    base = env_lib.load()
+    m0 = base.mj_model
+    cup = [g for g in range(m0.ngeom) if m0.geom_contype[g] or m0.geom_conaffinity[g]]
+    walls = [g for g in range(m0.ngeom) if m0.geom(g).name.startswith("cup_wall")]
+    got = {name: optimisations.variant_env(env_lib, name) for name in optimisations.MODEL_VARIANTS}
+    assert set(got) == {"constraint_off", "condim1", "arm_limits_off", "capsule_walls", "tolerance_1e-3",
+                        "timestep_5ms", "condim1_limits_off_tol"}
+    for name, e in got.items():
+        if name == "condim1_limits_off_tol":
+            continue
+        m = e.mj_model
+        assert m.ngeom == m0.ngeom and m.nv == m0.nv and m.ntendon == m0.ntendon and m.tendon_limited[0], name
+        same = dict(flags=m.opt.disableflags == m0.opt.disableflags, tolerance=m.opt.tolerance == m0.opt.tolerance,
+                    timestep=m.opt.timestep == m0.opt.timestep,
+                    condim=np.array_equal(m.geom_condim[cup], m0.geom_condim[cup]),
+                    limits=np.array_equal(m.jnt_limited, m0.jnt_limited),
+                    walls=np.array_equal(m.geom_type[walls], m0.geom_type[walls]))
+        changed = {"constraint_off": "flags", "condim1": "condim", "arm_limits_off": "limits",
+                   "capsule_walls": "walls", "tolerance_1e-3": "tolerance", "timestep_5ms": "timestep"}[name]
+        assert [k for k, v in same.items() if not v] == [changed], name
+    m = got["constraint_off"].mj_model
+    assert m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CONSTRAINT
+    assert set(got["condim1"].mj_model.geom_condim[cup]) == {1}
+    assert not got["arm_limits_off"].mj_model.jnt_limited[:7].any() and m0.jnt_limited[:7].all()
+    caps = got["capsule_walls"]
+    assert set(caps.mj_model.geom_type[walls].tolist()) == {int(mujoco.mjtGeom.mjGEOM_CAPSULE)}
+    assert abs(caps.geometry.cup_inner_radius - base.geometry.cup_inner_radius) < 1e-5
+    top = caps.mj_model.geom_pos[walls, 2] + caps.mj_model.geom_size[walls, 1] + caps.mj_model.geom_size[walls, 0]
+    np.testing.assert_allclose(top, m0.geom_pos[walls, 2] + m0.geom_size[walls, 2], atol=1e-4)  # the rim's height
+    assert got["timestep_5ms"].timestep == 0.005 and got["tolerance_1e-3"].mj_model.opt.tolerance == 1e-3
+    both = got["condim1_limits_off_tol"].mj_model
+    assert set(both.geom_condim[cup]) == {1} and not both.jnt_limited[:7].any() and both.opt.tolerance == 1e-3
+    with pytest.raises(ValueError, match="timestep"):
+        optimisations.variant_xml("timestep_5ms", "<mujoco/>")
+    assert optimisations.variant_xml("baseline", "<mujoco/>") == "<mujoco/>"
+
+
 @pytest.mark.slow  # compiles every benchmark's programs (about 3.5 min on a 2-core AMD EPYC): the long set
 def test_benchmarks_run_all_quick(tmp_path):
     res = subprocess.run(
@@ -245,8 +296,9 @@ def test_benchmarks_run_all_quick(tmp_path):
     pw = json.loads((tmp_path / "power_iteration.json").read_text())["rows"]
     assert pw[0]["batch"] == 4 and pw[0]["seconds_median"] > 0
     op = json.loads((tmp_path / "optimisations.json").read_text())["rows"]
-    assert [r["variant"] for r in op] == ["baseline"] and not op[0].get("failed")
-    assert op[0]["env_steps_per_s"] > 0 and op[0]["max_ball_diff_to_converged_c_m"] >= 0
+    assert [r["variant"] for r in op] == ["c_converged", "baseline"] and not any(r.get("failed") for r in op)
+    assert op[1]["env_steps_per_s"] > 0 and op[1]["max_ball_diff_to_converged_c_m"] >= 0
+    assert len(op[1]["task_success"]) == 4 and 0 <= op[1]["task_agreement"] <= 1
     for f in (
         "rollouts_per_second.md",
         "rollouts_per_second.png",
