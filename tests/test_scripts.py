@@ -278,6 +278,39 @@ def test_optimisations_model_variants_change_what_they_say_and_nothing_else():
     assert optimisations.variant_xml("baseline", "<mujoco/>") == "<mujoco/>"
 
 
+def test_optimisations_table_ratios_against_the_nearest_baseline_and_agreement_start_by_start(tmp_path):
+    """benchmarks/optimisations.py's table from saved rows (--table-only, nothing run): each row's speed against the
+    baseline row nearest in run order, its task-level agreement the share of starts with the reference's outcome; an
+    --append with other task-level settings is refused."""
+    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    import optimisations
+
+    def timed(name, rps):
+        return dict(variant=name, batch=2, horizon=10, compile_s=1.0, env_steps_per_s=rps * 50, rollouts_per_s=rps)
+
+    ref = dict(variant="c_converged", solver=[100, 50], tolerance=1e-10, task_success=[1, 0, 1, 0])
+    rows = [ref, timed("baseline", 10.0) | dict(task_success=[1, 0, 1, 1]), timed("condim1", 30.0),
+            timed("newton_2_4", 40.0) | dict(task_success=[0, 1, 0, 1]), timed("baseline", 20.0)]
+    for r in rows:
+        optimisations.add_agreement(r, ref)
+    assert rows[1]["task_agreement"] == 0.75 and rows[3]["task_agreement"] == 0.0 and "task_agreement" not in ref
+    assert rows[1]["task_success_rate"] == 0.75 and ref["task_success_rate"] == 0.5
+    out = tmp_path / "opt"
+    out.mkdir()
+    task = dict(policy="p.npz", starts=4, noise_scale=2.0, seed=1, horizon=200, reference="c_converged")
+    (out / "optimisations.json").write_text(json.dumps(dict(task=task, rows=rows)))
+    assert optimisations.main(["--out", str(out), "--table-only"]) == 0
+    lines = {ln.split("|")[1].strip(): ln.split("|") for ln in (out / "optimisations.md").read_text().splitlines()[2:]}
+    assert lines["condim1"][7].strip() == "3.00"  # nearest baseline: the first (10 rollouts/s), one row away
+    assert lines["newton_2_4"][7].strip() == "2.00"  # nearest: the last (20), one row away
+    assert lines["newton_2_4"][-2].strip() == "0.0 %"
+    assert "success at 2x, 4 starts" in (out / "optimisations.md").read_text()
+    res = subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks/optimisations.py"), "--out", str(out),
+                          "--append", "--variants", "baseline", "--task-starts", "8"], capture_output=True, text=True,
+                         timeout=120)
+    assert res.returncode == 2 and "task-level settings" in res.stderr
+
+
 @pytest.mark.slow  # compiles every benchmark's programs (about 3.5 min on a 2-core AMD EPYC): the long set
 def test_benchmarks_run_all_quick(tmp_path):
     res = subprocess.run(
