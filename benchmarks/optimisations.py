@@ -309,11 +309,11 @@ def variant_env(env_lib, name):
     """The task on the shipped MJCF with variant ``name``'s change (a file beside none: the MJCF includes nothing)."""
     with open(env_lib.load().xml_path) as f:
         xml = variant_xml(name, f.read())
-    folder = tempfile.mkdtemp(prefix=f"ballcup_{name}_")
-    path = os.path.join(folder, "ballcup.xml")
-    with open(path, "w") as f:
-        f.write(xml)
-    return env_lib.BallCup(path)
+    with tempfile.TemporaryDirectory(prefix=f"ballcup_{name}_") as folder:  # read once, at load
+        path = os.path.join(folder, "ballcup.xml")
+        with open(path, "w") as f:
+            f.write(xml)
+        return env_lib.BallCup(path)
 
 
 def task_success(env, backend, args) -> dict:
