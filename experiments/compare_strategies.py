@@ -399,7 +399,7 @@ def main(argv=None):
         if not values:
             return
         _, hp, _ = methods_b[method]
-        for value, res in zip(values, sweep("tune", method, values, args.tune_seeds)):
+        for value, res in zip(values, sweep("tune", method, values, args.tune_seeds), strict=True):
             t = table(success(res.all_params, args.dev_levels, args.dev_num, VALIDATION_SEED))
             score = float(np.median([np.mean([t[lvl]["per_seed"][i] for lvl in args.dev_levels])
                                      for i in range(args.tune_seeds)]))
@@ -491,7 +491,7 @@ def main(argv=None):
         values = [v for v in values if f"{method}/{v:g}" not in a_res["tune"]]
         if not values:
             return
-        for value, res in zip(values, sweep("a_tune", method, values, args.tune_seeds)):
+        for value, res in zip(values, sweep("a_tune", method, values, args.tune_seeds), strict=True):
             rec = a_record(res, args.tune_seeds)
             rec |= dict(method=method, hp=METHODS_A[method][1], value=value, extension=extension,
                         score=a_score(rec["consistent"], rec["final_log_return"], args.a_iterations),
@@ -553,6 +553,22 @@ def permutation_p(a, b, draws: int = 20_000, seed: int = 0) -> float:
     perm = pooled[idx]
     diff = np.abs(perm[:, :a.size].mean(1) - perm[:, a.size:].mean(1))
     return float((np.sum(diff >= obs - 1e-12) + 1) / (draws + 1))
+
+
+def holm(pvals) -> list:
+    """Holm's step-down adjustment of a family of p-values (Holm 1979), in their given order: the k-th smallest
+    times (m - k + 1), made non-decreasing along the sorted order and clipped at 1. An adjusted p < 0.05 keeps the
+    chance of any false separation in the family below 5 %."""
+    p = np.asarray(pvals, float)
+    order = np.argsort(p, kind="stable")
+    adj = np.minimum(1.0, np.maximum.accumulate(p[order] * (p.size - np.arange(p.size))))
+    out = np.empty_like(p)
+    out[order] = adj
+    return out.tolist()
+
+
+def fmt_p(p: float) -> str:
+    return f"{p:.3f}" if p >= 0.001 else "< 0.001"
 
 
 def report(out, args, tune, test, train_noise: float):
@@ -623,22 +639,24 @@ def report(out, args, tune, test, train_noise: float):
                          + f" | {per_seed:.0f} |")
         top = [lvl for lvl in levels[-2:] if all(lvl in by_level(test[m]["table"]) for m in methods)]
         if "power" in methods and top and len(methods) > 1:
-            lines += ["", "Each method against PoWER on its per-seed rates: the difference of the medians (points) and "
+            others = [m for m in methods if m != "power"]
+            lines += ["", "Each method against PoWER on its per-seed rates: the difference of the medians (points), "
                       "a two-sided permutation test of the difference of the means (the seeds of the two methods "
-                      "pooled and relabelled, 20,000 draws; p < 0.05 says the seeds separate the two)", "",
-                      "| method | " + " | ".join(f"{lvl:g}x: median diff, p" for lvl in top) + " |",
+                      "pooled and relabelled, 20,000 draws; p < 0.05 says the seeds separate the two, that "
+                      f"comparison alone) and Holm's adjustment over all {len(others) * len(top)} comparisons of "
+                      "this table (Holm p < 0.05: separated with the family's error below 5 %)", "",
+                      "| method | " + " | ".join(f"{lvl:g}x: median diff, p, Holm p" for lvl in top) + " |",
                       "|---|" + "---|" * len(top)]
-            for m in methods:
-                if m == "power":
-                    continue
-                cells = []
+            diff, pv = {}, {}
+            for m in others:
                 for lvl in top:
                     a = by_level(test[m]["table"])[lvl]["per_seed"]
                     b = by_level(test["power"]["table"])[lvl]["per_seed"]
-                    pv = permutation_p(a, b)
-                    cells.append(f"{100 * (np.median(a) - np.median(b)):+.1f}, "
-                                 + (f"{pv:.3f}" if pv >= 0.001 else "< 0.001"))
-                lines.append(f"| {m} | " + " | ".join(cells) + " |")
+                    diff[m, lvl], pv[m, lvl] = 100 * (np.median(a) - np.median(b)), permutation_p(a, b)
+            adj = dict(zip(pv, holm(list(pv.values())), strict=True))
+            for m in others:
+                lines.append(f"| {m} | " + " | ".join(
+                    f"{diff[m, lvl]:+.1f}, {fmt_p(pv[m, lvl])}, {fmt_p(adj[m, lvl])}" for lvl in top) + " |")
     if tune:
         lines += ["", "Validation (tune.json): median over seeds of the mean success at "
                   + ", ".join(f"{lvl:g}x" for lvl in args.dev_levels), "",
@@ -710,23 +728,25 @@ def report_a(out, a_res):
              "(100, ...). Consistent: the mean policy's nominal rollout succeeds at that iteration and every later one "
              "within the budget; a seed that never gets there counts as beyond the budget. Median (min, max) over "
              "seeds; against PoWER: the permutation test of the phase (b) table on the trials to consistent success "
-             "(a seed never consistent counted as one iteration beyond the budget).", "",
+             "(a seed never consistent counted as one iteration beyond the budget), and Holm's adjustment of those p "
+             "over the table's comparisons.", "",
              "| method | chosen | trials to consistent success | seeds consistent | trials to the first success | "
-             "against PoWER: p | learning s per seed |", "|---|---|---|---|---|---|---|"]
+             "against PoWER: p, Holm p | learning s per seed |", "|---|---|---|---|---|---|---|"]
 
     def trials_or_beyond(r):  # per seed; one never consistent counts as one iteration beyond the budget
         return [budget + per_it if c is None else c * per_it for c in r["consistent"]]
+    against = [m for m in methods if m != "power"] if "power" in a_res["test"] else []
+    pv = {m: permutation_p(trials_or_beyond(a_res["test"][m]), trials_or_beyond(a_res["test"]["power"]))
+          for m in against}
+    adj = dict(zip(pv, holm(list(pv.values())), strict=True))
     for m in methods:
         r = a_res["test"][m]
         tried = [v["value"] for v in a_res["tune"].values() if v["method"] == m]
         edge = " (edge of the values tried)" if tried and r["value"] in (min(tried), max(tried)) else ""
         ok = sum(c is not None for c in r["consistent"])
-        pv = "-"
-        if m != "power" and "power" in a_res["test"]:
-            p = permutation_p(trials_or_beyond(r), trials_or_beyond(a_res["test"]["power"]))
-            pv = f"{p:.3f}" if p >= 0.001 else "< 0.001"
         lines.append(f"| {m} | {r['hp']} {r['value']:g}{edge} | {trials_summary(r['consistent'], per_it, budget)} "
-                     f"| {ok} of {len(r['consistent'])} | {trials_summary(r['first'], per_it, budget)} | {pv} | "
+                     f"| {ok} of {len(r['consistent'])} | {trials_summary(r['first'], per_it, budget)} | "
+                     + (f"{fmt_p(pv[m])}, {fmt_p(adj[m])}" if m in pv else "-") + " | "
                      f"{np.sum(r['wall_s']) / r['seeds']:.1f} |")
     pp = experiment.read_json(os.path.join(os.path.dirname(os.path.abspath(out)), "paper_protocol", "a.json"), {})
     if pp and sz["demo"] in pp:

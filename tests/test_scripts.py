@@ -500,6 +500,66 @@ def test_compare_strategies_permutation_test_against_an_exact_enumeration():
     assert f([1.0] * 10, [0.0] * 10) < 0.001
 
 
+def test_compare_strategies_holm_adjustment_on_hand_made_numbers():
+    holm = _script_module("experiments/compare_strategies.py").holm
+    # sorted 0.005, 0.01, 0.03, 0.04 times 4, 3, 2, 1: 0.02, 0.03, 0.06, 0.04 -> non-decreasing 0.02, 0.03, 0.06, 0.06
+    assert holm([0.01, 0.04, 0.03, 0.005]) == pytest.approx([0.03, 0.06, 0.06, 0.02])
+    assert holm([0.5, 0.6]) == pytest.approx([1.0, 1.0])  # clipped at 1
+    assert holm([0.02, 0.02]) == pytest.approx([0.04, 0.04])  # ties: the same adjusted value
+    assert holm([0.003]) == pytest.approx([0.003])  # a family of one is not adjusted
+
+
+def test_compare_strategies_report_tables_its_numbers_from_saved_results(tmp_path):
+    """comparison.md from hand-made tune.json / test.json / a.json entries: each cell is the saved median (min, max),
+    each p the permutation test of the saved per-seed rates, each Holm p the adjustment over the table's family."""
+    import re
+
+    import numpy as np
+
+    mod = _script_module("experiments/compare_strategies.py")
+    args = mod.parse(["--out", str(tmp_path), "--dev-levels", "4", "5"])
+
+    def entry(hp, value, rates):  # rates: {level: per-seed rates}
+        table = {f"{lvl:.1f}": dict(median=float(np.median(r)), min=min(r), max=max(r), per_seed=r)
+                 for lvl, r in rates.items()}
+        return dict(hp=hp, value=value, trials=4800, seeds=len(rates[4]), wall_s=[30.0] * 2, seed=20261217,
+                    num=1000, table=table)
+    power = {4: [0.97, 0.95, 0.99, 0.85], 5: [0.93, 0.90, 0.95, 0.77]}
+    snes = {4: [0.99, 0.98, 0.99, 0.97], 5: [0.95, 0.94, 0.98, 0.92]}
+    cem = {4: [0.92, 0.93, 0.90, 0.84], 5: [0.83, 0.85, 0.80, 0.75]}
+    test = dict(tuned_pd=entry("-", 0, {4: [0.91], 5: [0.791]}) | dict(rows=[
+        dict(noise_scale=4.0, ci95=[0.891, 0.926]), dict(noise_scale=5.0, ci95=[0.765, 0.815])]),
+        power=entry("sigma_scale", 1.0, power), snes=entry("sigma_scale", 1.0, snes),
+        cem=entry("sigma_scale", 1.0, cem))
+    tune = {"power/1": dict(method="power", hp="sigma_scale", value=1.0, score=0.958),
+            "power/2": dict(method="power", hp="sigma_scale", value=2.0, score=0.92, extension=True)}
+    mod.report(str(tmp_path), args, tune, test, 4.0)
+    text = (tmp_path / "comparison.md").read_text()
+    assert "| tuned PD (start) [95 % Wilson] | - | 91.0 [89.1, 92.6] | 79.1 [76.5, 81.5] | - |" in text
+    assert "| power | sigma_scale 1 (edge of the values tried) | 96.0 (85.0, 99.0) | 91.5 (77.0, 95.0) | 15 |" in text
+    assert "| power | sigma_scale | 2 (beyond the grid) | 92.0 |" in text
+    ps = {(m, lvl): mod.permutation_p(r[lvl], power[lvl]) for m, r in (("snes", snes), ("cem", cem)) for lvl in (4, 5)}
+    adj = dict(zip(ps, mod.holm(list(ps.values())), strict=True))
+    assert "Holm's adjustment over all 4 comparisons" in text
+    for m, r in (("snes", snes), ("cem", cem)):
+        row = re.search(rf"^\| {m} \| [+-].*$", text, re.M).group(0)
+        want = " | ".join(f"{100 * (np.median(r[lvl]) - np.median(power[lvl])):+.1f}, {mod.fmt_p(ps[m, lvl])}, "
+                          f"{mod.fmt_p(adj[m, lvl])}" for lvl in (4, 5))
+        assert row == f"| {m} | {want} |", (row, want)
+    assert (tmp_path / "learning_curves.png").exists()
+    # phase (a): trials to consistent success, p against PoWER and Holm's adjustment over the table's methods
+    a_res = dict(sizes=dict(demo="far", samples=8, iterations=30), tune={}, test={
+        "power": dict(hp="sigma_scale", value=4.0, consistent=[4, 3, 7, 4], first=[4, 3, 7, 4], seeds=4,
+                      wall_s=[8.0]),
+        "cmaes": dict(hp="sigma_scale", value=2.0, consistent=[9, 10, 22, None], first=[7, 8, 9, 10], seeds=4,
+                      wall_s=[8.0])})
+    mod.report_a(str(tmp_path), a_res)
+    text = (tmp_path / "comparison.md").read_text()
+    p = mod.permutation_p([72, 80, 176, 248], [32, 24, 56, 32])  # a seed never consistent: the budget + 8
+    cells = f"| 128 (72, > 240) | 3 of 4 | 68 (56, 80) | {mod.fmt_p(p)}, {mod.fmt_p(p)} | 2.0 |"
+    assert f"| cmaes | sigma_scale 2 {cells}" in text  # one comparison: Holm leaves it as it is
+
+
 def test_compare_strategies_few_rollouts_protocol_sizes_tables_and_one_protocol_per_folder(tmp_path, monkeypatch):
     from mjx_ballcup import config as config_lib
     from mjx_ballcup.strategies import power
