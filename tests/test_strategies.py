@@ -1,6 +1,7 @@
-"""Every strategy against an independent reference on hand-made numbers (CMA-ES against Hansen's ``purecma``, step
-after step on the same samples; the others against their formulas written out in NumPy) and on two toy problems,
-a quadratic and a shifted Rosenbrock, with a stated tolerance after a stated number of iterations."""
+"""Every strategy against an independent reference on hand-made numbers (CMA-ES against Hansen's ``purecma`` and
+SNES against evosax's, step after step on the same samples; the others against their formulas written out in
+NumPy) and on two toy problems, a quadratic and a shifted Rosenbrock, with a stated tolerance after a stated number
+of iterations."""
 
 import math
 
@@ -82,6 +83,46 @@ def test_snes_on_hand_made_numbers():
     np.testing.assert_allclose(np.asarray(st.mean(new)), THETA0 + S0 * (u @ Z), rtol=1e-5)
     default = snes.make(snes.Config(sigma=(S0,)), 2, 4).default_params()
     assert float(default.lr_std) == pytest.approx((3 + math.log(2)) / (5 * math.sqrt(2)))
+
+
+def test_snes_equals_evosax_step_after_step():
+    """n = 5 searched parameters (a sixth frozen), 8 samples, 20 iterations on a rotated ellipsoid: ours ask/tell, and
+    evosax's SNES (0.3, a dev dependency: its log-rank weights, lr_std (3 + log n) / (5 sqrt n), mean step 1) told
+    the same samples (in the normalised coordinates) and the loss as its fitness (it minimises)."""
+    from evosax.algorithms import SNES  # evosax, a dev dependency (pyproject.toml)
+
+    n, lam, s0 = 5, 8, 0.5
+    theta0 = np.array([0.3, -0.2, 0.1, 0.0, 0.4, 7.0], np.float32)
+    group = np.array([0, 0, 0, 0, 0, 1])
+    st = snes.make(snes.Config(sigma=(s0, 0.0)), 6, lam, group=group)
+    params = st.default_params()
+    state = st.init(jax.random.key(0), jnp.asarray(theta0), params)
+    es = SNES(population_size=lam, solution=jnp.zeros(n))
+    ref_params = es.default_params
+    ref = es.init(jax.random.key(0), jnp.zeros(n), ref_params)
+    assert float(ref_params.lr_std_init) == pytest.approx(float(params.lr_std))
+    rot = np.linalg.qr(np.random.default_rng(1).normal(size=(n, n)))[0]
+    scales = 10.0 ** np.linspace(0, 1, n)
+
+    def loss(theta):  # optimum at theta0's searched part + 1
+        return np.sum((scales * ((theta[:, :n] - theta0[:n] - 1.0) @ rot.T)) ** 2, axis=1)
+
+    ask, tell, ref_tell = jax.jit(st.ask), jax.jit(st.tell), jax.jit(es.tell)
+    key = jax.random.key(3)
+    first = None
+    for it in range(20):
+        key, k = jax.random.split(key)
+        samples, state = ask(k, state, params)
+        theta = np.asarray(samples)
+        np.testing.assert_array_equal(theta[:, n], theta0[n])  # the frozen one stays
+        f = loss(theta).astype(np.float32)
+        first = f.mean() if first is None else first
+        state, _ = tell(state, samples, _ev(-f), params)
+        ref, _ = ref_tell(k, jnp.asarray((theta[:, :n] - theta0[:n]) / s0), jnp.asarray(f), ref, ref_params)
+        np.testing.assert_allclose(np.asarray(state.mean), np.asarray(ref.mean), rtol=1e-4, atol=1e-5,
+                                   err_msg=f"mean, iteration {it}")
+        np.testing.assert_allclose(np.asarray(state.std), np.asarray(ref.std), rtol=1e-4, err_msg=f"std, {it}")
+    assert loss(np.asarray(st.mean(state))[None])[0] < 0.05 * first  # and it does descend
 
 
 def test_pibb_on_hand_made_numbers():
