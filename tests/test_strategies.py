@@ -20,30 +20,41 @@ def _ev(f):
     return Evaluation(log_ret=f, log_rewards=jnp.zeros((f.shape[0], 1, 1)))
 
 
+# the step-after-step checks against a reference implementation: n = 5 searched parameters and a sixth frozen, the
+# searched ones started at THETA0_REF[:5] with std S0_REF, on a rotated ellipsoid with its optimum at THETA0_REF[:5] + 1
+N_REF, S0_REF = 5, 0.5
+THETA0_REF = np.array([0.3, -0.2, 0.1, 0.0, 0.4, 7.0], np.float32)
+
+
+def _reference_setup(module, lam, decades, rot_seed):
+    """(strategy, params, state, loss): ``module``'s strategy with the sixth parameter frozen, and the ellipsoid loss
+    (axes scaled 1 .. 10**decades, rotated by a random orthogonal matrix) of a batch of parameter vectors."""
+    st = module.make(module.Config(sigma=(S0_REF, 0.0)), 6, lam, group=np.array([0, 0, 0, 0, 0, 1]))
+    params = st.default_params()
+    state = st.init(jax.random.key(0), jnp.asarray(THETA0_REF), params)
+    rot = np.linalg.qr(np.random.default_rng(rot_seed).normal(size=(N_REF, N_REF)))[0]
+    scales = 10.0 ** np.linspace(0, decades, N_REF)
+
+    def loss(theta):
+        return np.sum((scales * ((theta[:, :N_REF] - THETA0_REF[:N_REF] - 1.0) @ rot.T)) ** 2, axis=1)
+    return st, params, state, loss
+
+
 def test_cmaes_equals_purecma_step_after_step():
     """n = 5 searched parameters (a sixth frozen), lambda = 8, 12 iterations on a rotated ellipsoid: ask/tell of ours,
     the same samples and fitness values told to purecma (eigen decomposition every iteration)."""
     from cma.more_algorithms import purecma as pcma  # pycma, a dev dependency (pyproject.toml)
-    n, lam, s0 = 5, 8, 0.5
-    theta0 = np.array([0.3, -0.2, 0.1, 0.0, 0.4, 7.0], np.float32)
-    group = np.array([0, 0, 0, 0, 0, 1])
-    st = cmaes.make(cmaes.Config(sigma=(s0, 0.0)), 6, lam, group=group)
-    params = st.default_params()
-    state = st.init(jax.random.key(0), jnp.asarray(theta0), params)
+    n, lam, s0, theta0 = N_REF, 8, S0_REF, THETA0_REF
+    st, params, state, loss = _reference_setup(cmaes, lam, decades=1.5, rot_seed=0)
     ref = pcma.CMAES(n * [0.0], 1.0, popsize=lam)
     ref.params.lazy_gap_evals = 0
-    rot = np.linalg.qr(np.random.default_rng(0).normal(size=(n, n)))[0]
-    scales = 10.0 ** np.linspace(0, 1.5, n)
-
-    def loss(theta):  # rotated ellipsoid, optimum at theta0's searched part + 1
-        return np.sum((scales * (rot @ (theta[:n] - theta0[:n] - 1.0))) ** 2)
 
     ask, tell = jax.jit(st.ask), jax.jit(st.tell)
     for it in range(12):
         samples, state = ask(jax.random.key(it + 1), state, params)
         xs = np.asarray(samples, np.float64)
         assert np.all(xs[:, 5] == 7.0)  # frozen
-        f = np.array([loss(x) for x in xs])
+        f = loss(xs)
         state, m = tell(state, samples, _ev(-f), params)
         ref.ask()  # its eigen decomposition of the current C (the samples it draws are not used)
         ref.tell([list((x[:n] - theta0[:n]) / s0) for x in xs], list(f))
@@ -90,22 +101,12 @@ def test_snes_equals_evosax_step_after_step():
     evosax's SNES (0.3, a dev dependency: its log-rank weights, lr_std (3 + log n) / (5 sqrt n), mean step 1) told
     the same samples (in the normalised coordinates) and the loss as its fitness (it minimises)."""
     from evosax.algorithms import SNES  # evosax, a dev dependency (pyproject.toml)
-
-    n, lam, s0 = 5, 8, 0.5
-    theta0 = np.array([0.3, -0.2, 0.1, 0.0, 0.4, 7.0], np.float32)
-    group = np.array([0, 0, 0, 0, 0, 1])
-    st = snes.make(snes.Config(sigma=(s0, 0.0)), 6, lam, group=group)
-    params = st.default_params()
-    state = st.init(jax.random.key(0), jnp.asarray(theta0), params)
+    n, lam, s0, theta0 = N_REF, 8, S0_REF, THETA0_REF
+    st, params, state, loss = _reference_setup(snes, lam, decades=1.0, rot_seed=1)
     es = SNES(population_size=lam, solution=jnp.zeros(n))
     ref_params = es.default_params
     ref = es.init(jax.random.key(0), jnp.zeros(n), ref_params)
     assert float(ref_params.lr_std_init) == pytest.approx(float(params.lr_std))
-    rot = np.linalg.qr(np.random.default_rng(1).normal(size=(n, n)))[0]
-    scales = 10.0 ** np.linspace(0, 1, n)
-
-    def loss(theta):  # optimum at theta0's searched part + 1
-        return np.sum((scales * ((theta[:, :n] - theta0[:n] - 1.0) @ rot.T)) ** 2, axis=1)
 
     ask, tell, ref_tell = jax.jit(st.ask), jax.jit(st.tell), jax.jit(es.tell)
     key = jax.random.key(3)
