@@ -242,7 +242,8 @@ def merge_test(entry: dict | None, rows: list[dict], args, learned: dict) -> dic
     same = entry is not None and (entry.get("seed"), entry.get("num")) == (args.test_seed, args.test_num)
     if same:
         added = sorted({float(r["noise_scale"]) for r in rows})
-        new = dict(entry) | dict(added=entry.get("added", []) + [added])
+        new = dict(entry) | dict(added=entry.get("added", []) + [added],  # the levels added and their seconds
+                                 added_s=entry.get("added_s", []) + [learned.get("eval_s")])
         rows = entry.get("rows", []) + rows
     else:
         new = dict(learned)
@@ -792,7 +793,8 @@ def report_a(out, a_res):
     ax_r.set_ylabel("the iteration's samples that catch it (%), over seeds")
     for a in (ax, ax_r):
         a.set_xlabel("trials")
-    ax_r.legend(fontsize=8)
+    if ax_r.get_legend_handles_labels()[0]:  # a line per method with a metrics.csv
+        ax_r.legend(fontsize=8)
     fig.suptitle(f"Phase (a) from the {sz['demo']} demonstration, {per_it} rollouts per iteration")
     fig.tight_layout()
     fig.savefig(os.path.join(out, "a_learning_curves.png"), dpi=120)

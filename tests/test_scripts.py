@@ -430,8 +430,8 @@ def test_compare_strategies_measures_only_what_test_json_lacks_and_keeps_earlier
     first = mod.merge_test(None, rows([2, 3], 0.5), args, dict(value=1.0))
     assert first["seed"] == 7 and first["num"] == 10 and first["value"] == 1.0 and "earlier" not in first
     assert mod.test_levels_to_measure(first, args) == [1.0]  # the same starts: only the level it lacks
-    both = mod.merge_test(first, rows([1], 0.9), args, dict(value=1.0))
-    assert sorted(both["table"]) == [1.0, 2.0, 3.0] and both["added"] == [[1.0]]
+    both = mod.merge_test(first, rows([1], 0.9), args, dict(value=1.0, eval_s=2.5))
+    assert sorted(both["table"]) == [1.0, 2.0, 3.0] and both["added"] == [[1.0]] and both["added_s"] == [2.5]
     assert both["table"][1.0]["per_seed"] == [0.9, 0.9] and both["table"][3.0]["median"] == 0.5
     assert mod.test_levels_to_measure(both, args) == []
     more = mod.parse(["--test-seed", "7", "--test-num", "40", "--test-levels", "1", "2", "3"])
