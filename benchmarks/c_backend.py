@@ -55,8 +55,8 @@ def main(argv=None):
     import numpy as np
     from mujoco import rollout as mj_rollout
 
+    from mjx_ballcup import build, osc, physics, policyfile, reference
     from mjx_ballcup import env as env_lib
-    from mjx_ballcup import experiment, osc, physics, reference
     from mjx_ballcup import rollout as rollout_lib
     from mjx_ballcup.bench import LEARNED_POLICY, best_of, machine_meta, open_loop_inputs, write_markdown
     from mjx_ballcup.physics import c as c_physics
@@ -64,7 +64,7 @@ def main(argv=None):
     env = env_lib.load()
     m = env.mj_model
     meta = machine_meta(jax, mujoco, args)
-    coupled, params, _ = experiment.load_policy(LEARNED_POLICY)
+    coupled, params, _ = policyfile.load_policy(LEARNED_POLICY)
     cfg = rollout_lib.RolloutConfig(horizon=args.horizon)
     sub = round(cfg.control_dt / env.timestep)
     threads = c_physics.default_threads()
@@ -76,7 +76,7 @@ def main(argv=None):
         d0 = jax.vmap(lambda k: env_lib.reset(k, env, env_lib.noise(3.0)))(keys)
         steps = b * args.horizon * sub
         torque = jax.jit(lambda d: rollout_lib.map_batch(
-            lambda x: experiment.policy_rollout(env, coupled, cfg, "c")(params, x)[0].torque, d))(d0)
+            lambda x: build.policy_rollout(env, coupled, cfg, "c")(params, x)[0].torque, d))(d0)
         # open loop: C MuJoCo alone from the same starts with the torques the C closed loop applied (held for each
         # control step's substeps): the same trajectories, contacts and solver work, without the control law
         init, ctrl = open_loop_inputs(m, d0, torque, sub)
@@ -85,7 +85,7 @@ def main(argv=None):
         for backend in ("c",) + (() if args.skip_mjx else ("mjx",)):
             shard = rollout_lib.sharding_for(b) if physics.shardable(backend) else None  # C: one JAX device
             dd = jax.device_put(d0, shard) if shard is not None else d0
-            single = experiment.policy_rollout(env, coupled, cfg, backend)
+            single = build.policy_rollout(env, coupled, cfg, backend)
             fn = jax.jit(lambda d, single=single, shard=shard: jax.vmap(lambda t: env_lib.signals(env, t))(
                 rollout_lib.map_batch(lambda x: single(params, x)[0], d, sharding=shard)).success)
             fns[backend] = (fn, dd, shard)

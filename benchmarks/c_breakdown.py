@@ -49,7 +49,7 @@ def main(argv=None):
     import numpy as np
     from mujoco import rollout as mj_rollout
 
-    from mjx_ballcup import coupling, experiment
+    from mjx_ballcup import coupling, policyfile
     from mjx_ballcup import env as env_lib
     from mjx_ballcup import rollout as rollout_lib
     from mjx_ballcup.bench import LEARNED_POLICY, best_of, machine_meta, open_loop_inputs, write_markdown
@@ -58,7 +58,7 @@ def main(argv=None):
     env = env_lib.load()
     m, b, h = env.mj_model, args.batch, args.horizon
     meta = machine_meta(jax, mujoco, args)
-    coupled, params, _ = experiment.load_policy(LEARNED_POLICY)
+    coupled, params, _ = policyfile.load_policy(LEARNED_POLICY)
     cfg = rollout_lib.RolloutConfig(horizon=h)
     sub = round(cfg.control_dt / env.timestep)
     threads = c_physics.default_threads()

@@ -219,7 +219,7 @@ def run_variant(name, args):
     import mujoco
     import numpy as np
 
-    from mjx_ballcup import coupling, dmp, experiment
+    from mjx_ballcup import build, coupling, dmp
     from mjx_ballcup import demonstration as demo_lib
     from mjx_ballcup import env as env_lib
     from mjx_ballcup import rollout as rollout_lib
@@ -236,7 +236,7 @@ def run_variant(name, args):
         return dict(variant=name, solver=[int(env.mj_model.opt.iterations), int(env.mj_model.opt.ls_iterations)],
                     tolerance=float(env.mj_model.opt.tolerance), **task_success(env, "c", args))
     coupled = coupling.CoupledConfig(dmp=dmp.DMPConfig(num_kernels=91), num_coupling_kernels=11)
-    weights, prim = experiment.imitate(coupled, demo_lib.load())
+    weights, prim = build.imitate(coupled, demo_lib.load())
     params = coupling.PolicyParams(coupling.hand_tuned(coupled, prim, weights.w), prim)
     rcfg = rollout_lib.RolloutConfig(
         control_dt=coupled.control_dt,
@@ -322,15 +322,15 @@ def task_success(env, backend, args) -> dict:
     import jax
     import numpy as np
 
-    from mjx_ballcup import distributed, experiment
+    from mjx_ballcup import distributed, evaluation, policyfile
     from mjx_ballcup import env as env_lib
     from mjx_ballcup import rollout as rollout_lib
 
-    coupled, params, _ = experiment.load_policy(args.policy)
+    coupled, params, _ = policyfile.load_policy(args.policy)
     rcfg = rollout_lib.RolloutConfig(control_dt=coupled.control_dt, horizon=200)
     n = args.task_starts
     padded = n + (-n) % len(jax.devices())
-    ev = experiment.make_evaluator(env, coupled, rcfg, sharding=rollout_lib.sharding_for(padded), backend=backend)
+    ev = evaluation.make_evaluator(env, coupled, rcfg, sharding=rollout_lib.sharding_for(padded), backend=backend)
     keys = jax.random.split(jax.random.key(args.task_seed), padded)
     t0 = time.perf_counter()
     inputs = distributed.replicate((params, keys, env_lib.noise(args.task_noise)), rollout_lib.batch_sharding().mesh)
@@ -418,15 +418,15 @@ def main(argv=None):
         add_agreement(row, next((r for r in rows if r.get("variant") == "c_converged"), None))
         print(describe(row), flush=True)
     os.makedirs(args.out, exist_ok=True)
-    from mjx_ballcup import experiment
+    from mjx_ballcup import provenance, runfolder
     from mjx_ballcup.bench import write_markdown
 
     model = dict(
         collision_pairs="ball x (cup bottom + 8 walls) = 9; arm, torso, floor collide with nothing",
         dofs="7 arm hinges + ball free joint (6)",
     )
-    meta = experiment.meta([sys.executable, *sys.argv])
-    experiment.write_json(saved_path, dict(meta=meta, earlier_meta=saved["meta"], model=model, task=task, rows=rows)
+    meta = provenance.meta([sys.executable, *sys.argv])
+    runfolder.write_json(saved_path, dict(meta=meta, earlier_meta=saved["meta"], model=model, task=task, rows=rows)
                           if args.append else dict(meta=meta, model=model, task=task, rows=rows))
     write_markdown(args.out, "optimisations", table(rows, args))
     return 0

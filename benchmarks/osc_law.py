@@ -77,14 +77,14 @@ def main(argv=None):
     import mujoco
     import numpy as np
 
+    from mjx_ballcup import build, osc, physics, policyfile
     from mjx_ballcup import env as env_lib
-    from mjx_ballcup import experiment, osc, physics
     from mjx_ballcup import rollout as rollout_lib
     from mjx_ballcup.bench import LEARNED_POLICY, machine_meta, write_markdown
 
     env = env_lib.load()
     meta = machine_meta(jax, mujoco, args)
-    coupled, params, _ = experiment.load_policy(LEARNED_POLICY)
+    coupled, params, _ = policyfile.load_policy(LEARNED_POLICY)
     cfg = rollout_lib.RolloutConfig(horizon=args.horizon)
     b = args.batch
     d0 = jax.vmap(lambda k: env_lib.reset(k, env, env_lib.noise(3.0)))(jax.random.split(jax.random.key(3), b))
@@ -118,7 +118,7 @@ def main(argv=None):
         for name, law in laws.items():
             osc.osc_torque = law  # the rollout engine calls osc.osc_torque when it is traced
             try:
-                single = experiment.policy_rollout(env, coupled, cfg, backend)
+                single = build.policy_rollout(env, coupled, cfg, backend)
                 fn = jax.jit(lambda d, single=single, shard=shard: jax.vmap(lambda t: env_lib.signals(env, t))(
                     rollout_lib.map_batch(lambda x: single(params, x)[0], d, sharding=shard)).success)
                 fn = fn.lower(dd).compile()

@@ -54,19 +54,18 @@ def main(argv=None):
     import mujoco
     import numpy as np
 
+    from mjx_ballcup import build, coupling, dmp, physics, train
     from mjx_ballcup import config as config_lib
-    from mjx_ballcup import coupling, dmp, experiment, train
-    from mjx_ballcup.bench import machine_meta, write_markdown
-    from mjx_ballcup.strategies import power
     from mjx_ballcup import demonstration as demo_lib
     from mjx_ballcup import env as env_lib
-    from mjx_ballcup import physics
     from mjx_ballcup import rollout as rollout_lib
+    from mjx_ballcup.bench import machine_meta, write_markdown
+    from mjx_ballcup.strategies import power
 
     env = env_lib.load()
     meta = machine_meta(jax, mujoco, args)
     coupled = coupling.CoupledConfig(dmp=dmp.DMPConfig(num_kernels=91), num_coupling_kernels=11)
-    weights, prim = experiment.imitate(coupled, demo_lib.load())
+    weights, prim = build.imitate(coupled, demo_lib.load())
     w0 = coupling.hand_tuned(coupled, prim, weights.w)
     strategy_cfg = power.Config(sigma=(2.0, 20.0, 4.0), reuse_history=False)
     ndev = min(args.host_devices, len(jax.devices()))
@@ -74,14 +73,14 @@ def main(argv=None):
     for backend, s in [(bk, s) for bk in args.backends for s in args.samples]:
         phase = config_lib.PhaseConfig(iterations=1, samples=s, conditions=args.conditions, noise_scale=1.0,
                                        strategy=strategy_cfg)
-        sizes = experiment.sizes(phase)
+        sizes = build.sizes(phase)
         b = sizes.batch_size
         split = ndev > 1 and b % ndev == 0 and physics.shardable(backend)
         shard = rollout_lib.batch_sharding(ndev) if split else None
-        problem, theta0, _ = experiment.make_problem(env, coupled, prim, w0, rollout_lib.RolloutConfig(
+        problem, theta0, _ = build.make_problem(env, coupled, prim, w0, rollout_lib.RolloutConfig(
             horizon=args.horizon), backend)
-        strategy = experiment.make_strategy(phase, problem, theta0.size)
-        hp = experiment.hyper_params(strategy, phase, env_lib.ALPHA)
+        strategy = build.make_strategy(phase, problem, theta0.size)
+        hp = build.hyper_params(strategy, phase, env_lib.ALPHA)
         iteration = train.make_iteration(problem, sizes, strategy, sharding=shard)
         state = train.init_learner(strategy, theta0, jax.random.key(0))
         h = hp

@@ -90,13 +90,13 @@ def main(argv=None):
     import jax.numpy as jnp
     import mujoco
     import numpy as np
-    from mjx_ballcup.physics.mjx import mjx
 
     import mjx_ballcup  # noqa: F401  (XLA flags before jax)
-    from mjx_ballcup import bench, coupling, dmp, experiment, osc, reference
+    from mjx_ballcup import bench, build, coupling, dmp, osc, reference
     from mjx_ballcup import demonstration as demo_lib
     from mjx_ballcup import env as env_lib
     from mjx_ballcup import rollout as rollout_lib
+    from mjx_ballcup.physics.mjx import mjx
 
 
     env = env_lib.load()
@@ -192,7 +192,7 @@ def main(argv=None):
 
     # ---- the closed loop with the coupled DMP
     coupled = coupling.CoupledConfig(dmp=dmp.DMPConfig(num_kernels=91), num_coupling_kernels=11)
-    weights, prim = experiment.imitate(coupled, demo_lib.load())
+    weights, prim = build.imitate(coupled, demo_lib.load())
     params = coupling.PolicyParams(coupling.hand_tuned(coupled, prim, weights.w), prim)
     task = env_lib.noise(1.0)
 
@@ -202,7 +202,7 @@ def main(argv=None):
         if (b, horizon) in measured:  # the same program was timed already in this run
             return measured[(b, horizon)]
         rcfg = rollout_lib.RolloutConfig(control_dt=coupled.control_dt, horizon=horizon)
-        ro = experiment.policy_rollout(env, coupled, rcfg, "mjx")  # the MJX closed loop (the C one: c_backend.py)
+        ro = build.policy_rollout(env, coupled, rcfg, "mjx")  # the MJX closed loop (the C one: c_backend.py)
 
         def single(d):
             traj, _ = ro(params, d)

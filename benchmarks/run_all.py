@@ -79,10 +79,10 @@ def main(argv=None):
         times[script] = time.perf_counter() - t0
     write_summary(args.out, times)
     import mjx_ballcup
-    from mjx_ballcup import experiment
+    from mjx_ballcup import provenance
 
     mjx_ballcup.setup_host_devices()  # the devices the benchmarks used (each asked for its own)
-    experiment.write_meta(args.out, seconds=times, quick=args.quick)
+    provenance.write_meta(args.out, seconds=times, quick=args.quick)
     return 0
 
 

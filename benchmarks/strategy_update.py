@@ -44,13 +44,13 @@ def main(argv=None):
     sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "experiments"))
     import compare_strategies as cs
 
+    from mjx_ballcup import build, coupling, policyfile, provenance, strategies
     from mjx_ballcup import config as config_lib
-    from mjx_ballcup import coupling, experiment, strategies
     from mjx_ballcup.types import Evaluation
 
     cfg = config_lib.default_config()
-    coupled, params_a, _ = experiment.load_policy(os.path.join(os.path.dirname(cs.__file__), "..", cs.BASE_POLICY))
-    w0 = coupling.hand_tuned(coupled, params_a.primitive, params_a.weights.w, **experiment.hand_gains(cfg))
+    coupled, params_a, _ = policyfile.load_policy(os.path.join(os.path.dirname(cs.__file__), "..", cs.BASE_POLICY))
+    w0 = coupling.hand_tuned(coupled, params_a.primitive, params_a.weights.w, **build.hand_gains(cfg))
     theta0, _, group = coupling.flatten(w0)
     dims = int(theta0.shape[0])
     S, P, T = args.samples, args.conditions, args.horizon
@@ -87,7 +87,7 @@ def main(argv=None):
             t0 = time.perf_counter()
             jax.block_until_ready(run(state, keys))
             rows[method]["times"].append((time.perf_counter() - t0) / args.calls)
-    meta = experiment.meta()
+    meta = provenance.meta()
     lines = [f"# One strategy update (ask + tell), {args.seeds} seeds vmapped, {dims} parameters "
              f"({int(np.sum(np.asarray(sigma)[np.asarray(group)] > 0))} searched), S = {S}, P = {P}, T = {T}", "",
              f"{meta['processor']}, {meta['cpu_count']} cores, jax {meta['jax']}; best of {args.repeats} calls of "

@@ -16,7 +16,7 @@ of a run as one vmapped program:
           (seeds 0, 1, ...),
           measured on VALIDATION starts (seed 1000003) at --dev-levels; the value with the best median mean success
           is kept. The grid's values are traced numbers: the grid x the tuning seeds run as ONE vmapped program
-          (the hyper-parameter batched with the learner states, experiment.run_sweep), no recompilation.
+          (the hyper-parameter batched with the learner states, phase_run.sweep_in_folder), no recompilation.
           A best value at an edge of the values tried gets the next one beyond it (one grid ratio), up to
           --extend-edges times; the test stage runs again for a method whose choice moved
   test    the chosen value, --seeds seeds (100, 101, ...: never a tuning run), on TEST starts of a fresh seed
@@ -237,7 +237,7 @@ def test_levels_to_measure(entry: dict | None, args) -> list[float]:
 def merge_test(entry: dict | None, rows: list[dict], args, learned: dict) -> dict:
     """The test.json entry with the new rows: added to it when they are on its starts; otherwise a new entry, the
     old one's table (another seed or number of starts) kept under "earlier" so nothing measured is lost."""
-    from mjx_ballcup import experiment
+    from mjx_ballcup import stats
 
     same = entry is not None and (entry.get("seed"), entry.get("num")) == (args.test_seed, args.test_num)
     if same:
@@ -252,13 +252,13 @@ def merge_test(entry: dict | None, rows: list[dict], args, learned: dict) -> dic
             new["earlier"] = earlier
             new |= {k: entry[k] for k in ("learn_s", "seconds") if k in entry and k not in new}
     rows = sorted(rows, key=lambda r: (r["noise_scale"], r["policy"]))
-    return new | dict(table=experiment.seed_table(rows), rows=rows, seed=args.test_seed, num=args.test_num)
+    return new | dict(table=stats.seed_table(rows), rows=rows, seed=args.test_seed, num=args.test_num)
 
 
 def phase_config(base_cfg, method: str, value: float, args, seeds: int, phase: str = "b"):
     """Phase ``phase``'s PhaseConfig for ``method`` at hyper-parameter ``value``: the main job's phase with this
     comparison's sizes (phase (b): --iterations, --samples, --conditions; phase (a): --a-iterations, --a-samples)."""
-    from mjx_ballcup import experiment, strategies
+    from mjx_ballcup import phase_run, strategies
 
     ref = getattr(base_cfg, f"phase_{phase}")
     settings, hp, _ = (table_b(args) if phase == "b" else METHODS_A)[method]
@@ -276,7 +276,7 @@ def phase_config(base_cfg, method: str, value: float, args, seeds: int, phase: s
     else:
         sizes = dict(iterations=args.a_iterations, samples=args.a_samples, conditions=1)
     phase_cfg = dataclasses.replace(ref, **sizes, strategy=strategies.config_class(method)(sigma=sigma, **kw))
-    return dataclasses.replace(phase_cfg, chunk_size=experiment.chunk_for(
+    return dataclasses.replace(phase_cfg, chunk_size=phase_run.chunk_for(
         phase_cfg.samples * phase_cfg.conditions + phase_cfg.conditions, seeds))
 
 
@@ -284,14 +284,14 @@ def hold_phase_b(out: str, args) -> dict:
     """The folder's phase-(b) protocol and sizes (phase_b.json), written by its first tune or test run; a run of
     another protocol or other sizes is refused (its tune.json and test folders would mix two budgets), and so is one
     whose method table gives a method other fixed settings (METHODS_FEW edited since, or other --set items)."""
-    from mjx_ballcup import experiment
+    from mjx_ballcup import runfolder
 
     sizes = dict(protocol=args.protocol, iterations=args.iterations, samples=args.samples, conditions=args.conditions)
     if args.settings:  # only where given: the folders written before --set existed hold the table's own settings
         sizes["settings"] = args.settings
     table = {m: fixed_b(args, m) for m in args.methods}  # this run's methods
     path = os.path.join(out, "phase_b.json")
-    held = experiment.read_json(path, None)
+    held = runfolder.read_json(path, None)
     if held is not None:
         if {k: v for k, v in held.items() if k != "table"} != sizes:
             raise SystemExit(f"{out} holds phase (b) runs of {held}, this run asks for {sizes}: give those flags "
@@ -303,7 +303,7 @@ def hold_phase_b(out: str, args) -> dict:
                              + "; ".join(f"{m} {a} there, {b} now" for m, (a, b) in moved.items())
                              + ": another --out (or remove that method's entries from tune.json and test.json)")
     table = ((held or {}).get("table") or {}) | table
-    experiment.write_json(path, sizes | dict(table=table))
+    runfolder.write_json(path, sizes | dict(table=table))
     return sizes
 
 
@@ -325,14 +325,14 @@ def main(argv=None):
         args.settings = parse_settings(args.set_items, table_b(args))
     except ValueError as e:
         raise SystemExit(f"compare_strategies.py: error: {e}") from None
+    from mjx_ballcup import build, coupling, evaluation, phase_run, physics, policyfile, provenance, runfolder, stats
     from mjx_ballcup import config as config_lib
-    from mjx_ballcup import coupling, experiment, physics
     from mjx_ballcup import demonstration as demo_lib
 
     out = args.out
     os.makedirs(out, exist_ok=True)
     backend = physics.resolve(args.backend)
-    experiment.record_invocation(out, args.stages, physics=backend, args=vars(args), methods={
+    provenance.record_invocation(out, args.stages, physics=backend, args=vars(args), methods={
         k: dict(settings=v[0], hp=v[1], grid=v[2]) for k, v in table_b(args).items()}, methods_a={
         k: dict(settings=v[0], hp=v[1], grid=v[2]) for k, v in METHODS_A.items()})
     say = lambda msg: print(msg, flush=True)  # noqa: E731
@@ -340,15 +340,15 @@ def main(argv=None):
     for k in ("iterations", "samples", "conditions"):  # the main job's phase (b) where neither flag nor protocol says
         if getattr(args, k) is None:
             setattr(args, k, getattr(base_cfg.phase_b, k))
-    env = experiment.load_env(base_cfg)
-    coupled, params_a, _ = experiment.load_policy(args.base_policy)
+    env = build.load_env(base_cfg)
+    coupled, params_a, _ = policyfile.load_policy(args.base_policy)
     prim = params_a.primitive
-    start = coupling.hand_tuned(coupled, prim, params_a.weights.w, **experiment.hand_gains(base_cfg))  # tuned PD
+    start = coupling.hand_tuned(coupled, prim, params_a.weights.w, **build.hand_gains(base_cfg))  # tuned PD
     tuned_pd = coupling.PolicyParams(start, prim)
     demo_path = DEMOS[args.a_demo] and os.path.join(os.path.dirname(demo_lib.__file__), "data", DEMOS[args.a_demo])
     a_cfg = config_lib.override(base_cfg, {"task.demonstration": demo_path})
-    a_coupled = experiment.coupled_config(a_cfg)
-    a_weights, a_prim = experiment.imitate(a_coupled, demo_lib.load(demo_path))
+    a_coupled = build.coupled_config(a_cfg)
+    a_weights, a_prim = build.imitate(a_coupled, demo_lib.load(demo_path))
 
     # phase -> (base config, method table, coupled config, start weights, primitive)
     methods_b = table_b(args)
@@ -372,28 +372,28 @@ def main(argv=None):
         """A test run: all seeds as one vmapped program, seeds from TEST_SEED_OFFSET on (none repeats a tuning run).
         ``finished``: the program must be in its folder already (read back, never relearned)."""
         folder, cfg, phase, _, task, log = program(tag, method, [value], seeds, TEST_SEED_OFFSET)
-        if finished and not experiment.is_finished_program(folder, cfg):
+        if finished and not phase_run.is_finished_folder(folder, cfg):
             raise SystemExit(f"{folder} holds no finished run of this program (its config.json differs from this "
                              "run's flags: --iterations, --samples, --conditions, --seeds): new test starts are "
                              "measured on the policies tested before, so give the flags of that run")
-        return experiment.run_program(folder, cfg, phase, env, *task, log=log)
+        return phase_run.run_in_folder(folder, cfg, phase, env, *task, log=log)
 
     def sweep(tag, method, values, seeds):
         """The tuning runs: every value of ``values`` x ``seeds`` seeds (0, 1, ...) as ONE vmapped program (the
-        hyper-parameter batched with the states; experiment.run_sweep), a folder named by the values; per value
+        hyper-parameter batched with the states; phase_run.sweep_in_folder), a folder named by the values; per value
         a PhaseResult, as its own program of ``seeds`` seeds would give it (tests/test_faults.py)."""
         folder, cfg, phase, phases, task, log = program(tag, method, values, seeds, 0)
-        return experiment.run_sweep(folder, cfg, phase, phases, env, *task, log=log)
+        return phase_run.sweep_in_folder(folder, cfg, phase, phases, env, *task, log=log)
 
     def success(params_list, levels, num, seed):
-        return experiment.success_by_level(env, coupled, base_cfg.rollout, params_list, levels, num, seed,
+        return evaluation.success_by_level(env, coupled, base_cfg.rollout, params_list, levels, num, seed,
                                            backend=backend)
 
-    table = experiment.seed_table
+    table = stats.seed_table
 
     # ------------------------------------------------------------------------------------------------- tune
     tune_path = os.path.join(out, "tune.json")
-    tune = experiment.read_json(tune_path, {}) or {}
+    tune = runfolder.read_json(tune_path, {}) or {}
 
     def tune_values(method, values, extension=False):
         values = [v for v in values if f"{method}/{v:g}" not in tune]
@@ -408,7 +408,7 @@ def main(argv=None):
                 method=method, hp=hp, value=value, validation=t, score=score, extension=extension,
                 trials=res.info["trials"], seeds=args.tune_seeds, wall_s=res.info["wall_s"],
                 compile_s=res.info["compile_s"], program_values=len(values))
-            experiment.write_json(tune_path, tune)
+            runfolder.write_json(tune_path, tune)
             say(f"{method} {hp}={value:g}{' (beyond the grid)' if extension else ''}: validation " + ", ".join(
                 f"{k:g}x {100 * v['median']:.1f} %" for k, v in t.items()) + f" (score {100 * score:.1f})")
 
@@ -433,14 +433,14 @@ def main(argv=None):
 
     # ------------------------------------------------------------------------------------------------- test
     test_path = os.path.join(out, "test.json")
-    test = experiment.read_json(test_path, {}) or {}
+    test = runfolder.read_json(test_path, {}) or {}
     if "test" in args.stages:
         pd_entry = test.get("tuned_pd")
         todo = test_levels_to_measure(pd_entry, args)
         if todo:
             rows = success([tuned_pd], todo, args.test_num, args.test_seed)
             test["tuned_pd"] = merge_test(pd_entry, rows, args, dict())
-            experiment.write_json(test_path, test)
+            runfolder.write_json(test_path, test)
         for method in args.methods:
             best = chosen(method)
             entry = test.get(method)
@@ -465,13 +465,13 @@ def main(argv=None):
             else:
                 learned |= dict(eval_s=time.perf_counter() - t0)  # the policies read back, then evaluated
             test[method] = merge_test(entry, rows, args, learned)
-            experiment.write_json(test_path, test)
+            runfolder.write_json(test_path, test)
             say(f"{method} (test, {best['hp']}={best['value']:g}): " + ", ".join(
                 f"{k:g}x {100 * v['median']:.1f} %" for k, v in test[method]["table"].items()))
 
     # ------------------------------------------------------------------------------------------------- phase (a)
     a_path = os.path.join(out, "a.json")
-    a_res = experiment.read_json(a_path, {}) or {}
+    a_res = runfolder.read_json(a_path, {}) or {}
     a_res.setdefault("tune", {})
     a_res.setdefault("test", {})
 
@@ -481,8 +481,8 @@ def main(argv=None):
         catch)."""
         n_it = args.a_iterations
         succ = np.asarray(res.metrics["mean_policy_success"]).reshape(n_it, -1).T  # (seeds, iterations)
-        per = [experiment.first_and_consistent(r) for r in succ]
-        log_ret = [float(experiment.nominal_rollout(env, a_coupled, p, base_cfg.rollout, backend=backend)[1].log_ret)
+        per = [stats.first_and_consistent(r) for r in succ]
+        log_ret = [float(build.nominal_rollout(env, a_coupled, p, base_cfg.rollout, backend=backend)[1].log_ret)
                    for p in res.all_params]
         return dict(first=[f for f, _ in per], consistent=[c for _, c in per], final_log_return=log_ret,
                     final_success=succ[:, -1].tolist(), trials_per_iteration=args.a_samples, iterations=n_it,
@@ -498,7 +498,7 @@ def main(argv=None):
                         score=a_score(rec["consistent"], rec["final_log_return"], args.a_iterations),
                         program_values=len(values))
             a_res["tune"][f"{method}/{value:g}"] = rec
-            experiment.write_json(a_path, a_res)
+            runfolder.write_json(a_path, a_res)
             say(f"phase (a) {method} {rec['hp']}={value:g}{' (beyond the grid)' if extension else ''}: iterations "
                 f"to consistent success {rec['consistent']} (score {rec['score']})")
 
@@ -523,7 +523,7 @@ def main(argv=None):
             t0 = time.perf_counter()
             rec = a_record(learn("a_test", method, best["value"], args.seeds), args.seeds)
             a_res["test"][method] = rec | dict(hp=best["hp"], value=best["value"], seconds=time.perf_counter() - t0)
-            experiment.write_json(a_path, a_res)
+            runfolder.write_json(a_path, a_res)
             say(f"phase (a) {method} (test, {best['hp']}={best['value']:g}): trials to consistent success "
                 + str([None if c is None else c * args.a_samples for c in rec["consistent"]]))
 
@@ -532,13 +532,13 @@ def main(argv=None):
         if a_res["test"]:
             if "tuned_pd" not in a_res:  # phase (a)'s reference: the imitation, the coupling off and the tuned PD
                 a_res["tuned_pd"] = {}
-                gains = experiment.hand_gains(base_cfg)
+                gains = build.hand_gains(base_cfg)
                 for which in ("none", "hand"):
-                    w = coupling.PolicyParams(experiment.coupling_variant(a_coupled, a_prim, a_weights, which, **gains),
+                    w = coupling.PolicyParams(build.coupling_variant(a_coupled, a_prim, a_weights, which, **gains),
                                               a_prim)
-                    _, sig = experiment.nominal_rollout(env, a_coupled, w, base_cfg.rollout, backend=backend)
+                    _, sig = build.nominal_rollout(env, a_coupled, w, base_cfg.rollout, backend=backend)
                     a_res["tuned_pd"][which] = dict(success=bool(sig.success), log_return=float(sig.log_ret))
-                experiment.write_json(a_path, a_res)
+                runfolder.write_json(a_path, a_res)
             report_a(out, a_res)
     return 0
 
@@ -585,9 +585,9 @@ def report(out, args, tune, test, train_noise: float):
 
     def by_level(tbl):  # a table by noise level: float keys, whether it was read back from JSON ("4.0") or not
         return {float(k): v for k, v in tbl.items()}
-    from mjx_ballcup import experiment
+    from mjx_ballcup import runfolder, stats
 
-    meta = experiment.read_json(os.path.join(out, "meta.json"), {}) or {}
+    meta = runfolder.read_json(os.path.join(out, "meta.json"), {}) or {}
     protocol = {"batched": "the batched protocol: many rollouts per iteration",
                 "few": "the few-rollouts protocol: importance sampling for PoWER (METHODS_FEW)"}[args.protocol]
     lines = [f"# Policy-search methods on Ball-in-a-Cup phase (b), equal budgets ({protocol})", "",
@@ -610,7 +610,7 @@ def report(out, args, tune, test, train_noise: float):
                   "rollouts, so a drift of the machine's speed shows in this column: a method's own update cost is "
                   "benchmarks/strategy_update.py's. Each seed's rate has its 95 % Wilson interval in test.json "
                   f"(rows' ci95; with {first['num']} starts at most +-"
-                  f"{100 * max(experiment.wilson_interval(first['num'] // 2, first['num'])[1] - 0.5, 0):.1f} points).",
+                  f"{100 * max(stats.wilson_interval(first['num'] // 2, first['num'])[1] - 0.5, 0):.1f} points).",
                   "",
                   "| method | chosen | " + " | ".join(f"{float(lvl):g}x" for lvl in levels)
                   + " | learning s per seed |",
@@ -715,7 +715,7 @@ def report_a(out, a_res):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from mjx_ballcup import experiment
+    from mjx_ballcup import runfolder
 
     sz = a_res["sizes"]
     per_it, n_it = sz["samples"], sz["iterations"]
@@ -749,7 +749,7 @@ def report_a(out, a_res):
                      f"| {ok} of {len(r['consistent'])} | {trials_summary(r['first'], per_it, budget)} | "
                      + (f"{fmt_p(pv[m])}, {fmt_p(adj[m])}" if m in pv else "-") + " | "
                      f"{np.sum(r['wall_s']) / r['seeds']:.1f} |")
-    pp = experiment.read_json(os.path.join(os.path.dirname(os.path.abspath(out)), "paper_protocol", "a.json"), {})
+    pp = runfolder.read_json(os.path.join(os.path.dirname(os.path.abspath(out)), "paper_protocol", "a.json"), {})
     if pp and sz["demo"] in pp:
         ref = pp[sz["demo"]]
         lines += ["", f"Reference, results/paper_protocol/a.json (PoWER in the paper's protocol, 1 rollout per "

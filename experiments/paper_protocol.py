@@ -81,42 +81,42 @@ def main(argv=None):
     import mjx_ballcup as mb
 
     mb.setup_host_devices()
+    from mjx_ballcup import build, coupling, evaluation, phase_run, physics, policyfile, provenance, runfolder, stats
     from mjx_ballcup import config as config_lib
-    from mjx_ballcup import coupling, experiment, physics
     from mjx_ballcup import demonstration as demo_lib
     from mjx_ballcup.strategies import power
 
     out = args.out
     os.makedirs(out, exist_ok=True)
     backend = physics.resolve(args.backend)
-    experiment.record_invocation(out, args.stages, args=vars(args), physics=backend)
+    provenance.record_invocation(out, args.stages, args=vars(args), physics=backend)
     say = lambda m: print(m, flush=True)  # noqa: E731
     base = config_lib.override(config_lib.default_config(), {"task.backend": backend})
-    env = experiment.load_env(base)
+    env = build.load_env(base)
 
     # ------------------------------------------------------------------------------ phase (a), two demonstrations
     a_path = os.path.join(out, "a.json")
     if "a" in args.stages:
-        done = experiment.read_json(a_path, {}) or {}
+        done = runfolder.read_json(a_path, {}) or {}
         for demo in args.demos:
             if demo in done:
                 continue
             path = None if demo == "near" else os.path.join(os.path.dirname(demo_lib.__file__), "data", FAR_DEMO)
             cfg = dataclasses.replace(config_lib.override(base, {"task.demonstration": path}), seeds=args.seeds,
                                       phase_a=dataclasses.replace(base.phase_a, iterations=args.iterations_a))
-            coupled = experiment.coupled_config(cfg)
+            coupled = build.coupled_config(cfg)
             data = demo_lib.load(path)
-            weights, prim = experiment.imitate(coupled, data)
-            traj0, sig0 = experiment.nominal_rollout(env, coupled, coupling.PolicyParams(weights, prim),
+            weights, prim = build.imitate(coupled, data)
+            traj0, sig0 = build.nominal_rollout(env, coupled, coupling.PolicyParams(weights, prim),
                                                      backend=backend)
             miss0 = _number(demo_lib.rim_miss(env, traj0.cup_pos, traj0.ball_pos, traj0.cup_rot))
             teacher = _number(demo_lib.rim_miss(env, data.cup, data.ball))
             say(f"demonstration {demo}: the teacher's ball {teacher} m from the cup at the rim; imitated through the "
                 f"arm: ball in cup {bool(sig0.success)}, {miss0} m from it")
-            res = experiment.run_program(os.path.join(out, f"a_{demo}"), cfg, "a", env, coupled, weights, prim,
+            res = phase_run.run_in_folder(os.path.join(out, f"a_{demo}"), cfg, "a", env, coupled, weights, prim,
                                          log=lambda m, d=demo: say(f"a_{d}: {m}"))
             succ = np.asarray(res.metrics["mean_policy_success"]).reshape(args.iterations_a, -1).T  # (seeds, its)
-            per = [experiment.first_and_consistent(r) for r in succ]
+            per = [stats.first_and_consistent(r) for r in succ]
             wall = np.asarray(res.metrics["wall_s"]).reshape(args.iterations_a, -1)[:, 0]
             done[demo] = dict(demonstration=path or "shipped", teacher_miss_m=teacher,
                               imitation_success=bool(sig0.success), imitation_miss_m=miss0,
@@ -124,29 +124,29 @@ def main(argv=None):
                               first=[f for f, _ in per], consistent=[c for _, c in per],
                               final_success=succ[:, -1].tolist(), wall_s=float(wall.sum()),
                               compile_s=res.info.get("compile_s"))
-            experiment.write_json(a_path, done)
+            runfolder.write_json(a_path, done)
             say(f"phase (a) from the {demo} demonstration: trials to the first nominal success {done[demo]['first']}, "
                 f"to consistent success {done[demo]['consistent']}")
 
     # ---------------------------------------------------------------------------- phase (b) to the tuned PD
     b_path = os.path.join(out, "b.json")
     if "b" in args.stages:
-        done = experiment.read_json(b_path, {}) or {}
-        coupled, params_a, _ = experiment.load_policy(args.base_policy)
-        _, tuned, _ = experiment.load_policy(args.tuned_pd)
+        done = runfolder.read_json(b_path, {}) or {}
+        coupled, params_a, _ = policyfile.load_policy(args.base_policy)
+        _, tuned, _ = policyfile.load_policy(args.tuned_pd)
         prim, w_a = params_a.primitive, params_a.weights.w
         levels = sorted(set([1.0] + list(args.final_levels)))
 
         def success(params_list, lvls):
-            rows = experiment.success_by_level(env, coupled, base.rollout, params_list, lvls, args.num,
+            rows = evaluation.success_by_level(env, coupled, base.rollout, params_list, lvls, args.num,
                                                VALIDATION_SEED, backend=backend)
             return rows
 
         if "tuned_pd" not in done:
             done["tuned_pd"] = success([coupling.PolicyParams(tuned.weights, prim)], levels)
-            experiment.write_json(b_path, done)
+            runfolder.write_json(b_path, done)
         points = sorted(set(args.points))
-        default_gains = experiment.hand_gains(config_lib.Config())  # kp 20, kd 4
+        default_gains = build.hand_gains(config_lib.Config())  # kp 20, kd 4
         for name, what, start, sigma in VARIANTS:
             if name not in args.variants:
                 continue
@@ -160,9 +160,9 @@ def main(argv=None):
                 if str(n_it) in entry["points"]:
                     continue
                 cfg = dataclasses.replace(base, seeds=args.seeds, phase_b=dataclasses.replace(
-                    phase, iterations=n_it, chunk_size=experiment.chunk_for(phase.samples + 1, args.seeds)))
+                    phase, iterations=n_it, chunk_size=phase_run.chunk_for(phase.samples + 1, args.seeds)))
                 t0 = time.perf_counter()
-                res = experiment.extend_program(folder, cfg, env, coupled, w0, prim, checkpoint_every=points[-1],
+                res = phase_run.extend_in_folder(folder, cfg, env, coupled, w0, prim, checkpoint_every=points[-1],
                                                 log=lambda m, n=name: say(f"b_{n}: {m}"), variant=name, what=what,
                                                 points=points)
                 learn_s = time.perf_counter() - t0
@@ -170,7 +170,7 @@ def main(argv=None):
                 rows = success(res.all_params, lv)
                 entry["points"][str(n_it)] = dict(iterations=n_it, trials=n_it * phase.trials_per_iteration,
                                                   learn_s=learn_s, rows=rows)
-                experiment.write_json(b_path, done)
+                runfolder.write_json(b_path, done)
                 say(f"b_{name} at {n_it} iterations ({n_it * phase.trials_per_iteration} trials): 1x validation "
                     f"success per seed " + ", ".join(f"{100 * r['success_rate']:.0f}" for r in rows
                                                      if r["noise_scale"] == 1.0) + " %")
@@ -182,15 +182,15 @@ def main(argv=None):
 def report(out):
     import matplotlib
 
-    from mjx_ballcup import experiment
+    from mjx_ballcup import runfolder
     from mjx_ballcup.paper import TRIALS_PHASE_A, TRIALS_PHASE_B
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    a = experiment.read_json(os.path.join(out, "a.json"), {}) or {}
-    b = experiment.read_json(os.path.join(out, "b.json"), {}) or {}
-    meta = experiment.read_json(os.path.join(out, "meta.json"), {}) or {}
+    a = runfolder.read_json(os.path.join(out, "a.json"), {}) or {}
+    b = runfolder.read_json(os.path.join(out, "b.json"), {}) or {}
+    meta = runfolder.read_json(os.path.join(out, "meta.json"), {}) or {}
     lines = ["# The paper's protocol on this task", "",
              f"Command: `python experiments/paper_protocol.py --out {out}` (machine, versions and every invocation "
              "in meta.json).", ""]

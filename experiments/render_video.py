@@ -64,22 +64,22 @@ def main(argv=None) -> int:
     import jax
     import numpy as np
 
-    from mjx_ballcup import coupling, experiment, physics
+    from mjx_ballcup import build, coupling, physics, policyfile
     from mjx_ballcup import env as env_lib
     from mjx_ballcup import rollout as rollout_lib
 
     try:
-        coupled, params, _ = experiment.load_policy(args.policy)
-    except experiment.PolicyFileError as exc:
+        coupled, params, _ = policyfile.load_policy(args.policy)
+    except policyfile.PolicyFileError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     env = env_lib.load()
-    weights = experiment.coupling_variant(coupled, params.primitive, params.weights, args.coupling)
+    weights = build.coupling_variant(coupled, params.primitive, params.weights, args.coupling)
     params = coupling.PolicyParams(weights, params.primitive)
     key = jax.random.split(jax.random.key(args.seed), args.start_index + 1)[args.start_index]
     data0 = env_lib.reset(key, env, env_lib.noise(args.noise_scale))
     rcfg = rollout_lib.RolloutConfig(control_dt=coupled.control_dt, horizon=args.horizon)
-    traj, _ = experiment.single_rollout(env, coupled, rcfg, physics.SHIPPED)(params, data0)  # as reproduce.py's
+    traj, _ = build.single_rollout(env, coupled, rcfg, physics.SHIPPED)(params, data0)  # as reproduce.py's
     sig = env_lib.signals(env, traj)
     qpos = np.asarray(traj.qpos)[:: args.every]
     frames = render.render_qpos(env.mj_model, qpos, width=args.width, height=args.height)

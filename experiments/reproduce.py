@@ -24,7 +24,7 @@
 
 Every learning program is a run folder of its own under --out (a_paper/, a_batched/, b_paper/, b_batched/,
 b_robust/: config.json, meta.json, status.json, phase_x/metrics.csv, policies), run by
-mjx_ballcup.experiment.run_phase; a rerun with the same --out skips the programs that finished and says so.
+mjx_ballcup.phase_run.run_phase; a rerun with the same --out skips the programs that finished and says so.
 Seed s of every program draws from the key of `mjx-ballcup learn --seed s` for its phase.
 Writes into --out: meta.json, phase_a.csv, phase_b.csv (protocol, seed, iteration, trials, wall_s, metrics),
 eval.json, per_seed.json, summary.json, report.md, learning_curves_a.png, learning_curves_b.png,
@@ -109,33 +109,33 @@ def main(argv=None):
     import jax
     import numpy as np
 
+    from mjx_ballcup import build, coupling, evaluation, phase_run, physics, policyfile, provenance, runfolder
     from mjx_ballcup import config as config_lib
-    from mjx_ballcup import coupling, experiment, physics
     from mjx_ballcup import demonstration as demo_lib
     from mjx_ballcup import env as env_lib
     from mjx_ballcup import rollout as rollout_lib
     from mjx_ballcup.strategies import power
 
     os.makedirs(args.out, exist_ok=True)
-    experiment.write_meta(args.out, args=vars(args))
+    provenance.write_meta(args.out, args=vars(args))
     t_all = time.perf_counter()
     ndev = len(jax.devices())
     # the fields' own defaults (first-guess PD gains, phase (b) at 1x) on the physics of the shipped results
     base = config_lib.override(config_lib.Config(), {"task.backend": physics.SHIPPED})
     backend = base.task.backend
-    env = experiment.load_env(base)
-    coupled = experiment.coupled_config(base)
-    weights, prim = experiment.imitate(coupled, demo_lib.load())
-    _, sig0 = experiment.nominal_rollout(env, coupled, coupling.PolicyParams(weights, prim), backend=backend)
+    env = build.load_env(base)
+    coupled = build.coupled_config(base)
+    weights, prim = build.imitate(coupled, demo_lib.load())
+    _, sig0 = build.nominal_rollout(env, coupled, coupling.PolicyParams(weights, prim), backend=backend)
     print(f"imitation: nominal attempt ball in cup {bool(sig0.success)}, return {float(sig0.ret):.3g}", flush=True)
     timings = {}
 
-    chunk = experiment.chunk_for
+    chunk = phase_run.chunk_for
 
     def program(name, phase_name, phase_cfg, seeds, weights_, prim_):
         """One learning program (all seeds as one vmapped program) in its own run folder; skipped if finished."""
         cfg = dataclasses.replace(base, seeds=seeds, **{f"phase_{phase_name}": phase_cfg})
-        res = experiment.run_program(os.path.join(args.out, name), cfg, phase_name, env, coupled, weights_, prim_,
+        res = phase_run.run_in_folder(os.path.join(args.out, name), cfg, phase_name, env, coupled, weights_, prim_,
                                      log=lambda m: print(f"{name}: {m}", flush=True))
         m = {k: np.asarray(v).reshape(np.shape(v)[0], -1).T for k, v in res.metrics.items()}  # (seeds, iterations)
         timings[name] = dict(compile_s=res.info.get("compile_s", 0.0), run_s=float(m["wall_s"][0].sum()),
@@ -177,9 +177,9 @@ def main(argv=None):
 
     # ---- phase (b) from seed 0's paper-protocol phase-(a) policy
     params_a = runs["a_paper"]["res"].all_params[0]
-    traj_a, sig_a = experiment.nominal_rollout(env, coupled, params_a, backend=backend)
-    prim_b = experiment.refit_ybar(coupled, prim, traj_a)
-    w_hand = experiment.coupling_variant(coupled, prim_b, params_a.weights, "hand", **experiment.hand_gains(base))
+    traj_a, sig_a = build.nominal_rollout(env, coupled, params_a, backend=backend)
+    prim_b = build.refit_ybar(coupled, prim, traj_a)
+    w_hand = build.coupling_variant(coupled, prim_b, params_a.weights, "hand", **build.hand_gains(base))
     sig_b = (args.sigma_w_b, args.sigma_kappa, args.sigma_delta)
     jobs = [("paper", args.samples_b_paper, 1, args.iterations_b_paper, True, args.monitor_b, args.seeds, 1.0),
             ("batched", args.samples_b, args.conditions_b, args.iterations_b, False, 0, args.seeds, 1.0)]
@@ -203,13 +203,13 @@ def main(argv=None):
     # ---- held-out evaluation
     t0 = time.perf_counter()
     n_pad = args.eval_num + (-args.eval_num) % ndev
-    evaluate = experiment.make_evaluator(env, coupled, sharding=rollout_lib.sharding_for(n_pad), backend=backend)
+    evaluate = evaluation.make_evaluator(env, coupled, sharding=rollout_lib.sharding_for(n_pad), backend=backend)
 
     def success(weights_, scale, n):
         params = {"x": coupling.PolicyParams(weights_, prim_b)}
-        ev = evaluate if n + (-n) % ndev == n_pad else experiment.make_evaluator(
+        ev = evaluate if n + (-n) % ndev == n_pad else evaluation.make_evaluator(
             env, coupled, sharding=rollout_lib.sharding_for(n + (-n) % ndev), backend=backend)
-        r = experiment.success_rows(ev, params, [scale], n, args.eval_seed, log=None)[0]
+        r = evaluation.success_rows(ev, params, [scale], n, args.eval_seed, log=None)[0]
         return {k: v for k, v in r.items() if k not in ("coupling", "noise_scale")}
 
     def learned(run, s_):
@@ -220,12 +220,12 @@ def main(argv=None):
         tail = runs[run]["metrics"]["mean_policy_success"][:, -5:].mean(1)
         seed = int(np.argmax(tail))
         w = learned(run, seed)
-        experiment.save_policy(os.path.join(args.out, filename), coupled, coupling.PolicyParams(w, prim_b),
+        policyfile.save_policy(os.path.join(args.out, filename), coupled, coupling.PolicyParams(w, prim_b),
                                dict(phase="b", seed=seed, selected_by="training success, last 5 iterations", **meta))
         return seed, w
 
     best, w_best = select("b_batched", "policy_b_best.npz", protocol="batched")
-    variants = [("none", experiment.coupling_variant(coupled, prim_b, params_a.weights, "none")), ("hand", w_hand),
+    variants = [("none", build.coupling_variant(coupled, prim_b, params_a.weights, "none")), ("hand", w_hand),
                 ("learned", w_best)]
     robust_seed = None
     if args.robust_seeds:
@@ -247,14 +247,14 @@ def main(argv=None):
                 per_seed.append(dict(protocol=run[2:], seed=s_, noise_scale=scale,
                                      **success(w_, scale, args.per_seed_num)))
     timings["evaluation"] = dict(run_s=time.perf_counter() - t0)
-    experiment.write_json(os.path.join(args.out, "eval.json"), dict(eval_seed=args.eval_seed, learned_seed=best,
+    runfolder.write_json(os.path.join(args.out, "eval.json"), dict(eval_seed=args.eval_seed, learned_seed=best,
                                                                     rows=rows))
-    experiment.write_json(os.path.join(args.out, "per_seed.json"), dict(eval_seed=args.eval_seed, rows=per_seed))
+    runfolder.write_json(os.path.join(args.out, "per_seed.json"), dict(eval_seed=args.eval_seed, rows=per_seed))
 
     # ---- Fig. 5: one perturbed start at x1, the first held-out one on which the uncoupled primitive misses and
     # the learned coupling catches (the rule is fixed here; the rates above say how typical that is)
     def ro(params_, d0_):  # the same compiled single rollout as the nominal ones above
-        return experiment.nominal_rollout(env, coupled, params_, data0=d0_, backend=backend)
+        return build.nominal_rollout(env, coupled, params_, data0=d0_, backend=backend)
 
     task1 = env_lib.noise(1.0)
     keys = jax.random.split(jax.random.key(args.eval_seed), 64)
@@ -280,7 +280,7 @@ def main(argv=None):
              **{f"{n}_{k}": np.asarray(getattr(t, k)) for n, (t, _) in trajs.items()
                 for k in ("time", "cup_pos", "ball_pos")})
     plot_trajectories(args.out, trajs, pick)
-    experiment.save_policy(os.path.join(args.out, "policy_a_hand.npz"), coupled, coupling.PolicyParams(w_hand, prim_b),
+    policyfile.save_policy(os.path.join(args.out, "policy_a_hand.npz"), coupled, coupling.PolicyParams(w_hand, prim_b),
                            dict(phase="a", seed=0, coupling="hand-tuned: the start of phase (b)"))
 
     hand1 = next(r for r in rows if r["coupling"] == "hand" and r["noise_scale"] == 1.0) if 1.0 in args.sweep else None
@@ -303,7 +303,7 @@ def main(argv=None):
                         str(args.eval_seed), "--start-index", str(pick), "--noise-scale", "1"], check=True)
         timings["video"] = dict(run_s=time.perf_counter() - t0)
     summary["total_s"] = time.perf_counter() - t_all
-    experiment.write_json(os.path.join(args.out, "summary.json"), summary)
+    runfolder.write_json(os.path.join(args.out, "summary.json"), summary)
     report(args.out, summary, rows, per_seed, trajs, pick)
     print(f"wrote {args.out} in {summary['total_s']:.0f} s")
     return 0

@@ -171,7 +171,7 @@ def curriculum_stages(recipe: dict, iterations: int) -> list[tuple[float, int]]:
 
 def recipe_config(base_cfg, recipe: dict, seeds: int, iterations: int):
     from mjx_ballcup import config as config_lib
-    from mjx_ballcup import experiment
+    from mjx_ballcup import phase_run
     from mjx_ballcup.strategies import power
 
     phase = config_lib.PhaseConfig(
@@ -182,7 +182,7 @@ def recipe_config(base_cfg, recipe: dict, seeds: int, iterations: int):
                               time_varying=recipe["time_varying"], adapt_variance=recipe["adapt_variance"],
                               sigma_decay=recipe["sigma_decay"]))
     batch = phase.samples * phase.conditions + phase.conditions
-    phase = dataclasses.replace(phase, chunk_size=experiment.chunk_for(batch, seeds))
+    phase = dataclasses.replace(phase, chunk_size=phase_run.chunk_for(batch, seeds))
     prim = dataclasses.replace(base_cfg.primitive, num_coupling_kernels=recipe["kernels"])
     return dataclasses.replace(base_cfg, seeds=seeds, primitive=prim, phase_b=phase)
 
@@ -192,22 +192,33 @@ def main(argv=None):
     import mjx_ballcup as mb
 
     mb.setup_host_devices()
+    from mjx_ballcup import (
+        build,
+        coupling,
+        evaluation,
+        phase_run,
+        physics,
+        policyfile,
+        provenance,
+        runfolder,
+        stats,
+        tuning,
+    )
     from mjx_ballcup import config as config_lib
-    from mjx_ballcup import coupling, experiment, physics, tuning
 
     out = args.out
     os.makedirs(out, exist_ok=True)
-    experiment.record_invocation(out, args.stages, args=vars(args))  # every stage's run, in order
+    provenance.record_invocation(out, args.stages, args=vars(args))  # every stage's run, in order
     say = lambda m: print(m, flush=True)  # noqa: E731
     # the ablation's programs: the fields' own defaults around each recipe; the final programs: the main job's
     # configuration, seed by seed; both on the physics the shipped results were computed with
     dev_cfg = config_lib.override(config_lib.Config(), {"task.backend": physics.SHIPPED})
     base_cfg = config_lib.override(config_lib.default_config(), {"task.backend": physics.SHIPPED})
-    env = experiment.load_env(base_cfg)
-    coupled0, params_a, _ = experiment.load_policy(args.base_policy)
+    env = build.load_env(base_cfg)
+    coupled0, params_a, _ = policyfile.load_policy(args.base_policy)
     prim = params_a.primitive
     w_a = params_a.weights.w
-    default_gains = experiment.hand_gains(dev_cfg)  # the first-guess gains kp 20, kd 4
+    default_gains = build.hand_gains(dev_cfg)  # the first-guess gains kp 20, kd 4
 
     def coupled_for(kernels):
         return dataclasses.replace(coupled0, num_coupling_kernels=kernels)
@@ -221,16 +232,16 @@ def main(argv=None):
         res = tuning.search(env, coupled0, params_a, noise_scale=args.pd_noise, seed=args.pd_seed,
                             iterations=args.pd_iterations, candidates=args.pd_candidates, starts=args.pd_starts,
                             log=say, backend=base_cfg.task.backend)
-        experiment.write_json(pd_path, dict(gains=tuning.as_dict(res.gains), history=res.history,
+        runfolder.write_json(pd_path, dict(gains=tuning.as_dict(res.gains), history=res.history,
                                             noise_scale=args.pd_noise, seed=args.pd_seed,
                                             seconds=time.perf_counter() - t0, base_policy=args.base_policy))
-    pd = experiment.read_json(pd_path)
+    pd = runfolder.read_json(pd_path)
     if pd is None:
         raise SystemExit(f"{pd_path} is missing: run the pd stage first")
     gains = tuning.from_dict(pd["gains"])
     tuned_pd = coupling.PolicyParams(tuning.pd_weights(coupled0, prim, w_a, gains), prim)
     if not os.path.exists(os.path.join(out, "policy_tuned_pd.npz")):
-        experiment.save_policy(os.path.join(out, "policy_tuned_pd.npz"), coupled0, tuned_pd,
+        policyfile.save_policy(os.path.join(out, "policy_tuned_pd.npz"), coupled0, tuned_pd,
                                dict(coupling="tuned PD", gains=pd["gains"], search="pd_search.json",
                                     base_policy=args.base_policy))
 
@@ -262,7 +273,7 @@ def main(argv=None):
                                           seed=s + CURRICULUM_SEED_STRIDE * k)
                 folder = (os.path.join(out, name, f"seed{s}") if len(stages) == 1 else
                           os.path.join(out, name, f"seed{s}", f"stage{k}_{noise:g}x"))
-                res = experiment.run_program(folder, cfg, "b", env, c, w, prim, recipe=recipe, stage=k,
+                res = phase_run.run_in_folder(folder, cfg, "b", env, c, w, prim, recipe=recipe, stage=k,
                                              log=lambda m, s=s, k=k: say(f"{name} seed {s}"
                                                                          + (f" stage {k}" if len(stages) > 1 else "")
                                                                          + f": {m}"))
@@ -272,20 +283,20 @@ def main(argv=None):
 
     def success(c, params_list, levels, num, seed):
         """Per policy: {level: rate}; rows with Wilson intervals (0x: the nominal start, n = 1)."""
-        return experiment.success_by_level(env, c, base_cfg.rollout, params_list, levels, num, seed,
+        return evaluation.success_by_level(env, c, base_cfg.rollout, params_list, levels, num, seed,
                                            backend=base_cfg.task.backend)
 
-    table = experiment.seed_table
+    table = stats.seed_table
 
     # --------------------------------------------------------------------------------------------- ablation
     abl_path = os.path.join(out, "ablation.json")
     if "ablation" in args.stages:
-        abl = experiment.read_json(abl_path, {}) or {}
+        abl = runfolder.read_json(abl_path, {}) or {}
         names = [n for n, _, _ in ABLATION] if args.ablation is None else args.ablation
         if "pd" not in abl.get("_baselines", {}):
             base_rows = success(coupled0, [tuned_pd], args.dev_levels, args.dev_num, VALIDATION_SEED)
             abl["_baselines"] = dict(pd=table(base_rows))
-            experiment.write_json(abl_path, abl)
+            runfolder.write_json(abl_path, abl)
         for name, what, overrides in ABLATION:
             if name not in names or name in abl:
                 continue
@@ -294,7 +305,7 @@ def main(argv=None):
             rows = success(c, [r.params for r in res], args.dev_levels, args.dev_num, VALIDATION_SEED)
             abl[name] = dict(what=what, recipe=recipe, trials=res[0].info.get("trials"), seeds=args.dev_seeds,
                              validation=table(rows), rows=rows)
-            experiment.write_json(abl_path, abl)
+            runfolder.write_json(abl_path, abl)
             say(f"{name} ({what}): validation " + ", ".join(
                 f"{lvl:g}x {100 * t['median']:.1f} %" for lvl, t in abl[name]["validation"].items()))
 
@@ -309,7 +320,7 @@ def main(argv=None):
                              "so that the main job starts from the same PD coupling")
         c, res = learn("final", FINAL, args.seeds, iterations, base_cfg)
     if "test" in args.stages:
-        test = experiment.read_json(test_path)
+        test = runfolder.read_json(test_path)
         default_pd = coupling.PolicyParams(coupling.hand_tuned(coupled0, prim, w_a, **default_gains), prim)
         none = coupling.PolicyParams(coupling.zero_coupling(coupled0, w_a), prim)
         baselines = (("none", none), ("default_pd", default_pd), ("tuned_pd", tuned_pd))
@@ -331,7 +342,7 @@ def main(argv=None):
                 hard = [lvl for lvl in per if lvl >= 3] or list(per)
                 score = [np.mean([per[lvl]["per_seed"][i] for lvl in hard]) for i in range(args.seeds)]
                 median_seed = int(np.argsort(score)[(len(score) - 1) // 2])  # the lower median of the hard levels
-                experiment.save_policy(os.path.join(out, "policy_learned.npz"), c, res[median_seed].params,
+                policyfile.save_policy(os.path.join(out, "policy_learned.npz"), c, res[median_seed].params,
                                        dict(coupling="learned", seed=base_cfg.seed + median_seed, recipe=FINAL,
                                             chosen="median seed by mean test success at >= 3x", program="final"))
                 test = dict(seed=args.test_seed, num=args.test_num, train_noise=FINAL["noise"], recipe=FINAL,
@@ -341,15 +352,15 @@ def main(argv=None):
                 test["baselines"] = {k: by_level(test["baselines"][k] + base_rows[k]) for k in base_rows}
                 test["learned"] = by_level(test["learned"] + learned_rows)
                 test.setdefault("added", []).append(dict(levels=levels, seconds=time.perf_counter() - t0,
-                                                         date=experiment.meta()["date"]))
+                                                         date=provenance.meta()["date"]))
             test["learned_table"] = table(test["learned"])
-            experiment.write_json(test_path, test)
+            runfolder.write_json(test_path, test)
 
     # ------------------------------------------------------------------- the paper protocol on test starts
     paper_path = os.path.join(out, "paper_test.json")
     if "paper" in args.stages:
-        done = experiment.read_json(paper_path, {}) or {}
-        pp = experiment.read_json(os.path.join(args.paper_protocol, "b.json"))
+        done = runfolder.read_json(paper_path, {}) or {}
+        pp = runfolder.read_json(os.path.join(args.paper_protocol, "b.json"))
         if pp is None:
             raise SystemExit(f"{args.paper_protocol}/b.json is missing: run `python experiments/paper_protocol.py "
                              f"--out {args.paper_protocol}` first, or name its folder with --paper-protocol")
@@ -364,9 +375,9 @@ def main(argv=None):
             if not levels:
                 continue
             folder = os.path.join(args.paper_protocol, f"b_{name}")
-            cfg_b = experiment.read_json(os.path.join(folder, "config.json"))
+            cfg_b = runfolder.read_json(os.path.join(folder, "config.json"))
             seeds = cfg_b["seeds"]
-            loaded = [experiment.load_policy(experiment.policy_file(os.path.join(folder, "phase_b"), i, cfg_b["seed"]))
+            loaded = [policyfile.load_policy(phase_run.policy_path(os.path.join(folder, "phase_b"), i, cfg_b["seed"]))
                       for i in range(seeds)]
             if any(lc != coupled0 for lc, _, _ in loaded):
                 raise SystemExit(f"{folder}: its policies' coupling shape differs from the shipped phase (a) policy's")
@@ -377,11 +388,11 @@ def main(argv=None):
                                                     args.test_seed))
             last = max(pp[name]["points"], key=int)
             done[name] = dict(what=pp[name]["what"], seeds=seeds, trials=pp[name]["points"][last]["trials"],
-                              num=args.paper_num, seed=args.test_seed, physics_learned=(experiment.read_json(
+                              num=args.paper_num, seed=args.test_seed, physics_learned=(runfolder.read_json(
                                   os.path.join(args.paper_protocol, "meta.json"), {}) or {}).get("physics"),
                               rows=rows, table=table(rows),
                               seconds=entry.get("seconds", 0.0) + time.perf_counter() - t0)
-            experiment.write_json(paper_path, done)
+            runfolder.write_json(paper_path, done)
             say(f"paper protocol {name}: test medians " + ", ".join(
                 f"{lv:g}x {100 * t['median']:.1f} %" for lv, t in table(rows).items()))
 
@@ -390,12 +401,12 @@ def main(argv=None):
     if "creplay" in args.stages and not os.path.exists(creplay_path):
         rows = creplay(env, args, {"tuned_pd": os.path.join(out, "policy_tuned_pd.npz"),
                                    "learned": os.path.join(out, "policy_learned.npz")}, base_cfg, say)
-        experiment.write_json(creplay_path, rows)
+        runfolder.write_json(creplay_path, rows)
 
     # ----------------------------------------------------------------------------- long learning curves
     long_path = os.path.join(out, "long.json")
     if "long" in args.stages:
-        done = experiment.read_json(long_path, {}) or {}
+        done = runfolder.read_json(long_path, {}) or {}
         c, w0 = start_weights(FINAL)
         points = sorted(set(args.long_points))
         for s in range(args.long_seeds):
@@ -405,15 +416,15 @@ def main(argv=None):
                 if tag in done:
                     continue
                 cfg = dataclasses.replace(recipe_config(base_cfg, FINAL, 1, n_it), seed=s)
-                res = experiment.extend_program(folder, cfg, env, c, w0, prim, checkpoint_every=points[-1],
+                res = phase_run.extend_in_folder(folder, cfg, env, c, w0, prim, checkpoint_every=points[-1],
                                                 log=lambda m, s=s: say(f"long seed {s}: {m}"), recipe=FINAL,
                                                 points=points)
-                experiment.save_policy(os.path.join(folder, f"policy_it{n_it}.npz"), c, res.params,
+                policyfile.save_policy(os.path.join(folder, f"policy_it{n_it}.npz"), c, res.params,
                                        dict(coupling="learned", recipe=FINAL, iterations=n_it, seed=s))
                 rows = success(c, [res.params], args.dev_levels, args.dev_num, VALIDATION_SEED)
                 done[tag] = dict(seed=s, iterations=n_it, trials=res.info.get("trials"),
                                  validation={f"{r['noise_scale']:g}": r["success_rate"] for r in rows})
-                experiment.write_json(long_path, done)
+                runfolder.write_json(long_path, done)
                 say(f"long seed {s}, {n_it} iterations ({done[tag]['trials']} trials): validation " + ", ".join(
                     f"{k}x {100 * v:.1f} %" for k, v in done[tag]["validation"].items()))
 
@@ -445,14 +456,14 @@ def converged_model(env):
 def _c_success(job):
     """One C MuJoCo rollout (in a worker process): job = (policy file, qpos, qvel, horizon, substeps) -> success."""
     from mjx_ballcup import env as env_lib
-    from mjx_ballcup import experiment, osc
+    from mjx_ballcup import osc, policyfile
     from mjx_ballcup import reference as ref_lib
 
     path, qpos, qvel, horizon, sub = job
     cache = _c_success.__dict__.setdefault("cache", {})
     if path not in cache:
         env = env_lib.load()
-        coupled, params, _ = experiment.load_policy(path)
+        coupled, params, _ = policyfile.load_policy(path)
         cache[path] = (env, converged_model(env), ref_lib.CoupledPrimitiveNP(coupled, params))
     env, model, ref = cache[path]
     rec = ref_lib.coupled_rollout(env, ref, qpos, qvel, horizon, sub, osc.OSCGains(), model=model, full=True)
@@ -470,17 +481,17 @@ def creplay(env, args, policies: dict, base_cfg, say):
     import jax
 
     from mjx_ballcup import env as env_lib
-    from mjx_ballcup import experiment
+    from mjx_ballcup import evaluation, policyfile, stats
 
     out = {}
     ctx = multiprocessing.get_context("spawn")  # no fork of a process that runs XLA
     with ctx.Pool(os.cpu_count() or 1) as pool:
         for name, path in policies.items():
-            c, params, _ = experiment.load_policy(path)
+            c, params, _ = policyfile.load_policy(path)
             sub = round(c.control_dt / env.timestep)
             n = args.creplay_num
             ndev = len(jax.devices())
-            ev = experiment.make_evaluator(env, c, base_cfg.rollout, sharding=None, backend=base_cfg.task.backend)
+            ev = evaluation.make_evaluator(env, c, base_cfg.rollout, sharding=None, backend=base_cfg.task.backend)
             for level in args.creplay_levels:
                 keys = jax.random.split(jax.random.key(args.test_seed), n + (-n) % ndev)[:n]  # the test starts
                 task = env_lib.noise(level)
@@ -493,8 +504,8 @@ def creplay(env, args, policies: dict, base_cfg, say):
                 k_c, k_m = int(c_succ.sum()), int(m_succ.sum())
                 key = f"{name}@{level:g}"
                 out[key] = dict(policy=name, noise_scale=level, n=n, c_mujoco=k_c / n,
-                                c_ci95=experiment.wilson_interval(k_c, n), mjx=k_m / n,
-                                mjx_ci95=experiment.wilson_interval(k_m, n), agree=float(np.mean(c_succ == m_succ)),
+                                c_ci95=stats.wilson_interval(k_c, n), mjx=k_m / n,
+                                mjx_ci95=stats.wilson_interval(k_m, n), agree=float(np.mean(c_succ == m_succ)),
                                 c_seconds=time.perf_counter() - t0)
                 say(f"C MuJoCo replay {name} {level:g}x: C {100 * k_c / n:.1f} %, MJX {100 * k_m / n:.1f} % on the same "
                     f"{n} starts, same outcome on {100 * out[key]['agree']:.1f} % ({out[key]['c_seconds']:.0f} s)")

@@ -26,10 +26,10 @@ _LAZY = {
     "load_config": ("mjx_ballcup.config", "load"),
     "save_config": ("mjx_ballcup.config", "save"),
     "override": ("mjx_ballcup.config", "override"),
-    "run": ("mjx_ballcup.experiment", "run"),
-    "evaluate": ("mjx_ballcup.experiment", "evaluate"),
-    "load_policy": ("mjx_ballcup.experiment", "load_policy"),
-    "save_policy": ("mjx_ballcup.experiment", "save_policy"),
+    "run": ("mjx_ballcup.pipeline", "run"),
+    "evaluate": ("mjx_ballcup.evaluation", "evaluate"),
+    "load_policy": ("mjx_ballcup.policyfile", "load_policy"),
+    "save_policy": ("mjx_ballcup.policyfile", "save_policy"),
     "strategies": ("mjx_ballcup.strategies", None),
 }
 

@@ -11,10 +11,10 @@ LEARNED_POLICY = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__
 
 
 def machine_meta(jax, mujoco, args):
-    """Machine, versions, devices, XLA flags and the script's settings (with mjx_ballcup.experiment.meta)."""
-    from mjx_ballcup import experiment
+    """Machine, versions, devices, XLA flags and the script's settings (with mjx_ballcup.provenance.meta)."""
+    from mjx_ballcup import provenance
 
-    meta = experiment.meta() | dict(settings={k: v for k, v in vars(args).items() if k != "out"})
+    meta = provenance.meta() | dict(settings={k: v for k, v in vars(args).items() if k != "out"})
     try:
         with open("/proc/cpuinfo") as f:
             meta["cpu_model"] = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))

@@ -209,8 +209,9 @@ def main(argv=None) -> int:
         return handlers[args.command](args)
     except (ValueError, RuntimeError, OSError) as exc:
         from mjx_ballcup.config import ConfigError
-        from mjx_ballcup.experiment import PolicyFileError, RunFolderError
         from mjx_ballcup.imitation import DemonstrationError
+        from mjx_ballcup.policyfile import PolicyFileError
+        from mjx_ballcup.runfolder import RunFolderError
         from mjx_ballcup.train import CheckpointError
 
         if isinstance(exc, (DemonstrationError, PolicyFileError, CheckpointError, ConfigError, RunFolderError,
@@ -221,10 +222,10 @@ def main(argv=None) -> int:
 
 
 def cmd_learn(args) -> int:
-    from mjx_ballcup import experiment
+    from mjx_ballcup import pipeline
 
     cfg = config_from_args(args)
-    result = experiment.run(cfg, args.out, phases=args.phase, resume=args.resume,
+    result = pipeline.run(cfg, args.out, phases=args.phase, resume=args.resume,
                             checkpoint_every=args.checkpoint_every, log=lambda s: print(s, flush=True),
                             command=["mjx-ballcup"] + (sys.argv[1:] if sys.argv[0].endswith("mjx-ballcup") else []))
     ev = result.summary.get("evaluation", {}).get("learned")
@@ -251,21 +252,21 @@ def _gain(values, flag):
 
 
 def cmd_evaluate(args) -> int:
-    from mjx_ballcup import experiment, physics
+    from mjx_ballcup import evaluation, physics, provenance, runfolder
 
     args.backend = physics.resolve(args.backend)  # written into eval.json as the physics it stands for
     if os.path.exists(args.out) and not os.path.isdir(args.out):
         print(f"error: --out {args.out!r} is a file, not a folder", file=sys.stderr)
         return 2
-    rows = experiment.evaluate(args.policy, noise_scales=args.noise_scale, num=args.num, seed=args.seed,
+    rows = evaluation.evaluate(args.policy, noise_scales=args.noise_scale, num=args.num, seed=args.seed,
                                couplings=args.coupling, horizon=args.horizon, backend=args.backend,
                                gains=dict(kp=_gain(args.hand_kp, "--hand-kp"), kd=_gain(args.hand_kd, "--hand-kd"),
                                           t_on=args.hand_t_on))
     os.makedirs(args.out, exist_ok=True)
-    experiment.write_json(os.path.join(args.out, "eval.json"),
+    runfolder.write_json(os.path.join(args.out, "eval.json"),
                           dict(policy=os.path.relpath(os.path.abspath(args.policy), os.path.abspath(args.out)),
                                seed=args.seed, backend=args.backend, rows=rows))
-    experiment.write_meta(args.out)
+    provenance.write_meta(args.out)
     return 0
 
 
@@ -322,7 +323,7 @@ def cmd_rollout(args) -> int:
     import numpy as np
 
     from mjx_ballcup import env as env_lib
-    from mjx_ballcup import experiment
+    from mjx_ballcup import provenance, runfolder
     from mjx_ballcup import rollout as rollout_lib
 
     if os.path.exists(args.out) and not os.path.isdir(args.out):
@@ -375,8 +376,8 @@ def cmd_rollout(args) -> int:
     print(f"mean return {summary['mean_return']:.3g}, success {100 * summary['success_rate']:.1f} %, "
           f"diverged {summary['diverged']}, cup tracking RMS {1e3 * summary['tracking_error_rms_m']:.2f} mm, "
           f"max tilt {summary['cup_tilt_max_deg']:.2f} deg")
-    experiment.write_json(os.path.join(args.out, "summary.json"), summary)
-    experiment.write_meta(args.out)
+    runfolder.write_json(os.path.join(args.out, "summary.json"), summary)
+    provenance.write_meta(args.out)
     np.savez_compressed(os.path.join(args.out, "trajectories.npz"),
                         **{k: np.asarray(v) for k, v in traj._asdict().items() if v is not None},
                         ret=np.asarray(sig.ret), success=np.asarray(sig.success))

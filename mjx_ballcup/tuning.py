@@ -65,9 +65,9 @@ def pd_weights(coupled, primitive, w, gains: PDGains) -> coupling.CoupledWeights
 def make_candidate_evaluator(env, coupled, rollout_cfg=rollout_lib.RolloutConfig(), sharding=None,
                              chunk_size: int = 256, backend: str = physics.DEFAULT):
     """jitted (PolicyParams (the base w), thetas (C, 7), starts data (P,)) -> TaskSignals (C, P)."""
-    from mjx_ballcup import experiment  # (experiment does not import this module)
+    from mjx_ballcup import build
 
-    ro = experiment.policy_rollout(env, coupled, rollout_cfg, backend)
+    ro = build.policy_rollout(env, coupled, rollout_cfg, backend)
     if not physics.shardable(backend):
         sharding = None  # the C backend runs on one JAX device (mjx_ballcup.physics.shardable)
 

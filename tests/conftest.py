@@ -12,11 +12,10 @@ os.environ["JAX_COMPILATION_CACHE_DIR"] = os.environ["MJX_BALLCUP_TEST_CACHE"]
 from mjx_ballcup import _xla  # noqa: E402
 
 _xla.set_host_device_count(2)
-import mjx_ballcup  # noqa: E402,F401  (appends the MJX CPU flags before jax loads)
-
 import jax  # noqa: E402
 import pytest  # noqa: E402
 
+import mjx_ballcup  # noqa: E402,F401  (appends the MJX CPU flags before jax loads)
 from mjx_ballcup import env as env_lib  # noqa: E402
 
 

@@ -10,14 +10,14 @@ import time
 
 import pytest
 
-from mjx_ballcup import cli, experiment
+from mjx_ballcup import build, cli, phase_run, policyfile, provenance, runfolder
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 HOLD = """
 import sys, time
-from mjx_ballcup import experiment
-with experiment.folder_lock(sys.argv[1]):
+from mjx_ballcup import runfolder
+with runfolder.folder_lock(sys.argv[1]):
     print("locked", flush=True)
     time.sleep(120)
 """
@@ -37,8 +37,8 @@ def test_second_writer_is_refused_with_one_line_naming_the_holder(tmp_path, caps
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and "in use by another process" in err[0] and f"pid {p.pid}" in err[0], err
         assert not (out / "config.json").exists()  # the refused writer wrote nothing
-        with pytest.raises(experiment.RunFolderError, match=f"pid {p.pid}"):
-            with experiment.folder_lock(str(out)):
+        with pytest.raises(runfolder.RunFolderError, match=f"pid {p.pid}"):
+            with runfolder.folder_lock(str(out)):
                 pass
     finally:
         p.kill()
@@ -50,9 +50,9 @@ def test_a_killed_holder_leaves_no_lock(tmp_path):
     p = _holder(out)
     os.kill(p.pid, signal.SIGKILL)
     p.wait()
-    assert (out / experiment.LOCK_FILE).exists()  # the stale file stays, the kernel dropped the lock
+    assert (out / runfolder.LOCK_FILE).exists()  # the stale file stays, the kernel dropped the lock
     t0 = time.perf_counter()
-    with experiment.folder_lock(str(out)):
+    with runfolder.folder_lock(str(out)):
         pass
     assert time.perf_counter() - t0 < 5
 
@@ -80,8 +80,8 @@ def _edited_policy(tmp_path, field, change):
 ])
 def test_absurd_policies_are_refused_at_load_with_one_line(tmp_path, capsys, field, change, message):
     path = _edited_policy(tmp_path, field, change)
-    with pytest.raises(experiment.PolicyFileError, match=re.escape(message)):
-        experiment.load_policy(path)
+    with pytest.raises(policyfile.PolicyFileError, match=re.escape(message)):
+        policyfile.load_policy(path)
     assert cli.main(["evaluate", "--policy", path, "--out", str(tmp_path / "e")]) == 2
     err = capsys.readouterr().err
     assert message in err and err.count("\n") == 1 and "Traceback" not in err
@@ -90,7 +90,7 @@ def test_absurd_policies_are_refused_at_load_with_one_line(tmp_path, capsys, fie
 def test_the_shipped_policies_pass_the_check():
     for path in (POLICY, POLICY.replace("policy_tuned_pd", "round1/policy_learned"),
                  os.path.join(os.path.dirname(POLICY), "..", "reproduce", "policy_a_hand.npz")):
-        experiment.load_policy(path)
+        policyfile.load_policy(path)
 
 
 def _cut(src, dst, fraction=0.5, garbage=False):
@@ -227,7 +227,7 @@ def test_metrics_appended_after_a_resume_go_under_their_own_columns(tmp_path):
     path = str(tmp_path / "metrics.csv")
     fresh = {"mean_return": np.array([0.25, 0.5]), "success_rate": np.array([1.0, 0.0]), "wall_s": np.array(2.0)}
     restored = {k: [fresh[k]] for k in sorted(fresh, reverse=True)}  # another order than the row's
-    w = experiment.MetricsWriter(path, trials_per_iteration=4, seeds=2)
+    w = runfolder.MetricsWriter(path, trials_per_iteration=4, seeds=2)
     w.rewrite(restored)
     w.append(1, fresh)
     with open(path) as f:
@@ -249,21 +249,21 @@ def test_a_finished_program_of_several_seeds_not_from_zero_reads_back_per_seed(t
     folder.mkdir()
     for name in ("policy.npz", "policy_seed101.npz"):
         shutil.copy(os.path.join(ROOT, "results", "reproduce", "policy_a_hand.npz"), folder / name)
-    w = experiment.MetricsWriter(str(folder / "metrics.csv"), trials_per_iteration=4, seeds=2)
+    w = runfolder.MetricsWriter(str(folder / "metrics.csv"), trials_per_iteration=4, seeds=2)
     for it in range(3):
         w.append(it, {"success_rate": np.array([0.1 * it, 0.5 + 0.1 * it]), "wall_s": np.array(1.0)})
-    res = experiment.load_phase_result(str(tmp_path), "b", seeds=2, seed=100)
+    res = phase_run.load_phase_result(str(tmp_path), "b", seeds=2, seed=100)
     np.testing.assert_allclose(res.metrics["success_rate"], [[0.0, 0.5], [0.1, 0.6], [0.2, 0.7]])
     assert len(res.all_params) == 2
 
 
 def test_an_experiment_folder_refuses_results_of_another_physics(tmp_path):
     out = str(tmp_path)
-    experiment.record_invocation(out, ["a"], physics="c")
-    experiment.record_invocation(out, ["b"], physics="c")  # the same physics: recorded again
-    with pytest.raises(SystemExit, match="'c' physics and this run's is 'mjx'"):
-        experiment.record_invocation(out, ["b"], physics="mjx")
-    meta = experiment.read_json(os.path.join(out, "meta.json"))
+    provenance.record_invocation(out, ["a"], physics="c")
+    provenance.record_invocation(out, ["b"], physics="c")  # the same physics: recorded again
+    with pytest.raises(runfolder.RunFolderError, match="'c' physics and this run's is 'mjx'"):
+        provenance.record_invocation(out, ["b"], physics="mjx")
+    meta = runfolder.read_json(os.path.join(out, "meta.json"))
     assert meta["physics"] == "c" and len(meta["invocations"]) == 2
 
 
@@ -279,18 +279,18 @@ def test_a_hyper_parameter_sweep_is_one_program_whose_runs_equal_separate_progra
     from mjx_ballcup import coupling
     from mjx_ballcup.strategies import power
 
-    coupled, params_a, _ = experiment.load_policy(os.path.join(ROOT, "results", "reproduce", "policy_a_hand.npz"))
+    coupled, params_a, _ = policyfile.load_policy(os.path.join(ROOT, "results", "reproduce", "policy_a_hand.npz"))
     base = config_lib.override(config_lib.default_config(), {"task.backend": "c", "seeds": 2})
-    start = coupling.hand_tuned(coupled, params_a.primitive, params_a.weights.w, **experiment.hand_gains(base))
+    start = coupling.hand_tuned(coupled, params_a.primitive, params_a.weights.w, **build.hand_gains(base))
     phases = [dataclasses.replace(base.phase_b, iterations=2, samples=2, conditions=1, chunk_size=8,
                                   strategy=power.Config(sigma=(0.0, 300.0 * k, 15.0 * k), buffer_size=4))
               for k in (1.0, 0.5)]
     logs = []
-    swept = experiment.run_sweep(str(tmp_path / "sweep"), base, "b", phases, env, coupled, start,
+    swept = phase_run.sweep_in_folder(str(tmp_path / "sweep"), base, "b", phases, env, coupled, start,
                                  params_a.primitive, log=logs.append)
     assert sum("compiled in" in m for m in logs) == 1 and any("x 2 hyper-parameter values" in m for m in logs)
     for ph, got in zip(phases, swept):
-        own = experiment.run_program(str(tmp_path / f"own_{ph.strategy.sigma[1]:g}"),
+        own = phase_run.run_in_folder(str(tmp_path / f"own_{ph.strategy.sigma[1]:g}"),
                                      dataclasses.replace(base, phase_b=ph), "b", env, coupled, start,
                                      params_a.primitive, log=lambda m: None)
         for a, b in zip(got.all_params, own.all_params):
@@ -300,10 +300,10 @@ def test_a_hyper_parameter_sweep_is_one_program_whose_runs_equal_separate_progra
             np.testing.assert_allclose(got.metrics[k], own.metrics[k], rtol=1e-4, atol=1e-6)
     assert not np.allclose(np.asarray(swept[0].all_params[0].weights.kappa),
                            np.asarray(swept[1].all_params[0].weights.kappa))  # the values differ
-    again = experiment.run_sweep(str(tmp_path / "sweep"), base, "b", phases, env, coupled, start,
+    again = phase_run.sweep_in_folder(str(tmp_path / "sweep"), base, "b", phases, env, coupled, start,
                                  params_a.primitive, log=logs.append)
     assert "finished earlier" in logs[-1]
     np.testing.assert_array_equal(np.asarray(again[1].all_params[1].weights.kappa),
                                   np.asarray(swept[1].all_params[1].weights.kappa))
     with pytest.raises(ValueError, match="samples differs"):
-        experiment.check_sweep([phases[0], dataclasses.replace(phases[1], samples=3)])
+        phase_run.check_sweep([phases[0], dataclasses.replace(phases[1], samples=3)])

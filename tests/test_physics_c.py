@@ -96,9 +96,9 @@ def test_the_native_step_equals_the_python_host_bit_for_bit(env):
     training noise (the arm swinging, the ball in flight and caught): the same trajectories and final states bit for
     bit, on a batch of 6, then on other starts in the same slots (every row set afresh), and under a second vmap axis
     (2 x 3)."""
-    from mjx_ballcup import coupling, experiment
+    from mjx_ballcup import coupling, policyfile
 
-    coupled, params, _ = experiment.load_policy("results/robust/policy_learned.npz")
+    coupled, params, _ = policyfile.load_policy("results/robust/policy_learned.npz")
     policy = coupling.make_policy(coupled, env_lib.external_variable)
     cfg = rollout_lib.RolloutConfig()
     runs = {}
@@ -215,12 +215,12 @@ def test_c_evaluations_run_on_one_device_even_when_asked_to_shard(env):
     """jax 0.10.2 deadlocks a pure_callback under shard_map on several CPU devices beyond ~100 KB per device
     (mjx_ballcup.physics.shardable); a C-backend evaluator given a two-device sharding runs unsharded: 512 starts,
     256 per device if it were split (which hangs), finish."""
-    from mjx_ballcup import experiment, physics
+    from mjx_ballcup import evaluation, physics, policyfile
 
     assert physics.shardable("mjx") and not physics.shardable("c")
-    coupled, params, _ = experiment.load_policy("results/robust/policy_learned.npz")
+    coupled, params, _ = policyfile.load_policy("results/robust/policy_learned.npz")
     cfg = rollout_lib.RolloutConfig(horizon=20)
-    ev = experiment.make_evaluator(env, coupled, cfg, sharding=rollout_lib.batch_sharding(2), backend="c")
+    ev = evaluation.make_evaluator(env, coupled, cfg, sharding=rollout_lib.batch_sharding(2), backend="c")
     keys = jax.random.split(jax.random.key(9), 512)
     task = env_lib.noise(2.0)
     sig = jax.block_until_ready(ev(params, keys, task))

@@ -8,8 +8,8 @@ import jax
 import numpy as np
 import pytest
 
+from mjx_ballcup import build, osc, policyfile, reference
 from mjx_ballcup import env as env_lib
-from mjx_ballcup import experiment, osc, reference
 from mjx_ballcup import rollout as rollout_lib
 
 # with the CLI tests on one worker (the suite is balanced over two; the reference test reuses their programs)
@@ -22,16 +22,16 @@ POLICY = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))
 
 @pytest.fixture(scope="module")
 def runs(env):
-    coupled, params, _ = experiment.load_policy(POLICY)
+    coupled, params, _ = policyfile.load_policy(POLICY)
     keys = jax.random.split(jax.random.key(1_000_003), 4)
     starts = [env_lib.reset(k, env, env_lib.noise(1.0)) for k in keys]
-    mjx_runs = [experiment.nominal_rollout(env, coupled, params, rollout_lib.RolloutConfig(), data0=d, backend="mjx")
+    mjx_runs = [build.nominal_rollout(env, coupled, params, rollout_lib.RolloutConfig(), data0=d, backend="mjx")
                 for d in starts]
     ref = reference.CoupledPrimitiveNP(coupled, params)
     sub = round(coupled.control_dt / env.timestep)
     ref_runs = [reference.coupled_rollout(env, ref, np.asarray(d.qpos, np.float64), np.asarray(d.qvel, np.float64),
                                           200, sub, osc.OSCGains()) for d in starts]
-    c_runs = [experiment.nominal_rollout(env, coupled, params, rollout_lib.RolloutConfig(), data0=d, backend="c")
+    c_runs = [build.nominal_rollout(env, coupled, params, rollout_lib.RolloutConfig(), data0=d, backend="c")
               for d in starts]
     return coupled, params, mjx_runs, ref_runs, c_runs
 

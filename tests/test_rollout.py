@@ -159,15 +159,15 @@ def test_map_batch_guards_against_the_jax_39103_cpu_miscompile():
 def test_a_batch_of_1024_rollouts_equals_the_same_starts_in_small_chunks(env):
     """The largest batch the benchmarks use, split over the host devices and chunked at 256, against the same starts
     run 8 at a time: the same outcome and return for every start (jax issue 39103 guard, at the engine's scale)."""
-    from mjx_ballcup import experiment
+    from mjx_ballcup import evaluation, policyfile
 
-    coupled, params, _ = experiment.load_policy("results/robust/policy_learned.npz")
+    coupled, params, _ = policyfile.load_policy("results/robust/policy_learned.npz")
     cfg = rollout_lib.RolloutConfig(control_dt=coupled.control_dt)
     keys = jax.random.split(jax.random.key(5), 1024)
     task = env_lib.noise(3.0)
-    big = experiment.make_evaluator(env, coupled, cfg, sharding=rollout_lib.sharding_for(1024), chunk_size=256,
+    big = evaluation.make_evaluator(env, coupled, cfg, sharding=rollout_lib.sharding_for(1024), chunk_size=256,
                                     backend="mjx")
-    small = experiment.make_evaluator(env, coupled, cfg, sharding=None, chunk_size=8, backend="mjx")
+    small = evaluation.make_evaluator(env, coupled, cfg, sharding=None, chunk_size=8, backend="mjx")
     a = jax.device_get(big(params, keys, task))
     b = jax.device_get(jax.jit(lambda k: jax.lax.map(lambda kk: small(params, kk, task), k.reshape(128, 8)))(keys))
     b = jax.tree.map(lambda v: v.reshape((1024,) + v.shape[2:]), b)

@@ -442,7 +442,7 @@ def test_compare_strategies_measures_only_what_test_json_lacks_and_keeps_earlier
 
 
 def test_paper_protocol_counts_trials_to_first_and_consistent_success():
-    from mjx_ballcup.experiment import first_and_consistent as f
+    from mjx_ballcup.stats import first_and_consistent as f
 
     assert f([0, 0, 1, 1, 1]) == (3, 3)
     assert f([0, 1, 0, 1, 1]) == (2, 4)  # a relapse: consistent only from the last failure on

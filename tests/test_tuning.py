@@ -10,7 +10,7 @@ import jax
 import numpy as np
 import pytest
 
-from mjx_ballcup import coupling, experiment, tuning
+from mjx_ballcup import coupling, evaluation, policyfile, tuning
 from mjx_ballcup import env as env_lib
 from mjx_ballcup import rollout as rollout_lib
 
@@ -32,7 +32,7 @@ def test_gain_vector_clips_what_must_be_non_negative_and_round_trips():
 def test_candidate_evaluator_equals_one_policy_at_a_time(env):
     """All candidates x starts in one program give each candidate's success and return exactly as the package's
     evaluator of one policy (a different program) on the same starts."""
-    coupled, params, _ = experiment.load_policy(POLICY_A)
+    coupled, params, _ = policyfile.load_policy(POLICY_A)
     rcfg = rollout_lib.RolloutConfig()  # the whole 2 s: the returns come at the rim crossing
     thetas = np.array([[200.0, 350.0, 30.0, 3.0, 0.0, 0.0, 0.1], [20.0, 20.0, 0.0, 4.0, 4.0, 0.0, 0.0]], np.float32)
     keys = jax.random.split(jax.random.key(5), 4)
@@ -40,7 +40,7 @@ def test_candidate_evaluator_equals_one_policy_at_a_time(env):
     data = jax.vmap(lambda k: env_lib.reset(k, env, task))(keys)
     ev = tuning.make_candidate_evaluator(env, coupled, rcfg)
     sig = jax.device_get(ev(*jax.device_get((params, thetas, data))))
-    one = experiment.make_evaluator(env, coupled, rcfg)
+    one = evaluation.make_evaluator(env, coupled, rcfg)
     for c, th in enumerate(thetas):
         w = tuning.pd_weights(coupled, params.primitive, params.weights.w, tuning.from_vector(th))
         ref = jax.device_get(one(coupling.PolicyParams(w, params.primitive), keys, task))
@@ -75,9 +75,9 @@ def test_robust_script_tiny_end_to_end_and_a_rerun_that_skips(tmp_path):
     assert (out / "long/seed0/phase_b/metrics.csv").read_text().count("\n") == 3  # header + 2 iterations
     assert (out / "long_curves.png").exists()
     # the shipped policies are evaluable by the CLI
-    from mjx_ballcup import experiment as ex
+    from mjx_ballcup import policyfile
 
-    _, pd, meta = ex.load_policy(str(out / "policy_tuned_pd.npz"))
+    _, pd, meta = policyfile.load_policy(str(out / "policy_tuned_pd.npz"))
     assert meta["coupling"] == "tuned PD" and np.abs(np.asarray(pd.weights.kappa)).max() > 0
     before = (out / "test.json").read_text()
     res = subprocess.run(cmd + ["--stages", "final", "test", "report"], capture_output=True, text=True, timeout=600)

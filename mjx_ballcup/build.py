@@ -1,0 +1,136 @@
+"""The pieces of the paper's pipeline built from a :class:`mjx_ballcup.config.Config`: the task, the coupled
+primitive's structure, imitation, the closed-loop rollout of a policy, ybar refitted to a rollout, the coupling
+variants (none / PD / learned), and the learning problem with its strategy, sizes and PRNG keys.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import numpy as np
+
+from mjx_ballcup import config as config_lib
+from mjx_ballcup import coupling, dmp, imitation, strategies, train
+from mjx_ballcup import demonstration as demo_lib
+from mjx_ballcup import env as env_lib
+from mjx_ballcup import physics as physics_lib
+from mjx_ballcup import rollout as rollout_lib
+
+
+def coupled_config(cfg: config_lib.Config) -> coupling.CoupledConfig:
+    p = cfg.primitive
+    return coupling.CoupledConfig(dmp=dmp.DMPConfig(num_kernels=p.num_kernels),
+                                  num_coupling_kernels=p.num_coupling_kernels, control_dt=cfg.rollout.control_dt)
+
+
+
+def load_env(cfg: config_lib.Config) -> env_lib.BallCup:
+    return env_lib.load(cfg.task.xml)
+
+
+
+def imitate(coupled: coupling.CoupledConfig, demo: demo_lib.DemoData):
+    """Bootstrapped imitation of the demonstration (gbar on ball - cup first, then the cup primitive),
+    over the whole recording (movement and catch), so the primitive's phase spans the episode."""
+    return imitation.fit_coupled(coupled, demo.time, demo.cup, demo.ball)
+
+
+
+def refit_ybar(coupled: coupling.CoupledConfig, primitive: coupling.Primitive, traj: env_lib.Trajectory,
+               duration: float | None = None) -> coupling.Primitive:
+    """The expected course of y from a (successful) rollout: gbar fitted to its ball - cup path."""
+    t = np.asarray(traj.time, np.float64)
+    y = np.asarray(traj.ball_pos, np.float64) - np.asarray(traj.cup_pos, np.float64)
+    if duration is not None:
+        keep = t <= duration + 1e-9
+        t, y = t[keep], y[keep]
+    cfg = dataclasses.replace(coupled.dmp, num_dofs=coupled.external_dims)
+    ybar = imitation.fit(cfg, [(t, y)], control_dt=coupled.control_dt)
+    return primitive._replace(ybar=ybar._replace(tau=primitive.cup.tau))
+
+
+
+def hand_gains(cfg: config_lib.Config) -> dict:
+    return dict(kp=cfg.primitive.hand_kp, kd=cfg.primitive.hand_kd, t_on=cfg.primitive.hand_t_on)
+
+
+
+def coupling_variant(coupled, primitive, weights: coupling.CoupledWeights, which: str, **gains):
+    """The same w with no coupling ('none'), the PD coupling ('hand', gains as given), or as given ('learned')."""
+    if which == "none":
+        return coupling.zero_coupling(coupled, weights.w)
+    if which == "hand":
+        return coupling.hand_tuned(coupled, primitive, weights.w, **gains)
+    if which == "learned":
+        return weights
+    raise ValueError(f"coupling must be none, hand or learned, got {which!r}")
+
+
+
+def policy_rollout(env, coupled, rollout_cfg: rollout_lib.RolloutConfig, backend: str = physics_lib.DEFAULT, *,
+                   record_qpos: bool = False):
+    """The closed-loop rollout of the coupled primitive: (PolicyParams, data0) -> (Trajectory, final data)."""
+    return env_lib.make_rollout(env, coupling.make_policy(coupled, env_lib.external_variable), rollout_cfg,
+                                backend=backend, record_qpos=record_qpos)
+
+
+
+def single_rollout(env, coupled, rollout_cfg=rollout_lib.RolloutConfig(), backend=physics_lib.DEFAULT):
+    """One jitted single rollout (recording qpos, for rendering) per (task, primitive structure, rollout config,
+    physics): compiled once, reused (the nominal rollouts, Fig. 5 and the video share it)."""
+    return _single_rollout(env, coupled, rollout_cfg, physics_lib.resolve(backend))
+
+
+
+@functools.lru_cache(maxsize=8)
+def _single_rollout(env, coupled, rollout_cfg, backend):
+    return jax.jit(policy_rollout(env, coupled, rollout_cfg, backend, record_qpos=True))
+
+
+
+def nominal_rollout(env, coupled, params, rollout_cfg=rollout_lib.RolloutConfig(), data0=None,
+                    backend=physics_lib.DEFAULT):
+    """One rollout of ``params`` from the nominal start (or ``data0``); returns (Trajectory, TaskSignals)."""
+    traj, _ = single_rollout(env, coupled, rollout_cfg, backend)(params, env.mjx_data0 if data0 is None else data0)
+    return traj, env_lib.signals(env, traj)
+
+
+
+def make_problem(env, coupled: coupling.CoupledConfig, primitive: coupling.Primitive,
+                 weights: coupling.CoupledWeights, rollout_cfg: rollout_lib.RolloutConfig,
+                 backend: str = physics_lib.DEFAULT):
+    """The learning problem over the flat vector of ``weights``: (train.Problem, theta0 (D,), unravel)."""
+    vec, unravel, group = coupling.flatten(weights)
+    ro = policy_rollout(env, coupled, rollout_cfg, backend)
+    problem = train.Problem(
+        reset=lambda key, task: env_lib.reset(key, env, task),
+        rollout=lambda theta, d: ro(coupling.PolicyParams(unravel(theta), primitive), d),
+        signals=lambda traj, task: env_lib.signals(env, traj, task.alpha),
+        group=group, log_basis=coupling.parameter_log_basis(coupled, primitive, rollout_cfg.horizon))
+    return problem, vec, unravel
+
+
+
+def sizes(phase: config_lib.PhaseConfig) -> train.IterationSizes:
+    return train.IterationSizes(num_samples=phase.samples, num_conditions=phase.conditions,
+                                eval_conditions=phase.eval_conditions, chunk_size=phase.chunk_size,
+                                common_starts=phase.common_starts)
+
+
+
+def make_strategy(phase: config_lib.PhaseConfig, problem: train.Problem, num_dims: int):
+    return strategies.make(phase.strategy, num_dims, phase.samples, group=problem.group, log_basis=problem.log_basis)
+
+
+
+def hyper_params(strategy, phase: config_lib.PhaseConfig, alpha: float) -> train.HyperParams:
+    return train.HyperParams(strategy=strategy.default_params(), task=env_lib.noise(phase.noise_scale, alpha))
+
+
+
+def phase_key(seed: int, name: str, tag: int | None = None) -> jax.Array:
+    """The PRNG key of phase ``name`` of seed ``seed`` (``tag`` replaces the phase's default tag ord(name))."""
+    return jax.random.fold_in(jax.random.key(seed), ord(name) if tag is None else tag)
+

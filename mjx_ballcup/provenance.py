@@ -1,0 +1,95 @@
+"""Where and with what a result was made: the ``meta.json`` of a run folder (package version, git commit, jax /
+mujoco / mjx versions, XLA flags, devices, date, command line) and, for a multi-stage study folder, the list of its
+invocations.
+"""
+
+from __future__ import annotations
+
+import datetime
+import os
+import platform
+import subprocess
+import sys
+
+import jax
+
+from mjx_ballcup import runfolder
+
+
+def _git_commit() -> str | None:
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    try:
+        out = subprocess.run(["git", "-C", root, "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10)
+        dirty = subprocess.run(["git", "-C", root, "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    if out.returncode != 0:
+        return None
+    return out.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
+
+
+
+def _cpu_model() -> str:
+    """The CPU's model name (platform.processor() is empty on Linux)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor()
+
+
+
+def meta(command: list[str] | None = None) -> dict:
+    """Where and with what a result was made."""
+    import mujoco
+
+    import mjx_ballcup
+    from mjx_ballcup.physics import c as c_physics
+    from mjx_ballcup.physics import mjx as mjx_physics
+
+    try:
+        from importlib.metadata import version
+
+        mjx_version = version("mujoco-mjx")
+    except Exception:  # noqa: BLE001
+        mjx_version = getattr(mjx_physics.mjx, "__version__", None)
+    return dict(package="mjx_ballcup", version=mjx_ballcup.__version__, git_commit=_git_commit(),
+                jax=jax.__version__, mujoco=mujoco.__version__, mujoco_mjx=mjx_version,
+                python=platform.python_version(), machine=platform.machine(), processor=_cpu_model(),
+                cpu_count=os.cpu_count(), devices=[str(d) for d in jax.devices()],
+                process=dict(index=jax.process_index(), count=jax.process_count()),
+                xla_flags=os.environ.get("XLA_FLAGS", ""), c_engine=c_physics.engine(),
+                date=datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+                command=list(sys.argv if command is None else command))
+
+
+
+def write_meta(folder: str, command: list[str] | None = None, **extra) -> dict:
+    os.makedirs(folder, exist_ok=True)
+    m = meta(command) | extra
+    runfolder.write_json(os.path.join(folder, "meta.json"), m)
+    return m
+
+
+
+def record_invocation(out: str, stages, *, physics: str | None = None, **extra) -> None:
+    """``out/meta.json`` of a multi-stage experiment folder: the machine and versions of :func:`meta`, ``extra``, and
+    every invocation so far in order (date, commit, command, stages). ``physics`` (a resolved backend) is recorded,
+    and a folder whose results were computed on another physics is refused
+    (:class:`mjx_ballcup.runfolder.RunFolderError` naming both)."""
+    before = runfolder.read_json(os.path.join(out, "meta.json"), {}) or {}
+    if physics is not None:
+        if before.get("physics") not in (None, physics):
+            raise runfolder.RunFolderError(
+                f"{out} holds results on the {before['physics']!r} physics and this run's is "
+                f"{physics!r}: name another --out, or --backend {before['physics']}")
+        extra["physics"] = physics
+    history = before.get("invocations", [])
+    m = meta()
+    history.append(dict(date=m["date"], git_commit=m["git_commit"], command=m["command"], stages=list(stages)))
+    write_meta(out, invocations=history, **extra)
+

@@ -1,0 +1,140 @@
+"""Run folders on disk: JSON written atomically, one writer per folder (an OS lock), ``status.json``, and a phase's
+``metrics.csv`` appended every iteration.
+
+Layout of the main job's run folder (:func:`mjx_ballcup.pipeline.run`; paths inside are relative):
+
+  config.json                 the Config (``config.load`` reads it back into an equal Config)
+  meta.json                   provenance (:mod:`mjx_ballcup.provenance`)
+  status.json                 running / finished / failed, the phase and iteration reached (written atomically)
+  imitation.json              the imitated primitive's first nominal attempt
+  phase_a/, phase_b/          metrics.csv (appended every iteration; a seed column with seeds > 1),
+                              checkpoints/, policy.npz (policy_seedK.npz for every seed K with seeds > 1);
+                              phase_a/nominal.npz, the nominal rollout ybar is fitted to
+  eval.json                   held-out success of the final policy (none / PD / learned coupling) per noise level
+  summary.json                trials, success, timings
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import datetime
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+
+def write_json(path: str, obj) -> None:
+    """Write JSON atomically (a reader never sees half a file)."""
+    tmp = f"{path}.tmp{os.getpid()}"
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=1)
+        f.write("\n")
+    os.replace(tmp, path)
+
+
+
+def read_json(path: str, default=None):
+    if not os.path.exists(path):
+        return default
+    with open(path) as f:
+        return json.load(f)
+
+
+
+class RunFolderError(ValueError):
+    """A run folder that cannot be used as asked (nothing to resume, another config, another writer)."""
+
+
+
+LOCK_FILE = ".lock"
+
+
+
+@contextlib.contextmanager
+def folder_lock(folder: str):
+    """Hold an exclusive OS lock (``flock``) on ``folder/.lock`` for the block: one writer per run folder.
+
+    The lock belongs to the open file, so the kernel releases it when the holder exits in any way (kill -9
+    included): a stale ``.lock`` file of a dead process locks nothing. The file names its holder (pid, host, start
+    time, command) for the message a second writer gets.
+    """
+    import fcntl
+    import socket
+
+    os.makedirs(folder, exist_ok=True)
+    path = os.path.join(folder, LOCK_FILE)
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            try:
+                holder = json.loads(os.pread(fd, 4096, 0).decode() or "{}")
+            except (ValueError, UnicodeDecodeError):
+                holder = {}
+            who = ", ".join(f"{k} {holder[k]}" for k in ("pid", "host", "since") if k in holder) or "unknown"
+            raise RunFolderError(f"run folder {folder!r} is in use by another process ({who}); wait for it to "
+                                 "finish or use another --out") from None
+        info = json.dumps(dict(pid=os.getpid(), host=socket.gethostname(),
+                               since=datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+                               command=sys.argv[:8])).encode()
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, info, 0)
+        yield
+    finally:
+        os.close(fd)  # closing the descriptor drops the lock
+
+
+
+def set_status(out: str, state: str, **fields) -> None:
+    old = read_json(os.path.join(out, "status.json"), {}) or {}
+    write_json(os.path.join(out, "status.json"), old | dict(state=state, updated=time.time()) | fields)
+
+
+
+class MetricsWriter:
+    """metrics.csv of a phase, appended every iteration (one row per seed with seeds > 1)."""
+
+    def __init__(self, path: str, trials_per_iteration: int, seeds: int):
+        self.path, self.per, self.seeds = path, trials_per_iteration, seeds
+        self.fields = None
+
+    def _rows(self, it: int, row: dict):
+        keys = [k for k in row if k != "wall_s"]
+        for s in range(self.seeds):
+            vals = [float(np.asarray(row[k]).reshape(-1)[s]) for k in keys]
+            yield ([it + 1, (it + 1) * self.per] + ([s] if self.seeds > 1 else []) + vals
+                   + [float(row.get("wall_s", float("nan")))])
+
+    def header(self, row_keys) -> list[str]:
+        keys = [k for k in row_keys if k != "wall_s"]
+        return ["iteration", "trials"] + (["seed"] if self.seeds > 1 else []) + keys + ["wall_s"]
+
+    def rewrite(self, history: dict):
+        """The file anew from a history of metrics (as restored from a checkpoint)."""
+        n = len(next(iter(history.values()))) if history else 0
+        with open(self.path, "w", newline="") as f:
+            w = csv.writer(f)
+            if n:
+                w.writerow(self.header(history))
+            for i in range(n):
+                w.writerows(self._rows(i, {k: v[i] for k, v in history.items()}))
+        self.fields = list(history) if n else None
+
+    def append(self, it: int, row: dict):
+        new = self.fields is None
+        if not new:  # the file's column order (a restored history's may differ from a fresh row's)
+            if set(row) != set(self.fields):
+                raise ValueError(f"metrics {sorted(row)} do not fit {self.path}'s columns {sorted(self.fields)}")
+            row = {k: row[k] for k in self.fields}
+        with open(self.path, "w" if new else "a", newline="") as f:
+            w = csv.writer(f)
+            if new:
+                w.writerow(self.header(row))
+                self.fields = list(row)
+            w.writerows(self._rows(it, row))
+
