@@ -30,6 +30,8 @@ _LAZY = {
     "evaluate": ("mjx_ballcup.evaluation", "evaluate"),
     "load_policy": ("mjx_ballcup.policyfile", "load_policy"),
     "save_policy": ("mjx_ballcup.policyfile", "save_policy"),
+    "sweep": ("mjx_ballcup.study", "sweep"),
+    "stats": ("mjx_ballcup.stats", None),
     "strategies": ("mjx_ballcup.strategies", None),
 }
 

@@ -69,6 +69,31 @@ def coupling_variant(coupled, primitive, weights: coupling.CoupledWeights, which
 
 
 
+def phase_b_start(env, cfg: config_lib.Config, coupled: coupling.CoupledConfig, params_a: coupling.PolicyParams,
+                  log=print) -> tuple[coupling.CoupledWeights, coupling.Primitive]:
+    """Where phase (b) starts from phase (a)'s policy: ybar refitted to its nominal rollout, and the coupling of
+    ``cfg.primitive.coupling_init`` (the PD coupling's gains, or none) on its w: (weights, primitive)."""
+    traj, sig = nominal_rollout(env, coupled, params_a, cfg.rollout, backend=cfg.task.backend)
+    if not bool(sig.success):
+        log("warning: phase (a)'s policy does not catch the ball on the nominal start; ybar is fitted to a "
+            "failed trajectory")
+    prim = refit_ybar(coupled, params_a.primitive, traj)
+    weights = coupling_variant(coupled, prim, params_a.weights, cfg.primitive.coupling_init, **hand_gains(cfg))
+    return weights, prim
+
+
+def evaluation_variants(cfg: config_lib.Config, coupled: coupling.CoupledConfig, weights_a: coupling.CoupledWeights,
+                        params_b: coupling.PolicyParams, couplings) -> dict:
+    """{coupling: PolicyParams} of the held-out evaluation: 'none' and 'hand' (the PD coupling of ``cfg``) on
+    phase (a)'s w, 'learned' the phase (b) policy itself; all with phase (b)'s primitive (its ybar)."""
+    out = {}
+    for c in couplings:
+        w = params_b.weights if c == "learned" else coupling_variant(coupled, params_b.primitive, weights_a, c,
+                                                                      **hand_gains(cfg))
+        out[c] = coupling.PolicyParams(w, params_b.primitive)
+    return out
+
+
 def policy_rollout(env, coupled, rollout_cfg: rollout_lib.RolloutConfig, backend: str = physics_lib.DEFAULT, *,
                    record_qpos: bool = False):
     """The closed-loop rollout of the coupled primitive: (PolicyParams, data0) -> (Trajectory, final data)."""

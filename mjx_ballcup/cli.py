@@ -4,6 +4,9 @@ Commands:
   learn       the paper's pipeline (imitation, phase a, phase b, held-out evaluation) into a run folder;
               every setting of the configuration is a flag (--phase-b.samples 8), --config FILE and
               --preset NAME give the starting point
+  sweep       a study: settings of a grid (--grid FIELD=V1,V2) x seeds, learned as few programs as the grid
+              allows, evaluated on test starts, stored row by row, reported (report.md, table.json, figures)
+  report      regenerate a study's report from its stored rows
   evaluate    success rates of a saved policy over held-out perturbed starts, with 95 % intervals
   plot        learning curves of every metrics.csv in a run folder
   rollout     a batched closed-loop rollout of a fixed policy (OSC + physics) over perturbed starts
@@ -132,6 +135,21 @@ def build_parser() -> argparse.ArgumentParser:
     dist.add_argument("--coordinator", default=None, help="host:port of process 0 (reachable from every process)")
     learn.set_defaults(config_flags=_add_config_flags(learn))
 
+    sw = sub.add_parser("sweep", help="a study over a grid of settings and seeds, with its report",
+                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    sw.add_argument("--out", required=True, help="the study's folder (its store, report and runs/)")
+    sw.add_argument("--grid", action="append", default=[], metavar="FIELD=V1,V2,...", required=True,
+                    help="a setting and its values (repeat for a product); tuple components joined by ':' "
+                         "(0:300:15); one number for a per-group field (a strategy's sigma) scales the base config's")
+    sw.add_argument("--name", default="sweep", help="the study's name (a key of its rows)")
+    sw.add_argument("--config", default=None, help="a config.json to start from")
+    sw.add_argument("--preset", default=None, help="named configuration: default, paper or batched")
+    sw.add_argument("--host-devices", type=positive_int, default=None)
+    sw.set_defaults(config_flags=_add_config_flags(sw))
+
+    rp = sub.add_parser("report", help="regenerate a study's report from its store")
+    rp.add_argument("folder", help="the study's folder (written by sweep)")
+
     ev = sub.add_parser("evaluate", help="success rates of a saved policy",
                         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     ev.add_argument("--policy", required=True, help="a policy.npz written by learn")
@@ -189,7 +207,7 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     import mjx_ballcup
 
-    if args.command in ("learn", "evaluate", "rollout"):
+    if args.command in ("learn", "sweep", "evaluate", "rollout"):
         try:
             mjx_ballcup.setup_host_devices(args.host_devices)
         except RuntimeError:
@@ -204,7 +222,7 @@ def main(argv=None) -> int:
             print(f"error: {exc}", file=sys.stderr)
             return 2
     handlers = {"rollout": cmd_rollout, "make-demo": cmd_make_demo, "learn": cmd_learn, "evaluate": cmd_evaluate,
-                "plot": cmd_plot}
+                "plot": cmd_plot, "sweep": cmd_sweep, "report": cmd_report}
     try:
         return handlers[args.command](args)
     except (ValueError, RuntimeError, OSError) as exc:
@@ -212,10 +230,11 @@ def main(argv=None) -> int:
         from mjx_ballcup.imitation import DemonstrationError
         from mjx_ballcup.policyfile import PolicyFileError
         from mjx_ballcup.runfolder import RunFolderError
+        from mjx_ballcup.store import StoreError
         from mjx_ballcup.train import CheckpointError
 
         if isinstance(exc, (DemonstrationError, PolicyFileError, CheckpointError, ConfigError, RunFolderError,
-                            FileNotFoundError, NotADirectoryError, FileExistsError)):
+                            StoreError, FileNotFoundError, NotADirectoryError, FileExistsError)):
             print(f"error: {exc}", file=sys.stderr)
             return 2
         raise
@@ -226,11 +245,32 @@ def cmd_learn(args) -> int:
 
     cfg = config_from_args(args)
     result = pipeline.run(cfg, args.out, phases=args.phase, resume=args.resume,
-                            checkpoint_every=args.checkpoint_every, log=lambda s: print(s, flush=True),
-                            command=["mjx-ballcup"] + (sys.argv[1:] if sys.argv[0].endswith("mjx-ballcup") else []))
+                          checkpoint_every=args.checkpoint_every, log=lambda s: print(s, flush=True),
+                          command=_command())
     ev = result.summary.get("evaluation", {}).get("learned")
     if ev:
         print("learned coupling, held-out success: " + ", ".join(f"{k} {100 * v:.1f} %" for k, v in ev.items()))
+    return 0
+
+
+def _command() -> list[str]:
+    return ["mjx-ballcup"] + (sys.argv[1:] if sys.argv[0].endswith("mjx-ballcup") else [])
+
+
+def cmd_sweep(args) -> int:
+    from mjx_ballcup import study
+
+    res = study.sweep(config_from_args(args), study.parse_grid(args.grid), out=args.out, name=args.name,
+                      log=lambda s: print(s, flush=True), command=_command())
+    print(f"wrote {os.path.join(res.out, 'report.md')}: {len(res.table['cells'])} cells, "
+          f"{len(res.table['comparisons'])} comparisons")
+    return 0
+
+
+def cmd_report(args) -> int:
+    from mjx_ballcup import report
+
+    report.write(args.folder)
     return 0
 
 

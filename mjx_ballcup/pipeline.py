@@ -159,13 +159,7 @@ def _run(cfg, out, phases, resume, checkpoint_every, log, done: set) -> dict:
         if "b" in done:
             log("phase (b): finished earlier, skipped")
         else:
-            traj, sig = build.nominal_rollout(env, coupled_a, params_a, cfg.rollout, backend=cfg.task.backend)
-            if not bool(sig.success):
-                log("warning: phase (a)'s policy does not catch the ball on the nominal start; ybar is fitted to a "
-                    "failed trajectory")
-            prim = build.refit_ybar(coupled_a, params_a.primitive, traj)
-            weights = build.coupling_variant(coupled_a, prim, params_a.weights, cfg.primitive.coupling_init,
-                                       **build.hand_gains(cfg))
+            weights, prim = build.phase_b_start(env, cfg, coupled_a, params_a, log=log)
             res = phase_run.run_phase("b", out, cfg, cfg.phase_b, env, coupled_a, weights, prim, resume=resume,
                                       **common)
             summary["phase_b"] = res.info
@@ -174,12 +168,7 @@ def _run(cfg, out, phases, resume, checkpoint_every, log, done: set) -> dict:
             _, params_b, _ = policyfile.load_policy(os.path.join(out, "phase_b", "policy.npz"))
             log(f"held-out evaluation ({cfg.evaluation.num} starts of seed {cfg.evaluation.seed} per row):")
             t0 = time.perf_counter()
-            base = params_a.weights  # 'none' and 'hand' keep phase (a)'s w, 'learned' is phase (b)'s
-            variants = {}
-            for c in cfg.evaluation.couplings:
-                w = params_b.weights if c == "learned" else build.coupling_variant(
-                    coupled_a, params_b.primitive, base, c, **build.hand_gains(cfg))
-                variants[c] = coupling.PolicyParams(w, params_b.primitive)
+            variants = build.evaluation_variants(cfg, coupled_a, params_a.weights, params_b, cfg.evaluation.couplings)
             n = cfg.evaluation.num
             ev = evaluation.make_evaluator(env, coupled_a, cfg.rollout, backend=cfg.task.backend,
                                 sharding=rollout_lib.sharding_for(n + (-n) % len(jax.devices())))

@@ -76,10 +76,11 @@ def write_meta(folder: str, command: list[str] | None = None, **extra) -> dict:
 
 
 
-def record_invocation(out: str, stages, *, physics: str | None = None, **extra) -> None:
+def record_invocation(out: str, stages, *, physics: str | None = None, command: list[str] | None = None,
+                      **extra) -> None:
     """``out/meta.json`` of a multi-stage experiment folder: the machine and versions of :func:`meta`, ``extra``, and
-    every invocation so far in order (date, commit, command, stages). ``physics`` (a resolved backend) is recorded,
-    and a folder whose results were computed on another physics is refused
+    every invocation so far in order (date, commit, command (default: sys.argv), stages). ``physics`` (a resolved
+    backend) is recorded, and a folder whose results were computed on another physics is refused
     (:class:`mjx_ballcup.runfolder.RunFolderError` naming both)."""
     before = runfolder.read_json(os.path.join(out, "meta.json"), {}) or {}
     if physics is not None:
@@ -89,7 +90,7 @@ def record_invocation(out: str, stages, *, physics: str | None = None, **extra) 
                 f"{physics!r}: name another --out, or --backend {before['physics']}")
         extra["physics"] = physics
     history = before.get("invocations", [])
-    m = meta()
+    m = meta(command)
     history.append(dict(date=m["date"], git_commit=m["git_commit"], command=m["command"], stages=list(stages)))
-    write_meta(out, invocations=history, **extra)
+    write_meta(out, command, invocations=history, **extra)
 

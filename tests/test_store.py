@@ -1,0 +1,64 @@
+"""The study store: rows keyed by what was measured; what is missing; other sizes refused; a kill mid-line."""
+
+import json
+
+import pytest
+
+from mjx_ballcup.store import Store, StoreError
+
+KEY = ("study", "value", "seed", "level")
+
+
+def row(value, seed, level, rate):
+    return dict(study="s", value=value, seed=seed, level=level, success_rate=rate)
+
+
+def test_rows_are_kept_and_only_the_missing_ones_reported(tmp_path):
+    st = Store.open(str(tmp_path), KEY, dict(num=100, test_seed=7))
+    assert st.add([row(0, 0, 1.0, 0.9), row(0, 1, 1.0, 0.8)]) == 2
+    assert st.add([row(0, 0, 1.0, 0.9)]) == 0  # the same measurement again: nothing written
+    want = [dict(study="s", value=0, seed=s, level=lvl) for s in (0, 1) for lvl in (1.0, 2.0)]
+    assert st.missing(want) == [dict(study="s", value=0, seed=0, level=2.0),
+                                dict(study="s", value=0, seed=1, level=2.0)]
+    again = Store.open(str(tmp_path), KEY, dict(num=100, test_seed=7))  # reopened: the rows are on disk
+    assert [r["success_rate"] for r in again.rows(seed=1)] == [0.8]
+
+
+def test_other_sizes_are_refused_naming_the_field(tmp_path):
+    Store.open(str(tmp_path), KEY, dict(num=100, base=dict(phase_b=dict(iterations=20))))
+    with pytest.raises(StoreError, match=r"base.phase_b.iterations = 20; this run asks for 30"):
+        Store.open(str(tmp_path), KEY, dict(num=100, base=dict(phase_b=dict(iterations=30))))
+    with pytest.raises(StoreError, match="keyed by"):
+        Store.open(str(tmp_path), ("study",), dict(num=100, base=dict(phase_b=dict(iterations=20))))
+
+
+def test_a_measurement_does_not_change_under_its_key(tmp_path):
+    st = Store.open(str(tmp_path), KEY, {})
+    st.add([row(0, 0, 1.0, 0.9)])
+    with pytest.raises(StoreError, match="success_rate = 0.9"):
+        st.add([row(0, 0, 1.0, 0.7)])
+    with pytest.raises(StoreError, match="lacks the key field"):
+        st.add([dict(study="s", value=0)])
+
+
+def test_a_line_cut_short_by_a_kill_is_dropped_then_cut_off(tmp_path):
+    st = Store.open(str(tmp_path), KEY, {})
+    st.add([row(0, 0, 1.0, 0.9), row(0, 1, 1.0, 0.8)])
+    with open(st.path, "a") as f:
+        f.write(json.dumps(row(0, 2, 1.0, 0.7))[:25])  # killed while writing the third row
+    assert len(st.rows()) == 2 and st.dropped == 1
+    assert st.missing([dict(study="s", value=0, seed=2, level=1.0)])  # measured again on the rerun
+    st.add([row(0, 2, 1.0, 0.7)])
+    assert [r["seed"] for r in st.rows()] == [0, 1, 2] and st.dropped == 0
+    lines = open(st.path).read().splitlines()
+    assert len(lines) == 3 and all(json.loads(x) for x in lines)
+
+
+def test_a_store_that_is_not_one(tmp_path):
+    with pytest.raises(StoreError, match="no study store"):
+        Store.read(str(tmp_path))
+    st = Store.open(str(tmp_path), KEY, {})
+    with open(st.path, "w") as f:
+        f.write("not json\n" + json.dumps(row(0, 0, 1.0, 0.9)) + "\n")
+    with pytest.raises(StoreError, match="line 1 is not a JSON row"):
+        st.rows()

@@ -1,0 +1,124 @@
+"""``mjx-ballcup sweep`` end to end at the CLI test's tiny sizes: the study's table against an independent
+computation from its per-seed rows, a rerun that adds a level measures only that level, the report regenerated
+from the store alone, other sizes refused."""
+
+import json
+
+import numpy as np
+import pytest
+from scipy import stats as sps
+from test_cli import TINY
+from test_stats import _exact_two_sided
+
+from mjx_ballcup import cli, stats, study
+from mjx_ballcup import config as config_lib
+
+# one worker runs the pipeline files in order, so phase (a) reuses the program the CLI test compiled
+pytestmark = pytest.mark.xdist_group("pipeline")
+
+GRID = ["--grid", "phase_b.strategy.sigma=0.5,1"]
+
+
+def levels_flag(levels):
+    i = TINY.index("--evaluation.noise-scales")
+    return TINY[:i] + ["--evaluation.noise-scales", *map(str, levels)] + TINY[i + 3:]
+
+
+@pytest.fixture(scope="module")
+def swept(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sweep") / "sigma"
+    assert cli.main(["sweep", "--out", str(out)] + GRID + TINY) == 0
+    return out
+
+
+def read_rows(out):
+    return [json.loads(x) for x in (out / "rows.jsonl").read_text().splitlines()]
+
+
+def test_the_table_recomputes_from_the_per_seed_rows(swept):
+    table = json.loads((swept / "table.json").read_text())
+    rows = read_rows(swept)
+    learned = [r for r in rows if r["kind"] == "eval" and r["coupling"] == "learned"]
+    assert {(r["value"], r["seed"], r["level"]) for r in learned} == {(v, s, lvl) for v in (0, 1) for s in (0, 1)
+                                                                      for lvl in (1.0, 2.0)}
+    for r in learned:  # each row: the successes of its starts, with scipy's Wilson interval
+        assert r["num"] == 4 and r["test_seed"] == 1_000_003 and r["success_rate"] == r["successes"] / 4
+        ci = sps.binomtest(r["successes"], 4).proportion_ci(method="wilson")
+        assert r["ci95"] == pytest.approx([ci.low, ci.high], abs=1e-12)
+    assert [v["label"] for v in table["values"]] == ["phase_b.strategy.sigma=x0.5", "phase_b.strategy.sigma=x1"]
+    ps = []
+    for lvl in (1.0, 2.0):
+        rates = {v: np.array([r["success_rate"] for r in sorted(learned, key=lambda r: r["seed"])
+                              if r["value"] == v and r["level"] == lvl]) for v in (0, 1)}
+        for v in (0, 1):
+            cell = next(c for c in table["cells"] if c["level"] == lvl and c["value"] == v)
+            x = rates[v]
+            assert cell["per_seed"] == x.tolist()
+            assert (cell["median"], cell["min"], cell["max"]) == (np.median(x), x.min(), x.max())
+            assert cell["iqm"] == pytest.approx(sps.trim_mean(x, 0.25), abs=1e-15)
+            draws = np.random.default_rng(0).integers(0, 2, size=(stats.BOOTSTRAP_REPS, 2, 1))[:, :, 0]
+            boot = [sps.trim_mean(x[d], 0.25) for d in draws]
+            assert cell["iqm_ci95"] == pytest.approx(np.percentile(boot, [2.5, 97.5]).tolist(), abs=1e-15)
+        comp = next(c for c in table["comparisons"] if c["level"] == lvl)
+        assert comp["value"] == 1 and comp["against"] == 0
+        u = sps.mannwhitneyu(rates[1], rates[0]).statistic
+        assert comp["prob_improvement"] == pytest.approx(u / 4)
+        assert comp["permutation_p"] == pytest.approx(_exact_two_sided(rates[1], rates[0]), abs=1e-12)
+        ps.append(comp["permutation_p"])
+    lo, hi = sorted(ps)  # Holm over the two comparisons, by hand
+    holm = {lo: min(1, 2 * lo), hi: min(1, max(2 * lo, hi))}
+    assert [c["holm_p"] for c in table["comparisons"]] == pytest.approx([holm[p] for p in ps])
+    md = (swept / "report.md").read_text()
+    assert "IQM [95 % CI]" in md and "Holm p" in md and "/" + "work" not in md
+    for name in ("curves.png", "robustness.png"):
+        assert (swept / name).stat().st_size > 10_000
+
+
+def test_a_rerun_with_one_more_level_measures_only_that_level(swept, capsys, tmp_path):
+    before = (swept / "rows.jsonl").read_text()
+    capsys.readouterr()
+    assert cli.main(["sweep", "--out", str(swept)] + GRID + levels_flag([1, 2, 3])) == 0
+    out = capsys.readouterr().out
+    assert out.count("finished earlier, skipped") == 2  # phase (a) and the one phase (b) program
+    measured = [line for line in out.splitlines() if "success % per seed" in line]
+    assert measured and all("noise x3" in line for line in measured)
+    after = (swept / "rows.jsonl").read_text()
+    assert after.startswith(before)
+    new = [json.loads(x) for x in after[len(before):].splitlines()]
+    assert {r["level"] for r in new} == {3.0} and {r["kind"] for r in new} == {"eval"}
+    table = json.loads((swept / "table.json").read_text())
+    assert table["levels"] == [1.0, 2.0, 3.0] and len(table["comparisons"]) == 3
+    # the report is the store's: regenerated from the rows alone, the same files
+    md, tj = (swept / "report.md").read_text(), (swept / "table.json").read_text()
+    (swept / "report.md").unlink()
+    assert cli.main(["report", str(swept)]) == 0
+    assert (swept / "report.md").read_text() == md and (swept / "table.json").read_text() == tj
+
+
+def test_other_sizes_and_bad_grids_are_refused_in_one_line(swept, capsys):
+    capsys.readouterr()
+    i = TINY.index("--evaluation.num")
+    other = TINY[:i + 1] + ["8"] + TINY[i + 2:]
+    for argv, message in [(["--out", str(swept)] + GRID + other, "evaluation.num = 4; this run asks for 8"),
+                          (["--out", str(swept), "--grid", "phase_b.no_such=1"] + TINY, "unknown setting"),
+                          (["--out", str(swept), "--grid", "seed=1,2"] + TINY, "not a setting a sweep varies"),
+                          (["--out", str(swept), "--grid", "phase_b.samples=2,x"] + TINY, "expected a whole number")]:
+        assert cli.main(["sweep"] + argv) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and message in err[0], err
+
+
+def test_grid_values_their_labels_and_programs():
+    cfg = config_lib.default_config()
+    vals = study.values_of(cfg, {"phase_b.strategy.sigma": ["0.5", "0:100:5"], "phase_b.samples": [8, 16]})
+    assert [v.label for v in vals] == ["phase_b.strategy.sigma=x0.5, phase_b.samples=8",
+                                       "phase_b.strategy.sigma=x0.5, phase_b.samples=16",
+                                       "phase_b.strategy.sigma=0:100:5, phase_b.samples=8",
+                                       "phase_b.strategy.sigma=0:100:5, phase_b.samples=16"]
+    assert vals[0].config.phase_b.strategy.sigma == (0.0, 150.0, 7.5)  # x0.5 of the base (0, 300, 15)
+    assert vals[3].config.phase_b.samples == 16
+    keys = [study._program_key(v.config) for v in vals]  # sigma is traced: one program per sample count
+    assert keys[0] == keys[2] and keys[1] == keys[3] and keys[0] != keys[1]
+    assert len({study._phase_a_key(v.config) for v in vals}) == 1  # phase (a) once for all
+    with pytest.raises(config_lib.ConfigError, match="same config"):
+        study.values_of(cfg, {"phase_b.samples": [60, 60]})
