@@ -83,7 +83,7 @@ def parse(argv=None):
 
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-DEFAULT_POLICY = os.path.join(ROOT, "results", "reproduce", "b_batched", "phase_b", "policy.npz")
+DEFAULT_POLICY = os.path.join(ROOT, "mjx_ballcup", "data", "policies", "reproduce_b_batched.npz")  # shipped
 
 
 def _capsule_walls(xml: str) -> str:

@@ -8,7 +8,7 @@
 
 Then writes <out>/summary.md with the headline ratios, all measured in this run. Example:
   python benchmarks/run_all.py --out benchmarks/results            # about 25 minutes on 2 cores
-  python benchmarks/run_all.py --out /tmp/b --quick                 # tiny sizes (a smoke test)
+  python benchmarks/run_all.py --out runs/b --quick                 # tiny sizes (a smoke test)
 """
 
 from __future__ import annotations

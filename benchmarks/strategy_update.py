@@ -49,7 +49,7 @@ def main(argv=None):
     from mjx_ballcup.types import Evaluation
 
     cfg = config_lib.default_config()
-    coupled, params_a, _ = policyfile.load_policy(os.path.join(os.path.dirname(cs.__file__), "..", cs.BASE_POLICY))
+    coupled, params_a, _ = policyfile.load_policy(cs.BASE_POLICY)
     w0 = coupling.hand_tuned(coupled, params_a.primitive, params_a.weights.w, **build.hand_gains(cfg))
     theta0, _, group = coupling.flatten(w0)
     dims = int(theta0.shape[0])

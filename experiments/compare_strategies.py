@@ -1,7 +1,7 @@
 """PoWER against the other policy-search methods on the same compiled Ball-in-a-Cup phase (b), equal budgets.
 
 Every method learns the perceptual coupling (kappa, delta: 198 gains; w frozen) from the main job's start (phase
-(a)'s shipped policy results/reproduce/policy_a_hand.npz with the tuned PD coupling of mjx_ballcup.config), at the
+(a)'s shipped policy reproduce_a_hand (mjx_ballcup/data/policies/) with the tuned PD coupling of mjx_ballcup.config), at the
 main job's training noise, with the same samples x starts per iteration and the same number of iterations, so
 the same number of trials; each behind the same Strategy interface in the same compiled iteration, all the seeds
 of a run as one vmapped program:
@@ -38,7 +38,7 @@ is refused). Every learning program is a run folder under --out (config.json, me
 phase_b/metrics.csv with measured seconds per iteration, policies); a rerun skips finished programs and stages
 whose output exists.
 Tiny sizes for a smoke test:
-  python experiments/compare_strategies.py --out /tmp/cs --quick
+  python experiments/compare_strategies.py --out runs/cs --quick
 """
 
 from __future__ import annotations
@@ -57,7 +57,7 @@ from mjx_ballcup.physics import CHOICES, DEFAULT  # noqa: E402
 
 VALIDATION_SEED = 1_000_003
 TEST_SEED = 20_261_217  # fresh: the robustness study's test seeds were 20261214 and 20261216
-BASE_POLICY = "results/reproduce/policy_a_hand.npz"
+BASE_POLICY = "reproduce_a_hand"  # a shipped policy (mjx_ballcup/data/policies/)
 TEST_SEED_OFFSET = 100  # learning seeds of the test stage: 100, 101, ... (tuning used 0, 1, ...)
 
 # method -> (fixed settings of its Config, the main hyper-parameter, its grid). "sigma_scale" multiplies the main
@@ -574,7 +574,6 @@ def fmt_p(p: float) -> str:
 
 def report(out, args, tune, test, train_noise: float):
     """comparison.md and learning_curves.png from tune.json, test.json and the test runs' metrics.csv."""
-    import csv
 
     import matplotlib
 
@@ -668,11 +667,10 @@ def report(out, args, tune, test, train_noise: float):
     with open(os.path.join(out, "comparison.md"), "w") as f:
         f.write("\n".join(lines) + "\n")
     fig, (ax, ax_m) = plt.subplots(1, 2, figsize=(12, 4.5), sharey=True)
+    runfolder.archive_metrics(out, "test/*/phase_b/metrics.csv")  # the curves the figure draws, kept in git
     for m in methods:
-        path = os.path.join(out, "test", m, f"{test[m]['value']:g}", "phase_b", "metrics.csv")
-        if os.path.exists(path):
-            with open(path) as fh:
-                rows = list(csv.DictReader(fh))
+        rows = runfolder.read_metrics(out, os.path.join("test", m, f"{test[m]['value']:g}", "phase_b", "metrics.csv"))
+        if rows is not None:
             samples, mean_pol = {}, {}
             for r in rows:  # one row per iteration and seed (a seed column with seeds > 1)
                 samples.setdefault(int(r["trials"]), []).append(float(r["success_rate"]))
@@ -708,7 +706,6 @@ def trials_summary(iterations: list, per_iteration: int, budget: int) -> str:
 
 def report_a(out, a_res):
     """Phase (a)'s section of comparison.md and a_learning_curves.png from a.json and the a_test runs' metrics."""
-    import csv
 
     import matplotlib
 
@@ -772,12 +769,12 @@ def report_a(out, a_res):
     with open(os.path.join(out, "comparison.md"), "a") as f:
         f.write("\n".join(lines) + "\n")
     fig, (ax, ax_r) = plt.subplots(1, 2, figsize=(12, 4.5))
+    runfolder.archive_metrics(out, "a_test/*/phase_a/metrics.csv")
     for m in methods:
-        path = os.path.join(out, "a_test", m, f"{a_res['test'][m]['value']:g}", "phase_a", "metrics.csv")
-        if not os.path.exists(path):
+        rows = runfolder.read_metrics(out, os.path.join("a_test", m, f"{a_res['test'][m]['value']:g}", "phase_a",
+                                                        "metrics.csv"))
+        if rows is None:
             continue
-        with open(path) as fh:
-            rows = list(csv.DictReader(fh))
         succ, samples = {}, {}
         for r in rows:
             succ.setdefault(int(r["trials"]), []).append(float(r["mean_policy_success"]))

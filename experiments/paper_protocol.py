@@ -17,7 +17,7 @@ Stages (each writes its JSON; a rerun skips what is done, the learning programs 
 
 The physics is the configured one (--backend, default auto: C MuJoCo on the CPU); every rate here, the tuned PD's
 included, is measured on it. Tiny sizes for a smoke test:
-  python experiments/paper_protocol.py --out /tmp/pp --quick
+  python experiments/paper_protocol.py --out runs/pp --quick
 """
 
 from __future__ import annotations
@@ -34,8 +34,8 @@ from mjx_ballcup.cli import positive_int  # noqa: E402  (no jax: light modules)
 from mjx_ballcup.physics import CHOICES, DEFAULT  # noqa: E402
 
 VALIDATION_SEED = 1_000_003  # the robustness study's validation starts (experiments/robust.py)
-BASE_POLICY = "results/reproduce/policy_a_hand.npz"  # phase (a)'s policy, ybar refitted (as experiments/robust.py)
-TUNED_PD_POLICY = "results/robust/policy_tuned_pd.npz"
+BASE_POLICY = "reproduce_a_hand"  # shipped (mjx_ballcup/data/policies/): phase (a)'s policy, ybar refitted (as experiments/robust.py)
+TUNED_PD_POLICY = "robust_tuned_pd"  # shipped
 DEMOS = ("near", "far")
 FAR_DEMO = "demonstration_far.npz"
 STAGES = ("a", "b", "report")
@@ -118,7 +118,7 @@ def main(argv=None):
             succ = np.asarray(res.metrics["mean_policy_success"]).reshape(args.iterations_a, -1).T  # (seeds, its)
             per = [stats.first_and_consistent(r) for r in succ]
             wall = np.asarray(res.metrics["wall_s"]).reshape(args.iterations_a, -1)[:, 0]
-            done[demo] = dict(demonstration=path or "shipped", teacher_miss_m=teacher,
+            done[demo] = dict(demonstration=f"mjx_ballcup/data/{FAR_DEMO}" if path else "shipped", teacher_miss_m=teacher,
                               imitation_success=bool(sig0.success), imitation_miss_m=miss0,
                               iterations=args.iterations_a, trials_per_iteration=cfg.phase_a.trials_per_iteration,
                               first=[f for f, _ in per], consistent=[c for _, c in per],

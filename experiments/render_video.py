@@ -6,7 +6,7 @@ a subprocess before mujoco is imported here). Where neither works the script say
 a ``skipped.txt`` in the run folder, so a machine without OpenGL still runs everything else.
 
 Writes into --out: <name>.gif, <name>_strip.png, <name>.json (start, outcome, backend).
-  python experiments/render_video.py --policy results/reproduce/policy_b_best.npz --out results/reproduce
+  python experiments/render_video.py --policy reproduce_b_best --out results/reproduce
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ import sys
 
 def parse(argv):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--policy", required=True, help="a policy.npz written by learn or reproduce")
+    p.add_argument("--policy", required=True, help="a policy.npz written by learn or reproduce, or a shipped policy's name")
     p.add_argument("--out", required=True, help="run folder")
     p.add_argument("--name", default="catch")
     p.add_argument("--coupling", choices=["none", "hand", "learned"], default="learned")
@@ -69,6 +69,7 @@ def main(argv=None) -> int:
     from mjx_ballcup import rollout as rollout_lib
 
     try:
+        args.policy = policyfile.resolve(args.policy)
         coupled, params, _ = policyfile.load_policy(args.policy)
     except policyfile.PolicyFileError as exc:
         print(f"error: {exc}", file=sys.stderr)

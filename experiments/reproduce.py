@@ -31,7 +31,7 @@ eval.json, per_seed.json, summary.json, report.md, learning_curves_a.png, learni
 trajectories.png/.npz, robustness.png, policy_a_hand.npz (phase b's start), policy_b_best.npz,
 policy_b_robust.npz, catch.gif, catch_strip.png, catch.json.
 Tiny sizes for a smoke test:
-  python experiments/reproduce.py --out /tmp/r --seeds 2 --iterations-a 2 --iterations-a-batched 1 \\
+  python experiments/reproduce.py --out runs/r --seeds 2 --iterations-a 2 --iterations-a-batched 1 \\
       --samples-a-batched 2 --iterations-b 1 --samples-b 2 --conditions-b 2 --iterations-b-paper 1 \\
       --samples-b-paper 2 --monitor-b 2 --robust-seeds 0 --eval-num 4 --per-seed-num 4 --sweep 0 2 --no-video
 """

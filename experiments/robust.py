@@ -5,7 +5,7 @@ hand-tuned one does, and beyond. This script measures it against a baseline tune
 
   pd        the PD coupling's seven gains (kp, kd per axis, onset) searched by CEM on training starts of seed
             --pd-seed at --pd-noise x the paper's stds (mjx_ballcup.tuning); saved as policy_tuned_pd.npz
-  ablation  PoWER phase (b) from the shipped phase-(a) policy (results/reproduce/policy_a_hand.npz: its w and the
+  ablation  PoWER phase (b) from the shipped phase-(a) policy (shipped as reproduce_a_hand: its w and the
             ybar refitted to its nominal catch), one change at a time from the development recipe DEV, --dev-seeds seeds
             each, measured on VALIDATION starts (seed 1000003, the seed development used)
   final     the final recipe FINAL (DEV with the changes that helped on validation), --seeds seeds, one after another
@@ -24,14 +24,13 @@ hand-tuned one does, and beyond. This script measures it against a baseline tune
 Every learning program is a run folder under --out (config.json, meta.json, status.json, phase_b/metrics.csv with
 measured seconds per iteration, policies); a rerun skips finished programs and stages whose output exists.
 Tiny sizes for a smoke test:
-  python experiments/robust.py --out /tmp/rb --quick
+  python experiments/robust.py --out runs/rb --quick
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import glob
 import os
 import sys
 import time
@@ -46,7 +45,7 @@ TEST_SEED = 20_261_216  # fresh held-out starts, used once for the final tables
 # second final recipe was chosen on validation starts only and is tested on TEST_SEED
 ROUND1 = "round1"
 CURRICULUM_SEED_STRIDE = 1000  # a curriculum's stage k learns with seed s + 1000 k
-BASE_POLICY = "results/reproduce/policy_a_hand.npz"
+BASE_POLICY = "reproduce_a_hand"  # a shipped policy (mjx_ballcup/data/policies/)
 
 # the development recipe: phase (b) from the tuned PD, coupling only (w frozen), at the PD search's 4x noise, the
 # coupling's exploration std about 10 % of the tuned gains (kappa = kp / (tau^2 (g - x0 + a)) ~ 1000-1400)
@@ -521,6 +520,8 @@ def report(out, args):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from mjx_ballcup import runfolder
+
     read = lambda n: json.load(open(os.path.join(out, n))) if os.path.exists(os.path.join(out, n)) else None  # noqa
     pd, abl, test, crep = read("pd_search.json"), read("ablation.json"), read("test.json"), read("creplay.json")
     paper = read("paper_test.json") or {}
@@ -586,8 +587,7 @@ def report(out, args):
         lv1 = sorted({r["noise_scale"] for r in round1["learned"]})
         t1 = {float(k): v for k, v in round1["learned_table"].items()}
         pd1 = round1["baselines"]["tuned_pd"]
-        rec1 = round1.get("recipe") or (read(os.path.join(ROUND1, "final", "seed0", "meta.json")) or {}).get(
-            "recipe", {})  # the first round's test.json predates its recipe field
+        rec1 = round1.get("recipe", {})
         changed = {k: (v, test["recipe"].get(k)) for k, v in rec1.items() if test and test["recipe"].get(k) != v}
         lines += [f"## First final recipe, on its test starts (seed {round1['seed']}, {round1['num']} per level)", "",
                   f"From {ROUND1}/ (the first final recipe; these test starts have been seen since, so the recipe above "
@@ -599,14 +599,12 @@ def report(out, args):
                   f"| learned, first recipe: median of {len(t1[lv1[0]]['per_seed'])} seeds [min, max] | " + " | ".join(
                       f"{100 * t1[lv]['median']:.1f} [{100 * t1[lv]['min']:.1f}, {100 * t1[lv]['max']:.1f}]"
                       for lv in lv1) + " |", ""]
-    curves = sorted(glob.glob(os.path.join(out, "final", "seed*", "phase_b", "metrics.csv")))
+    runfolder.archive_metrics(out, "final/seed*/phase_b/metrics.csv")  # the curves the figure draws, kept in git
+    curves = runfolder.metrics_paths(out, os.path.join("final", "seed*", "phase_b", "metrics.csv"))
     if curves:
-        import csv
-
         runs = []
         for path in curves:
-            with open(path) as f:
-                rows = list(csv.DictReader(f))
+            rows = runfolder.read_metrics(out, path)
             runs.append((np.array([float(r["trials"]) for r in rows]),
                          np.array([float(r["mean_policy_success"]) for r in rows]),
                          np.array([float(r["success_rate"]) for r in rows])))

@@ -5,9 +5,8 @@ from __future__ import annotations
 import os
 import time
 
-# the shipped learned coupling (results/robust/), the policy the C backend's and the OSC law's benchmarks run
-LEARNED_POLICY = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "results", "robust",
-                              "policy_learned.npz")
+# the shipped learned coupling (mjx_ballcup/data/policies/), the policy the C backend's and the OSC law's benchmarks run
+LEARNED_POLICY = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data", "policies", "robust_learned.npz")
 
 
 def machine_meta(jax, mujoco, args):

@@ -152,7 +152,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     ev = sub.add_parser("evaluate", help="success rates of a saved policy",
                         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    ev.add_argument("--policy", required=True, help="a policy.npz written by learn")
+    ev.add_argument("--policy", required=True, help="a policy.npz written by learn, or a shipped policy's name "
+                    "(robust_learned, robust_tuned_pd, reproduce_a_hand, ...)")
     ev.add_argument("--out", required=True, help="folder for eval.json and meta.json")
     ev.add_argument("--num", type=positive_int, default=1000, help="held-out starts per row")
     ev.add_argument("--noise-scale", type=_nonneg_float, nargs="+", default=[1.0, 2.0],
@@ -292,9 +293,10 @@ def _gain(values, flag):
 
 
 def cmd_evaluate(args) -> int:
-    from mjx_ballcup import evaluation, physics, provenance, runfolder
+    from mjx_ballcup import evaluation, physics, policyfile, provenance, runfolder
 
     args.backend = physics.resolve(args.backend)  # written into eval.json as the physics it stands for
+    args.policy = policyfile.resolve(args.policy)  # a shipped policy's name: its file
     if os.path.exists(args.out) and not os.path.isdir(args.out):
         print(f"error: --out {args.out!r} is a file, not a folder", file=sys.stderr)
         return 2

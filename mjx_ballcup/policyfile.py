@@ -5,6 +5,7 @@ field checked (shapes, finiteness, physically meaningful bounds); :class:`Policy
 from __future__ import annotations
 
 import json
+import os
 
 import jax
 import jax.numpy as jnp
@@ -12,6 +13,25 @@ import numpy as np
 
 from mjx_ballcup import coupling, dmp
 from mjx_ballcup import demonstration as demo_lib
+
+# the policies the package ships (mjx_ballcup/data/policies/NAME.npz, each with NAME.json: where it was made, by
+# which commands and commit, its test rows where the study measured them)
+SHIPPED = ("robust_learned", "robust_tuned_pd", "reproduce_a_hand", "reproduce_b_best", "reproduce_b_robust",
+           "reproduce_b_batched")
+
+
+def shipped(name: str) -> str:
+    """The path of the shipped policy ``name`` (:data:`SHIPPED`); PolicyFileError naming the known ones."""
+    if name not in SHIPPED:
+        raise PolicyFileError(f"no shipped policy {name!r}; the package ships {', '.join(SHIPPED)}")
+    return os.path.join(os.path.dirname(os.path.abspath(__file__)), "data", "policies", f"{name}.npz")
+
+
+def resolve(policy: str) -> str:
+    """A policy file's path as given, or a shipped policy's by its name (when no such file exists)."""
+    if not os.path.exists(policy) and policy in SHIPPED:
+        return shipped(policy)
+    return policy
 
 
 class PolicyFileError(ValueError):
@@ -33,7 +53,8 @@ def save_policy(path: str, coupled: coupling.CoupledConfig, params: coupling.Pol
 
 
 def load_policy(path: str):
-    """Returns (CoupledConfig, PolicyParams, meta)."""
+    """Returns (CoupledConfig, PolicyParams, meta); ``path`` a policy file or a shipped policy's name."""
+    path = resolve(path) if isinstance(path, str) else path
     try:
         with np.load(path, allow_pickle=False) as f:
             config = json.loads(str(f["config"]))

@@ -138,3 +138,65 @@ class MetricsWriter:
                 self.fields = list(row)
             w.writerows(self._rows(it, row))
 
+
+
+METRICS_ARCHIVE = "curves.jsonl"  # a study's metrics.csv files, one line each, kept where the run folders are not
+
+
+def archive_metrics(study: str, pattern: str = "*") -> int:
+    """Gather the metrics.csv files under the study folder ``study`` whose path relative to it matches the glob
+    ``pattern`` (outside checkpoints) into ``study/curves.jsonl``:
+    one line per file, its path relative to the study, its header and its rows as written (text, so a reader gets
+    exactly what the file held). Entries whose file is gone are kept; a file present replaces its entry. Returns the
+    number of entries. The run folders stay out of git; their learning curves travel in this one file."""
+    import fnmatch
+
+    entries = _archived(study)
+    for root, dirs, files in os.walk(study):
+        dirs[:] = sorted(d for d in dirs if d != "checkpoints")
+        if "metrics.csv" in files and fnmatch.fnmatch(os.path.relpath(os.path.join(root, "metrics.csv"), study),
+                                                      pattern):
+            path = os.path.join(root, "metrics.csv")
+            with open(path, newline="") as f:
+                table = list(csv.reader(f))
+            if table:
+                entries[os.path.relpath(path, study)] = dict(header=table[0], rows=table[1:])
+    tmp = os.path.join(study, f"{METRICS_ARCHIVE}.tmp{os.getpid()}")
+    with open(tmp, "w") as f:
+        for rel in sorted(entries):
+            f.write(json.dumps(dict(path=rel, **entries[rel])) + "\n")
+    os.replace(tmp, os.path.join(study, METRICS_ARCHIVE))
+    return len(entries)
+
+
+def _archived(study: str) -> dict:
+    path = os.path.join(study, METRICS_ARCHIVE)
+    if not os.path.exists(path):
+        return {}
+    out = {}
+    with open(path) as f:
+        for line in f:
+            if line.strip():
+                e = json.loads(line)
+                out[e.pop("path")] = e
+    return out
+
+
+def read_metrics(study: str, rel: str) -> list[dict] | None:
+    """The rows of the metrics.csv ``study/rel`` as ``csv.DictReader`` gives them: from the file, or where it is gone
+    from the study's :data:`METRICS_ARCHIVE`; None when neither holds it."""
+    path = os.path.join(study, rel)
+    if os.path.exists(path):
+        with open(path, newline="") as f:
+            return list(csv.DictReader(f))
+    e = _archived(study).get(os.path.normpath(rel))
+    return None if e is None else [dict(zip(e["header"], r, strict=True)) for r in e["rows"]]
+
+
+def metrics_paths(study: str, pattern: str) -> list[str]:
+    """The metrics.csv paths (relative to ``study``) matching the glob ``pattern``, on disk or archived, sorted."""
+    import fnmatch
+    import glob
+
+    on_disk = {os.path.relpath(p, study) for p in glob.glob(os.path.join(study, pattern))}
+    return sorted(on_disk | {p for p in _archived(study) if fnmatch.fnmatch(p, pattern)})

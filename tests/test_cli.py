@@ -131,7 +131,7 @@ def test_evaluate_the_shipped_learned_policy(tmp_path, capsys):
     """The shipped learned coupling on 4 held-out starts per level: all caught at 1x and 2x, where the same primitive
     without coupling catches none of them."""
     out = tmp_path / "shipped"
-    assert cli.main(["evaluate", "--policy", "results/robust/policy_learned.npz", "--out", str(out), "--num", "4",
+    assert cli.main(["evaluate", "--policy", "robust_learned", "--out", str(out), "--num", "4",
                      "--noise-scale", "1", "2", "--coupling", "none", "learned"]) == 0
     rows = {(r["coupling"], r["noise_scale"]): r["successes"] for r in
             json.loads((out / "eval.json").read_text())["rows"]}

@@ -57,7 +57,7 @@ def test_a_killed_holder_leaves_no_lock(tmp_path):
     assert time.perf_counter() - t0 < 5
 
 
-POLICY = os.path.join(os.path.dirname(__file__), "..", "results", "robust", "policy_tuned_pd.npz")
+POLICY = policyfile.shipped("robust_tuned_pd")
 
 
 def _edited_policy(tmp_path, field, change):
@@ -88,9 +88,8 @@ def test_absurd_policies_are_refused_at_load_with_one_line(tmp_path, capsys, fie
 
 
 def test_the_shipped_policies_pass_the_check():
-    for path in (POLICY, POLICY.replace("policy_tuned_pd", "round1/policy_learned"),
-                 os.path.join(os.path.dirname(POLICY), "..", "reproduce", "policy_a_hand.npz")):
-        policyfile.load_policy(path)
+    for name in policyfile.SHIPPED:
+        policyfile.load_policy(policyfile.shipped(name))
 
 
 def _cut(src, dst, fraction=0.5, garbage=False):
@@ -248,7 +247,7 @@ def test_a_finished_program_of_several_seeds_not_from_zero_reads_back_per_seed(t
     folder = tmp_path / "phase_b"
     folder.mkdir()
     for name in ("policy.npz", "policy_seed101.npz"):
-        shutil.copy(os.path.join(ROOT, "results", "reproduce", "policy_a_hand.npz"), folder / name)
+        shutil.copy(policyfile.shipped("reproduce_a_hand"), folder / name)
     w = runfolder.MetricsWriter(str(folder / "metrics.csv"), trials_per_iteration=4, seeds=2)
     for it in range(3):
         w.append(it, {"success_rate": np.array([0.1 * it, 0.5 + 0.1 * it]), "wall_s": np.array(1.0)})
@@ -279,7 +278,7 @@ def test_a_hyper_parameter_sweep_is_one_program_whose_runs_equal_separate_progra
     from mjx_ballcup import coupling
     from mjx_ballcup.strategies import power
 
-    coupled, params_a, _ = policyfile.load_policy(os.path.join(ROOT, "results", "reproduce", "policy_a_hand.npz"))
+    coupled, params_a, _ = policyfile.load_policy("reproduce_a_hand")
     base = config_lib.override(config_lib.default_config(), {"task.backend": "c", "seeds": 2})
     start = coupling.hand_tuned(coupled, params_a.primitive, params_a.weights.w, **build.hand_gains(base))
     phases = [dataclasses.replace(base.phase_b, iterations=2, samples=2, conditions=1, chunk_size=8,

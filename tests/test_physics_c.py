@@ -98,7 +98,7 @@ def test_the_native_step_equals_the_python_host_bit_for_bit(env):
     (2 x 3)."""
     from mjx_ballcup import coupling, policyfile
 
-    coupled, params, _ = policyfile.load_policy("results/robust/policy_learned.npz")
+    coupled, params, _ = policyfile.load_policy(policyfile.shipped("robust_learned"))
     policy = coupling.make_policy(coupled, env_lib.external_variable)
     cfg = rollout_lib.RolloutConfig()
     runs = {}
@@ -218,7 +218,7 @@ def test_c_evaluations_run_on_one_device_even_when_asked_to_shard(env):
     from mjx_ballcup import evaluation, physics, policyfile
 
     assert physics.shardable("mjx") and not physics.shardable("c")
-    coupled, params, _ = policyfile.load_policy("results/robust/policy_learned.npz")
+    coupled, params, _ = policyfile.load_policy(policyfile.shipped("robust_learned"))
     cfg = rollout_lib.RolloutConfig(horizon=20)
     ev = evaluation.make_evaluator(env, coupled, cfg, sharding=rollout_lib.batch_sharding(2), backend="c")
     keys = jax.random.split(jax.random.key(9), 512)

@@ -2,7 +2,6 @@
 reference: the same equations in NumPy float64 on C MuJoCo (mjx_ballcup.reference), cup and ball compared; with MJX
 physics and with the C backend (mjx_ballcup.physics.c), and the two backends against each other."""
 
-import os
 
 import jax
 import numpy as np
@@ -16,8 +15,7 @@ from mjx_ballcup import rollout as rollout_lib
 pytestmark = pytest.mark.xdist_group("pipeline")
 
 
-POLICY = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "results", "reproduce",
-                      "policy_b_best.npz")  # a learned coupling (kappa, delta != 0) that catches most starts
+POLICY = policyfile.shipped("reproduce_b_best")  # a learned coupling (kappa, delta != 0) that catches most starts
 
 
 @pytest.fixture(scope="module")

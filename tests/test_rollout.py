@@ -161,7 +161,7 @@ def test_a_batch_of_1024_rollouts_equals_the_same_starts_in_small_chunks(env):
     run 8 at a time: the same outcome and return for every start (jax issue 39103 guard, at the engine's scale)."""
     from mjx_ballcup import evaluation, policyfile
 
-    coupled, params, _ = policyfile.load_policy("results/robust/policy_learned.npz")
+    coupled, params, _ = policyfile.load_policy(policyfile.shipped("robust_learned"))
     cfg = rollout_lib.RolloutConfig(control_dt=coupled.control_dt)
     keys = jax.random.split(jax.random.key(5), 1024)
     task = env_lib.noise(3.0)

@@ -15,7 +15,7 @@ from mjx_ballcup import env as env_lib
 from mjx_ballcup import rollout as rollout_lib
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-POLICY_A = os.path.join(ROOT, "results", "reproduce", "policy_a_hand.npz")
+POLICY_A = policyfile.shipped("reproduce_a_hand")
 
 
 def test_gain_vector_clips_what_must_be_non_negative_and_round_trips():
