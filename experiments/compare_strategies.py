@@ -1,7 +1,7 @@
 """PoWER against the other policy-search methods on the same compiled Ball-in-a-Cup phase (b), equal budgets.
 
 Every method learns the perceptual coupling (kappa, delta: 198 gains; w frozen) from the main job's start (phase
-(a)'s shipped policy reproduce_a_hand (mjx_ballcup/data/policies/) with the tuned PD coupling of mjx_ballcup.config), at the
+(a)'s shipped policy reproduce_a_hand with the tuned PD coupling of mjx_ballcup.config), at the
 main job's training noise, with the same samples x starts per iteration and the same number of iterations, so
 the same number of trials; each behind the same Strategy interface in the same compiled iteration, all the seeds
 of a run as one vmapped program:
@@ -543,35 +543,6 @@ def main(argv=None):
     return 0
 
 
-def permutation_p(a, b, draws: int = 20_000, seed: int = 0) -> float:
-    """Two-sided permutation p-value of the difference of the means of samples a and b (labels shuffled ``draws``
-    times with a fixed seed; the observed labelling counted once, so p > 0)."""
-    a, b = np.asarray(a, float), np.asarray(b, float)
-    pooled = np.concatenate([a, b])
-    obs = abs(a.mean() - b.mean())
-    rng = np.random.default_rng(seed)
-    idx = np.argsort(rng.random((draws, pooled.size)), axis=1)
-    perm = pooled[idx]
-    diff = np.abs(perm[:, :a.size].mean(1) - perm[:, a.size:].mean(1))
-    return float((np.sum(diff >= obs - 1e-12) + 1) / (draws + 1))
-
-
-def holm(pvals) -> list:
-    """Holm's step-down adjustment of a family of p-values (Holm 1979), in their given order: the k-th smallest
-    times (m - k + 1), made non-decreasing along the sorted order and clipped at 1. An adjusted p < 0.05 keeps the
-    chance of any false separation in the family below 5 %."""
-    p = np.asarray(pvals, float)
-    order = np.argsort(p, kind="stable")
-    adj = np.minimum(1.0, np.maximum.accumulate(p[order] * (p.size - np.arange(p.size))))
-    out = np.empty_like(p)
-    out[order] = adj
-    return out.tolist()
-
-
-def fmt_p(p: float) -> str:
-    return f"{p:.3f}" if p >= 0.001 else "< 0.001"
-
-
 def report(out, args, tune, test, train_noise: float):
     """comparison.md and learning_curves.png from tune.json, test.json and the test runs' metrics.csv."""
 
@@ -584,6 +555,7 @@ def report(out, args, tune, test, train_noise: float):
 
     def by_level(tbl):  # a table by noise level: float keys, whether it was read back from JSON ("4.0") or not
         return {float(k): v for k, v in tbl.items()}
+    from mjx_ballcup import report as report_lib
     from mjx_ballcup import runfolder, stats
 
     meta = runfolder.read_json(os.path.join(out, "meta.json"), {}) or {}
@@ -641,8 +613,8 @@ def report(out, args, tune, test, train_noise: float):
         if "power" in methods and top and len(methods) > 1:
             others = [m for m in methods if m != "power"]
             lines += ["", "Each method against PoWER on its per-seed rates: the difference of the medians (points), "
-                      "a two-sided permutation test of the difference of the means (the seeds of the two methods "
-                      "pooled and relabelled, 20,000 draws; p < 0.05 says the seeds separate the two, that "
+                      "a two-sided permutation test of the difference of the means (exact: every relabelling of "
+                      "the two methods' pooled seeds; p < 0.05 says the seeds separate the two, that "
                       f"comparison alone) and Holm's adjustment over all {len(others) * len(top)} comparisons of "
                       "this table (Holm p < 0.05: separated with the family's error below 5 %)", "",
                       "| method | " + " | ".join(f"{lvl:g}x: median diff, p, Holm p" for lvl in top) + " |",
@@ -652,11 +624,11 @@ def report(out, args, tune, test, train_noise: float):
                 for lvl in top:
                     a = by_level(test[m]["table"])[lvl]["per_seed"]
                     b = by_level(test["power"]["table"])[lvl]["per_seed"]
-                    diff[m, lvl], pv[m, lvl] = 100 * (np.median(a) - np.median(b)), permutation_p(a, b)
-            adj = dict(zip(pv, holm(list(pv.values())), strict=True))
+                    diff[m, lvl], pv[m, lvl] = 100 * (np.median(a) - np.median(b)), stats.permutation_p(a, b)
+            adj = dict(zip(pv, stats.holm(list(pv.values())), strict=True))
             for m in others:
-                lines.append(f"| {m} | " + " | ".join(
-                    f"{diff[m, lvl]:+.1f}, {fmt_p(pv[m, lvl])}, {fmt_p(adj[m, lvl])}" for lvl in top) + " |")
+                lines.append(f"| {m} | " + " | ".join(f"{diff[m, lvl]:+.1f}, {report_lib.fmt_p(pv[m, lvl])}, "
+                                                      f"{report_lib.fmt_p(adj[m, lvl])}" for lvl in top) + " |")
     if tune:
         lines += ["", "Validation (tune.json): median over seeds of the mean success at "
                   + ", ".join(f"{lvl:g}x" for lvl in args.dev_levels), "",
@@ -712,7 +684,8 @@ def report_a(out, a_res):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from mjx_ballcup import runfolder
+    from mjx_ballcup import report as report_lib
+    from mjx_ballcup import runfolder, stats
 
     sz = a_res["sizes"]
     per_it, n_it = sz["samples"], sz["iterations"]
@@ -734,9 +707,9 @@ def report_a(out, a_res):
     def trials_or_beyond(r):  # per seed; one never consistent counts as one iteration beyond the budget
         return [budget + per_it if c is None else c * per_it for c in r["consistent"]]
     against = [m for m in methods if m != "power"] if "power" in a_res["test"] else []
-    pv = {m: permutation_p(trials_or_beyond(a_res["test"][m]), trials_or_beyond(a_res["test"]["power"]))
+    pv = {m: stats.permutation_p(trials_or_beyond(a_res["test"][m]), trials_or_beyond(a_res["test"]["power"]))
           for m in against}
-    adj = dict(zip(pv, holm(list(pv.values())), strict=True))
+    adj = dict(zip(pv, stats.holm(list(pv.values())), strict=True))
     for m in methods:
         r = a_res["test"][m]
         tried = [v["value"] for v in a_res["tune"].values() if v["method"] == m]
@@ -744,7 +717,7 @@ def report_a(out, a_res):
         ok = sum(c is not None for c in r["consistent"])
         lines.append(f"| {m} | {r['hp']} {r['value']:g}{edge} | {trials_summary(r['consistent'], per_it, budget)} "
                      f"| {ok} of {len(r['consistent'])} | {trials_summary(r['first'], per_it, budget)} | "
-                     + (f"{fmt_p(pv[m])}, {fmt_p(adj[m])}" if m in pv else "-") + " | "
+                     + (f"{report_lib.fmt_p(pv[m])}, {report_lib.fmt_p(adj[m])}" if m in pv else "-") + " | "
                      f"{np.sum(r['wall_s']) / r['seeds']:.1f} |")
     pp = runfolder.read_json(os.path.join(os.path.dirname(os.path.abspath(out)), "paper_protocol", "a.json"), {})
     if pp and sz["demo"] in pp:

@@ -313,45 +313,12 @@ def cmd_evaluate(args) -> int:
 
 
 def cmd_plot(args) -> int:
-    import csv
-
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from mjx_ballcup import figures
 
     if not os.path.isdir(args.run):
         print(f"error: no run folder at {args.run!r}", file=sys.stderr)
         return 2
-    made = []
-    for root, _, files in sorted(os.walk(args.run)):
-        if "metrics.csv" not in files or "checkpoints" in root.split(os.sep):
-            continue
-        with open(os.path.join(root, "metrics.csv")) as f:
-            rows = list(csv.DictReader(f))
-        if not rows:
-            continue
-        seeds = sorted({int(r.get("seed", 0) or 0) for r in rows})
-        fig, ax = plt.subplots(1, 2, figsize=(10, 3.8))
-        for s in seeds:
-            rr = [r for r in rows if int(r.get("seed", 0) or 0) == s]
-            trials = [int(r["trials"]) for r in rr]
-            lab = "" if len(seeds) == 1 else f" (seed {s})"
-            ax[0].loglog(trials, [max(float(r["mean_policy_return"]), 1e-12) for r in rr], label=f"mean policy{lab}")
-            ax[1].plot(trials, [float(r["mean_policy_success"]) for r in rr], label=f"mean policy{lab}")
-            if len(seeds) == 1:
-                ax[0].loglog(trials, [max(float(r["mean_return"]), 1e-12) for r in rr], label="exploration rollouts")
-                ax[1].plot(trials, [float(r["success_rate"]) for r in rr], label="exploration rollouts")
-        name = os.path.relpath(root, args.run)
-        ax[0].set(xlabel="trials (rollouts)", ylabel="return", title=name)
-        ax[1].set(xlabel="trials (rollouts)", ylabel="success rate", ylim=(-0.05, 1.05))
-        for a in ax:
-            a.legend(fontsize=7)
-        fig.tight_layout()
-        out = os.path.join(root, "learning_curve.png")
-        fig.savefig(out, dpi=110)
-        plt.close(fig)
-        made.append(out)
+    made = figures.run_folder_curves(args.run)
     if not made:
         print(f"error: no metrics.csv under {args.run!r}", file=sys.stderr)
         return 2
@@ -423,31 +390,8 @@ def cmd_rollout(args) -> int:
     np.savez_compressed(os.path.join(args.out, "trajectories.npz"),
                         **{k: np.asarray(v) for k, v in traj._asdict().items() if v is not None},
                         ret=np.asarray(sig.ret), success=np.asarray(sig.success))
-    plot_paths(os.path.join(args.out, "paths.png"), traj, title=f"{args.batch} rollouts, policy {args.policy}")
+    from mjx_ballcup import figures
+
+    figures.paths(os.path.join(args.out, "paths.png"), traj, title=f"{args.batch} rollouts, policy {args.policy}")
     print(f"wrote {args.out}/summary.json, meta.json, trajectories.npz, paths.png")
     return 0
-
-
-def plot_paths(path, traj, title="", max_lines=16):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-
-    cup, ball, t = np.asarray(traj.cup_pos), np.asarray(traj.ball_pos), np.asarray(traj.time)[0]
-    fig, axes = plt.subplots(1, 4, figsize=(16, 3.8))
-    for b in range(min(max_lines, cup.shape[0])):
-        axes[0].plot(cup[b, :, 0], cup[b, :, 2], "C0", lw=1, alpha=0.7)
-        axes[0].plot(ball[b, :, 0], ball[b, :, 2], "C1", lw=0.8, alpha=0.6)
-        for k in range(3):
-            axes[k + 1].plot(t, cup[b, :, k], "C0", lw=1, alpha=0.7)
-            axes[k + 1].plot(t, ball[b, :, k], "C1", lw=0.8, alpha=0.6)
-    axes[0].set(xlabel="x (m)", ylabel="z (m)", title="paths in the x-z plane (cup blue, ball orange)")
-    axes[0].set_aspect("equal", adjustable="datalim")
-    for k, name in enumerate("xyz"):
-        axes[k + 1].set(xlabel="time (s)", ylabel=f"{name} (m)", title=f"{name}: cup (blue), ball (orange)")
-    fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)

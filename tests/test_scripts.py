@@ -484,37 +484,15 @@ def test_robust_curriculum_splits_the_iterations_over_its_noise_levels():
         f(cur, 2)
 
 
-def test_compare_strategies_permutation_test_against_an_exact_enumeration():
-    from itertools import combinations
-
-    import numpy as np
-
-    f = _script_module("experiments/compare_strategies.py").permutation_p
-    a, b = [0.91, 0.93, 0.95, 0.90], [0.85, 0.88, 0.92, 0.86]
-    pooled = np.array(a + b)
-    obs = abs(np.mean(a) - np.mean(b))
-    exact = np.mean([abs(pooled[list(c)].mean() - np.delete(pooled, list(c)).mean()) >= obs - 1e-12
-                     for c in combinations(range(8), 4)])  # all 70 relabellings
-    assert abs(f(a, b) - exact) < 0.01
-    assert f([0.5] * 5, [0.5] * 5) == 1.0  # no difference: every relabelling as extreme
-    assert f([1.0] * 10, [0.0] * 10) < 0.001
-
-
-def test_compare_strategies_holm_adjustment_on_hand_made_numbers():
-    holm = _script_module("experiments/compare_strategies.py").holm
-    # sorted 0.005, 0.01, 0.03, 0.04 times 4, 3, 2, 1: 0.02, 0.03, 0.06, 0.04 -> non-decreasing 0.02, 0.03, 0.06, 0.06
-    assert holm([0.01, 0.04, 0.03, 0.005]) == pytest.approx([0.03, 0.06, 0.06, 0.02])
-    assert holm([0.5, 0.6]) == pytest.approx([1.0, 1.0])  # clipped at 1
-    assert holm([0.02, 0.02]) == pytest.approx([0.04, 0.04])  # ties: the same adjusted value
-    assert holm([0.003]) == pytest.approx([0.003])  # a family of one is not adjusted
-
-
 def test_compare_strategies_report_tables_its_numbers_from_saved_results(tmp_path):
     """comparison.md from hand-made tune.json / test.json / a.json entries: each cell is the saved median (min, max),
     each p the permutation test of the saved per-seed rates, each Holm p the adjustment over the table's family."""
     import re
 
     import numpy as np
+
+    from mjx_ballcup import stats
+    from mjx_ballcup.report import fmt_p
 
     mod = _script_module("experiments/compare_strategies.py")
     args = mod.parse(["--out", str(tmp_path), "--dev-levels", "4", "5"])
@@ -538,13 +516,14 @@ def test_compare_strategies_report_tables_its_numbers_from_saved_results(tmp_pat
     assert "| tuned PD (start) [95 % Wilson] | - | 91.0 [89.1, 92.6] | 79.1 [76.5, 81.5] | - |" in text
     assert "| power | sigma_scale 1 (edge of the values tried) | 96.0 (85.0, 99.0) | 91.5 (77.0, 95.0) | 15 |" in text
     assert "| power | sigma_scale | 2 (beyond the grid) | 92.0 |" in text
-    ps = {(m, lvl): mod.permutation_p(r[lvl], power[lvl]) for m, r in (("snes", snes), ("cem", cem)) for lvl in (4, 5)}
-    adj = dict(zip(ps, mod.holm(list(ps.values())), strict=True))
+    ps = {(m, lvl): stats.permutation_p(r[lvl], power[lvl]) for m, r in (("snes", snes), ("cem", cem))
+          for lvl in (4, 5)}
+    adj = dict(zip(ps, stats.holm(list(ps.values())), strict=True))
     assert "Holm's adjustment over all 4 comparisons" in text
     for m, r in (("snes", snes), ("cem", cem)):
         row = re.search(rf"^\| {m} \| [+-].*$", text, re.M).group(0)
-        want = " | ".join(f"{100 * (np.median(r[lvl]) - np.median(power[lvl])):+.1f}, {mod.fmt_p(ps[m, lvl])}, "
-                          f"{mod.fmt_p(adj[m, lvl])}" for lvl in (4, 5))
+        want = " | ".join(f"{100 * (np.median(r[lvl]) - np.median(power[lvl])):+.1f}, {fmt_p(ps[m, lvl])}, "
+                          f"{fmt_p(adj[m, lvl])}" for lvl in (4, 5))
         assert row == f"| {m} | {want} |", (row, want)
     assert (tmp_path / "learning_curves.png").exists()
     # phase (a): trials to consistent success, p against PoWER and Holm's adjustment over the table's methods
@@ -555,8 +534,8 @@ def test_compare_strategies_report_tables_its_numbers_from_saved_results(tmp_pat
                       wall_s=[8.0])})
     mod.report_a(str(tmp_path), a_res)
     text = (tmp_path / "comparison.md").read_text()
-    p = mod.permutation_p([72, 80, 176, 248], [32, 24, 56, 32])  # a seed never consistent: the budget + 8
-    cells = f"| 128 (72, > 240) | 3 of 4 | 68 (56, 80) | {mod.fmt_p(p)}, {mod.fmt_p(p)} | 2.0 |"
+    p = stats.permutation_p([72, 80, 176, 248], [32, 24, 56, 32])  # a seed never consistent: the budget + 8
+    cells = f"| 128 (72, > 240) | 3 of 4 | 68 (56, 80) | {fmt_p(p)}, {fmt_p(p)} | 2.0 |"
     assert f"| cmaes | sigma_scale 2 {cells}" in text  # one comparison: Holm leaves it as it is
 
 

@@ -1,0 +1,72 @@
+"""Figures of a run folder: the learning curves of every metrics.csv (``mjx-ballcup plot``), the cup's and the ball's
+paths of a batch of rollouts (``mjx-ballcup rollout``). A study's figures are :mod:`mjx_ballcup.report`'s."""
+
+from __future__ import annotations
+
+import csv
+import os
+
+
+def run_folder_curves(run: str) -> list[str]:
+    """learning_curve.png beside every metrics.csv under ``run`` (checkpoints skipped); the paths written."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    made = []
+    for root, _, files in sorted(os.walk(run)):
+        if "metrics.csv" not in files or "checkpoints" in root.split(os.sep):
+            continue
+        with open(os.path.join(root, "metrics.csv")) as f:
+            rows = list(csv.DictReader(f))
+        if not rows:
+            continue
+        seeds = sorted({int(r.get("seed", 0) or 0) for r in rows})
+        fig, ax = plt.subplots(1, 2, figsize=(10, 3.8))
+        for s in seeds:
+            rr = [r for r in rows if int(r.get("seed", 0) or 0) == s]
+            trials = [int(r["trials"]) for r in rr]
+            lab = "" if len(seeds) == 1 else f" (seed {s})"
+            ax[0].loglog(trials, [max(float(r["mean_policy_return"]), 1e-12) for r in rr], label=f"mean policy{lab}")
+            ax[1].plot(trials, [float(r["mean_policy_success"]) for r in rr], label=f"mean policy{lab}")
+            if len(seeds) == 1:
+                ax[0].loglog(trials, [max(float(r["mean_return"]), 1e-12) for r in rr], label="exploration rollouts")
+                ax[1].plot(trials, [float(r["success_rate"]) for r in rr], label="exploration rollouts")
+        name = os.path.relpath(root, run)
+        ax[0].set(xlabel="trials (rollouts)", ylabel="return", title=name)
+        ax[1].set(xlabel="trials (rollouts)", ylabel="success rate", ylim=(-0.05, 1.05))
+        for a in ax:
+            a.legend(fontsize=7)
+        fig.tight_layout()
+        out = os.path.join(root, "learning_curve.png")
+        fig.savefig(out, dpi=110)
+        plt.close(fig)
+        made.append(out)
+    return made
+
+
+def paths(path, traj, title="", max_lines=16):
+    """The cup's (blue) and the ball's (orange) paths of up to ``max_lines`` rollouts: x-z plane and x, y, z in time."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    cup, ball, t = np.asarray(traj.cup_pos), np.asarray(traj.ball_pos), np.asarray(traj.time)[0]
+    fig, axes = plt.subplots(1, 4, figsize=(16, 3.8))
+    for b in range(min(max_lines, cup.shape[0])):
+        axes[0].plot(cup[b, :, 0], cup[b, :, 2], "C0", lw=1, alpha=0.7)
+        axes[0].plot(ball[b, :, 0], ball[b, :, 2], "C1", lw=0.8, alpha=0.6)
+        for k in range(3):
+            axes[k + 1].plot(t, cup[b, :, k], "C0", lw=1, alpha=0.7)
+            axes[k + 1].plot(t, ball[b, :, k], "C1", lw=0.8, alpha=0.6)
+    axes[0].set(xlabel="x (m)", ylabel="z (m)", title="paths in the x-z plane (cup blue, ball orange)")
+    axes[0].set_aspect("equal", adjustable="datalim")
+    for k, name in enumerate("xyz"):
+        axes[k + 1].set(xlabel="time (s)", ylabel=f"{name} (m)", title=f"{name}: cup (blue), ball (orange)")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
