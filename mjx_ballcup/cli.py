@@ -142,6 +142,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="a setting and its values (repeat for a product); tuple components joined by ':' "
                          "(0:300:15); one number for a per-group field (a strategy's sigma) scales the base config's")
     sw.add_argument("--name", default="sweep", help="the study's name (a key of its rows)")
+    sw.add_argument("--checkpoint-every", type=positive_int, default=10,
+                    help="iterations between a program's checkpoints (a rerun after a kill continues from the last)")
     sw.add_argument("--config", default=None, help="a config.json to start from")
     sw.add_argument("--preset", default=None, help="named configuration: default, paper or batched")
     sw.add_argument("--host-devices", type=positive_int, default=None)
@@ -262,7 +264,7 @@ def cmd_sweep(args) -> int:
     from mjx_ballcup import study
 
     res = study.sweep(config_from_args(args), study.parse_grid(args.grid), out=args.out, name=args.name,
-                      log=lambda s: print(s, flush=True), command=_command())
+                      checkpoint_every=args.checkpoint_every, log=lambda s: print(s, flush=True), command=_command())
     print(f"wrote {os.path.join(res.out, 'report.md')}: {len(res.table['cells'])} cells, "
           f"{len(res.table['comparisons'])} comparisons")
     return 0

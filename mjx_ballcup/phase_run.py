@@ -208,20 +208,25 @@ def is_finished_folder(folder: str, cfg: config_lib.Config) -> bool:
     """Whether ``folder`` holds a finished run of ``cfg`` (its config.json read with today's defaults: a field added
     since the run, at its default, is the same program)."""
     status = runfolder.read_json(os.path.join(folder, "status.json"), {}) or {}
+    return status.get("state") == "finished" and _same_config(folder, cfg)
+
+
+def _same_config(folder: str, cfg: config_lib.Config) -> bool:
     try:
-        same = config_lib.load(os.path.join(folder, "config.json")) == cfg
+        return config_lib.load(os.path.join(folder, "config.json")) == cfg
     except (OSError, config_lib.ConfigError):
-        same = False
-    return status.get("state") == "finished" and same
+        return False
 
 
 
 def run_in_folder(folder: str, cfg: config_lib.Config, phase_name: str, env, coupled, weights, primitive, *,
-                log=print, sweep=None, **extra) -> PhaseResult:
+                  log=print, sweep=None, checkpoint_every: int = 0, **extra) -> PhaseResult:
     """One learning phase of ``cfg`` (all its seeds as one program) in a run folder of its own, or, when the folder
     holds a finished run of the same config, its result read back (a rerun skips finished programs). ``sweep``:
     the phase configs of a hyper-parameter sweep (:func:`run_phase`; config.json holds the first value's,
-    sweep.json every value's), its runs in run_phase's order."""
+    sweep.json every value's), its runs in run_phase's order. With ``checkpoint_every`` > 0 the program checkpoints,
+    and a rerun of the same config after a kill continues from the folder's last checkpoint (the same numbers as
+    an uninterrupted run)."""
     phases = list(sweep) if sweep else None
     if phases:
         cfg = dataclasses.replace(cfg, **{f"phase_{phase_name}": phases[0]})
@@ -232,6 +237,10 @@ def run_in_folder(folder: str, cfg: config_lib.Config, phase_name: str, env, cou
         log(f"finished earlier, skipped (delete {folder} to run it again)")
         return load_phase_result(folder, phase_name, len(phases or [0]) * cfg.seeds, cfg.seed,
                                  sweep_seeds=cfg.seeds if phases else None)
+    resume = (checkpoint_every > 0 and same_sweep and _same_config(folder, cfg)
+              and os.path.isdir(os.path.join(folder, f"phase_{phase_name}", "checkpoints")))
+    if resume:
+        log(f"{folder}: the same program stopped before it finished; it continues from its last checkpoint")
     with runfolder.folder_lock(folder):
         config_lib.save(cfg, os.path.join(folder, "config.json"))
         if phases:
@@ -240,10 +249,9 @@ def run_in_folder(folder: str, cfg: config_lib.Config, phase_name: str, env, cou
         provenance.write_meta(folder, **extra)
         runfolder.set_status(folder, "running")
         res = run_phase(phase_name, folder, cfg, getattr(cfg, f"phase_{phase_name}"), env, coupled, weights,
-                        primitive, checkpoint_every=0, log=log, sweep=phases)
+                        primitive, checkpoint_every=checkpoint_every, resume=resume, log=log, sweep=phases)
         runfolder.set_status(folder, "finished", info={phase_name: res.info})
     return res
-
 
 
 def split_sweep(res: PhaseResult, values: int, seeds: int) -> list[PhaseResult]:
@@ -268,7 +276,7 @@ def split_sweep(res: PhaseResult, values: int, seeds: int) -> list[PhaseResult]:
 
 
 def sweep_in_folder(folder: str, cfg: config_lib.Config, phase_name: str, phases, env, coupled, weights, primitive, *,
-              log=print, **extra) -> list[PhaseResult]:
+                    log=print, **extra) -> list[PhaseResult]:
     """A hyper-parameter sweep: phase ``phase_name`` of ``cfg`` at each of ``phases`` (the phase configs of the
     values, differing only in traced numbers) x ``cfg.seeds`` seeds, ONE vmapped program in one run folder
     (:func:`run_in_folder` with ``sweep``); one PhaseResult per value."""

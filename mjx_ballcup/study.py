@@ -201,10 +201,12 @@ def _eval_row(name, group, value, seed, which, r, test_seed) -> dict:
 
 
 def sweep(cfg: config_lib.Config, grid: dict, *, out: str, seeds: int | None = None, name: str = "sweep",
-          log=print, command: list[str] | None = None) -> SweepResult:
+          checkpoint_every: int = 10, log=print, command: list[str] | None = None) -> SweepResult:
     """Run the study (see the module docstring) into ``out``; returns the values and the report's table.
 
-    ``grid``: {dotted field: [values]} (or parse_grid's [(value, label)] lists); ``seeds`` overrides ``cfg.seeds``.
+    ``grid``: {dotted field: [values]} (values as numbers or as the command line's text); ``seeds`` overrides
+    ``cfg.seeds``; every program checkpoints each ``checkpoint_every`` iterations, and a rerun after a kill continues
+    a program from its last checkpoint.
     """
     if seeds is not None:
         cfg = dataclasses.replace(cfg, seeds=int(seeds))
@@ -223,12 +225,12 @@ def sweep(cfg: config_lib.Config, grid: dict, *, out: str, seeds: int | None = N
             log(f"{store.path}: {store.dropped} line cut short by a kill dropped; it is measured again")
         provenance.record_invocation(out, ["sweep"], physics=cfg.task.backend, command=command)
         runfolder.write_json(os.path.join(out, report.STUDY_FILE), fixed)
-        _run(out, cfg, values, levels, store, name, log)
+        _run(out, cfg, values, levels, store, name, log, checkpoint_every)
         table = report.write(out, log=log)
     return SweepResult(out, values, table)
 
 
-def _run(out, cfg, values, levels, store, name, log) -> None:
+def _run(out, cfg, values, levels, store, name, log, checkpoint_every) -> None:
     env = build.load_env(cfg)
     coupled = build.coupled_config(cfg)
     seed_list = [cfg.seed + i for i in range(cfg.seeds)]
@@ -243,7 +245,7 @@ def _run(out, cfg, values, levels, store, name, log) -> None:
         demo = demo_lib.load(first.task.demonstration)
         w0, prim0 = build.imitate(coupled, demo)
         res_a = phase_run.run_in_folder(os.path.join(out, "runs", f"a{g}"), first, "a", env, coupled, w0, prim0,
-                                        log=log)
+                                        log=log, checkpoint_every=checkpoint_every)
         store.add(_curve_rows(name, "a", g, None, res_a, seed_list))
         programs: dict = {}
         for v in members:
@@ -254,9 +256,10 @@ def _run(out, cfg, values, levels, store, name, log) -> None:
             log(f"phase (b), program {g}.{p}: values {[v.index for v in vs]} x {cfg.seeds} seed(s)")
             if len(vs) > 1:
                 results = phase_run.sweep_in_folder(folder, vs[0].config, "b", [v.config.phase_b for v in vs], env,
-                                                    coupled, weights, prim, log=log)
+                                                    coupled, weights, prim, log=log, checkpoint_every=checkpoint_every)
             else:
-                results = [phase_run.run_in_folder(folder, vs[0].config, "b", env, coupled, weights, prim, log=log)]
+                results = [phase_run.run_in_folder(folder, vs[0].config, "b", env, coupled, weights, prim, log=log,
+                                                   checkpoint_every=checkpoint_every)]
             for v, res in zip(vs, results, strict=True):
                 store.add(_curve_rows(name, "b", g, v.index, res, seed_list))
                 # the rows this value lacks: learned per seed and level, the reference couplings per level

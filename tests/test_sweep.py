@@ -122,3 +122,28 @@ def test_grid_values_their_labels_and_programs():
     assert len({study._phase_a_key(v.config) for v in vals}) == 1  # phase (a) once for all
     with pytest.raises(config_lib.ConfigError, match="same config"):
         study.values_of(cfg, {"phase_b.samples": [60, 60]})
+
+
+def test_a_program_killed_mid_sweep_continues_from_its_checkpoint_to_the_same_numbers(tmp_path, capsys):
+    import shutil
+
+    out = tmp_path / "whole"
+    assert cli.main(["sweep", "--out", str(out), "--checkpoint-every", "1"] + GRID + TINY) == 0
+    cut = tmp_path / "cut"
+    shutil.copytree(out, cut)
+    prog = cut / "runs" / "b0_0"
+    shutil.rmtree(prog / "phase_b" / "checkpoints" / "2")  # as if killed after iteration 1 of phase (b)
+    for p in (prog / "phase_b").glob("policy_*.npz"):
+        p.unlink()
+    status = json.loads((prog / "status.json").read_text())
+    (prog / "status.json").write_text(json.dumps(status | dict(state="running")))
+    rows = (cut / "rows.jsonl").read_text().splitlines()
+    kept = [x for x in rows if json.loads(x)["kind"] == "curve" and json.loads(x)["phase"] == "a"]
+    (cut / "rows.jsonl").write_text("\n".join(kept) + "\n")  # only phase (a)'s rows had been stored
+    capsys.readouterr()
+    assert cli.main(["sweep", "--out", str(cut), "--checkpoint-every", "1"] + GRID + TINY) == 0
+    log = capsys.readouterr().out
+    assert "continues from its last checkpoint" in log and "resumed from iteration 1" in log
+    for p in sorted((out / "runs" / "b0_0" / "phase_b").glob("policy_*.npz")):
+        assert (prog / "phase_b" / p.name).read_bytes() == p.read_bytes(), p.name
+    assert (cut / "table.json").read_text() == (out / "table.json").read_text()
