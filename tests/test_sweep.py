@@ -147,3 +147,22 @@ def test_a_program_killed_mid_sweep_continues_from_its_checkpoint_to_the_same_nu
     for p in sorted((out / "runs" / "b0_0" / "phase_b").glob("policy_*.npz")):
         assert (prog / "phase_b" / p.name).read_bytes() == p.read_bytes(), p.name
     assert (cut / "table.json").read_text() == (out / "table.json").read_text()
+
+
+def test_the_committed_studies_reports_are_their_stores(tmp_path):
+    """Every study folder under results/ with a store: report.md and table.json regenerate from its rows alone
+    (a copy without its run folders), byte for byte."""
+    import os
+    import shutil
+
+    from mjx_ballcup import report
+
+    root = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "results")
+    studies = sorted(d for d in os.listdir(root) if os.path.exists(os.path.join(root, d, "store.json")))
+    assert studies, "no study with a store under results/"
+    for d in studies:
+        copy = tmp_path / d
+        shutil.copytree(os.path.join(root, d), copy, ignore=shutil.ignore_patterns("runs"))
+        report.write(str(copy), log=None)
+        for name in ("report.md", "table.json"):
+            assert (copy / name).read_bytes() == open(os.path.join(root, d, name), "rb").read(), (d, name)
