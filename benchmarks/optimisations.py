@@ -64,7 +64,7 @@ def parse(argv=None):
     p.add_argument("--task-starts", type=int, default=1000,
                    help="perturbed starts of the task-level agreement (0: none)")
     p.add_argument("--task-noise", type=float, default=2.0, help="their noise, in multiples of the paper's")
-    p.add_argument("--task-seed", type=int, default=1_000_003)
+    p.add_argument("--task-seed", type=int, default=None, help="default: mjx_ballcup.seeds.VALIDATION_SEED")
     p.add_argument("--policy", default=DEFAULT_POLICY, help="the coupled policy of the task-level agreement")
     p.add_argument("--append", action="store_true",
                    help="add the variants' rows to <out>/optimisations.json (same task-level settings; its reference "
@@ -342,6 +342,10 @@ def task_success(env, backend, args) -> dict:
 
 def main(argv=None):
     args = parse(argv)
+    if args.task_seed is None:  # read here, not at parse: importing the package sets the XLA flags
+        from mjx_ballcup import seeds
+
+        args.task_seed = seeds.VALIDATION_SEED
     if args.single:
         print("ROW " + json.dumps(run_variant(args.single, args)))
         return 0

@@ -53,9 +53,10 @@ import time
 import numpy as np
 
 from mjx_ballcup.cli import positive_int  # noqa: E402  (no jax: light modules)
+from mjx_ballcup import seeds  # noqa: E402  (imports nothing)
 from mjx_ballcup.physics import CHOICES, DEFAULT  # noqa: E402
 
-VALIDATION_SEED = 1_000_003
+VALIDATION_SEED = seeds.VALIDATION_SEED
 TEST_SEED = 20_261_217  # fresh: the robustness study's test seeds were 20261214 and 20261216
 BASE_POLICY = "reproduce_a_hand"  # a shipped policy (mjx_ballcup/data/policies/)
 TEST_SEED_OFFSET = 100  # learning seeds of the test stage: 100, 101, ... (tuning used 0, 1, ...)

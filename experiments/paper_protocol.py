@@ -31,9 +31,10 @@ import time
 import numpy as np
 
 from mjx_ballcup.cli import positive_int  # noqa: E402  (no jax: light modules)
+from mjx_ballcup import seeds  # noqa: E402  (imports nothing)
 from mjx_ballcup.physics import CHOICES, DEFAULT  # noqa: E402
 
-VALIDATION_SEED = 1_000_003  # the robustness study's validation starts (experiments/robust.py)
+VALIDATION_SEED = seeds.VALIDATION_SEED  # the robustness study's validation starts (experiments/robust.py)
 BASE_POLICY = "reproduce_a_hand"  # shipped (mjx_ballcup/data/policies/): phase (a)'s policy, ybar refitted (as experiments/robust.py)
 TUNED_PD_POLICY = "robust_tuned_pd"  # shipped
 DEMOS = ("near", "far")

@@ -19,12 +19,14 @@ import sys
 
 def parse(argv):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--policy", required=True, help="a policy.npz written by learn or reproduce, or a shipped policy's name")
+    p.add_argument("--policy", required=True,
+                   help="a policy.npz written by learn or reproduce, or a shipped policy's name")
     p.add_argument("--out", required=True, help="run folder")
     p.add_argument("--name", default="catch")
     p.add_argument("--coupling", choices=["none", "hand", "learned"], default="learned")
     p.add_argument("--noise-scale", type=float, default=1.0, help="multiple of the training stds")
-    p.add_argument("--seed", type=int, default=1_000_003, help="held-out seed of the perturbed starts")
+    p.add_argument("--seed", type=int, default=None, help="held-out seed of the perturbed starts (default: the "
+                   "validation seed, mjx_ballcup.seeds)")
     p.add_argument("--start-index", type=int, default=0, help="which of the seed's starts")
     p.add_argument("--horizon", type=int, default=200)
     p.add_argument("--every", type=int, default=2, help="render every k-th control step (100 Hz / k fps)")
@@ -77,6 +79,10 @@ def main(argv=None) -> int:
     env = env_lib.load()
     weights = build.coupling_variant(coupled, params.primitive, params.weights, args.coupling)
     params = coupling.PolicyParams(weights, params.primitive)
+    if args.seed is None:
+        from mjx_ballcup import seeds
+
+        args.seed = seeds.VALIDATION_SEED
     key = jax.random.split(jax.random.key(args.seed), args.start_index + 1)[args.start_index]
     data0 = env_lib.reset(key, env, env_lib.noise(args.noise_scale))
     rcfg = rollout_lib.RolloutConfig(control_dt=coupled.control_dt, horizon=args.horizon)

@@ -47,6 +47,7 @@ import sys
 import time
 
 from mjx_ballcup.paper import TRIALS_PHASE_A, TRIALS_PHASE_B  # noqa: E402  (no jax: light module)
+from mjx_ballcup.seeds import VALIDATION_SEED  # noqa: E402  (imports nothing)
 
 PAPER = dict(
     trials_a=TRIALS_PHASE_A,
@@ -85,7 +86,7 @@ def parse(argv):
     p.add_argument("--eval-num", type=int, default=1000)
     p.add_argument("--per-seed-num", type=int, default=200)
     p.add_argument("--sweep", type=float, nargs="+", default=[0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0])
-    p.add_argument("--eval-seed", type=int, default=1_000_003)
+    p.add_argument("--eval-seed", type=int, default=VALIDATION_SEED)  # the seed its results used
     p.add_argument("--no-video", action="store_true")
     args = p.parse_args(argv)
     for k, v in vars(args).items():

@@ -38,8 +38,9 @@ import time
 import numpy as np
 
 from mjx_ballcup.cli import positive_int  # noqa: E402  (no jax: light module)
+from mjx_ballcup import seeds  # noqa: E402  (imports nothing)
 
-VALIDATION_SEED = 1_000_003  # held-out starts development compared variants on (the default evaluation seed)
+VALIDATION_SEED = seeds.VALIDATION_SEED  # held-out starts development compared variants on
 TEST_SEED = 20_261_216  # fresh held-out starts, used once for the final tables
 # the first final recipe was tested on seed 20261214 (its results: ROUND1/); those starts have been seen, so the
 # second final recipe was chosen on validation starts only and is tested on TEST_SEED

@@ -114,6 +114,8 @@ def _add_config_flags(p: argparse.ArgumentParser) -> dict:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from mjx_ballcup import seeds
+
     p = argparse.ArgumentParser(prog="mjx-ballcup", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="command", required=True)
@@ -161,7 +163,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--noise-scale", type=_nonneg_float, nargs="+", default=[1.0, 2.0],
                     help="multiples of the paper's training stds")
     ev.add_argument("--coupling", choices=["none", "hand", "learned"], nargs="+", default=["none", "hand", "learned"])
-    ev.add_argument("--seed", type=int, default=1_000_003, help="held-out seed (never used in training)")
+    ev.add_argument("--seed", type=int, default=seeds.TEST_SEED,
+                    help=f"held-out seed (test starts; {seeds.VALIDATION_SEED}: the validation starts)")
     ev.add_argument("--horizon", type=positive_int, default=200)
     _add_backend_flag(ev)
     ev.add_argument("--hand-kp", type=_float, nargs="+", default=[20.0],

@@ -23,6 +23,7 @@ import typing
 from typing import Any
 
 from mjx_ballcup import paper, physics, strategies
+from mjx_ballcup.seeds import TEST_SEED
 from mjx_ballcup.rollout import RolloutConfig
 from mjx_ballcup.strategies import power
 
@@ -104,7 +105,7 @@ class EvaluationConfig:
     num: int = 200  # held-out starts per noise level and coupling
     noise_scales: tuple[float, ...] = (1.0, 2.0, 3.0, 4.0, 5.0)
     couplings: tuple[str, ...] = ("none", "hand", "learned")  # the final w with no / the PD / the learned coupling
-    seed: int = 1_000_003  # held-out starts (never used in training)
+    seed: int = TEST_SEED  # held-out test starts (never used in training or in choosing a setting)
 
     def __post_init__(self):
         if self.num < 0:

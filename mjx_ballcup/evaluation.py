@@ -11,7 +11,7 @@ import os
 import jax
 import numpy as np
 
-from mjx_ballcup import build, coupling, distributed, policyfile, stats
+from mjx_ballcup import build, coupling, distributed, policyfile, seeds, stats
 from mjx_ballcup import env as env_lib
 from mjx_ballcup import physics as physics_lib
 from mjx_ballcup import rollout as rollout_lib
@@ -89,7 +89,7 @@ def success_by_level(env, coupled, rollout_cfg, params_list, levels, num: int, s
 
 
 
-def evaluate(policy, *, noise_scales=(1.0, 2.0), num: int = 1000, seed: int = 1_000_003,
+def evaluate(policy, *, noise_scales=(1.0, 2.0), num: int = 1000, seed: int = seeds.TEST_SEED,
              couplings=("learned",), gains: dict | None = None, horizon: int = 200, env=None, log=print,
              backend: str = physics_lib.DEFAULT) -> list[dict]:
     """Held-out success of a policy (a policy.npz path, or (CoupledConfig, PolicyParams)) per coupling and noise.

@@ -10,7 +10,7 @@ from scipy import stats as sps
 from test_cli import TINY
 from test_stats import _exact_two_sided
 
-from mjx_ballcup import cli, stats, study
+from mjx_ballcup import cli, seeds, stats, study
 from mjx_ballcup import config as config_lib
 
 # one worker runs the pipeline files in order, so phase (a) reuses the program the CLI test compiled
@@ -42,7 +42,7 @@ def test_the_table_recomputes_from_the_per_seed_rows(swept):
     assert {(r["value"], r["seed"], r["level"]) for r in learned} == {(v, s, lvl) for v in (0, 1) for s in (0, 1)
                                                                       for lvl in (1.0, 2.0)}
     for r in learned:  # each row: the successes of its starts, with scipy's Wilson interval
-        assert r["num"] == 4 and r["test_seed"] == 1_000_003 and r["success_rate"] == r["successes"] / 4
+        assert r["num"] == 4 and r["test_seed"] == seeds.TEST_SEED and r["success_rate"] == r["successes"] / 4
         ci = sps.binomtest(r["successes"], 4).proportion_ci(method="wilson")
         assert r["ci95"] == pytest.approx([ci.low, ci.high], abs=1e-12)
     assert [v["label"] for v in table["values"]] == ["phase_b.strategy.sigma=x0.5", "phase_b.strategy.sigma=x1"]
