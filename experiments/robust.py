@@ -612,7 +612,9 @@ def report(out, args):
         n = min(len(r[0]) for r in runs)
         trials = runs[0][0][:n]
         fig, ax = plt.subplots(figsize=(6, 4))
-        for i, (label, color) in enumerate((("mean policy (its 16 starts)", "k"), ("exploration samples", "C0"))):
+        starts = (test or {}).get("recipe", final_recipe())["conditions"]  # the mean policy runs on the iteration's
+        for i, (label, color) in enumerate(((f"mean policy (the iteration's {starts} starts)", "k"),
+                                            ("exploration samples", "C0"))):
             y = 100 * np.stack([r[1 + i][:n] for r in runs])
             ax.plot(trials, np.median(y, 0), color=color, label=f"learned, {label}: median of {len(runs)} seeds")
             ax.fill_between(trials, y.min(0), y.max(0), color=color, alpha=0.15)

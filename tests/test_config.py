@@ -96,3 +96,14 @@ def test_auto_physics_is_c_mujoco_on_the_cpu_and_mjx_elsewhere(monkeypatch):
     assert physics.resolve("auto") == "c" and not physics.shardable("auto")
     with pytest.raises(ValueError, match="unknown physics backend 'bullet'; known: auto, mjx, c"):
         physics.resolve("bullet")
+
+
+def test_the_tuned_pd_gains_are_the_searchs():
+    """TUNED_PD is typed into the config; it must be what the robustness study's search found (pd_search.json)."""
+    import json
+    import os
+
+    path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "results", "robust",
+                        "pd_search.json")
+    gains = json.load(open(path))["gains"]
+    assert config_lib.TUNED_PD == dict(hand_kp=tuple(gains["kp"]), hand_kd=tuple(gains["kd"]), hand_t_on=gains["t_on"])

@@ -94,7 +94,8 @@ def test_c_backend_tiny_writes_its_rows(tmp_path):
     assert res.returncode == 0, res.stderr[-3000:]
     out = json.loads((tmp_path / "c_backend.json").read_text())
     assert [(r["kind"], r["batch"]) for r in out["rows"]] == [("open_loop", 4), ("c", 4), ("python", 2)]
-    assert out["meta"]["c_engine"] == "ffi" and out["rows"][1]["success_rate"] >= 0
+    # 3 control steps (0.03 s) from a hanging ball: no start can be a catch
+    assert out["meta"]["c_engine"] == "ffi" and out["rows"][1]["success_rate"] == 0.0
     assert "the c row's engine: ffi" in (tmp_path / "c_backend.md").read_text()
 
 
@@ -330,8 +331,10 @@ def test_benchmarks_run_all_quick(tmp_path):
     assert pw[0]["batch"] == 4 and pw[0]["seconds_median"] > 0
     op = json.loads((tmp_path / "optimisations.json").read_text())["rows"]
     assert [r["variant"] for r in op] == ["c_converged", "baseline"] and not any(r.get("failed") for r in op)
-    assert op[1]["env_steps_per_s"] > 0 and op[1]["max_ball_diff_to_converged_c_m"] >= 0
-    assert len(op[1]["task_success"]) == 4 and 0 <= op[1]["task_agreement"] <= 1
+    assert op[1]["env_steps_per_s"] > 0 and 0 <= op[1]["max_ball_diff_to_converged_c_m"] < 0.05
+    assert len(op[1]["task_success"]) == 4  # the agreement is the share of starts with the reference's outcome
+    same = [a == b for a, b in zip(op[1]["task_success"], op[0]["task_success"], strict=True)]
+    assert op[1]["task_agreement"] == sum(same) / 4
     for f in (
         "rollouts_per_second.md",
         "rollouts_per_second.png",
