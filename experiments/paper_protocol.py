@@ -30,8 +30,8 @@ import time
 
 import numpy as np
 
-from mjx_ballcup.cli import positive_int  # noqa: E402  (no jax: light modules)
 from mjx_ballcup import seeds  # noqa: E402  (imports nothing)
+from mjx_ballcup.cli import positive_int  # noqa: E402  (no jax: light modules)
 from mjx_ballcup.physics import CHOICES, DEFAULT  # noqa: E402
 
 VALIDATION_SEED = seeds.VALIDATION_SEED  # the robustness study's validation starts (experiments/robust.py)

@@ -37,8 +37,8 @@ import time
 
 import numpy as np
 
-from mjx_ballcup.cli import positive_int  # noqa: E402  (no jax: light module)
 from mjx_ballcup import seeds  # noqa: E402  (imports nothing)
+from mjx_ballcup.cli import positive_int  # noqa: E402  (no jax: light module)
 
 VALIDATION_SEED = seeds.VALIDATION_SEED  # held-out starts development compared variants on
 TEST_SEED = 20_261_216  # fresh held-out starts, used once for the final tables
