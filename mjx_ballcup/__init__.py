@@ -68,6 +68,10 @@ def setup_host_devices(n: int | None = None) -> int:
     return n
 
 
+def __dir__():
+    return sorted(set(globals()) | set(_LAZY))
+
+
 def __getattr__(name):
     if name in _LAZY:
         import importlib

@@ -31,6 +31,15 @@ def _add_backend_flag(parser) -> None:
                              "(c on the CPU, mjx on an accelerator)")
 
 
+class _Help(argparse.ArgumentDefaultsHelpFormatter):
+    """Defaults shown where there is one (not for required flags, nor argparse's None)."""
+
+    def _get_help_string(self, action):
+        if action.required or action.default in (None, argparse.SUPPRESS) or action.default is False:
+            return action.help
+        return super()._get_help_string(action)
+
+
 def positive_int(text):
     try:
         v = int(text)
@@ -92,13 +101,23 @@ def _add_config_flags(p: argparse.ArgumentParser) -> dict:
             kw["action"] = argparse.BooleanOptionalAction
         elif origin is tuple:
             item = typing.get_args(hint)[0]
-            kw.update(nargs="+", type=_float if item is float else (_int if item is int else str))
+            kw.update(nargs="+", type=_float if item is float else (_int if item is int else str),
+                      metavar="X" if item is float else ("N" if item is int else "NAME"))
         elif origin in (typing.Union, types.UnionType) and float in typing.get_args(hint):
             kw.update(nargs="+", type=_float, metavar="X")  # a number or one per axis
         elif origin in (typing.Union, types.UnionType):
-            kw.update(type=_none_or_str, metavar="STR|none")
+            kw.update(type=_none_or_str, metavar="PATH|none")
         else:
-            kw["type"] = {int: _int, float: _float, str: str}[hint]
+            kw.update(type={int: _int, float: _float, str: str}[hint],
+                      metavar={int: "N", float: "X", str: "NAME"}[hint])
+        if path.endswith("strategy.name"):
+            from mjx_ballcup import strategies
+
+            kw.update(choices=list(strategies.REGISTRY), metavar=None)
+        elif path == "task.backend":
+            from mjx_ballcup import physics
+
+            kw.update(choices=list(physics.CHOICES), metavar=None)
         owner = ""
         if ".strategy." in path and not path.endswith(".name"):
             from mjx_ballcup import strategies
@@ -108,7 +127,9 @@ def _add_config_flags(p: argparse.ArgumentParser) -> dict:
             owner = f" [{'/'.join(owners)}]"
         shown = list(value) if isinstance(value, tuple) else value
         dest = "cfg__" + path.replace(".", "__")
-        group.add_argument(flag_name(path), dest=dest, default=None, help=f"default: {shown}{owner}", **kw)
+        # SUPPRESS: a flag not given leaves no attribute (config_from_args reads only the given ones), and the help
+        # shows the config's default once, not argparse's None
+        group.add_argument(flag_name(path), dest=dest, default=argparse.SUPPRESS, help=f"default: {shown}{owner}", **kw)
         flags[dest] = path
     return flags
 
@@ -118,16 +139,20 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = argparse.ArgumentParser(prog="mjx-ballcup", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    from mjx_ballcup import __version__
+
+    p.add_argument("--version", action="version", version=f"mjx-ballcup {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
 
     learn = sub.add_parser("learn", help="the paper's pipeline into a run folder",
-                           formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                           formatter_class=_Help)
     learn.add_argument("--out", required=True, help="run folder")
     learn.add_argument("--config", default=None, help="a config.json to start from (e.g. a run folder's)")
     learn.add_argument("--preset", default=None, help="named configuration: default, paper or batched")
-    learn.add_argument("--phase", choices=["a", "b", "both"], default="both")
+    learn.add_argument("--phase", choices=["a", "b", "both"], default="both",
+                       help="the phases to run (b: from the run folder's phase_a/policy.npz)")
     learn.add_argument("--resume", action="store_true", help="continue from the run folder's checkpoints")
-    learn.add_argument("--checkpoint-every", type=positive_int, default=10)
+    learn.add_argument("--checkpoint-every", type=positive_int, default=10, help="iterations between checkpoints")
     learn.add_argument("--host-devices", type=positive_int, default=None,
                        help="XLA CPU devices to shard over (default: one per core, at most 8)")
     dist = learn.add_argument_group("several processes (jax.distributed; every process runs the same command)")
@@ -138,7 +163,7 @@ def build_parser() -> argparse.ArgumentParser:
     learn.set_defaults(config_flags=_add_config_flags(learn))
 
     sw = sub.add_parser("sweep", help="a study over a grid of settings and seeds, with its report",
-                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                        formatter_class=_Help)
     sw.add_argument("--out", required=True, help="the study's folder (its store, report and runs/)")
     sw.add_argument("--grid", action="append", default=[], metavar="FIELD=V1,V2,...", required=True,
                     help="a setting and its values (repeat for a product); tuple components joined by ':' "
@@ -155,7 +180,7 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("folder", help="the study's folder (written by sweep)")
 
     ev = sub.add_parser("evaluate", help="success rates of a saved policy",
-                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                        formatter_class=_Help)
     ev.add_argument("--policy", required=True, help="a policy.npz written by learn, or a shipped policy's name "
                     "(robust_learned, robust_tuned_pd, reproduce_a_hand, ...)")
     ev.add_argument("--out", required=True, help="folder for eval.json and meta.json")
@@ -177,7 +202,7 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--run", required=True)
 
     r = sub.add_parser("rollout", help="batched closed-loop rollout of a fixed policy",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                       formatter_class=_Help)
     r.add_argument("--out", required=True, help="run folder (created)")
     r.add_argument("--batch", type=positive_int, default=64, help="number of perturbed initial conditions")
     r.add_argument("--horizon", type=positive_int, default=200, help="control steps at 100 Hz (200 = 2 s)")
@@ -188,7 +213,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--host-devices", type=positive_int, default=None)
 
     d = sub.add_parser("make-demo", help="make the teacher demonstration",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                       formatter_class=_Help)
     d.add_argument("--out", required=True, help="the .npz to write")
     d.add_argument("--iterations", type=positive_int, default=15)
     d.add_argument("--population", type=positive_int, default=400)
@@ -205,7 +230,7 @@ def config_from_args(args):
     if args.config and args.preset:
         raise config_lib.ConfigError("give --config or --preset, not both")
     cfg = config_lib.load(args.config) if args.config else config_lib.preset(args.preset or "default")
-    changes = {path: getattr(args, dest) for dest, path in args.config_flags.items() if getattr(args, dest) is not None}
+    changes = {path: getattr(args, dest) for dest, path in args.config_flags.items() if hasattr(args, dest)}
     return config_lib.override(cfg, changes) if changes else cfg
 
 

@@ -158,6 +158,7 @@ def test_learn_help_shows_every_default(capsys):
     (["rollout", "--out", "x", "--noise-scale", "nan"], ">= 0"),
     (["rollout", "--out", "x", "--policy", "dance"], "invalid choice"),
     (["learn", "--out", "x", "--phase-b.samples", "many"], "whole number"),
+    (["learn", "--out", "x", "--phase-b.strategy.name", "nope"], "invalid choice: 'nope'"),
     (["learn", "--out", "x", "--task.alpha", "inf"], "finite"),
     (["rollout"], "--out"),
     ([], "command"),
@@ -173,7 +174,6 @@ def test_bad_arguments_get_a_clear_message(argv, message, capsys):
 @pytest.mark.parametrize("extra, message", [
     (["--primitive.num-kernels", "5", "--primitive.num-coupling-kernels", "6"], "num_coupling_kernels"),
     (["--phase-b.strategy.adapt-variance", "--phase-b.samples", "1"], "samples >= 2"),
-    (["--phase-b.strategy.name", "nope"], "unknown strategy"),
     (["--phase-a.strategy.elite-fraction", "0.2"], "for strategy 'power'"),
     (["--rollout.horizon", "1"], "horizon must be at least 2"),
     (["--preset", "nope"], "unknown preset"),

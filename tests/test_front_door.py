@@ -43,3 +43,20 @@ def test_front_door_names():
     assert mb.preset("paper") == config_lib.paper_config()
     with pytest.raises(AttributeError):
         mb.no_such_thing  # noqa: B018
+
+
+def test_the_front_door_is_discoverable(capsys):
+    from mjx_ballcup import cli
+
+    names = dir(mb)
+    for name in ("run", "evaluate", "sweep", "stats", "default_config", "load_policy"):
+        assert name in names, name
+    assert os.path.exists(os.path.join(os.path.dirname(mb.__file__), "py.typed"))
+    with pytest.raises(SystemExit):
+        cli.main(["--version"])
+    assert capsys.readouterr().out.strip() == f"mjx-ballcup {mb.__version__}"
+    with pytest.raises(SystemExit):
+        cli.main(["learn", "--help"])
+    text = capsys.readouterr().out
+    assert "(default: None)" not in text and "CFG__" not in text  # a flag's default once, a metavar that reads
+    assert "{power,cem,cmaes,snes,pibb,reinforce,enac,rwr}" in text and "{auto,mjx,c}" in text
