@@ -31,6 +31,7 @@ _LAZY = {
     "load_policy": ("mjx_ballcup.policyfile", "load_policy"),
     "save_policy": ("mjx_ballcup.policyfile", "save_policy"),
     "sweep": ("mjx_ballcup.study", "sweep"),
+    "objective": ("mjx_ballcup.blackbox", "objective"),
     "stats": ("mjx_ballcup.stats", None),
     "strategies": ("mjx_ballcup.strategies", None),
 }

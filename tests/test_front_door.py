@@ -49,7 +49,7 @@ def test_the_front_door_is_discoverable(capsys):
     from mjx_ballcup import cli
 
     names = dir(mb)
-    for name in ("run", "evaluate", "sweep", "stats", "default_config", "load_policy"):
+    for name in ("run", "evaluate", "sweep", "objective", "stats", "default_config", "load_policy"):
         assert name in names, name
     assert os.path.exists(os.path.join(os.path.dirname(mb.__file__), "py.typed"))
     with pytest.raises(SystemExit):
