@@ -376,6 +376,10 @@ def main(argv=None):
                 continue
             folder = os.path.join(args.paper_protocol, f"b_{name}")
             cfg_b = runfolder.read_json(os.path.join(folder, "config.json"))
+            if cfg_b is None:  # b.json is evidence in git; the run folders with the policies are not
+                raise SystemExit(f"{folder} holds no run (run folders are not kept in git): run `python "
+                                 f"experiments/paper_protocol.py --out {args.paper_protocol} --stages b` to make its "
+                                 "policies, or leave the paper stage out (--stages)")
             seeds = cfg_b["seeds"]
             loaded = [policyfile.load_policy(phase_run.policy_path(os.path.join(folder, "phase_b"), i, cfg_b["seed"]))
                       for i in range(seeds)]

@@ -53,8 +53,13 @@ def test_candidate_evaluator_equals_one_policy_at_a_time(env):
 
 @pytest.mark.slow
 def test_robust_script_tiny_end_to_end_and_a_rerun_that_skips(tmp_path):
+    pp = tmp_path / "pp"  # the paper stage tests the paper protocol's policies: a tiny run of its own
+    res = subprocess.run([sys.executable, os.path.join(ROOT, "experiments/paper_protocol.py"), "--out", str(pp),
+                          "--quick", "--stages", "b"], capture_output=True, text=True, timeout=1200)
+    assert res.returncode == 0, res.stderr[-3000:]
     out = tmp_path / "rb"
-    cmd = [sys.executable, os.path.join(ROOT, "experiments/robust.py"), "--out", str(out), "--quick"]
+    cmd = [sys.executable, os.path.join(ROOT, "experiments/robust.py"), "--out", str(out), "--quick",
+           "--paper-protocol", str(pp), "--paper-variants", "paper"]
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=1200)
     assert res.returncode == 0, res.stderr[-3000:]
     for f in ("meta.json", "pd_search.json", "policy_tuned_pd.npz", "ablation.json", "test.json", "creplay.json",
@@ -84,9 +89,9 @@ def test_robust_script_tiny_end_to_end_and_a_rerun_that_skips(tmp_path):
     assert res.returncode == 0, res.stderr[-3000:]
     assert res.stdout.count("finished earlier, skipped") == 2  # the two seeds of the final recipe
     assert (out / "test.json").read_text() == before
-    # the paper protocol's shipped policies (10 seeds each) on the same test starts
+    # the paper protocol's policies (its tiny run: 2 seeds) on the same test starts
     paper = json.loads((out / "paper_test.json").read_text())
-    assert set(paper) == {"paper", "sigma_300"} and all(e["seeds"] == 10 and e["num"] == 4 for e in paper.values())
+    assert set(paper) == {"paper"} and all(e["seeds"] == 2 and e["num"] == 4 for e in paper.values())
     assert {r["noise_scale"] for r in paper["paper"]["rows"]} == {0.0, 3.0} and "paper protocol (paper" in report
     # a level added later: only it is evaluated, merged in order, and the shipped learned policy stays
     shipped = (out / "policy_learned.npz").read_bytes()
