@@ -105,9 +105,10 @@ class Store:
     def keys(self) -> set:
         return {self.key(r) for r in self.rows()}
 
-    def missing(self, wanted: list[dict]) -> list[dict]:
-        """The rows of ``wanted`` (dicts of key fields) that the store does not hold."""
-        have = self.keys()
+    def missing(self, wanted: list[dict], have: set | None = None) -> list[dict]:
+        """The rows of ``wanted`` (dicts of key fields) that the store does not hold (``have``: its :meth:`keys`,
+        read once by a caller that asks many times)."""
+        have = self.keys() if have is None else have
         return [w for w in wanted if self.key(w) not in have]
 
     def add(self, rows: list[dict]) -> int:

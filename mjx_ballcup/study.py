@@ -263,10 +263,11 @@ def _run(out, cfg, values, levels, store, name, log, checkpoint_every) -> None:
             for v, res in zip(vs, results, strict=True):
                 store.add(_curve_rows(name, "b", g, v.index, res, seed_list))
                 # the rows this value lacks: learned per seed and level, the reference couplings per level
+                have = store.keys()  # the file read once for every coupling and level of this value
                 want = {c: [lvl for lvl in levels if store.missing([dict(
                     study=name, kind="eval", phase="b", group=g, value=v.index, seed=s if c == "learned" else None,
                     coupling=c, level=lvl, test_seed=cfg.evaluation.seed, num=1 if lvl == 0 else cfg.evaluation.num,
-                    iteration=None) for s in (seed_list if c == "learned" else [None])])]
+                    iteration=None) for s in (seed_list if c == "learned" else [None])], have)]
                     for c in v.config.evaluation.couplings}
                 todo = sum(len(x) for x in want.values())
                 if to_evaluate is None:
