@@ -720,12 +720,13 @@ def report_a(out, a_res):
                      f"| {ok} of {len(r['consistent'])} | {trials_summary(r['first'], per_it, budget)} | "
                      + (f"{report_lib.fmt_p(pv[m])}, {report_lib.fmt_p(adj[m])}" if m in pv else "-") + " | "
                      f"{np.sum(r['wall_s']) / r['seeds']:.1f} |")
-    pp = runfolder.read_json(os.path.join(os.path.dirname(os.path.abspath(out)), "paper_protocol", "a.json"), {})
-    if pp and sz["demo"] in pp:
-        ref = pp[sz["demo"]]
-        lines += ["", f"Reference, results/paper_protocol/a.json (PoWER in the paper's protocol, 1 rollout per "
-                  f"iteration, {ref['iterations']} trials, the same demonstration): trials to consistent success "
-                  f"{trials_summary(ref['consistent'], 1, ref['iterations'])} over {len(ref['consistent'])} seeds."]
+    pp = runfolder.read_json(os.path.join(os.path.dirname(os.path.abspath(out)), "paper_protocol", "a", "table.json"),
+                             {}) or {}  # experiments/paper_protocol.py's phase (a) study
+    ref = next((g for g in pp.get("phase_a", []) if g["labels"] and g["labels"][0].split()[0] == sz["demo"]), None)
+    if ref:
+        lines += ["", f"Reference, results/paper_protocol/a (PoWER in the paper's protocol, 1 rollout per "
+                  f"iteration, {ref['trials']} trials, the same demonstration): trials to consistent success "
+                  f"{trials_summary(ref['consistent'], 1, ref['trials'])} over {len(ref['consistent'])} seeds."]
     pd_ref = a_res.get("tuned_pd")
     if pd_ref:
         def nominal(r):

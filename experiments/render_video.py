@@ -1,7 +1,7 @@
 """Render a saved policy catching the ball under a perturbed start: an animated GIF and an image strip.
 
-The rollout runs in MJX (the same closed loop as training, qpos recorded each control step); its states
-are replayed through C MuJoCo's offscreen renderer (EGL or OSMesa, whichever this machine has: probed in
+The rollout runs on --physics (default auto: C MuJoCo on the CPU; the same closed loop as training, qpos recorded
+each control step); its states are replayed through C MuJoCo's offscreen renderer (EGL or OSMesa, whichever this machine has: probed in
 a subprocess before mujoco is imported here). Where neither works the script says so and exits 0 with
 a ``skipped.txt`` in the run folder, so a machine without OpenGL still runs everything else.
 
@@ -16,6 +16,9 @@ import json
 import os
 import sys
 
+from mjx_ballcup.physics import CHOICES as PHYSICS  # noqa: E402  (no jax: a light module)
+from mjx_ballcup.physics import DEFAULT as PHYSICS_DEFAULT
+
 
 def parse(argv):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -26,13 +29,14 @@ def parse(argv):
     p.add_argument("--coupling", choices=["none", "hand", "learned"], default="learned")
     p.add_argument("--noise-scale", type=float, default=1.0, help="multiple of the training stds")
     p.add_argument("--seed", type=int, default=None, help="held-out seed of the perturbed starts (default: the "
-                   "validation seed, mjx_ballcup.seeds)")
+                   "test seed, mjx_ballcup.seeds)")
     p.add_argument("--start-index", type=int, default=0, help="which of the seed's starts")
     p.add_argument("--horizon", type=int, default=200)
     p.add_argument("--every", type=int, default=2, help="render every k-th control step (100 Hz / k fps)")
     p.add_argument("--width", type=int, default=480)
     p.add_argument("--height", type=int, default=360)
-    p.add_argument("--backend", choices=["auto", "egl", "osmesa"], default="auto")
+    p.add_argument("--backend", choices=["auto", "egl", "osmesa"], default="auto", help="the OpenGL platform")
+    p.add_argument("--physics", choices=PHYSICS, default=PHYSICS_DEFAULT, help="the rollout's physics")
     args = p.parse_args(argv)
     if args.noise_scale < 0 or args.start_index < 0 or min(args.horizon, args.every, args.width, args.height) < 1:
         p.error("noise-scale and start-index must be >= 0; horizon, every, width, height >= 1")
@@ -82,11 +86,11 @@ def main(argv=None) -> int:
     if args.seed is None:
         from mjx_ballcup import seeds
 
-        args.seed = seeds.VALIDATION_SEED
+        args.seed = seeds.TEST_SEED
     key = jax.random.split(jax.random.key(args.seed), args.start_index + 1)[args.start_index]
     data0 = env_lib.reset(key, env, env_lib.noise(args.noise_scale))
     rcfg = rollout_lib.RolloutConfig(control_dt=coupled.control_dt, horizon=args.horizon)
-    traj, _ = build.single_rollout(env, coupled, rcfg, physics.SHIPPED)(params, data0)  # as reproduce.py's
+    traj, _ = build.single_rollout(env, coupled, rcfg, physics.resolve(args.physics))(params, data0)
     sig = env_lib.signals(env, traj)
     qpos = np.asarray(traj.qpos)[:: args.every]
     frames = render.render_qpos(env.mj_model, qpos, width=args.width, height=args.height)
@@ -101,6 +105,7 @@ def main(argv=None) -> int:
         seed=args.seed,
         start_index=args.start_index,
         ball_in_cup=bool(sig.success),
+        physics=physics.resolve(args.physics),
         backend=backend,
         frames=len(frames),
         fps=fps,

@@ -360,13 +360,15 @@ def main(argv=None):
     paper_path = os.path.join(out, "paper_test.json")
     if "paper" in args.stages:
         done = runfolder.read_json(paper_path, {}) or {}
-        pp = runfolder.read_json(os.path.join(args.paper_protocol, "b.json"))
+        study_b = os.path.join(args.paper_protocol, "b")  # experiments/paper_protocol.py's phase (b) study
+        pp = (runfolder.read_json(os.path.join(study_b, "store.json"), {}) or {}).get("fixed")
         if pp is None:
-            raise SystemExit(f"{args.paper_protocol}/b.json is missing: run `python experiments/paper_protocol.py "
+            raise SystemExit(f"{study_b}/store.json is missing: run `python experiments/paper_protocol.py "
                              f"--out {args.paper_protocol}` first, or name its folder with --paper-protocol")
+        index = {v["label"]: v["index"] for v in pp["values"]}
         for name in args.paper_variants:
-            if name not in pp:
-                raise SystemExit(f"--paper-variants {name}: {args.paper_protocol}/b.json has {sorted(pp)}")
+            if name not in index:
+                raise SystemExit(f"--paper-variants {name}: the study {study_b} has {sorted(index)}")
             entry = done.get(name, dict(rows=[]))
             if entry["rows"] and (entry["num"], entry["seed"]) != (args.paper_num, args.test_seed):
                 raise SystemExit(f"{paper_path}: {name} was measured with --paper-num {entry['num']} --test-seed "
@@ -374,12 +376,13 @@ def main(argv=None):
             levels = missing_levels(entry["rows"], args.test_levels)
             if not levels:
                 continue
-            folder = os.path.join(args.paper_protocol, f"b_{name}")
+            folder = os.path.join(study_b, "runs", f"b0_{index[name]}")  # one run folder per value (its points)
             cfg_b = runfolder.read_json(os.path.join(folder, "config.json"))
-            if cfg_b is None:  # b.json is evidence in git; the run folders with the policies are not
-                raise SystemExit(f"{folder} holds no run (run folders are not kept in git): run `python "
-                                 f"experiments/paper_protocol.py --out {args.paper_protocol} --stages b` to make its "
-                                 "policies, or leave the paper stage out (--stages)")
+            if cfg_b is None or not phase_run.is_finished_folder(folder, config_lib.load(
+                    os.path.join(folder, "config.json"))):  # the study is evidence in git; its run folders are not
+                raise SystemExit(f"{folder} holds no finished run (run folders are not kept in git): run `python "
+                                 f"experiments/paper_protocol.py --out {args.paper_protocol} --studies b` to make "
+                                 "its policies, or leave the paper stage out (--stages)")
             seeds = cfg_b["seeds"]
             loaded = [policyfile.load_policy(phase_run.policy_path(os.path.join(folder, "phase_b"), i, cfg_b["seed"]))
                       for i in range(seeds)]
@@ -390,10 +393,9 @@ def main(argv=None):
             t0 = time.perf_counter()
             rows = by_level(entry["rows"] + success(coupled0, [p for _, p, _ in loaded], levels, args.paper_num,
                                                     args.test_seed))
-            last = max(pp[name]["points"], key=int)
-            done[name] = dict(what=pp[name]["what"], seeds=seeds, trials=pp[name]["points"][last]["trials"],
-                              num=args.paper_num, seed=args.test_seed, physics_learned=(runfolder.read_json(
-                                  os.path.join(args.paper_protocol, "meta.json"), {}) or {}).get("physics"),
+            trials = cfg_b["phase_b"]["iterations"] * cfg_b["phase_b"]["samples"] * cfg_b["phase_b"]["conditions"]
+            done[name] = dict(what=name, seeds=seeds, trials=trials,
+                              num=args.paper_num, seed=args.test_seed, physics_learned=cfg_b["task"]["backend"],
                               rows=rows, table=table(rows),
                               seconds=entry.get("seconds", 0.0) + time.perf_counter() - t0)
             runfolder.write_json(paper_path, done)

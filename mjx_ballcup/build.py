@@ -57,15 +57,24 @@ def hand_gains(cfg: config_lib.Config) -> dict:
 
 
 
+def tuned_pd_gains() -> dict:
+    """The tuned PD coupling's gains (config.TUNED_PD) as coupling.hand_tuned takes them."""
+    g = config_lib.TUNED_PD
+    return dict(kp=g["hand_kp"], kd=g["hand_kd"], t_on=g["hand_t_on"])
+
+
 def coupling_variant(coupled, primitive, weights: coupling.CoupledWeights, which: str, **gains):
-    """The same w with no coupling ('none'), the PD coupling ('hand', gains as given), or as given ('learned')."""
+    """The same w with no coupling ('none'), the PD coupling ('hand', gains as given), the tuned PD ('tuned_pd',
+    config.TUNED_PD's gains), or as given ('learned')."""
     if which == "none":
         return coupling.zero_coupling(coupled, weights.w)
     if which == "hand":
         return coupling.hand_tuned(coupled, primitive, weights.w, **gains)
+    if which == "tuned_pd":
+        return coupling.hand_tuned(coupled, primitive, weights.w, **tuned_pd_gains())
     if which == "learned":
         return weights
-    raise ValueError(f"coupling must be none, hand or learned, got {which!r}")
+    raise ValueError(f"coupling must be one of {config_lib.COUPLINGS}, got {which!r}")
 
 
 
@@ -78,14 +87,15 @@ def phase_b_start(env, cfg: config_lib.Config, coupled: coupling.CoupledConfig, 
         log("warning: phase (a)'s policy does not catch the ball on the nominal start; ybar is fitted to a "
             "failed trajectory")
     prim = refit_ybar(coupled, params_a.primitive, traj)
-    weights = coupling_variant(coupled, prim, params_a.weights, cfg.primitive.coupling_init, **hand_gains(cfg))
+    which = {"hand": "hand", "zero": "none"}[cfg.primitive.coupling_init]
+    weights = coupling_variant(coupled, prim, params_a.weights, which, **hand_gains(cfg))
     return weights, prim
 
 
 def evaluation_variants(cfg: config_lib.Config, coupled: coupling.CoupledConfig, weights_a: coupling.CoupledWeights,
                         params_b: coupling.PolicyParams, couplings) -> dict:
-    """{coupling: PolicyParams} of the held-out evaluation: 'none' and 'hand' (the PD coupling of ``cfg``) on
-    phase (a)'s w, 'learned' the phase (b) policy itself; all with phase (b)'s primitive (its ybar)."""
+    """{coupling: PolicyParams} of the held-out evaluation: 'none', 'hand' (the PD coupling of ``cfg``) and
+    'tuned_pd' on phase (a)'s w, 'learned' the phase (b) policy itself; all with phase (b)'s primitive (its ybar)."""
     out = {}
     for c in couplings:
         w = params_b.weights if c == "learned" else coupling_variant(coupled, params_b.primitive, weights_a, c,

@@ -165,9 +165,17 @@ def build_parser() -> argparse.ArgumentParser:
     sw = sub.add_parser("sweep", help="a study over a grid of settings and seeds, with its report",
                         formatter_class=_Help)
     sw.add_argument("--out", required=True, help="the study's folder (its store, report and runs/)")
-    sw.add_argument("--grid", action="append", default=[], metavar="FIELD=V1,V2,...", required=True,
+    sw.add_argument("--grid", action="append", default=[], metavar="FIELD=V1,V2,...",
                     help="a setting and its values (repeat for a product); tuple components joined by ':' "
                          "(0:300:15); one number for a per-group field (a strategy's sigma) scales the base config's")
+    sw.add_argument("--value", action="append", nargs="+", default=[], metavar="NAME [FIELD=V ...]",
+                    help="a named value instead of a grid (repeat: the first is the reference), e.g. --value zero "
+                         "primitive.coupling_init=zero phase_b.strategy.sigma=0:300:15")
+    sw.add_argument("--start", default=None, metavar="POLICY",
+                    help="phase (b) starts from this policy file or shipped policy (phase (a) not run)")
+    sw.add_argument("--phases", choices=["a", "both"], default="both", help="a: phase (a) only")
+    sw.add_argument("--points", type=positive_int, nargs="+", default=[], metavar="N",
+                    help="phase (b) iterations at which each seed's mean policy is also evaluated (a held-out curve)")
     sw.add_argument("--name", default="sweep", help="the study's name (a key of its rows)")
     sw.add_argument("--checkpoint-every", type=positive_int, default=10,
                     help="iterations between a program's checkpoints (a rerun after a kill continues from the last)")
@@ -289,9 +297,15 @@ def _command() -> list[str]:
 
 
 def cmd_sweep(args) -> int:
+    from mjx_ballcup import config as config_lib
     from mjx_ballcup import study
 
-    res = study.sweep(config_from_args(args), study.parse_grid(args.grid), out=args.out, name=args.name,
+    if bool(args.grid) == bool(args.value):
+        raise config_lib.ConfigError("sweep: give --grid FIELD=V1,V2 (a product) or --value NAME FIELD=V ... "
+                                     "(named values), one of the two")
+    res = study.sweep(config_from_args(args), study.parse_grid(args.grid) if args.grid else None,
+                      values=study.parse_values(args.value) if args.value else None, out=args.out, name=args.name,
+                      start=args.start, phases=args.phases, points=args.points,
                       checkpoint_every=args.checkpoint_every, log=lambda s: print(s, flush=True), command=_command())
     print(f"wrote {os.path.join(res.out, 'report.md')}: {len(res.table['cells'])} cells, "
           f"{len(res.table['comparisons'])} comparisons")

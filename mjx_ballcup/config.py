@@ -100,11 +100,16 @@ class PhaseConfig:
         return self.samples * self.conditions
 
 
+COUPLINGS = ("none", "hand", "tuned_pd", "learned")  # what the held-out evaluation measures (build.coupling_variant)
+
+
 @dataclasses.dataclass(frozen=True)
 class EvaluationConfig:
     num: int = 200  # held-out starts per noise level and coupling
     noise_scales: tuple[float, ...] = (1.0, 2.0, 3.0, 4.0, 5.0)
-    couplings: tuple[str, ...] = ("none", "hand", "learned")  # the final w with no / the PD / the learned coupling
+    # the final w with no coupling / the PD coupling phase (b) starts from (primitive.hand_*) / the tuned PD
+    # (TUNED_PD) / the learned coupling
+    couplings: tuple[str, ...] = ("none", "hand", "learned")
     seed: int = TEST_SEED  # held-out test starts (never used in training or in choosing a setting)
 
     def __post_init__(self):
@@ -112,9 +117,9 @@ class EvaluationConfig:
             raise ConfigError(f"evaluation.num must be >= 0 (0: no evaluation), got {self.num}")
         if any(not s >= 0 for s in self.noise_scales):
             raise ConfigError(f"evaluation.noise_scales must be >= 0, got {self.noise_scales}")
-        bad = [c for c in self.couplings if c not in ("none", "hand", "learned")]
+        bad = [c for c in self.couplings if c not in COUPLINGS]
         if bad:
-            raise ConfigError(f"evaluation.couplings must be none, hand or learned, got {bad}")
+            raise ConfigError(f"evaluation.couplings must be among {', '.join(COUPLINGS)}, got {bad}")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -293,12 +293,25 @@ def npz_problem(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {exc}"
 
 
+SHIPPED = ("demonstration", "demonstration_far")  # mjx_ballcup/data/NAME.npz (docs/demonstrations.md)
+
+
+def resolve(path: str | None) -> str:
+    """A demonstration file's path as given, or a shipped demonstration's by its name (when no such file exists);
+    None: the shipped near miss."""
+    if path is None:
+        path = DATA_FILE.removesuffix(".npz")
+    if not os.path.exists(path) and path in SHIPPED:
+        return str(resources.files("mjx_ballcup") / "data" / f"{path}.npz")
+    return path
+
+
 def load(path: str | None = None) -> DemoData:
-    """Load a demonstration file (the shipped one by default); a broken file gives a clear error."""
+    """Load a demonstration file, or a shipped one by its name (:data:`SHIPPED`; None: the near miss); a broken
+    file gives a clear error."""
     from mjx_ballcup.imitation import DemonstrationError, validate
 
-    if path is None:
-        path = str(resources.files("mjx_ballcup") / "data" / DATA_FILE)
+    path = resolve(path)
     if not os.path.exists(path):
         raise DemonstrationError(f"no demonstration file at {path!r} (make one with `mjx-ballcup make-demo`)")
     try:

@@ -70,3 +70,67 @@ def paths(path, traj, title="", max_lines=16):
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def fig5_start(env, coupled, policies: dict, *, seed: int, noise_scale: float = 1.0, tries: int = 64,
+               backend: str = "auto") -> tuple[int, str]:
+    """The start of the paper's Fig. 5, by a fixed rule: the first of ``tries`` perturbed starts of ``seed`` (x
+    ``noise_scale``) on which policies['none'] misses and policies['learned'] catches; (index, the rule it met)."""
+    import jax
+
+    from mjx_ballcup import build
+    from mjx_ballcup import env as env_lib
+
+    keys = jax.random.split(jax.random.key(seed), tries)
+    task = env_lib.noise(noise_scale)
+    first_miss = None
+    for i in range(tries):
+        d0 = env_lib.reset(keys[i], env, task)
+        if bool(build.nominal_rollout(env, coupled, policies["none"], data0=d0, backend=backend)[1].success):
+            continue
+        first_miss = i if first_miss is None else first_miss
+        if bool(build.nominal_rollout(env, coupled, policies["learned"], data0=d0, backend=backend)[1].success):
+            return i, "uncoupled misses, learned catches"
+    if first_miss is None:
+        return 0, f"no start of the first {tries} where the uncoupled primitive misses"
+    return first_miss, f"uncoupled misses (no start of the first {tries} where learned catches)"
+
+
+def trajectories(path: str, env, coupled, policies: dict, *, seed: int, noise_scale: float = 1.0,
+                 backend: str = "auto", tries: int = 64) -> dict:
+    """The paper's Fig. 5: the cup's and the ball's x, y, z over time under each of ``policies`` ({name:
+    PolicyParams}, with 'none' and 'learned') from one perturbed start (:func:`fig5_start`); writes ``path`` (PNG)
+    and the paths beside it (.npz); returns {start_index, rule, success: {name: bool}}."""
+    import jax
+    import matplotlib
+    import numpy as np
+
+    from mjx_ballcup import build
+    from mjx_ballcup import env as env_lib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    pick, rule = fig5_start(env, coupled, policies, seed=seed, noise_scale=noise_scale, tries=tries, backend=backend)
+    d0 = env_lib.reset(jax.random.split(jax.random.key(seed), tries)[pick], env, env_lib.noise(noise_scale))
+    got = {}
+    for name, params in policies.items():
+        tr, sig = build.nominal_rollout(env, coupled, params, data0=d0, backend=backend)
+        got[name] = (jax.device_get(tr), bool(sig.success))
+    np.savez(os.path.splitext(path)[0] + ".npz", start_index=pick,
+             **{f"{n}_{k}": np.asarray(getattr(t, k)) for n, (t, _) in got.items() for k in ("time", "cup_pos",
+                                                                                           "ball_pos")})
+    fig, ax = plt.subplots(1, 3, figsize=(15, 4), sharex=True)
+    for i, (name, (t, ok)) in enumerate(got.items()):
+        for k in range(3):
+            ax[k].plot(t.time, np.asarray(t.cup_pos)[:, k], color=f"C{i}", label=f"cup, {name} coupling "
+                       f"({'in' if ok else 'miss'})")
+            ax[k].plot(t.time, np.asarray(t.ball_pos)[:, k], color=f"C{i}", ls="--", label=f"ball, {name}")
+    for k, c in enumerate("xyz"):
+        ax[k].set(xlabel="time (s)", ylabel=f"{c} (m)", title=c)
+    ax[0].legend(fontsize=7)
+    fig.suptitle(f"start {pick} of seed {seed} at x{noise_scale:g} noise ({rule}): cup solid, ball dashed")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return dict(start_index=pick, rule=rule, success={n: ok for n, (_, ok) in got.items()})

@@ -29,7 +29,8 @@ _PROGRAMS: dict = {}  # compiled phase steps of this process, see run_phase
 
 
 
-def _digest(tree) -> str:
+def digest(tree) -> str:
+    """A sha256 of a pytree's arrays (shapes, dtypes, bytes): equal numbers, equal digest."""
     import hashlib
 
     h = hashlib.sha256()
@@ -94,7 +95,7 @@ def run_phase(name: str, out: str, cfg: config_lib.Config, phase: config_lib.Pha
     # (the strategy's traced numbers, e.g. a learning rate of a sweep, are arguments: they share the program)
     program_key = (env, coupled, cfg.rollout, cfg.task.backend, cfg.task.alpha, dataclasses.replace(
         phase, iterations=1, strategy=None), strategies.program_key(phase.strategy), nseeds, ndev, host_sharding,
-        _digest((weights, primitive)), len(values) if sweep and runs > 1 else None)
+        digest((weights, primitive)), len(values) if sweep and runs > 1 else None)
     cached = _PROGRAMS.get(program_key)
     if cached is None:
         problem, theta0, unravel = build.make_problem(env, coupled, primitive, weights, cfg.rollout, cfg.task.backend)
@@ -299,7 +300,7 @@ def extend_in_folder(folder: str, cfg: config_lib.Config, env, coupled, weights,
         res = run_phase("b", folder, cfg, cfg.phase_b, env, coupled, weights, primitive,
                         checkpoint_every=checkpoint_every,
                         resume=os.path.isdir(os.path.join(folder, "phase_b", "checkpoints")), log=log)
-        runfolder.set_status(folder, "finished", iterations=n_it)
+        runfolder.set_status(folder, "finished", iterations=n_it, info={"b": res.info})
     return res
 
 

@@ -17,9 +17,7 @@ import numpy as np
 from mjx_ballcup import runfolder, stats
 from mjx_ballcup import store as store_lib
 
-STUDY_FILE = "study.json"
-FILES = ("table.json", "report.md", "curves.png", "robustness.png")
-REFERENCE_NAMES = {"hand": "PD coupling", "none": "no coupling"}
+REFERENCE_NAMES = {"hand": "PD coupling", "tuned_pd": "tuned PD", "none": "no coupling"}
 
 
 def fmt_p(p: float) -> str:
@@ -31,10 +29,10 @@ def pct(x: float) -> str:
 
 
 def table(study: dict, rows: list[dict]) -> dict:
-    """table.json of a study (study.json's dict) from its store's rows."""
+    """table.json of a study (its definition, :func:`read_study`) from its store's rows."""
     seeds = list(study["seeds"])
     values = study["values"]
-    ev = [r for r in rows if r["kind"] == "eval"]
+    ev = [r for r in rows if r["kind"] == "eval" and r["iteration"] is None]  # the final policies
     learned = {(r["value"], r["level"], r["seed"]): r for r in ev if r["coupling"] == "learned"}
     levels = sorted({r["level"] for r in ev})
     cells, comparisons = [], []
@@ -59,8 +57,22 @@ def table(study: dict, rows: list[dict]) -> dict:
                       success_rate=r["success_rate"], ci95=r["ci95"])
                  for r in sorted(ev, key=lambda r: (r["level"], r["value"], r["coupling"]))
                  if r["coupling"] != "learned"]
+    extra = {}
+    if study.get("start"):
+        extra["start"] = study["start"]
+    phase_a = _phase_a(rows, values, seeds)
+    if phase_a:
+        extra["phase_a"] = phase_a
+    if study.get("points"):
+        extra["points"] = study["points"]
+        extra["heldout"] = _heldout(rows, values, seeds, reference)
+        lvl = min((lv for lv in levels if lv > 0), default=None)
+        extra["first_match"] = [dict(value=r["value"], coupling=r["coupling"], level=lvl, trials=first,
+                                     median=_median_of(first))
+                                for r in reference if r["level"] == lvl and r["coupling"] != "none"
+                                for first in [_first_match(extra["heldout"], r["value"], lvl, r)] if first]
     return dict(study=study["study"], seeds=seeds, test_seed=study["test_seed"], values=values, levels=levels,
-                cells=cells, comparisons=comparisons, reference=reference,
+                cells=cells, comparisons=comparisons, reference=reference, **extra,
                 statistics=dict(iqm="mean of the middle 50 % of the seeds' rates (a quarter cut from each end)",
                                 iqm_ci95=f"percentile interval of a stratified bootstrap, {stats.BOOTSTRAP_REPS} "
                                          "resamples, seed 0",
@@ -71,6 +83,72 @@ def table(study: dict, rows: list[dict]) -> dict:
                                 holm_p=f"Holm's step-down adjustment over the table's {len(comparisons)} comparisons"))
 
 
+def _phase_a(rows: list[dict], values: list[dict], seeds: list[int]) -> list[dict]:
+    """Per phase-(a) group: trials to the first nominal success of the mean policy and to consistent success
+    (it and every later iteration succeed; stats.first_and_consistent), per seed, from the curve rows."""
+    out = []
+    label = {v["index"]: v["label"] for v in values}
+    for g in sorted({r["group"] for r in rows if r["kind"] == "curve" and r["phase"] == "a"}):
+        rr = [r for r in rows if r["kind"] == "curve" and r["phase"] == "a" and r["group"] == g]
+        get = {(r["seed"], r["iteration"]): r for r in rr}
+        its = sorted({r["iteration"] for r in rr})
+        if any((s, i) not in get for s in seeds for i in its):
+            continue
+        per_trial = get[(seeds[0], its[0])]["trials"] // its[0]
+        first, consistent, final = [], [], []
+        for s in seeds:
+            f, c = stats.first_and_consistent([get[(s, i)]["mean_policy_success"] for i in its])
+            first.append(None if f is None else f * per_trial)
+            consistent.append(None if c is None else c * per_trial)
+            final.append(float(get[(s, its[-1])]["mean_policy_success"]))
+        members = rr[0].get("values")
+        im = next((r for r in rows if r["kind"] == "imitation" and r["group"] == g), None)
+        out.append(dict(group=g, values=members, labels=[label[i] for i in members] if members else None,
+                        **({} if im is None else dict(imitation={k: im[k] for k in (
+                            "demonstration", "teacher_miss_m", "success", "imitation_miss_m")})),
+                        trials=its[-1] * per_trial, trials_per_iteration=per_trial, first=first,
+                        consistent=consistent, final_success=final,
+                        median_first=_median_of(first), median_consistent=_median_of(consistent)))
+    return out
+
+
+def _median_of(x: list) -> float | None:
+    """The median over seeds of a 'trials to' number, None where a seed never got there (not in the budget)."""
+    return None if any(v is None for v in x) else float(np.median(x))
+
+
+def _heldout(rows: list[dict], values: list[dict], seeds: list[int], reference: list[dict]) -> list[dict]:
+    """The held-out learning curve: per value, point (and the end) and level the seeds' success, their summary,
+    and per reference coupling the seeds at or above the lower end of its 95 % Wilson interval."""
+    ev = [r for r in rows if r["kind"] == "eval" and r["coupling"] == "learned"]
+    end = {}  # value -> trials at the end of phase (b), from its curve rows
+    for r in rows:
+        if r["kind"] == "curve" and r["phase"] == "b":
+            end[r["value"]] = max(end.get(r["value"], 0), r["trials"])
+    out = []
+    for v in values:
+        i = v["index"]
+        points = sorted({r["iteration"] for r in ev if r["value"] == i and r["iteration"] is not None})
+        for it in points + [None]:
+            for lvl in sorted({r["level"] for r in ev if r["value"] == i}):
+                got = {r["seed"]: r for r in ev if r["value"] == i and r["iteration"] == it and r["level"] == lvl}
+                if any(s not in got for s in seeds) or (it is None and i not in end):
+                    continue
+                rates = [got[s]["success_rate"] for s in seeds]
+                refs = {r["coupling"]: r for r in reference if r["value"] == i and r["level"] == lvl}
+                out.append(dict(value=i, iteration=it, trials=end[i] if it is None else got[seeds[0]]["trials"],
+                                level=lvl, per_seed=rates, **stats.summarize(rates),
+                                matching={c: sum(x >= r["ci95"][0] for x in rates) for c, r in refs.items()}))
+    return out
+
+
+def _first_match(heldout: list[dict], value: int, level: float, ref: dict) -> list:
+    """Per seed, the trials at the first point where its success is at or above ``ref``'s lower 95 % bound."""
+    pts = sorted((h for h in heldout if h["value"] == value and h["level"] == level), key=lambda h: h["trials"])
+    return [next((h["trials"] for h in pts if h["per_seed"][s] >= ref["ci95"][0]), None)
+            for s in range(len(pts[0]["per_seed"]))] if pts else []
+
+
 def markdown(t: dict, invocations: list | None = None) -> str:
     """report.md of a table."""
     values = t["values"]
@@ -78,11 +156,18 @@ def markdown(t: dict, invocations: list | None = None) -> str:
     comp = {(c["level"], c["value"]): c for c in t["comparisons"]}
     n_starts = sorted({c["n_starts"] for c in t["cells"] if c["level"] != 0})
     lines = [f"# Study `{t['study']}`", "",
-             f"{len(values)} value(s) x {len(t['seeds'])} learning seed(s) ({t['seeds'][0]} .. {t['seeds'][-1]}); "
-             f"each final policy evaluated on {', '.join(map(str, n_starts)) or 'no'} test starts of seed "
-             f"{t['test_seed']} per noise level (x the paper's start stds; level 0: the nominal start, n = 1).", "",
-             "Values: " + "; ".join(f"{v['index']}: `{v['label']}`" for v in values) + ".", "",
-             "## Held-out success of the learned coupling (%)", "",
+             f"{len(values)} value(s) x {len(t['seeds'])} learning seed(s) ({t['seeds'][0]} .. {t['seeds'][-1]})"
+             + (f"; each final policy evaluated on {', '.join(map(str, n_starts)) or 'no'} test starts of seed "
+                f"{t['test_seed']} per noise level (x the paper's start stds; level 0: the nominal start, n = 1)."
+                if t["cells"] else "; phase (a) only."), "",
+             "Values: " + "; ".join(f"{v['index']}: `{v['label']}`" for v in values) + ".", ""]
+    if t.get("start"):
+        lines += [f"Phase (b) starts from the policy `{t['start']['policy']}` (sha256 {t['start']['sha256']}, its "
+                  "ybar refitted); phase (a) is not run.", ""]
+    lines += _phase_a_lines(t)
+    if not t["cells"]:
+        return "\n".join(lines + _footer(t, invocations)) + "\n"
+    lines += ["## Held-out success of the learned coupling (%)", "",
              f"| noise | value | median (min, max) | IQM [95 % CI] | P(improves on value {values[0]['index']}) "
              "[95 % CI] | permutation p | Holm p |", "|---|---|---|---|---|---|---|"]
     for c in t["cells"]:
@@ -103,22 +188,90 @@ def markdown(t: dict, invocations: list | None = None) -> str:
         for (lvl, c, rate, ci, n), vals in same.items():
             lines.append(f"| x{lvl:g} | {', '.join(map(str, vals))} | {c} | {pct(rate)} [{pct(ci[0])}, {pct(ci[1])}] "
                          f"of {n} |")
+    lines += _heldout_lines(t)
     s = t["statistics"]
     lines += ["", "Statistics: IQM, the " + s["iqm"] + "; its interval, the " + s["iqm_ci95"] + ". P(improves): "
-              + s["prob_improvement"] + ". Permutation p: " + s["permutation_p"] + "; Holm p: " + s["holm_p"] + ".",
-              "", "Every number here is in `table.json`, computed from the rows of `rows.jsonl` by "
-              "`mjx-ballcup report FOLDER`; `curves.png` and `robustness.png` are drawn from the same rows."]
+              + s["prob_improvement"] + ". Permutation p: " + s["permutation_p"] + "; Holm p: " + s["holm_p"] + "."]
+    return "\n".join(lines + _footer(t, invocations)) + "\n"
+
+
+def _footer(t: dict, invocations) -> list[str]:
+    figs = ["curves.png"] + (["robustness.png"] if t["cells"] else []) + (["heldout.png"] if t.get("heldout") else [])
+    drawn = f"{', '.join(f'`{f}`' for f in figs[:-1])} and `{figs[-1]}` are" if len(figs) > 1 else "`curves.png` is"
+    lines = ["", "Every number here is in `table.json`, computed from the rows of `rows.jsonl` by "
+             f"`mjx-ballcup report FOLDER`; {drawn} drawn from the same rows."]
     if invocations:
         lines += ["", "Commands that measured these rows (a rerun measures only the missing ones):", ""]
         lines += [f"- `{' '.join([os.path.basename(inv['command'][0])] + inv['command'][1:])}`"
                   for inv in invocations if inv.get("command")]
-    return "\n".join(lines) + "\n"
+    return lines
 
 
-def _curves(rows: list[dict], values: list[dict], seeds: list[int]) -> dict:
+def _trials(x) -> str:
+    return "not within the budget" if x is None else f"{x:g}"
+
+
+def _phase_a_lines(t: dict) -> list[str]:
+    if not t.get("phase_a"):
+        return []
+    lines = ["## Phase (a): trials to a nominal success of the mean policy", ""]
+    if any("imitation" in a for a in t["phase_a"]):
+        cm = lambda x: "never comes down through the rim" if x is None else f"{100 * x:.1f} cm"  # noqa: E731
+        lines += ["What phase (a) starts from (the ball's distance from the cup's centre where it comes down through "
+                  "the rim plane):", "", "| values | demonstration | teacher | imitation through the arm |",
+                  "|---|---|---|---|"]
+        for a in t["phase_a"]:
+            if "imitation" in a:
+                im = a["imitation"]
+                lines.append(f"| {', '.join(map(str, a['values'] or []))} | {im['demonstration']} | "
+                             f"{cm(im['teacher_miss_m'])} | {'in' if im['success'] else 'miss'}, "
+                             f"{cm(im['imitation_miss_m'])} |")
+        lines.append("")
+    lines += ["| values | budget (trials) | to the first success: median; per seed | to consistent success: median; "
+              "per seed | seeds successful at the end |", "|---|---|---|---|---|"]
+    for a in t["phase_a"]:
+        who = ", ".join(f"{i}: `{lab}`" for i, lab in zip(a["values"], a["labels"], strict=True)) if a["values"] \
+            else ("every value" if len(t["phase_a"]) == 1 else f"group {a['group']}")
+        per = lambda xs: ", ".join("-" if x is None else str(x) for x in xs)  # noqa: E731
+        lines.append(f"| {who} | {a['trials']} | {_trials(a['median_first'])}; {per(a['first'])} | "
+                     f"{_trials(a['median_consistent'])}; {per(a['consistent'])} | "
+                     f"{sum(x >= 1 for x in a['final_success'])} of {len(a['final_success'])} |")
+    return lines + ["", "Consistent: the mean policy's nominal rollout succeeds at that iteration and every later "
+                    "one; - : not within the budget (the median then is not either).", ""]
+
+
+def _heldout_lines(t: dict) -> list[str]:
+    if not t.get("heldout"):
+        return []
+    refs = sorted({c for h in t["heldout"] for c in h["matching"]})
+    label = {v["index"]: v["label"] for v in t["values"]}
+    lines = ["", "## Held-out success during learning (%)", "",
+             f"Each seed's mean policy at phase (b) iterations {t['points']} and at the end, on the same test starts. "
+             "Seeds matching a coupling: at or above the lower end of its 95 % Wilson interval at that level.", "",
+             "| value | trials | noise | median (min, max) | IQM [95 % CI] | "
+             + " | ".join(f"seeds matching {REFERENCE_NAMES.get(c, c)}" for c in refs) + " |",
+             "|---|---|---|---|---|" + "---|" * len(refs)]
+    for h in t["heldout"]:
+        lines.append(f"| {h['value']}: `{label[h['value']]}` | {h['trials']} | x{h['level']:g} | {pct(h['median'])} "
+                     f"({pct(h['min'])}, {pct(h['max'])}) | {pct(h['iqm'])} [{pct(h['iqm_ci95'][0])}, "
+                     f"{pct(h['iqm_ci95'][1])}] | "
+                     + " | ".join(f"{h['matching'].get(c, '')} of {len(h['per_seed'])}" for c in refs) + " |")
+    if t.get("first_match"):
+        lines.append("")
+    for m in t.get("first_match", []):
+        per = ", ".join("-" if x is None else str(x) for x in m["trials"])
+        lines.append(f"Trials until a seed first matches {REFERENCE_NAMES.get(m['coupling'], m['coupling'])} at "
+                     f"x{m['level']:g}, value {m['value']}: {per} (median {_trials(m['median'])}).")
+    return lines
+
+
+def _curves(rows: list[dict], values: list[dict], seeds: list[int], phase: str = "b") -> dict:
+    """{value: {metric: (seeds, iterations)}} of phase (b)'s curves; of phase (a)'s (per group, keyed by its first
+    value) with ``phase`` 'a'."""
     out = {}
     for v in values:
-        rr = [r for r in rows if r["kind"] == "curve" and r["phase"] == "b" and r["value"] == v["index"]]
+        rr = [r for r in rows if r["kind"] == "curve" and r["phase"] == phase and (
+            r["value"] == v["index"] if phase == "b" else (r.get("values") or [None])[0] == v["index"])]
         if not rr:
             continue
         its = sorted({r["iteration"] for r in rr})
@@ -136,7 +289,8 @@ def plot_curves(t: dict, rows: list[dict], path: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    curves = _curves(rows, t["values"], t["seeds"])
+    phase = "b" if any(r["kind"] == "curve" and r["phase"] == "b" for r in rows) else "a"
+    curves = _curves(rows, t["values"], t["seeds"], phase)
     fig, ax = plt.subplots(1, 2, figsize=(11, 4))
     for i, v in enumerate(t["values"]):
         c = curves.get(v["index"])
@@ -147,10 +301,42 @@ def plot_curves(t: dict, rows: list[dict], path: str) -> None:
             y = c[key]
             a.plot(x, np.median(y, 0), color=f"C{i}", label=f"{v['index']}: {v['label']}")
             a.fill_between(x, y.min(0), y.max(0), color=f"C{i}", alpha=0.2, lw=0)
-    ax[0].set(xlabel="trials of phase (b) (rollouts)", ylabel="success of the mean policy (monitoring starts)",
-              ylim=(-0.05, 1.05), title=f"median and range over {len(t['seeds'])} seed(s)")
-    ax[1].set(xlabel="trials of phase (b) (rollouts)", ylabel="return of the mean policy", yscale="log")
+    ax[0].set(xlabel=f"trials of phase ({phase}) (rollouts)", ylim=(-0.05, 1.05),
+              ylabel="success of the mean policy (monitoring starts)" if phase == "b" else
+              "nominal success of the mean policy", title=f"median and range over {len(t['seeds'])} seed(s)")
+    ax[1].set(xlabel=f"trials of phase ({phase}) (rollouts)", ylabel="return of the mean policy", yscale="log")
     ax[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_heldout(t: dict, path: str) -> None:
+    """Held-out success against trials (median and range over seeds), one panel per level, the reference
+    couplings as lines."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    lvls = sorted({h["level"] for h in t["heldout"]})
+    fig, axes = plt.subplots(1, len(lvls), figsize=(4.2 * len(lvls), 3.8), squeeze=False)
+    for ax, lvl in zip(axes[0], lvls, strict=True):
+        for i, v in enumerate(t["values"]):
+            hh = sorted((h for h in t["heldout"] if h["value"] == v["index"] and h["level"] == lvl),
+                        key=lambda h: h["trials"])
+            if not hh:
+                continue
+            x = [h["trials"] for h in hh]
+            ax.plot(x, [100 * h["median"] for h in hh], "o-", ms=3, color=f"C{i}", label=f"{v['index']}: {v['label']}")
+            ax.fill_between(x, [100 * h["min"] for h in hh], [100 * h["max"] for h in hh], color=f"C{i}", alpha=0.15)
+        for j, r in enumerate(dict(((r["coupling"], r["success_rate"]), r) for r in t["reference"]
+                                   if r["level"] == lvl and r["coupling"] != "none").values()):
+            ax.axhline(100 * r["success_rate"], color="0.3", ls=("--", ":", "-.")[j % 3], lw=1,
+                       label=f"{REFERENCE_NAMES.get(r['coupling'], r['coupling'])}, no learning")
+        ax.set(xscale="log", xlabel="trials of phase (b) (rollouts)", ylabel="held-out success (%)", ylim=(-3, 103),
+               title=f"noise x{lvl:g}, median and range of {len(t['seeds'])} seeds")
+    axes[0][0].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -191,20 +377,30 @@ def plot_robustness(t: dict, path: str) -> None:
     plt.close(fig)
 
 
+def read_study(out: str) -> dict:
+    """The study in ``out``: what every row of its store shares (study.sweep's definition, in store.json); a
+    StoreError when ``out`` holds no study."""
+    return store_lib.Store.read(out).fixed
+
+
 def write(out: str, log=print) -> dict:
     """table.json, report.md, curves.png and robustness.png of the study in ``out``, from its store; returns the
     table. A StoreError when ``out`` holds no study."""
-    study = runfolder.read_json(os.path.join(out, STUDY_FILE))
-    if study is None:
-        raise store_lib.StoreError(f"{out} holds no study ({STUDY_FILE} is missing)")
+    study = read_study(out)
     rows = store_lib.Store.read(out).rows()
     t = table(study, rows)
     runfolder.write_json(os.path.join(out, "table.json"), t)
     invocations = (runfolder.read_json(os.path.join(out, "meta.json"), {}) or {}).get("invocations", [])
     with open(os.path.join(out, "report.md"), "w") as f:
         f.write(markdown(t, invocations))
+    files = ["table.json", "report.md", "curves.png"]
     plot_curves(t, rows, os.path.join(out, "curves.png"))
-    plot_robustness(t, os.path.join(out, "robustness.png"))
+    if t["cells"]:
+        plot_robustness(t, os.path.join(out, "robustness.png"))
+        files.append("robustness.png")
+    if t.get("heldout"):
+        plot_heldout(t, os.path.join(out, "heldout.png"))
+        files.append("heldout.png")
     if log:
-        log(f"wrote {', '.join(os.path.join(out, f) for f in FILES)}")
+        log(f"wrote {', '.join(os.path.join(out, f) for f in files)}")
     return t

@@ -112,15 +112,17 @@ class Store:
         return [w for w in wanted if self.key(w) not in have]
 
     def add(self, rows: list[dict]) -> int:
-        """Append ``rows`` (one flushed line each); a row already held is skipped when equal, refused when it
-        differs (a measurement must not change under the same key). Returns the number written."""
+        """Append ``rows`` (one flushed line each); a row already held is skipped when equal (or when it only adds
+        fields the held one lacks), refused when it differs (a measurement must not change under the same key).
+        Returns the number written."""
         held = {self.key(r): r for r in self.rows()}
         new = []
         for r in rows:
             r = _canon(r)
             k = self.key(r)
             if k in held:
-                if held[k] != r:
+                # a field the stored row lacks (one a later version records beside the measurement) is no change
+                if held[k] != {f: x for f, x in r.items() if f in held[k]} or set(held[k]) - set(r):
                     diff = _first_difference(held[k], r)
                     raise StoreError(f"{self.path} already holds {({f: r[f] for f in self.key_fields})} with "
                                      f"{diff[0]} = {diff[1]!r}, and this row says {diff[2]!r}")

@@ -16,9 +16,9 @@
   nothing that finished and measures only the missing rows (a new noise level: only that level); a rerun with other
   sizes is refused; the report (:mod:`mjx_ballcup.report`) is generated from the rows.
 
-Layout of ``out``: study.json (the study), store.json + rows.jsonl (the store), meta.json (provenance and every
-invocation), report.md, table.json, curves.png, robustness.png, and runs/ (the run folders: phase a, phase b
-programs, their checkpoints and policies; not evidence, kept out of git).
+Layout of ``out``: store.json (the study's definition and key fields) and rows.jsonl (the store), meta.json
+(provenance and every invocation), report.md, table.json, curves.png, robustness.png (heldout.png with points), and
+runs/ (the run folders: phase a, phase b programs, their checkpoints and policies; not evidence, kept out of git).
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from mjx_ballcup import build, coupling, evaluation, phase_run, provenance, report, runfolder, strategies
+from mjx_ballcup import build, coupling, evaluation, phase_run, policyfile, provenance, report, runfolder, strategies
 from mjx_ballcup import config as config_lib
 from mjx_ballcup import demonstration as demo_lib
 from mjx_ballcup import physics as physics_lib
@@ -114,6 +114,24 @@ def parse_grid(items) -> dict:
     return grid
 
 
+def parse_values(items) -> dict:
+    """``[["NAME", "FIELD=V", ...], ...]`` (the command line's ``--value``) as {NAME: {dotted field: "V"}}."""
+    out = {}
+    for name, *sets in items:
+        if "=" in name:
+            raise config_lib.ConfigError(f"--value {name!r}: a value starts with its name, then FIELD=V ...")
+        if name in out:
+            raise config_lib.ConfigError(f"--value {name} given twice")
+        changes = {}
+        for item in sets:
+            if "=" not in item:
+                raise config_lib.ConfigError(f"--value {name}: expected FIELD=V, got {item!r}")
+            field, text = item.split("=", 1)
+            changes[_field(field)] = text.strip()
+        out[name] = changes
+    return out
+
+
 def _typed(cfg: config_lib.Config, grid: dict) -> dict:
     """{field: [(value, label)]}: each value typed by its field (text parsed; tuple components joined by ':', e.g.
     ``0:300:15``; one number for a tuple field scales the base config's), ConfigError naming a bad field or value."""
@@ -171,16 +189,72 @@ def _program_key(cfg: config_lib.Config):
     return repr((rest, strategies.program_key(cfg.phase_b.strategy)))
 
 
-def study_definition(name: str, cfg: config_lib.Config, values: list[Value]) -> dict:
+def values_from(cfg: config_lib.Config, variants: dict) -> list[Value]:
+    """Named values, ``{label: {dotted field: value}}`` (a list of variants where a grid's product does not fit),
+    typed as a grid's; the first is the reference."""
+    if not variants:
+        raise config_lib.ConfigError("a sweep needs a grid or at least one named value")
+    out = []
+    for i, (label, changes) in enumerate(variants.items()):
+        typed = {f: vs[0][0] for f, vs in _typed(cfg, {f: [v] for f, v in changes.items()}).items()} if changes else {}
+        vcfg = config_lib.override(cfg, typed)
+        vcfg = dataclasses.replace(vcfg, task=dataclasses.replace(vcfg.task,
+                                                                  backend=physics_lib.resolve(vcfg.task.backend)))
+        out.append(Value(i, str(label), typed, vcfg))
+    if len(set(map(str, (config_lib.to_dict(v.config) for v in out)))) < len(out):
+        raise config_lib.ConfigError(f"two named values give the same config: {list(variants)}")
+    return out
+
+
+def study_definition(name: str, cfg: config_lib.Config, values: list[Value], *, start=None, phases: str = "both",
+                     points=()) -> dict:
     """What every row of the study shares (the store's fixed settings): all but the noise levels (``cfg`` has
     none)."""
-    return dict(study=name, base=config_lib.to_dict(cfg), seeds=[cfg.seed + i for i in range(cfg.seeds)],
-                values=[dict(index=v.index, label=v.label, changes={k: list(x) if isinstance(x, tuple) else x
-                                                                   for k, x in v.changes.items()}) for v in values],
-                test_seed=cfg.evaluation.seed, num=cfg.evaluation.num, couplings=list(cfg.evaluation.couplings))
+    out = dict(study=name, base=config_lib.to_dict(cfg), seeds=[cfg.seed + i for i in range(cfg.seeds)],
+               values=[dict(index=v.index, label=v.label, changes={k: list(x) if isinstance(x, tuple) else x
+                                                                  for k, x in v.changes.items()}) for v in values],
+               test_seed=cfg.evaluation.seed, num=cfg.evaluation.num, couplings=list(cfg.evaluation.couplings))
+    if start is not None:  # the keys of a plain sweep stay as they were: its store opens unchanged
+        out["start"] = start
+    if phases != "both":
+        out["phases"] = phases
+    if points:
+        out["points"] = list(points)
+    return out
 
 
-def _curve_rows(name, phase, group, value, res: phase_run.PhaseResult, seeds: list[int]) -> list[dict]:
+def _check(cfg, values, start, phases, points) -> None:
+    if phases not in ("a", "both"):
+        raise config_lib.ConfigError(f"phases must be 'a' or 'both', got {phases!r}")
+    if start is not None and phases == "a":
+        raise config_lib.ConfigError("a study from a start policy runs phase (b): give phases='both'")
+    if start is not None and len({_phase_a_key(v.config) for v in values}) > 1:
+        raise config_lib.ConfigError("the values differ in a phase (a) setting, but phase (a) is not run: phase (b) "
+                                     f"starts from {start!r}")
+    if list(points) != sorted(set(points)) or any(int(p) != p or p < 1 for p in points):
+        raise config_lib.ConfigError(f"points must be rising whole numbers >= 1, got {list(points)}")
+    for v in values:
+        if points and points[-1] >= v.config.phase_b.iterations:
+            raise config_lib.ConfigError(f"points {list(points)}: each must be below value {v.index}'s "
+                                         f"phase_b.iterations ({v.config.phase_b.iterations}), its last evaluation")
+
+
+def _start_policy(start: str, coupled) -> tuple[coupling.PolicyParams, dict]:
+    """The policy phase (b) starts from (a file or a shipped name) and what the study records of it."""
+    import hashlib
+
+    path = policyfile.resolve(start)
+    coupled_file, params, _ = policyfile.load_policy(path)
+    if coupled_file != coupled:
+        raise config_lib.ConfigError(f"the start policy {start!r} was made with another primitive or timing than "
+                                     f"the study's config: {coupled_file} against {coupled}")
+    with open(path, "rb") as f:
+        digest = hashlib.sha256(f.read()).hexdigest()[:16]
+    return params, dict(policy=start if policyfile.resolve(start) != start else os.path.basename(start),
+                        sha256=digest)
+
+
+def _curve_rows(name, phase, group, value, res: phase_run.PhaseResult, seeds: list[int], **extra) -> list[dict]:
     rows = []
     n_it = len(next(iter(res.metrics.values())))
     cols = {k: np.asarray(res.metrics[k], float).reshape(n_it, -1) for k in CURVE_METRICS if k in res.metrics}
@@ -189,114 +263,210 @@ def _curve_rows(name, phase, group, value, res: phase_run.PhaseResult, seeds: li
         for it in range(n_it):
             rows.append(dict(study=name, kind="curve", phase=phase, group=group, value=value, seed=s, coupling=None,
                              level=None, test_seed=None, num=None, iteration=it + 1, trials=(it + 1) * per,
-                             **{k: float(c[it, s_i if c.shape[1] > 1 else 0]) for k, c in cols.items()}))
+                             **{k: float(c[it, s_i if c.shape[1] > 1 else 0]) for k, c in cols.items()}, **extra))
     return rows
 
 
-def _eval_row(name, group, value, seed, which, r, test_seed) -> dict:
+def _eval_row(name, group, value, seed, which, r, test_seed, iteration=None, trials=None) -> dict:
+    """An evaluation row; ``iteration`` None: the final policy, else the mean policy at that phase-(b) iteration
+    (``trials`` rollouts in)."""
     return dict(study=name, kind="eval", phase="b", group=group, value=value, seed=seed, coupling=which,
-                level=float(r["noise_scale"]), test_seed=test_seed, num=int(r["n"]), iteration=None,
+                level=float(r["noise_scale"]), test_seed=test_seed, num=int(r["n"]), iteration=iteration,
                 successes=int(r["successes"]), success_rate=float(r["success_rate"]), ci95=list(r["ci95"]),
-                mean_return=float(r["mean_return"]), diverged=int(r["diverged"]))
+                mean_return=float(r["mean_return"]), diverged=int(r["diverged"]),
+                **({} if iteration is None else dict(trials=int(trials))))
 
 
-def sweep(cfg: config_lib.Config, grid: dict, *, out: str, seeds: int | None = None, name: str = "sweep",
-          checkpoint_every: int = 10, log=print, command: list[str] | None = None) -> SweepResult:
+def sweep(cfg: config_lib.Config, grid: dict | None = None, *, out: str, values: dict | None = None,
+          seeds: int | None = None, name: str = "sweep", start: str | None = None, phases: str = "both",
+          points=(), checkpoint_every: int = 10, log=print, command: list[str] | None = None) -> SweepResult:
     """Run the study (see the module docstring) into ``out``; returns the values and the report's table.
 
-    ``grid``: {dotted field: [values]} (values as numbers or as the command line's text); ``seeds`` overrides
-    ``cfg.seeds``; every program checkpoints each ``checkpoint_every`` iterations, and a rerun after a kill continues
-    a program from its last checkpoint.
+    ``grid``: {dotted field: [values]} (values as numbers or as the command line's text), every combination a
+    value; or ``values``: {label: {dotted field: value}}, named values. ``seeds`` overrides ``cfg.seeds``.
+    ``start``: a policy file or a shipped policy's name phase (b) starts from (its ybar refitted, the coupling of
+    ``primitive.coupling_init``), phase (a) not run. ``phases``: 'a' runs phase (a) only (its learning curves and
+    the trials to a first and to a consistent nominal success), 'both' the pipeline. ``points``: phase (b)
+    iterations (below ``phase_b.iterations``) at which each seed's mean policy is evaluated too, on the same test
+    starts (a held-out learning curve); one run extended point by point, the same numbers as one run to the end.
+    Every program checkpoints each ``checkpoint_every`` iterations (with points: at each point), and a rerun after a
+    kill continues a program from its last checkpoint.
     """
     if seeds is not None:
         cfg = dataclasses.replace(cfg, seeds=int(seeds))
     cfg = dataclasses.replace(cfg, task=dataclasses.replace(cfg.task, backend=physics_lib.resolve(cfg.task.backend)))
     levels = tuple(float(x) for x in cfg.evaluation.noise_scales)
-    if not levels or cfg.evaluation.num < 1:
+    if phases != "a" and (not levels or cfg.evaluation.num < 1):
         raise config_lib.ConfigError("a sweep evaluates its policies: give evaluation.num >= 1 and at least one "
                                      "evaluation.noise_scales level")
     # the levels are what a rerun may add: the configs the programs run with hold none (a finished program stays so)
     cfg = dataclasses.replace(cfg, evaluation=dataclasses.replace(cfg.evaluation, noise_scales=()))
-    values = values_of(cfg, grid)
-    fixed = study_definition(name, cfg, values)
+    if (grid is None) == (values is None):
+        raise config_lib.ConfigError("a sweep takes a grid or named values, one of the two")
+    vals = values_of(cfg, grid) if grid is not None else values_from(cfg, values)
+    points = tuple(int(p) for p in points)
+    _check(cfg, vals, start, phases, points)
+    start_params = None
+    if start is not None:
+        start_params, start = _start_policy(start, build.coupled_config(cfg))
+    fixed = study_definition(name, cfg, vals, start=start, phases=phases, points=points)
     with runfolder.folder_lock(out):
         store = store_lib.Store.open(out, KEY_FIELDS, fixed)
         if store.rows() and store.dropped:
             log(f"{store.path}: {store.dropped} line cut short by a kill dropped; it is measured again")
         provenance.record_invocation(out, ["sweep"], physics=cfg.task.backend, command=command)
-        runfolder.write_json(os.path.join(out, report.STUDY_FILE), fixed)
-        _run(out, cfg, values, levels, store, name, log, checkpoint_every)
+        _Run(out, cfg, vals, levels, store, name, log, checkpoint_every, phases, points, start_params).all()
         table = report.write(out, log=log)
-    return SweepResult(out, values, table)
+    return SweepResult(out, vals, table)
 
 
-def _run(out, cfg, values, levels, store, name, log, checkpoint_every) -> None:
-    env = build.load_env(cfg)
-    coupled = build.coupled_config(cfg)
-    seed_list = [cfg.seed + i for i in range(cfg.seeds)]
-    groups: dict = {}
-    for v in values:
-        groups.setdefault(_phase_a_key(v.config), []).append(v)
-    t_start, evaluated, to_evaluate = time.perf_counter(), 0, None
-    reference = {}  # (group, program, coupling, level) -> rows of a coupling without learning
-    for g, members in enumerate(groups.values()):
+def policy(out: str, value: int, seed: int, phase: str = "b") -> str:
+    """The path of a study's policy: value ``value``'s final phase-(b) policy of learning seed ``seed`` (phase
+    'a': that seed's phase-(a) policy of the value's group); a PolicyFileError names what is missing (run folders
+    are not kept with the evidence)."""
+    try:
+        study = report.read_study(out)
+    except store_lib.StoreError as exc:
+        raise policyfile.PolicyFileError(str(exc)) from None
+    seeds = study["seeds"]
+    if seed not in seeds:
+        raise policyfile.PolicyFileError(f"{out}: seed {seed} is not a learning seed of the study ({seeds})")
+    runs = os.path.join(out, "runs")
+    for name in sorted(os.listdir(runs)) if os.path.isdir(runs) else []:
+        meta = runfolder.read_json(os.path.join(runs, name, "meta.json"), {}) or {}
+        if name.startswith(phase) and value in meta.get("values", []):
+            folder = os.path.join(runs, name, f"phase_{phase}")
+            swept = phase == "b" and len(meta["values"]) > 1  # values x seeds in one program
+            i = meta["values"].index(value) * len(seeds) + seeds.index(seed) if swept else seeds.index(seed)
+            return phase_run.policy_path(folder, i, seeds[0], len(seeds) if swept else None)
+    raise policyfile.PolicyFileError(f"{out}: no run folder of value {value}'s phase ({phase}) (run folders are not "
+                                     "kept in git: rerun the study to make them)")
+
+
+class _Run:
+    """One sweep's programs and evaluations (state shared by its steps: the store, the ETA)."""
+
+    def __init__(self, out, cfg, values, levels, store, name, log, checkpoint_every, phases, points, start_params):
+        self.out, self.cfg, self.values, self.levels, self.store, self.name = out, cfg, values, levels, store, name
+        self.log, self.every, self.phases, self.points, self.start_params = (log, checkpoint_every, phases, points,
+                                                                             start_params)
+        self.env = build.load_env(cfg)
+        self.coupled = build.coupled_config(cfg)
+        self.seed_list = [cfg.seed + i for i in range(cfg.seeds)]
+        self.t_start, self.evaluated, self.to_evaluate = time.perf_counter(), 0, None
+        self.reference = {}  # (coupling, level, start, settings) -> rows of a coupling without learning
+
+    def all(self) -> None:
+        groups: dict = {}
+        for v in self.values:
+            groups.setdefault(_phase_a_key(v.config), []).append(v)
+        for g, members in enumerate(groups.values()):
+            params_a = self.phase_a(g, members) if self.start_params is None else self.start_params
+            if self.phases == "a":
+                continue
+            programs: dict = {}
+            for v in members:  # with points every value is a run of its own (extended point by point)
+                programs.setdefault(_program_key(v.config) if not self.points else v.index, []).append(v)
+            for p, vs in enumerate(programs.values()):
+                self.phase_b(g, p, vs, params_a)
+
+    def phase_a(self, g, members) -> coupling.PolicyParams:
         first = members[0].config
-        log(f"phase (a), group {g} (values {[v.index for v in members]}):")
+        self.log(f"phase (a), group {g} (values {[v.index for v in members]}):")
         demo = demo_lib.load(first.task.demonstration)
-        w0, prim0 = build.imitate(coupled, demo)
-        res_a = phase_run.run_in_folder(os.path.join(out, "runs", f"a{g}"), first, "a", env, coupled, w0, prim0,
-                                        log=log, checkpoint_every=checkpoint_every)
-        store.add(_curve_rows(name, "a", g, None, res_a, seed_list))
-        programs: dict = {}
-        for v in members:
-            programs.setdefault(_program_key(v.config), []).append(v)
-        for p, vs in enumerate(programs.values()):
-            weights, prim = build.phase_b_start(env, vs[0].config, coupled, res_a.params, log=log)
-            folder = os.path.join(out, "runs", f"b{g}_{p}")
-            log(f"phase (b), program {g}.{p}: values {[v.index for v in vs]} x {cfg.seeds} seed(s)")
-            if len(vs) > 1:
-                results = phase_run.sweep_in_folder(folder, vs[0].config, "b", [v.config.phase_b for v in vs], env,
-                                                    coupled, weights, prim, log=log, checkpoint_every=checkpoint_every)
-            else:
-                results = [phase_run.run_in_folder(folder, vs[0].config, "b", env, coupled, weights, prim, log=log,
-                                                   checkpoint_every=checkpoint_every)]
-            for v, res in zip(vs, results, strict=True):
-                store.add(_curve_rows(name, "b", g, v.index, res, seed_list))
-                # the rows this value lacks: learned per seed and level, the reference couplings per level
-                have = store.keys()  # the file read once for every coupling and level of this value
-                want = {c: [lvl for lvl in levels if store.missing([dict(
-                    study=name, kind="eval", phase="b", group=g, value=v.index, seed=s if c == "learned" else None,
-                    coupling=c, level=lvl, test_seed=cfg.evaluation.seed, num=1 if lvl == 0 else cfg.evaluation.num,
-                    iteration=None) for s in (seed_list if c == "learned" else [None])], have)]
-                    for c in v.config.evaluation.couplings}
-                todo = sum(len(x) for x in want.values())
-                if to_evaluate is None:
-                    to_evaluate = todo * len(values)  # an estimate for the ETA: as many for every value
-                if not todo:
-                    log(f"value {v.index} ({v.label}): every evaluation row is stored")
+        w0, prim0 = build.imitate(self.coupled, demo)
+        self.imitation(g, first, demo, coupling.PolicyParams(w0, prim0))
+        res = phase_run.run_in_folder(os.path.join(self.out, "runs", f"a{g}"), first, "a", self.env, self.coupled,
+                                      w0, prim0, log=self.log, checkpoint_every=self.every,
+                                      values=[v.index for v in members])
+        self.store.add(_curve_rows(self.name, "a", g, None, res, self.seed_list, values=[v.index for v in members]))
+        return res.params
+
+    def imitation(self, g, cfg, demo, params) -> None:
+        """A row of what phase (a) starts from: the teacher's miss at the rim, the imitated primitive's through
+        the arm and the OSC law (its nominal rollout), once per group."""
+        key = dict(study=self.name, kind="imitation", phase="a", group=g, value=None, seed=None, coupling=None,
+                   level=None, test_seed=None, num=None, iteration=None)
+        if not self.store.missing([key]):
+            return
+        traj, sig = build.nominal_rollout(self.env, self.coupled, params, cfg.rollout, backend=cfg.task.backend)
+        miss = lambda x: None if not np.isfinite(x) else float(x)  # noqa: E731  (NaN: never comes down through)
+        self.store.add([key | dict(
+            demonstration=os.path.basename(demo_lib.resolve(cfg.task.demonstration)), success=bool(sig.success),
+            imitation_miss_m=miss(demo_lib.rim_miss(self.env, traj.cup_pos, traj.ball_pos, traj.cup_rot)),
+            teacher_miss_m=miss(demo_lib.rim_miss(self.env, demo.cup, demo.ball)))])
+
+    def phase_b(self, g, p, vs, params_a) -> None:
+        cfg0 = vs[0].config
+        weights, prim = build.phase_b_start(self.env, cfg0, self.coupled, params_a, log=self.log)
+        folder = os.path.join(self.out, "runs", f"b{g}_{p}")
+        self.log(f"phase (b), program {g}.{p}: values {[v.index for v in vs]} x {self.cfg.seeds} seed(s)")
+        args = (self.env, self.coupled, weights, prim)
+        tag = dict(values=[v.index for v in vs])  # in the run folder's meta.json (study.policy finds it)
+        if self.points:
+            n_end = cfg0.phase_b.iterations
+            for n in self.points:
+                if not self.wanted(g, vs[0], iteration=n):
                     continue
+                at = dataclasses.replace(cfg0, phase_b=dataclasses.replace(cfg0.phase_b, iterations=n))
+                res = phase_run.extend_in_folder(folder, at, *args, log=self.log, checkpoint_every=n_end, **tag)
+                self.evaluate(g, p, vs[0], res, params_a, weights, prim, iteration=n,
+                              trials=n * cfg0.phase_b.trials_per_iteration)
+            results = ([phase_run.run_in_folder(folder, cfg0, "b", *args, log=self.log, **tag)]
+                       if phase_run.is_finished_folder(folder, cfg0) else
+                       [phase_run.extend_in_folder(folder, cfg0, *args, log=self.log, checkpoint_every=n_end, **tag)])
+        elif len(vs) > 1:
+            results = phase_run.sweep_in_folder(folder, cfg0, "b", [v.config.phase_b for v in vs], *args,
+                                                log=self.log, checkpoint_every=self.every, **tag)
+        else:
+            results = [phase_run.run_in_folder(folder, cfg0, "b", *args, log=self.log, checkpoint_every=self.every,
+                                               **tag)]
+        for v, res in zip(vs, results, strict=True):
+            self.store.add(_curve_rows(self.name, "b", g, v.index, res, self.seed_list))
+            self.evaluate(g, p, v, res, params_a, weights, prim)
+
+    def wanted(self, g, v, iteration=None) -> dict:
+        """{coupling: [levels]} of the rows value ``v`` lacks (the reference couplings only at the end)."""
+        have = self.store.keys()  # the file read once for every coupling and level of this value
+        couplings = v.config.evaluation.couplings if iteration is None else ["learned"]
+        want = {c: [lvl for lvl in self.levels if self.store.missing([dict(
+            study=self.name, kind="eval", phase="b", group=g, value=v.index, seed=s if c == "learned" else None,
+            coupling=c, level=lvl, test_seed=self.cfg.evaluation.seed, num=1 if lvl == 0 else self.cfg.evaluation.num,
+            iteration=iteration) for s in (self.seed_list if c == "learned" else [None])], have)] for c in couplings}
+        return {c: lv for c, lv in want.items() if lv}
+
+    def evaluate(self, g, p, v, res, params_a, weights, prim, iteration=None, trials=None) -> None:
+        want = self.wanted(g, v, iteration)
+        todo = sum(len(x) for x in want.values())
+        if self.to_evaluate is None:  # an estimate for the ETA: as many for every value and point
+            self.to_evaluate = todo * len(self.values) * (1 + len(self.points))
+        at = "" if iteration is None else f" at iteration {iteration}"
+        if not todo:
+            self.log(f"value {v.index} ({v.label}){at}: every evaluation row is stored")
+            return
+        ev = self.cfg.evaluation
+        for c, lvls in want.items():
+            if c == "learned":
+                policies, seeds_of = res.all_params, self.seed_list
+            else:
                 start = coupling.PolicyParams(weights, prim)
-                for c, lvls in want.items():
-                    if not lvls:
-                        continue
-                    if c == "learned":
-                        policies, seeds_of = res.all_params, seed_list
-                    else:
-                        policies = [build.evaluation_variants(v.config, coupled, res_a.params.weights, start, [c])[c]]
-                        seeds_of = [None]
-                    for lvl in lvls:
-                        t0 = time.perf_counter()
-                        shared = reference.get((g, p, c, lvl))  # the program's values share their start
-                        rows = shared or evaluation.success_by_level(env, coupled, v.config.rollout, policies, [lvl],
-                                                                     cfg.evaluation.num, cfg.evaluation.seed,
-                                                                     backend=v.config.task.backend)
-                        if c != "learned":
-                            reference[(g, p, c, lvl)] = rows
-                        store.add([_eval_row(name, g, v.index, seeds_of[r["policy"]], c, r, cfg.evaluation.seed)
-                                   for r in rows])
-                        evaluated += 1
-                        done_s = time.perf_counter() - t_start
-                        rates = " ".join(f"{100 * r['success_rate']:.1f}" for r in rows)
-                        eta = (done_s / evaluated) * max(0, to_evaluate - evaluated)
-                        log(f"  value {v.index} ({v.label}), {c}, noise x{lvl:g}: success % per seed {rates} "
-                            f"({time.perf_counter() - t0:.1f} s; ETA {eta:.0f} s)")
+                policies = [build.evaluation_variants(v.config, self.coupled, params_a.weights, start, [c])[c]]
+                seeds_of = [None]
+            for lvl in lvls:
+                t0 = time.perf_counter()
+                # values with the same start (and PD gains, rollout, physics) share these rows
+                ref_key = (c, lvl, phase_run.digest((params_a.weights, prim)),
+                           repr((build.hand_gains(v.config), v.config.rollout, v.config.task.backend)))
+                shared = self.reference.get(ref_key) if c != "learned" else None
+                rows = shared or evaluation.success_by_level(self.env, self.coupled, v.config.rollout, policies,
+                                                             [lvl], ev.num, ev.seed, backend=v.config.task.backend)
+                if c != "learned":
+                    self.reference[ref_key] = rows
+                self.store.add([_eval_row(self.name, g, v.index, seeds_of[r["policy"]], c, r, ev.seed, iteration,
+                                          trials) for r in rows])
+                self.evaluated += 1
+                done_s = time.perf_counter() - self.t_start
+                rates = " ".join(f"{100 * r['success_rate']:.1f}" for r in rows)
+                eta = (done_s / self.evaluated) * max(0, self.to_evaluate - self.evaluated)
+                self.log(f"  value {v.index} ({v.label}){at}, {c}, noise x{lvl:g}: success % per seed {rates} "
+                         f"({time.perf_counter() - t0:.1f} s; ETA {eta:.0f} s)")

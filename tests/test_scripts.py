@@ -57,8 +57,7 @@ def test_gpu_script_parses_and_refuses_the_cpu():
 @pytest.mark.parametrize(
     "script, args",
     [
-        ("experiments/reproduce.py", ["--out", "x", "--seeds", "0"]),
-        ("experiments/reproduce.py", ["--out", "x", "--sweep", "-1"]),
+        ("experiments/reproduce.py", ["--studies", "c"]),
         ("experiments/render_video.py", ["--policy", "p.npz", "--out", "x", "--every", "0"]),
         ("benchmarks/rollouts_per_second.py", ["--out", "x", "--batch-sizes", "0"]),
         ("benchmarks/power_iteration.py", ["--out", "x", "--samples", "0"]),
@@ -75,8 +74,7 @@ def test_gpu_script_parses_and_refuses_the_cpu():
         ("experiments/robust.py", ["--seeds", "0"]),
         ("experiments/compare_strategies.py", ["--methods", "sgd"]),
         ("experiments/compare_strategies.py", ["--test-levels", "-1"]),
-        ("experiments/paper_protocol.py", ["--seeds", "0"]),
-        ("experiments/paper_protocol.py", ["--points", "0"]),
+        ("experiments/paper_protocol.py", ["--studies", "c"]),
         ("experiments/paper_protocol.py", ["--backend", "warp"]),
     ],
 )
@@ -143,51 +141,37 @@ def test_make_demonstration_tiny(tmp_path):
     assert json.loads(json.dumps(demo.meta))["rate_hz"] == 120.0
 
 
-REPRODUCE_TINY = ["--seeds", "2", "--iterations-a", "2", "--iterations-a-batched", "1", "--samples-a-batched", "2",
-                  "--iterations-b", "1", "--samples-b", "2", "--conditions-b", "2", "--iterations-b-paper", "1",
-                  "--samples-b-paper", "2", "--monitor-b", "2", "--robust-seeds", "0", "--eval-num", "4",
-                  "--per-seed-num", "4", "--sweep", "0", "2"]
-
-
 @pytest.mark.slow
-def test_reproduce_tiny_with_video_and_a_rerun_that_skips_finished_programs(tmp_path):
+def test_reproduce_tiny_with_fig5_video_and_a_rerun_that_measures_nothing(tmp_path):
     out = tmp_path / "r"
-    cmd = [sys.executable, os.path.join(ROOT, "experiments/reproduce.py"), "--out", str(out)] + REPRODUCE_TINY
+    cmd = [sys.executable, os.path.join(ROOT, "experiments/reproduce.py"), "--out", str(out), "--quick"]
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
     assert res.returncode == 0, res.stderr[-3000:]
-    for f in ("meta.json", "phase_a.csv", "phase_b.csv", "eval.json", "per_seed.json", "summary.json", "report.md",
-              "learning_curves_a.png", "learning_curves_b.png", "trajectories.png", "trajectories.npz",
-              "robustness.png", "policy_b_best.npz", "a_paper/config.json", "a_paper/meta.json",
-              "a_paper/phase_a/metrics.csv", "b_batched/phase_b/policy_seed1.npz"):
-        assert (out / f).exists(), f
-    meta = json.loads((out / "meta.json").read_text())
+    meta = json.loads((out / "b" / "meta.json").read_text())
     assert len(meta["devices"]) == min(8, os.cpu_count())  # the script set up one host device per core
-    summary = json.loads((out / "summary.json").read_text())
-    assert set(summary["phase_a"]) == {"paper", "batched"}
-    assert len(summary["phase_a"]["paper"]["trials_to_first_success"]) == 2
-    rows = json.loads((out / "eval.json").read_text())["rows"]
-    assert {(r["coupling"], r["noise_scale"]) for r in rows} == {
-        (c, s) for c in ("none", "hand", "learned") for s in (0, 2)}
-    # the tables are the per-seed numbers of the programs' own metric files
-    import csv
-
-    with open(out / "phase_a.csv") as f:
-        table = [r for r in csv.DictReader(f) if r["protocol"] == "paper"]
-    with open(out / "a_paper" / "phase_a" / "metrics.csv") as f:
-        own = list(csv.DictReader(f))
-    assert [(r["seed"], r["iteration"], r["mean_return"]) for r in table] == sorted(
-        ((r["seed"], r["iteration"], r["mean_return"]) for r in own), key=lambda x: (int(x[0]), int(x[1])))
-    assert [float(r["wall_s"]) for r in table[:2]] == sorted(float(r["wall_s"]) for r in table[:2])  # cumulative
-    report = (out / "report.md").read_text()
-    assert "Against the paper" in report and "Robustness bar" not in report  # x1 is not in this sweep
-    # the video: made where OpenGL exists, else a clean skip that says why
-    assert (out / "catch.gif").exists() or "no OpenGL" in (out / "catch_skipped.txt").read_text()
-    # a rerun keeps the finished programs and gives the same tables
-    before = (out / "eval.json").read_text()
+    a = json.loads((out / "a" / "table.json").read_text())
+    assert [v["label"] for v in a["values"]] == ["paper", "batched"] and [g["trials"] for g in a["phase_a"]] == [2, 4]
+    b = json.loads((out / "b" / "table.json").read_text())
+    assert [v["label"] for v in b["values"]] == ["paper", "batched", "batched_2x"] and b["levels"] == [0.0, 2.0]
+    assert {(r["coupling"], r["level"]) for r in b["reference"]} == {(c, lv) for c in ("none", "hand")
+                                                                    for lv in (0.0, 2.0)}
+    # study b's phase (a) is study a's paper value: the same program, the same numbers
+    assert b["phase_a"][0]["first"] == a["phase_a"][0]["first"]
+    fig = json.loads((out / "b" / "fig5.json").read_text())
+    assert fig["value"] == "batched" and fig["seed"] == 0 and set(fig["success"]) == {"none", "hand", "learned"}
+    assert (out / "b" / "fig5.png").exists() and (out / "b" / "fig5.npz").exists()
+    # the video: made where OpenGL exists (its record in fig5.json), else a clean skip that says why
+    if (out / "b" / "catch.gif").exists():
+        assert fig["video"]["start_index"] == fig["start_index"] and fig["video"]["physics"] == "c"
+        assert not (out / "b" / "catch.json").exists()
+    else:
+        assert "no OpenGL" in (out / "b" / "catch_skipped.txt").read_text()
+    before = (out / "b" / "table.json").read_text()
     res = subprocess.run(cmd + ["--no-video"], capture_output=True, text=True, timeout=900)
     assert res.returncode == 0, res.stderr[-3000:]
-    assert res.stdout.count("finished earlier, skipped") == 4
-    assert (out / "eval.json").read_text() == before
+    assert res.stdout.count("finished earlier, skipped") == 6 and "success % per seed" not in res.stdout
+    assert (out / "b" / "table.json").read_text() == before
+    assert json.loads((out / "b" / "fig5.json").read_text()) == fig  # the video's record kept without the video
 
 
 def test_render_video_skips_cleanly_without_opengl(tmp_path):
@@ -460,20 +444,23 @@ def test_paper_protocol_tiny_end_to_end_and_a_rerun_that_skips(tmp_path):
     cmd = [sys.executable, os.path.join(ROOT, "experiments/paper_protocol.py"), "--out", str(out), "--quick"]
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
     assert res.returncode == 0, res.stderr[-3000:]
-    a = json.loads((out / "a.json").read_text())
-    assert set(a) == {"near", "far"}
-    for r in a.values():
-        assert not r["imitation_success"] and len(r["first"]) == len(r["consistent"]) == 2
-    assert a["far"]["teacher_miss_m"] > 0.15 > 0.1 > a["near"]["teacher_miss_m"]
-    b = json.loads((out / "b.json").read_text())
-    assert set(b) == {"tuned_pd", "paper"} and set(b["paper"]["points"]) == {"1", "2"}
-    last = b["paper"]["points"]["2"]
-    assert last["trials"] == 8 and {r["noise_scale"] for r in last["rows"]} == {1.0, 2.0}
-    assert (out / "b_paper" / "phase_b" / "metrics.csv").exists() and (out / "curves.png").exists()
-    report = (out / "report.md").read_text()
-    assert "| paper | 8 |" in report and "Phase (a)" in report
+    a = json.loads((out / "a" / "table.json").read_text())
+    assert [v["label"] for v in a["values"]] == ["near (shipped)", "far"] and not a["cells"]
+    assert [len(g["first"]) for g in a["phase_a"]] == [2, 2] and all(g["trials"] == 3 for g in a["phase_a"])
+    b = json.loads((out / "b" / "table.json").read_text())
+    assert [v["label"] for v in b["values"]] == ["paper", "sigma_300", "zero_300"] and b["points"] == [1, 2]
+    assert b["start"]["policy"] == "reproduce_a_hand" and {r["coupling"] for r in b["reference"]} == {"tuned_pd"}
+    assert {(h["value"], h["trials"]) for h in b["heldout"]} == {(v, t) for v in (0, 1, 2) for t in (4, 8, 12)}
+    assert {c["level"] for c in b["cells"]} == {1.0, 2.0}
+    from mjx_ballcup import cli
+
+    for study in ("a", "b"):  # each report regenerates from its store alone
+        md = (out / study / "report.md").read_text()
+        (out / study / "report.md").unlink()
+        assert cli.main(["report", str(out / study)]) == 0 and (out / study / "report.md").read_text() == md
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0 and "compiled in" not in res.stdout  # nothing left to run
+    assert "success % per seed" not in res.stdout  # nothing left to measure
 
 
 def test_robust_curriculum_splits_the_iterations_over_its_noise_levels():

@@ -158,8 +158,9 @@ def test_the_committed_studies_reports_are_their_stores(tmp_path):
     from mjx_ballcup import report
 
     root = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "results")
-    studies = sorted(d for d in os.listdir(root) if os.path.exists(os.path.join(root, d, "store.json")))
-    assert studies, "no study with a store under results/"
+    studies = sorted(os.path.relpath(d, root) for d, sub, files in os.walk(root)
+                     if "store.json" in files and "runs" not in d.split(os.sep))
+    assert {"sweep_sigma", "paper_protocol/a", "paper_protocol/b"} <= set(studies), studies
     for d in studies:
         copy = tmp_path / d
         shutil.copytree(os.path.join(root, d), copy, ignore=shutil.ignore_patterns("runs"))

@@ -55,7 +55,7 @@ def test_candidate_evaluator_equals_one_policy_at_a_time(env):
 def test_robust_script_tiny_end_to_end_and_a_rerun_that_skips(tmp_path):
     pp = tmp_path / "pp"  # the paper stage tests the paper protocol's policies: a tiny run of its own
     res = subprocess.run([sys.executable, os.path.join(ROOT, "experiments/paper_protocol.py"), "--out", str(pp),
-                          "--quick", "--stages", "b"], capture_output=True, text=True, timeout=1200)
+                          "--quick", "--studies", "b"], capture_output=True, text=True, timeout=1200)
     assert res.returncode == 0, res.stderr[-3000:]
     out = tmp_path / "rb"
     cmd = [sys.executable, os.path.join(ROOT, "experiments/robust.py"), "--out", str(out), "--quick",
