@@ -373,6 +373,12 @@ def main(argv=None):
             if entry["rows"] and (entry["num"], entry["seed"]) != (args.paper_num, args.test_seed):
                 raise SystemExit(f"{paper_path}: {name} was measured with --paper-num {entry['num']} --test-seed "
                                  f"{entry['seed']}: name another --out to test otherwise")
+            changes = next(v["changes"] for v in pp["values"] if v["label"] == name)
+            what = "the paper preset's phase (b) from reproduce_a_hand" + (
+                " with " + ", ".join(f"{k} = {v}" for k, v in changes.items()) if changes else "")
+            if entry["rows"] and entry.get("what") != what:  # a description, not a measurement: kept current
+                done[name] = entry | dict(what=what)
+                runfolder.write_json(paper_path, done)
             levels = missing_levels(entry["rows"], args.test_levels)
             if not levels:
                 continue
@@ -394,7 +400,7 @@ def main(argv=None):
             rows = by_level(entry["rows"] + success(coupled0, [p for _, p, _ in loaded], levels, args.paper_num,
                                                     args.test_seed))
             trials = cfg_b["phase_b"]["iterations"] * cfg_b["phase_b"]["samples"] * cfg_b["phase_b"]["conditions"]
-            done[name] = dict(what=name, seeds=seeds, trials=trials,
+            done[name] = dict(what=what, seeds=seeds, trials=trials,
                               num=args.paper_num, seed=args.test_seed, physics_learned=cfg_b["task"]["backend"],
                               rows=rows, table=table(rows),
                               seconds=entry.get("seconds", 0.0) + time.perf_counter() - t0)
