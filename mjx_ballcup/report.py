@@ -245,17 +245,24 @@ def _heldout_lines(t: dict) -> list[str]:
         return []
     refs = sorted({c for h in t["heldout"] for c in h["matching"]})
     label = {v["index"]: v["label"] for v in t["values"]}
+    levels = sorted({h["level"] for h in t["heldout"]})
+    cell = {(h["value"], h["trials"], h["level"]): h for h in t["heldout"]}
+    rows = sorted({(h["value"], h["trials"]) for h in t["heldout"]})
     lines = ["", "## Held-out success during learning (%)", "",
-             f"Each seed's mean policy at phase (b) iterations {t['points']} and at the end, on the same test starts. "
-             "Seeds matching a coupling: at or above the lower end of its 95 % Wilson interval at that level.", "",
-             "| value | trials | noise | median (min, max) | IQM [95 % CI] | "
-             + " | ".join(f"seeds matching {REFERENCE_NAMES.get(c, c)}" for c in refs) + " |",
-             "|---|---|---|---|---|" + "---|" * len(refs)]
-    for h in t["heldout"]:
-        lines.append(f"| {h['value']}: `{label[h['value']]}` | {h['trials']} | x{h['level']:g} | {pct(h['median'])} "
-                     f"({pct(h['min'])}, {pct(h['max'])}) | {pct(h['iqm'])} [{pct(h['iqm_ci95'][0])}, "
-                     f"{pct(h['iqm_ci95'][1])}] | "
-                     + " | ".join(f"{h['matching'].get(c, '')} of {len(h['per_seed'])}" for c in refs) + " |")
+             f"Each seed's mean policy at phase (b) iterations {t['points']} and at the end, on the same test starts: "
+             "the median (min, max) over seeds per level (every IQM with its interval is in `table.json`). Seeds "
+             "matching a coupling: at or above the lower end of its 95 % Wilson interval at that level, per level.", "",
+             "| value | trials | " + " | ".join(f"x{lv:g}" for lv in levels) + " | "
+             + " | ".join(f"seeds matching {REFERENCE_NAMES.get(c, c)} ({' / '.join(f'x{lv:g}' for lv in levels)})"
+                          for c in refs) + " |",
+             "|---|---|" + "---|" * (len(levels) + len(refs))]
+    for v, trials in rows:
+        hs = [cell.get((v, trials, lv)) for lv in levels]
+        n = next(len(h["per_seed"]) for h in hs if h)
+        lines.append(f"| {v}: `{label[v]}` | {trials} | "
+                     + " | ".join(f"{pct(h['median'])} ({pct(h['min'])}, {pct(h['max'])})" if h else "" for h in hs)
+                     + " | " + " | ".join(" / ".join(str(h["matching"].get(c, "-")) if h else "-" for h in hs)
+                                          + f" of {n}" for c in refs) + " |")
     if t.get("first_match"):
         lines.append("")
     for m in t.get("first_match", []):
