@@ -159,17 +159,22 @@ def _typed(cfg: config_lib.Config, grid: dict) -> dict:
 def values_of(cfg: config_lib.Config, grid: dict) -> list[Value]:
     """Every combination of the grid's values (the first field varies slowest), as configs of the study."""
     grid = _typed(cfg, grid)
+    return _distinct(cfg, [(", ".join(f"{f}={lab}" for f, (_, lab) in zip(grid, combo, strict=True)),
+                            {f: v for f, (v, _) in zip(grid, combo, strict=True)})
+                           for combo in itertools.product(*grid.values())], "values of the grid")
+
+
+def _distinct(cfg: config_lib.Config, labelled: list, what: str) -> list[Value]:
+    """[(label, typed changes)] as the study's values (configs with the physics resolved); ConfigError when two give
+    the same config."""
     out = []
-    for i, combo in enumerate(itertools.product(*grid.values())):
-        changes = {f: v for f, (v, _) in zip(grid, combo, strict=True)}
-        label = ", ".join(f"{f}={lab}" for f, (_, lab) in zip(grid, combo, strict=True))
+    for i, (label, changes) in enumerate(labelled):
         vcfg = config_lib.override(cfg, changes)
         vcfg = dataclasses.replace(vcfg, task=dataclasses.replace(vcfg.task,
                                                                   backend=physics_lib.resolve(vcfg.task.backend)))
         out.append(Value(i, label, changes, vcfg))
-    labels = [v.label for v in out]
     if len(set(map(str, (config_lib.to_dict(v.config) for v in out)))) < len(out):
-        raise config_lib.ConfigError(f"two values of the grid give the same config: {labels}")
+        raise config_lib.ConfigError(f"two {what} give the same config: {[v.label for v in out]}")
     return out
 
 
@@ -194,16 +199,9 @@ def values_from(cfg: config_lib.Config, variants: dict) -> list[Value]:
     typed as a grid's; the first is the reference."""
     if not variants:
         raise config_lib.ConfigError("a sweep needs a grid or at least one named value")
-    out = []
-    for i, (label, changes) in enumerate(variants.items()):
-        typed = {f: vs[0][0] for f, vs in _typed(cfg, {f: [v] for f, v in changes.items()}).items()} if changes else {}
-        vcfg = config_lib.override(cfg, typed)
-        vcfg = dataclasses.replace(vcfg, task=dataclasses.replace(vcfg.task,
-                                                                  backend=physics_lib.resolve(vcfg.task.backend)))
-        out.append(Value(i, str(label), typed, vcfg))
-    if len(set(map(str, (config_lib.to_dict(v.config) for v in out)))) < len(out):
-        raise config_lib.ConfigError(f"two named values give the same config: {list(variants)}")
-    return out
+    typed = lambda changes: {f: vs[0][0] for f, vs in _typed(cfg, {f: [v] for f, v in changes.items()}).items()}  # noqa
+    return _distinct(cfg, [(str(label), typed(changes) if changes else {}) for label, changes in variants.items()],
+                     "named values")
 
 
 def study_definition(name: str, cfg: config_lib.Config, values: list[Value], *, start=None, phases: str = "both",
@@ -250,8 +248,8 @@ def _start_policy(start: str, coupled) -> tuple[coupling.PolicyParams, dict]:
                                      f"the study's config: {coupled_file} against {coupled}")
     with open(path, "rb") as f:
         digest = hashlib.sha256(f.read()).hexdigest()[:16]
-    return params, dict(policy=start if policyfile.resolve(start) != start else os.path.basename(start),
-                        sha256=digest)
+    # a shipped policy by its name; a file by its base name (no machine's path in the evidence)
+    return params, dict(policy=start if path != start else os.path.basename(start), sha256=digest)
 
 
 def _curve_rows(name, phase, group, value, res: phase_run.PhaseResult, seeds: list[int], **extra) -> list[dict]:
