@@ -10,9 +10,9 @@ Two studies of the study engine (``mjx_ballcup.study.sweep``), each a folder wit
   b  phase (b) in the paper's protocol (4 rollouts per iteration on one start drawn at 1x, importance sampling over
      the best 10 of the history) for 2,000 trials per seed, from the shipped phase (a) policy ``reproduce_a_hand``:
      the paper preset (from the first-guess PD, w learned too), sigma_300 (the coupling only, the robust recipe's
-     std) and zero_300 (the same from zero coupling); each seed's mean policy evaluated at 100, 200, 400, 800 and 2,000 trials on 200 test starts
-     at 1x, 2x and 3x; the tuned PD on the same starts is the reference (a seed matches it at or above the lower
-     end of its 95 % Wilson interval). The paper: converges after 600-800 trials.
+     std) and zero_300 (the same from zero coupling); each seed's mean policy evaluated at 100, 200, 400, 800
+     and 2,000 trials on 200 test starts at 1x, 2x and 3x; the tuned PD on the same starts is the reference (a seed
+     matches it at or above the lower end of its 95 % Wilson interval). The paper: converges after 600-800 trials.
 
 The physics is the configured one (--backend, default auto: C MuJoCo on the CPU). A rerun measures only what is
 missing; tiny sizes for a smoke test: ``python experiments/paper_protocol.py --out runs/pp --quick``.

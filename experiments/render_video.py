@@ -1,9 +1,9 @@
 """Render a saved policy catching the ball under a perturbed start: an animated GIF and an image strip.
 
 The rollout runs on --physics (default auto: C MuJoCo on the CPU; the same closed loop as training, qpos recorded
-each control step); its states are replayed through C MuJoCo's offscreen renderer (EGL or OSMesa, whichever this machine has: probed in
-a subprocess before mujoco is imported here). Where neither works the script says so and exits 0 with
-a ``skipped.txt`` in the run folder, so a machine without OpenGL still runs everything else.
+each control step); its states are replayed through C MuJoCo's offscreen renderer (EGL or OSMesa, whichever this
+machine has: probed in a subprocess before mujoco is imported here). Where neither works the script says so and
+exits 0 with a ``skipped.txt`` in the run folder, so a machine without OpenGL still runs everything else.
 
 Writes into --out: <name>.gif, <name>_strip.png, <name>.json (start, outcome, backend).
   python experiments/render_video.py --policy reproduce_b_best --out results/reproduce

@@ -93,7 +93,8 @@ def figure(args, out):
     info = dict(value=FIGURE_VALUE, seed=seed, test_seed=t["test_seed"], noise_scale=1.0, **fig)
     earlier = runfolder.read_json(os.path.join(out, "fig5.json"), {}) or {}
     if earlier.get("video") and earlier.get("start_index") == fig["start_index"]:
-        info["video"] = earlier["video"]  # a rerun without the video keeps the record of the one made    print(f"Fig. 5: start {fig['start_index']} ({fig['rule']}): {fig['success']}", flush=True)
+        info["video"] = earlier["video"]  # a rerun without the video keeps the record of the one made
+    print(f"Fig. 5: start {fig['start_index']} ({fig['rule']}): {fig['success']}", flush=True)
     if not args.no_video:
         subprocess.run([sys.executable, os.path.join(os.path.dirname(os.path.abspath(__file__)), "render_video.py"),
                         "--policy", study.policy(out, value, seed), "--out", out, "--seed", str(t["test_seed"]),
