@@ -90,9 +90,8 @@ def _phase_a(rows: list[dict], values: list[dict], seeds: list[int]) -> list[dic
     label = {v["index"]: v["label"] for v in values}
     for g in sorted({r["group"] for r in rows if r["kind"] == "curve" and r["phase"] == "a"}):
         rr = [r for r in rows if r["kind"] == "curve" and r["phase"] == "a" and r["group"] == g]
-        get = {(r["seed"], r["iteration"]): r for r in rr}
-        its = sorted({r["iteration"] for r in rr})
-        if any((s, i) not in get for s in seeds for i in its):
+        its, get = _complete(rr, seeds)
+        if not its:
             continue
         per_trial = get[(seeds[0], its[0])]["trials"] // its[0]
         first, consistent, final = [], [], []
@@ -110,6 +109,13 @@ def _phase_a(rows: list[dict], values: list[dict], seeds: list[int]) -> list[dic
                         consistent=consistent, final_success=final,
                         median_first=_median_of(first), median_consistent=_median_of(consistent)))
     return out
+
+
+def _complete(curve_rows: list[dict], seeds: list[int]) -> tuple[list, dict]:
+    """(iterations, {(seed, iteration): row}) of one curve's rows; ([], {}) unless every seed has every iteration."""
+    its = sorted({r["iteration"] for r in curve_rows})
+    get = {(r["seed"], r["iteration"]): r for r in curve_rows}
+    return ([], {}) if any((s, i) not in get for s in seeds for i in its) else (its, get)
 
 
 def _median_of(x: list) -> float | None:
@@ -279,11 +285,8 @@ def _curves(rows: list[dict], values: list[dict], seeds: list[int], phase: str =
     for v in values:
         rr = [r for r in rows if r["kind"] == "curve" and r["phase"] == phase and (
             r["value"] == v["index"] if phase == "b" else (r.get("values") or [None])[0] == v["index"])]
-        if not rr:
-            continue
-        its = sorted({r["iteration"] for r in rr})
-        get = {(r["seed"], r["iteration"]): r for r in rr}
-        if any((s, i) not in get for s in seeds for i in its):
+        its, get = _complete(rr, seeds)
+        if not its:
             continue
         out[v["index"]] = {k: np.array([[get[(s, i)][k] for i in its] for s in seeds])
                            for k in ("trials", "mean_policy_success", "mean_policy_return")}
