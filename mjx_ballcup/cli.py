@@ -298,14 +298,14 @@ def _command() -> list[str]:
 
 def cmd_sweep(args) -> int:
     from mjx_ballcup import config as config_lib
-    from mjx_ballcup import study
+    from mjx_ballcup import study, study_values
 
     if bool(args.grid) == bool(args.value):
         raise config_lib.ConfigError("sweep: give --grid FIELD=V1,V2 (a product) or --value NAME FIELD=V ... "
                                      "(named values), one of the two")
-    res = study.sweep(config_from_args(args), study.parse_grid(args.grid) if args.grid else None,
-                      values=study.parse_values(args.value) if args.value else None, out=args.out, name=args.name,
-                      start=args.start, phases=args.phases, points=args.points,
+    res = study.sweep(config_from_args(args), study_values.parse_grid(args.grid) if args.grid else None,
+                      values=study_values.parse_values(args.value) if args.value else None, out=args.out,
+                      name=args.name, start=args.start, phases=args.phases, points=args.points,
                       checkpoint_every=args.checkpoint_every, log=lambda s: print(s, flush=True), command=_command())
     print(f"wrote {os.path.join(res.out, 'report.md')}: {len(res.table['cells'])} cells, "
           f"{len(res.table['comparisons'])} comparisons")

@@ -10,7 +10,7 @@ from scipy import stats as sps
 from test_cli import TINY
 from test_stats import _exact_two_sided
 
-from mjx_ballcup import cli, seeds, stats, study
+from mjx_ballcup import cli, seeds, stats, study, study_values
 from mjx_ballcup import config as config_lib
 
 # one worker runs the pipeline files in order, so phase (a) reuses the program the CLI test compiled
@@ -110,7 +110,7 @@ def test_other_sizes_and_bad_grids_are_refused_in_one_line(swept, capsys):
 
 def test_grid_values_their_labels_and_programs():
     cfg = config_lib.default_config()
-    vals = study.values_of(cfg, {"phase_b.strategy.sigma": ["0.5", "0:100:5"], "phase_b.samples": [8, 16]})
+    vals = study_values.values_of(cfg, {"phase_b.strategy.sigma": ["0.5", "0:100:5"], "phase_b.samples": [8, 16]})
     assert [v.label for v in vals] == ["phase_b.strategy.sigma=x0.5, phase_b.samples=8",
                                        "phase_b.strategy.sigma=x0.5, phase_b.samples=16",
                                        "phase_b.strategy.sigma=0:100:5, phase_b.samples=8",
@@ -121,7 +121,7 @@ def test_grid_values_their_labels_and_programs():
     assert keys[0] == keys[2] and keys[1] == keys[3] and keys[0] != keys[1]
     assert len({study._phase_a_key(v.config) for v in vals}) == 1  # phase (a) once for all
     with pytest.raises(config_lib.ConfigError, match="same config"):
-        study.values_of(cfg, {"phase_b.samples": [60, 60]})
+        study_values.values_of(cfg, {"phase_b.samples": [60, 60]})
 
 
 def test_a_program_killed_mid_sweep_continues_from_its_checkpoint_to_the_same_numbers(tmp_path, capsys):
