@@ -47,7 +47,7 @@ def table(study: dict, rows: list[dict]) -> dict:
             cells.append(dict(level=lvl, value=v["index"], label=v["label"], n_starts=got[0]["num"],
                               per_seed=rates, **stats.summarize(rates)))
         ref = values[0]["index"]
-        for v in values[1:]:
+        for v in values[1:] if len(seeds) > 1 else []:  # one seed per value: nothing to test between them
             if v["index"] in by_value and ref in by_value:
                 c = stats.compare(by_value[v["index"]], by_value[ref])
                 comparisons.append(dict(level=lvl, value=v["index"], against=ref, **c))
