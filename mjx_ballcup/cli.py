@@ -184,7 +184,7 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--host-devices", type=positive_int, default=None)
     sw.set_defaults(config_flags=_add_config_flags(sw))
 
-    rp = sub.add_parser("report", help="regenerate a study's report from its store")
+    rp = sub.add_parser("report", help="regenerate a study's report (or a tune-then-test folder's) from its store")
     rp.add_argument("folder", help="the study's folder (written by sweep)")
 
     ev = sub.add_parser("evaluate", help="success rates of a saved policy",
@@ -313,9 +313,12 @@ def cmd_sweep(args) -> int:
 
 
 def cmd_report(args) -> int:
-    from mjx_ballcup import report
+    from mjx_ballcup import report, selection
 
-    report.write(args.folder)
+    if selection.is_selection(args.folder):  # a tune-then-test folder: its studies, the choice and report.md
+        selection.write_report(args.folder)
+    else:
+        report.write(args.folder)
     return 0
 
 
