@@ -72,8 +72,9 @@ def test_gpu_script_parses_and_refuses_the_cpu():
         ("experiments/make_demonstration.py", ["--iterations", "0"]),
         ("experiments/robust.py", ["--stages", "nope"]),
         ("experiments/robust.py", ["--seeds", "0"]),
-        ("experiments/compare_strategies.py", ["--methods", "sgd"]),
-        ("experiments/compare_strategies.py", ["--test-levels", "-1"]),
+        ("experiments/compare_strategies.py", ["batched", "--methods", "sgd"]),
+        ("experiments/compare_strategies.py", ["nope"]),
+        ("experiments/compare_strategies.py", ["few_power_no_history", "--methods", "cem"]),
         ("experiments/paper_protocol.py", ["--studies", "c"]),
         ("experiments/paper_protocol.py", ["--backend", "warp"]),
     ],
@@ -330,59 +331,33 @@ def test_benchmarks_run_all_quick(tmp_path):
         assert (tmp_path / f).exists(), f
 
 
-@pytest.mark.slow  # compiles one phase-(b) program per method (about 1 min each here): the long set
-def test_compare_strategies_tiny_end_to_end_one_program_per_method_and_a_rerun_that_skips(tmp_path):
-    out = tmp_path / "cs"
-    cmd = [sys.executable, os.path.join(ROOT, "experiments/compare_strategies.py"), "--out", str(out), "--quick",
-           "--methods", "power", "reinforce"]
-    res = subprocess.run(cmd + ["--extend-edges", "0"], capture_output=True, text=True, timeout=1200)
+@pytest.mark.slow  # compiles a phase-(b) program per method and round (about 10 s each here): the long set
+def test_compare_strategies_tiny_end_to_end_and_a_rerun_that_skips(tmp_path):
+    """The batched study at tiny sizes for two methods: each method's grid one program (values vmapped), one edge
+    round, the test on other seeds; a rerun runs nothing; the report regenerates from the stores alone."""
+    root = tmp_path / "cs"
+    cmd = [sys.executable, os.path.join(ROOT, "experiments/compare_strategies.py"), "batched", "--root", str(root),
+           "--quick", "--methods", "power", "reinforce"]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=1200)
     assert res.returncode == 0, res.stderr[-3000:]
-    # the grid's values are traced numbers: each method's grid x its tuning seed is ONE vmapped program, its test
-    # (2 seeds) another, for phase (b) and phase (a): 4 programs per method
-    assert res.stdout.count("compiled in") == 8, res.stdout[-3000:]
-    assert res.stdout.count("1 seed(s) x 3 hyper-parameter values") == 4
-    assert "compiled earlier in this process, reused" not in res.stdout
-    tune = json.loads((out / "tune.json").read_text())
-    assert set(tune) == {"power/0.5", "power/1", "power/2", "reinforce/0.01", "reinforce/0.03", "reinforce/0.1"}
-    test = json.loads((out / "test.json").read_text())
-    assert set(test) == {"tuned_pd", "power", "reinforce"}
-    best = max((v for v in tune.values() if v["method"] == "power"), key=lambda v: v["score"])
-    assert test["power"]["value"] == best["value"] and test["power"]["trials"] == 4
-    assert len(test["power"]["table"]["3.0"]["per_seed"]) == 2  # both seeds of the one program evaluated
-    assert json.loads((out / "meta.json").read_text())["physics"] == "c"  # the default physics on the CPU
-    for f in ("meta.json", "comparison.md", "learning_curves.png",
-              f"test/power/{best['value']:g}/phase_b/metrics.csv",
-              f"test/power/{best['value']:g}/phase_b/policy_seed101.npz"):
-        assert (out / f).exists(), f
-    assert "| power |" in (out / "comparison.md").read_text()
-    a = json.loads((out / "a.json").read_text())
-    assert a["sizes"] == dict(demo="far", samples=2, iterations=2) and set(a["test"]) == {"power", "reinforce"}
-    assert set(a["tune"]) == {"power/0.5", "power/1", "power/2", "reinforce/0.03", "reinforce/0.1", "reinforce/0.3"}
-    best_a = max((v for v in a["tune"].values() if v["method"] == "power"), key=lambda v: v["score"])
-    assert a["test"]["power"]["value"] == best_a["value"] and len(a["test"]["power"]["consistent"]) == 2
-    assert "## Phase (a)" in (out / "comparison.md").read_text() and (out / "a_learning_curves.png").exists()
-    # phase (a)'s reference: the imitation at the nominal start, coupling off and tuned PD (the far demo misses)
-    assert set(a["tuned_pd"]) == {"none", "hand"} and not a["tuned_pd"]["none"]["success"]
-    assert "Reference (a.json's tuned_pd)" in (out / "comparison.md").read_text()
-    res = subprocess.run(cmd + ["--extend-edges", "0"], capture_output=True, text=True, timeout=600)
-    assert res.returncode == 0 and "compiled in" not in res.stdout  # nothing left to run
-    # a choice at an edge of its grid: one more value beyond it, and the test again where the choice moved
-    res = subprocess.run(cmd + ["--extend-edges", "1"], capture_output=True, text=True, timeout=1200)
-    assert res.returncode == 0, res.stderr[-3000:]
-    tune2, test2 = json.loads((out / "tune.json").read_text()), json.loads((out / "test.json").read_text())
-    mod = _script_module("experiments/compare_strategies.py")
-    for m in ("power", "reinforce"):
-        grid = mod.METHODS[m][2]
-        before = {v["value"]: v["score"] for v in tune.values() if v["method"] == m}
-        after = {v["value"]: v["score"] for v in tune2.values() if v["method"] == m}
-        want = mod.beyond_edge(before, grid)
-        assert set(after) == set(before) | ({want} if want is not None else set())
-        assert want is None or tune2[f"{m}/{want:g}"]["extension"]
-        best = max((v for v in tune2.values() if v["method"] == m), key=lambda v: v["score"])
-        assert test2[m]["value"] == best["value"]
-        moved = best["value"] != test[m]["value"]
-        assert (f"{m}: the choice moved" in res.stdout) == moved
-        assert (out / f"test/{m}/{best['value']:g}/phase_b/metrics.csv").exists()
+    out = root / "batched"
+    # per method: its grid x 1 tuning seed as one program, one value beyond an edge, the test (2 seeds): 3 each
+    assert res.stdout.count("compiled in") == 6, res.stdout[-3000:]
+    assert res.stdout.count("1 seed(s) x 3 hyper-parameter values") == 2
+    choice = json.loads((out / "choice.json").read_text())
+    assert set(choice) == {"power", "reinforce"} and all(len(c["tried"]) == 4 for c in choice.values())
+    test = json.loads((out / "test" / "store.json").read_text())["fixed"]
+    assert [v["label"] for v in test["values"]] == ["power", "reinforce"] and test["seeds"] == [100, 101]
+    assert test["test_seed"] == 20_261_217 and test["start"]["policy"] == "reproduce_a_hand"
+    assert json.loads((out / "test" / "meta.json").read_text())["physics"] == "c"  # the default physics, CPU
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0 and "compiled in" not in res.stdout, res.stdout[-2000:]  # nothing left to run
+    before = (out / "report.md").read_text()
+    assert "| power | sigma |" in before and "| reinforce | learning_rate |" in before
+    (out / "report.md").unlink()
+    from mjx_ballcup import cli
+
+    assert cli.main(["report", str(out)]) == 0 and (out / "report.md").read_text() == before
 
 
 def _script_module(path):
@@ -392,40 +367,6 @@ def _script_module(path):
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
-
-
-def test_compare_strategies_extends_a_grid_beyond_the_edge_it_chose():
-    f = _script_module("experiments/compare_strategies.py").beyond_edge
-    grid = (0.5, 1.0, 2.0)
-    assert f({0.5: 0.8, 1.0: 0.9, 2.0: 0.7}, grid) is None  # inside: done
-    assert f({0.5: 0.8, 1.0: 0.85, 2.0: 0.9}, grid) == 4.0  # the top: one ratio above
-    assert f({0.5: 0.9, 1.0: 0.85, 2.0: 0.8}, grid) == 0.25  # the bottom: one ratio below
-    assert f({0.5: 0.8, 1.0: 0.9, 2.0: 0.7, 0.25: 0.95}, grid) == 0.125  # still at the (new) edge
-    assert f({0.5: 0.9, 1.0: 0.9, 2.0: 0.9}, grid) == 0.25  # a tie: the first tried wins, as in the choice
-    assert f({20.0: 0.8, 80.0: 0.85, 320.0: 0.9}, (20.0, 80.0, 320.0)) == 1280.0  # the grid's own ratio
-    assert f({1.0: 0.5}, grid) is None  # one value: nothing to extend from
-
-
-def test_compare_strategies_measures_only_what_test_json_lacks_and_keeps_earlier_starts():
-    mod = _script_module("experiments/compare_strategies.py")
-    args = mod.parse(["--test-seed", "7", "--test-num", "10", "--test-levels", "1", "2", "3"])
-
-    def rows(levels, rate):
-        return [dict(noise_scale=float(v), policy=i, success_rate=rate) for v in levels for i in range(2)]
-
-    assert mod.test_levels_to_measure(None, args) == [1.0, 2.0, 3.0]
-    first = mod.merge_test(None, rows([2, 3], 0.5), args, dict(value=1.0))
-    assert first["seed"] == 7 and first["num"] == 10 and first["value"] == 1.0 and "earlier" not in first
-    assert mod.test_levels_to_measure(first, args) == [1.0]  # the same starts: only the level it lacks
-    both = mod.merge_test(first, rows([1], 0.9), args, dict(value=1.0, eval_s=2.5))
-    assert sorted(both["table"]) == [1.0, 2.0, 3.0] and both["added"] == [[1.0]] and both["added_s"] == [2.5]
-    assert both["table"][1.0]["per_seed"] == [0.9, 0.9] and both["table"][3.0]["median"] == 0.5
-    assert mod.test_levels_to_measure(both, args) == []
-    more = mod.parse(["--test-seed", "7", "--test-num", "40", "--test-levels", "1", "2", "3"])
-    assert mod.test_levels_to_measure(both, more) == [1.0, 2.0, 3.0]  # other starts: every level again
-    again = mod.merge_test(both, rows([1, 2, 3], 0.7), more, dict(value=1.0, learn_s=3.0))
-    assert again["num"] == 40 and again["table"][2.0]["per_seed"] == [0.7, 0.7] and "added" not in again
-    assert again["earlier"] == [dict(seed=7, num=10, table=both["table"])]  # the 10-start table is kept
 
 
 def test_paper_protocol_counts_trials_to_first_and_consistent_success():
@@ -472,128 +413,3 @@ def test_robust_curriculum_splits_the_iterations_over_its_noise_levels():
     assert f(dict(noise=4.0), 15) == [(4.0, 15)]  # no curriculum: one program at the recipe's noise
     with pytest.raises(SystemExit, match="at least 3 iterations, got 2"):
         f(cur, 2)
-
-
-def test_compare_strategies_report_tables_its_numbers_from_saved_results(tmp_path):
-    """comparison.md from hand-made tune.json / test.json / a.json entries: each cell is the saved median (min, max),
-    each p the permutation test of the saved per-seed rates, each Holm p the adjustment over the table's family."""
-    import re
-
-    import numpy as np
-
-    from mjx_ballcup import stats
-    from mjx_ballcup.report import fmt_p
-
-    mod = _script_module("experiments/compare_strategies.py")
-    args = mod.parse(["--out", str(tmp_path), "--dev-levels", "4", "5"])
-
-    def entry(hp, value, rates):  # rates: {level: per-seed rates}
-        table = {f"{lvl:.1f}": dict(median=float(np.median(r)), min=min(r), max=max(r), per_seed=r)
-                 for lvl, r in rates.items()}
-        return dict(hp=hp, value=value, trials=4800, seeds=len(rates[4]), wall_s=[30.0] * 2, seed=20261217,
-                    num=1000, table=table)
-    power = {4: [0.97, 0.95, 0.99, 0.85], 5: [0.93, 0.90, 0.95, 0.77]}
-    snes = {4: [0.99, 0.98, 0.99, 0.97], 5: [0.95, 0.94, 0.98, 0.92]}
-    cem = {4: [0.92, 0.93, 0.90, 0.84], 5: [0.83, 0.85, 0.80, 0.75]}
-    test = dict(tuned_pd=entry("-", 0, {4: [0.91], 5: [0.791]}) | dict(rows=[
-        dict(noise_scale=4.0, ci95=[0.891, 0.926]), dict(noise_scale=5.0, ci95=[0.765, 0.815])]),
-        power=entry("sigma_scale", 1.0, power), snes=entry("sigma_scale", 1.0, snes),
-        cem=entry("sigma_scale", 1.0, cem))
-    tune = {"power/1": dict(method="power", hp="sigma_scale", value=1.0, score=0.958),
-            "power/2": dict(method="power", hp="sigma_scale", value=2.0, score=0.92, extension=True)}
-    mod.report(str(tmp_path), args, tune, test, 4.0)
-    text = (tmp_path / "comparison.md").read_text()
-    assert "| tuned PD (start) [95 % Wilson] | - | 91.0 [89.1, 92.6] | 79.1 [76.5, 81.5] | - |" in text
-    assert "| power | sigma_scale 1 (edge of the values tried) | 96.0 (85.0, 99.0) | 91.5 (77.0, 95.0) | 15 |" in text
-    assert "| power | sigma_scale | 2 (beyond the grid) | 92.0 |" in text
-    ps = {(m, lvl): stats.permutation_p(r[lvl], power[lvl]) for m, r in (("snes", snes), ("cem", cem))
-          for lvl in (4, 5)}
-    adj = dict(zip(ps, stats.holm(list(ps.values())), strict=True))
-    assert "Holm's adjustment over all 4 comparisons" in text
-    for m, r in (("snes", snes), ("cem", cem)):
-        row = re.search(rf"^\| {m} \| [+-].*$", text, re.M).group(0)
-        want = " | ".join(f"{100 * (np.median(r[lvl]) - np.median(power[lvl])):+.1f}, {fmt_p(ps[m, lvl])}, "
-                          f"{fmt_p(adj[m, lvl])}" for lvl in (4, 5))
-        assert row == f"| {m} | {want} |", (row, want)
-    assert (tmp_path / "learning_curves.png").exists()
-    # phase (a): trials to consistent success, p against PoWER and Holm's adjustment over the table's methods
-    a_res = dict(sizes=dict(demo="far", samples=8, iterations=30), tune={}, test={
-        "power": dict(hp="sigma_scale", value=4.0, consistent=[4, 3, 7, 4], first=[4, 3, 7, 4], seeds=4,
-                      wall_s=[8.0]),
-        "cmaes": dict(hp="sigma_scale", value=2.0, consistent=[9, 10, 22, None], first=[7, 8, 9, 10], seeds=4,
-                      wall_s=[8.0])})
-    mod.report_a(str(tmp_path), a_res)
-    text = (tmp_path / "comparison.md").read_text()
-    p = stats.permutation_p([72, 80, 176, 248], [32, 24, 56, 32])  # a seed never consistent: the budget + 8
-    cells = f"| 128 (72, > 240) | 3 of 4 | 68 (56, 80) | {fmt_p(p)}, {fmt_p(p)} | 2.0 |"
-    assert f"| cmaes | sigma_scale 2 {cells}" in text  # one comparison: Holm leaves it as it is
-
-
-def test_compare_strategies_few_rollouts_protocol_sizes_tables_and_one_protocol_per_folder(tmp_path, monkeypatch):
-    from mjx_ballcup import config as config_lib
-    from mjx_ballcup.strategies import power
-
-    mod = _script_module("experiments/compare_strategies.py")
-    base = config_lib.default_config()
-    few = mod.parse(["--protocol", "few"])
-    assert (few.iterations, few.samples, few.conditions) == (120, 8, 1)  # the batched run's 960 trials, 8 at a time
-    ph = mod.phase_config(base, "power", 2.0, few, seeds=2)
-    assert (ph.iterations, ph.samples, ph.conditions, ph.noise_scale) == (120, 8, 1, base.phase_b.noise_scale)
-    assert isinstance(ph.strategy, power.Config) and ph.strategy.reuse_history and ph.strategy.buffer_size == 10
-    assert ph.strategy.sigma == tuple(2.0 * s for s in base.phase_b.strategy.sigma)
-    assert mod.phase_config(base, "cem", 0.5, few, seeds=2).strategy.elite_fraction == 0.25
-    batched = mod.parse(["--samples", "24", "--conditions", "4", "--iterations", "10"])
-    ph = mod.phase_config(base, "power", 1.0, batched, seeds=2)
-    assert (ph.samples, ph.conditions, ph.iterations) == (24, 4, 10) and not ph.strategy.reuse_history
-    assert mod.parse(["--protocol", "few", "--samples", "4"]).samples == 4  # a flag beats the protocol's size
-    assert set(mod.METHODS_FEW) == set(mod.METHODS)  # the same eight methods in both protocols
-    # one protocol per folder: a second run of other sizes or the other protocol is refused, the same one is not
-    assert mod.hold_phase_b(str(tmp_path), few)["protocol"] == "few"
-    assert mod.hold_phase_b(str(tmp_path), mod.parse(["--protocol", "few"])) == mod.hold_phase_b(str(tmp_path), few)
-    for other in (batched, mod.parse(["--protocol", "few", "--iterations", "60"])):
-        with pytest.raises(SystemExit, match="holds phase \\(b\\) runs of"):
-            mod.hold_phase_b(str(tmp_path), other)
-    # the folder holds the table's fixed settings: a method's settings edited since is refused, naming it
-    held = json.loads((tmp_path / "phase_b.json").read_text())
-    assert held["table"]["rwr"] == dict(utility="return", sigma_scale=0.0625)
-    monkeypatch.setitem(mod.METHODS_FEW, "cem", (dict(elite_fraction=0.5),) + mod.METHODS_FEW["cem"][1:])
-    with pytest.raises(SystemExit, match="other fixed settings: cem {'elite_fraction': 0.25} there, "
-                                         "{'elite_fraction': 0.5} now"):
-        mod.hold_phase_b(str(tmp_path), few)
-    mod.hold_phase_b(str(tmp_path), mod.parse(["--protocol", "few", "--methods", "power"]))  # cem not run: held
-    assert json.loads((tmp_path / "phase_b.json").read_text())["table"]["cem"] == dict(elite_fraction=0.25)
-    # a folder written before the table was held adopts the current one
-    (tmp_path / "phase_b.json").write_text(json.dumps({k: v for k, v in held.items() if k != "table"}))
-    mod.hold_phase_b(str(tmp_path), few)
-    assert json.loads((tmp_path / "phase_b.json").read_text())["table"]["cem"] == dict(elite_fraction=0.5)
-
-
-def test_compare_strategies_set_replaces_a_fixed_setting_and_names_a_bad_one():
-    from mjx_ballcup import config as config_lib
-
-    mod = _script_module("experiments/compare_strategies.py")
-    args = mod.parse(["--protocol", "few"])
-    args.settings = mod.parse_settings(["power.reuse_history=false", "power.buffer_size=3", "rwr.utility=rank"],
-                                       mod.METHODS_FEW)
-    assert args.settings == dict(power=dict(reuse_history=False, buffer_size=3), rwr=dict(utility="rank"))
-    base = config_lib.default_config()
-    st = mod.phase_config(base, "power", 0.5, args, seeds=2).strategy
-    assert (st.reuse_history, st.buffer_size) == (False, 3)
-    assert mod.phase_config(base, "rwr", 320.0, args, seeds=2).strategy.utility == "rank"
-    assert mod.phase_config(base, "cem", 1.0, args, seeds=2).strategy.elite_fraction == 0.25  # the others as before
-    assert mod.phase_config(base, "power", 0.5, args, seeds=2, phase="a").strategy.reuse_history  # phase (b) only
-    # a fixed std for a method that sweeps another hyper-parameter: the main job's std times the scale
-    args.settings = mod.parse_settings(["rwr.sigma_scale=0.25", "rwr.adapt_std=true"], mod.METHODS_FEW)
-    st = mod.phase_config(base, "rwr", 320.0, args, seeds=2).strategy
-    assert st.sigma == tuple(0.25 * s for s in base.phase_b.strategy.sigma) and st.adapt_std and st.beta == 320.0
-    assert mod.phase_config(base, "cem", 0.5, args, seeds=2).strategy.sigma == tuple(
-        0.5 * s for s in base.phase_b.strategy.sigma)
-    for bad, says in [("power.reuse_history", "METHOD.FIELD=VALUE"), ("sgd.beta=1", "unknown method 'sgd'"),
-                      ("power.no_such=1", "no fixed setting 'no_such'"), ("rwr.beta=5", "beta is swept"),
-                      ("rwr.utility=cubic", "refused: rwr: utility must be one of"),
-                      ("power.sigma_scale=0.5", "sigma_scale is swept"),
-                      ("rwr.sigma_scale=0", "sigma_scale must be a positive finite number"),
-                      ("rwr.sigma_scale=true", "sigma_scale must be a positive finite number"),
-                      ("rwr.sigma_scale=small", "sigma_scale must be a positive finite number")]:
-        with pytest.raises(ValueError, match=says):
-            mod.parse_settings([bad], mod.METHODS_FEW)
