@@ -3,8 +3,8 @@ method's hyper-parameter searched the same way: tuned on validation starts, then
 
 Studies of the engine's tune-then-test shape (``mjx_ballcup.selection.tune_and_test``) over the methods' presets
 (``mjx_ballcup.method_params``: per protocol each method's fixed settings, its searched setting and grid); each a
-folder ``--root/STUDY`` with the tune studies (2 learning seeds, 100 validation starts at 4x and 5x), choice.json,
-the test study (10 other seeds on test starts of seed 20261217) and report.md; ``mjx-ballcup report DIR``
+folder ``--root/strategies_STUDY`` with the tune studies (2 learning seeds, 100 validation starts at 4x and 5x),
+choice.json, the test study (10 other seeds on test starts of seed 20261217) and report.md; ``mjx-ballcup report DIR``
 regenerates them from the stores:
 
   batched               phase (b), 10 iterations x 24 samples x 4 starts; test 1000 starts at 1x-5x
@@ -76,7 +76,7 @@ def candidates(name: str, methods) -> dict:
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("studies", nargs="+", choices=list(STUDIES))
-    p.add_argument("--root", default="results/strategies", help="the studies' folders: ROOT/STUDY")
+    p.add_argument("--root", default="results", help="the studies' folders: ROOT/strategies_STUDY")
     p.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS), help="a subset of the methods")
     p.add_argument("--backend", choices=CHOICES, default=DEFAULT, help="physics (auto: C MuJoCo on the CPU)")
     p.add_argument("--quick", action="store_true", help="tiny sizes (smoke test)")
@@ -95,8 +95,9 @@ def main(argv=None):
         cands = candidates(name, args.methods)
         if not cands:
             p.error(f"study {name}: none of --methods {' '.join(args.methods)} is among its candidates")
-        selection.tune_and_test(config_lib.override(base, changes), cands, out=os.path.join(args.root, name),
-                                validation=val, tune_seeds=1 if args.quick else 2, seeds=changes.get("seeds", 10),
+        selection.tune_and_test(config_lib.override(base, changes), cands,
+                                out=os.path.join(args.root, f"strategies_{name}"), validation=val,
+                                tune_seeds=1 if args.quick else 2, seeds=changes.get("seeds", 10),
                                 extend_edges=1 if args.quick else s.get("extend_edges", 2), test=s.get("test", True),
                                 start=None if s.get("phases") == "a" else "reproduce_a_hand",
                                 phases=s.get("phases", "both"), name=f"strategies_{name}",

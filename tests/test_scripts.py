@@ -340,7 +340,7 @@ def test_compare_strategies_tiny_end_to_end_and_a_rerun_that_skips(tmp_path):
            "--quick", "--methods", "power", "reinforce"]
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=1200)
     assert res.returncode == 0, res.stderr[-3000:]
-    out = root / "batched"
+    out = root / "strategies_batched"
     # per method: its grid x 1 tuning seed as one program, one value beyond an edge, the test (2 seeds): 3 each
     assert res.stdout.count("compiled in") == 6, res.stdout[-3000:]
     assert res.stdout.count("1 seed(s) x 3 hyper-parameter values") == 2
