@@ -4,13 +4,13 @@ method's hyper-parameter searched the same way: tuned on validation starts, then
 Studies of the engine's tune-then-test shape (``mjx_ballcup.selection.tune_and_test``) over the methods' presets
 (``mjx_ballcup.method_params``: per protocol each method's fixed settings, its searched setting and grid); each a
 folder ``--root/strategies_STUDY`` with the tune studies (2 learning seeds, 100 validation starts at 4x and 5x),
-choice.json, the test study (10 other seeds on test starts of seed 20261217) and report.md; ``mjx-ballcup report DIR``
-regenerates them from the stores:
+choice.json, the test study (10 other seeds, 1000 test starts of seed 20261217 per level at 1x-5x) and report.md;
+``mjx-ballcup report DIR`` regenerates them from the stores:
 
-  batched               phase (b), 10 iterations x 24 samples x 4 starts; test 1000 starts at 1x-5x
-  few                   phase (b), 120 iterations x 8 samples x 1 start (the same 960 trials); 500 starts at 1x-5x
+  batched               phase (b), 10 iterations x 24 samples x 4 starts (960 trials)
+  few                   phase (b), 120 iterations x 8 samples x 1 start (the same 960 trials)
   few_power_no_history  as few, PoWER over each iteration's best 3 without importance sampling
-  full                  phase (b) at the main job's sizes; 1000 starts at 3x-5x
+  full                  phase (b) at the main job's sizes (4,800 trials)
   a                     phase (a) from the clear miss, 8 rollouts x 30 iterations: trials to consistent success
   std                   (tuning only) the std of the methods that search another setting, x0.25 to x4
   few_rwr_std           (tuning only) RWR's std in the few-rollouts protocol, x1 to x1/128, and the EM std refit
@@ -33,16 +33,14 @@ METHODS = ("power", "cem", "cmaes", "snes", "pibb", "reinforce", "enac", "rwr") 
 TEST_SEED = 20_261_217  # fresh for these studies: the robustness study's test seeds were 20261214 and 20261216
 VALIDATION = dict(seed=seeds.VALIDATION_SEED, num=100, levels=(4.0, 5.0))
 TEST = {"evaluation.seed": TEST_SEED, "evaluation.couplings": ("tuned_pd", "learned")}
-ALL_LEVELS = (1.0, 2.0, 3.0, 4.0, 5.0)
+TESTED = {"evaluation.num": 1000, "evaluation.noise_scales": (1.0, 2.0, 3.0, 4.0, 5.0)}
 SIGMA_B = "phase_b.strategy.sigma"
 STUDIES = {
-    "batched": dict(protocol="batched", changes={"evaluation.num": 1000, "evaluation.noise_scales": ALL_LEVELS}),
-    "few": dict(protocol="few", changes={"evaluation.num": 500, "evaluation.noise_scales": ALL_LEVELS}),
-    "few_power_no_history": dict(protocol="few", methods=("power",), changes={
-        "evaluation.num": 500, "evaluation.noise_scales": ALL_LEVELS},
-        fix={"power": {"phase_b.strategy.reuse_history": False, "phase_b.strategy.buffer_size": 3}}),
-    "full": dict(protocol="batched", full=True, changes={"evaluation.num": 1000,
-                                                         "evaluation.noise_scales": (3.0, 4.0, 5.0)}),
+    "batched": dict(protocol="batched", changes=TESTED),
+    "few": dict(protocol="few", changes=TESTED),
+    "few_power_no_history": dict(protocol="few", methods=("power",), changes=TESTED, fix={"power": {
+        "phase_b.strategy.reuse_history": False, "phase_b.strategy.buffer_size": 3}}),
+    "full": dict(protocol="batched", full=True, changes=TESTED),
     "a": dict(protocol="a", phases="a", changes={}),
     "std": dict(protocol="batched", test=False, extend_edges=4, variants={
         f"{m} x{s:g}": (m, {SIGMA_B: s}) for m, ss in (("enac", (0.5, 2)), ("reinforce", (0.5, 2, 4)),
