@@ -571,7 +571,24 @@ def report(out, args):
                              f"{100 * paper_t[name][lv]['median']:.1f} [{100 * paper_t[name][lv]['min']:.1f}, "
                              f"{100 * paper_t[name][lv]['max']:.1f}]" if lv in paper_t[name] else "-"
                              for lv in levels) + " |")
+        rec0 = test.get("recipe", {})  # ablation variants that ran the final recipe: their seeds are final seeds too
+        shared = {n: e["seeds"] for n, e in (abl or {}).items()
+                  if not n.startswith("_") and e.get("recipe") == rec0}
+        n_shared = max(shared.values(), default=0)
+        if n_shared:
+            ind = {lv: [x for i, x in enumerate(t[lv]["per_seed"]) if i >= n_shared] for lv in levels}
+            lines.append(f"| learned, the {len(ind[levels[0]])} seeds no selection run shares: median [min, max] | "
+                         + " | ".join(f"{100 * np.median(ind[lv]):.1f} [{100 * min(ind[lv]):.1f}, "
+                                      f"{100 * max(ind[lv]):.1f}]" for lv in levels) + " |")
         lines += ["", f"Shipped learned policy: seed index {test['median_seed']} (median by mean success at >= 3x).", ""]
+        if n_shared:
+            lines += [f"Seeds by role: the final recipe learned with seeds 0-{len(t[levels[0]]['per_seed']) - 1}; "
+                      f"seeds 0-{n_shared - 1} are the same programs as the ablation's "
+                      f"{', '.join(sorted(shared))} seeds 0-{n_shared - 1} (the same recipe and seeds), whose "
+                      "validation score chose the recipe: they are not independent of that choice"
+                      + (", and the shipped policy is one of them" if test["median_seed"] < n_shared else "")
+                      + ". The row of the seeds no selection run shares leaves them out. The shipped seed was picked "
+                      "by its success on these test starts, so its own rates here are not held out.", ""]
         for name, e in paper.items():
             lines += [f"Paper protocol `{name}` (experiments/paper_protocol.py, learned on the "
                       f"{PHYSICS_NAMES.get(e['physics_learned'], e['physics_learned'])} physics, tested here on the "
