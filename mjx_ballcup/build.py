@@ -65,13 +65,16 @@ def tuned_pd_gains() -> dict:
 
 def coupling_variant(coupled, primitive, weights: coupling.CoupledWeights, which: str, **gains):
     """The same w with no coupling ('none'), the PD coupling ('hand', gains as given), the tuned PD ('tuned_pd',
-    config.TUNED_PD's gains), or as given ('learned')."""
+    config.TUNED_PD's gains), the first-guess PD ('first_guess_pd', the config defaults kp 20, kd 4), or as given
+    ('learned')."""
     if which == "none":
         return coupling.zero_coupling(coupled, weights.w)
     if which == "hand":
         return coupling.hand_tuned(coupled, primitive, weights.w, **gains)
     if which == "tuned_pd":
         return coupling.hand_tuned(coupled, primitive, weights.w, **tuned_pd_gains())
+    if which == "first_guess_pd":
+        return coupling.hand_tuned(coupled, primitive, weights.w, **hand_gains(config_lib.Config()))
     if which == "learned":
         return weights
     raise ValueError(f"coupling must be one of {config_lib.COUPLINGS}, got {which!r}")

@@ -100,7 +100,9 @@ class PhaseConfig:
         return self.samples * self.conditions
 
 
-COUPLINGS = ("none", "hand", "tuned_pd", "learned")  # what the held-out evaluation measures (build.coupling_variant)
+# what the held-out evaluation measures (build.coupling_variant): no coupling, the PD phase (b) starts from, the PD
+# with the first-guess gains (PrimitiveConfig's kp 20, kd 4), the tuned PD (TUNED_PD), the learned coupling
+COUPLINGS = ("none", "hand", "first_guess_pd", "tuned_pd", "learned")
 
 
 @dataclasses.dataclass(frozen=True)

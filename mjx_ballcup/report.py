@@ -17,7 +17,8 @@ import numpy as np
 from mjx_ballcup import runfolder, stats
 from mjx_ballcup import store as store_lib
 
-REFERENCE_NAMES = {"hand": "PD coupling", "tuned_pd": "tuned PD", "none": "no coupling"}
+REFERENCE_NAMES = {"hand": "PD coupling", "tuned_pd": "tuned PD", "first_guess_pd": "first-guess PD",
+                   "none": "no coupling"}
 
 
 def fmt_p(p: float) -> str:

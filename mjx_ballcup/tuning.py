@@ -133,3 +133,33 @@ def search(env, coupled, params: coupling.PolicyParams, *, noise_scale: float, s
                 f"kd {g['kd'][0]:.1f} {g['kd'][1]:.1f} {g['kd'][2]:.1f}  t_on {g['t_on']:.2f}  best candidate "
                 f"{100 * row['best_success']:.0f} %, all {100 * row['mean_success']:.0f} %  ({row['seconds']:.0f} s)")
     return SearchResult(gains=from_vector(state.mean), history=history)
+
+
+def search_into(out: str, policy: str, *, noise_scale: float, seed: int, iterations: int, candidates: int,
+                starts: int, backend: str = physics.DEFAULT, log=print, command=None) -> dict:
+    """:func:`search` on the w and primitive of ``policy`` (a file or a shipped name), its record written to
+    ``out/pd_search.json`` (gains, history, settings, seconds, the policy's name; provenance in ``out/meta.json``);
+    a rerun with the same settings returns the record without searching, one with other settings is refused."""
+    import os
+
+    from mjx_ballcup import policyfile, provenance, runfolder
+
+    settings = dict(noise_scale=float(noise_scale), seed=int(seed), iterations=int(iterations),
+                    candidates=int(candidates), starts=int(starts), base_policy=policy,
+                    physics=physics.resolve(backend))
+    path = os.path.join(out, "pd_search.json")
+    held = runfolder.read_json(path, None)
+    if held is not None:
+        if {k: held.get(k) for k in settings} != settings:
+            raise ValueError(f"{path} holds a search with {({k: held.get(k) for k in settings})}, not {settings}: "
+                             "name another folder")
+        return held
+    os.makedirs(out, exist_ok=True)
+    provenance.record_invocation(out, ["pd"], physics=settings["physics"], command=command)
+    coupled, params, _ = policyfile.load_policy(policyfile.resolve(policy))
+    t0 = time.perf_counter()
+    res = search(env_lib.load(), coupled, params, noise_scale=noise_scale, seed=seed, iterations=iterations,
+                 candidates=candidates, starts=starts, log=log, backend=settings["physics"])
+    rec = settings | dict(gains=as_dict(res.gains), history=res.history, seconds=time.perf_counter() - t0)
+    runfolder.write_json(path, rec)
+    return rec

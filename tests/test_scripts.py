@@ -70,8 +70,8 @@ def test_gpu_script_parses_and_refuses_the_cpu():
         ("benchmarks/optimisations.py", ["--out", "x", "--task-starts", "-1"]),
         ("benchmarks/optimisations.py", ["--out", "x", "--policy", "no_such_policy.npz"]),
         ("experiments/make_demonstration.py", ["--iterations", "0"]),
-        ("experiments/robust.py", ["--stages", "nope"]),
-        ("experiments/robust.py", ["--seeds", "0"]),
+        ("experiments/robust.py", ["--studies", "nope"]),
+        ("experiments/robust.py", ["--ablation", "curriculum"]),
         ("experiments/compare_strategies.py", ["batched", "--methods", "sgd"]),
         ("experiments/compare_strategies.py", ["nope"]),
         ("experiments/compare_strategies.py", ["few_power_no_history", "--methods", "cem"]),
@@ -402,14 +402,3 @@ def test_paper_protocol_tiny_end_to_end_and_a_rerun_that_skips(tmp_path):
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0 and "compiled in" not in res.stdout  # nothing left to run
     assert "success % per seed" not in res.stdout  # nothing left to measure
-
-
-def test_robust_curriculum_splits_the_iterations_over_its_noise_levels():
-    f = _script_module("experiments/robust.py").curriculum_stages
-    cur = dict(noise=4.0, curriculum=(2.0, 3.0, 4.0))
-    assert f(cur, 15) == [(2.0, 5), (3.0, 5), (4.0, 5)]
-    assert f(cur, 16) == [(2.0, 5), (3.0, 5), (4.0, 6)]  # the later stages longer
-    assert f(cur, 3) == [(2.0, 1), (3.0, 1), (4.0, 1)]
-    assert f(dict(noise=4.0), 15) == [(4.0, 15)]  # no curriculum: one program at the recipe's noise
-    with pytest.raises(SystemExit, match="at least 3 iterations, got 2"):
-        f(cur, 2)

@@ -53,66 +53,34 @@ def test_candidate_evaluator_equals_one_policy_at_a_time(env):
 
 @pytest.mark.slow
 def test_robust_script_tiny_end_to_end_and_a_rerun_that_skips(tmp_path):
-    pp = tmp_path / "pp"  # the paper stage tests the paper protocol's policies: a tiny run of its own
-    res = subprocess.run([sys.executable, os.path.join(ROOT, "experiments/paper_protocol.py"), "--out", str(pp),
-                          "--quick", "--studies", "b"], capture_output=True, text=True, timeout=1200)
-    assert res.returncode == 0, res.stderr[-3000:]
-    out = tmp_path / "rb"
-    cmd = [sys.executable, os.path.join(ROOT, "experiments/robust.py"), "--out", str(out), "--quick",
-           "--paper-protocol", str(pp), "--paper-variants", "paper"]
+    """experiments/robust.py at tiny sizes: the PD search's record, the ablation on validation starts, the final
+    seeds (none an ablation run) on test starts with the reference couplings, the long runs' held-out points; one
+    number of each study recomputed from its rows; a rerun runs nothing."""
+    from test_sweep import read_rows
+
+    from mjx_ballcup import seeds
+
+    root = tmp_path / "rb"
+    cmd = [sys.executable, os.path.join(ROOT, "experiments/robust.py"), "--root", str(root), "--quick"]
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=1200)
     assert res.returncode == 0, res.stderr[-3000:]
-    for f in ("meta.json", "pd_search.json", "policy_tuned_pd.npz", "ablation.json", "test.json", "creplay.json",
-              "policy_learned.npz", "report.md", "robustness.png", "final/seed0/phase_b/metrics.csv",
-              "ablation/start_zero/seed1/phase_b/policy.npz"):
-        assert (out / f).exists(), f
-    test = json.loads((out / "test.json").read_text())
-    assert {r["noise_scale"] for r in test["learned"]} == {0.0, 3.0}
-    assert all(r["n"] == 1 for r in test["learned"] if r["noise_scale"] == 0.0)  # the nominal start, once
-    crep = json.loads((out / "creplay.json").read_text())
-    assert set(crep) == {"tuned_pd@3", "learned@3"} and all(r["n"] == 2 for r in crep.values())
-    report = (out / "report.md").read_text()
-    assert "Tuned PD" in report and "Ablation" in report and "C MuJoCo" in report and "Long runs" in report
-    # the long stage: one run extended from 1 to 2 iterations on resume, evaluated at both points
-    long = json.loads((out / "long.json").read_text())
-    assert set(long) == {"seed0@1", "seed0@2"} and long["seed0@2"]["trials"] == 2 * long["seed0@1"]["trials"]
-    assert "long seed 0: resumed from iteration 1" in res.stdout
-    assert (out / "long/seed0/phase_b/metrics.csv").read_text().count("\n") == 3  # header + 2 iterations
-    assert (out / "long_curves.png").exists()
-    # the shipped policies are evaluable by the CLI
-    from mjx_ballcup import policyfile
-
-    _, pd, meta = policyfile.load_policy(str(out / "policy_tuned_pd.npz"))
-    assert meta["coupling"] == "tuned PD" and np.abs(np.asarray(pd.weights.kappa)).max() > 0
-    before = (out / "test.json").read_text()
-    res = subprocess.run(cmd + ["--stages", "final", "test", "report"], capture_output=True, text=True, timeout=600)
-    assert res.returncode == 0, res.stderr[-3000:]
-    assert res.stdout.count("finished earlier, skipped") == 2  # the two seeds of the final recipe
-    assert (out / "test.json").read_text() == before
-    # the paper protocol's policies (its tiny run: 2 seeds) on the same test starts
-    paper = json.loads((out / "paper_test.json").read_text())
-    assert set(paper) == {"paper"} and all(e["seeds"] == 2 and e["num"] == 4 for e in paper.values())
-    assert {r["noise_scale"] for r in paper["paper"]["rows"]} == {0.0, 3.0} and "paper protocol (paper" in report
-    # a level added later: only it is evaluated, merged in order, and the shipped learned policy stays
-    shipped = (out / "policy_learned.npz").read_bytes()
-    res = subprocess.run(cmd + ["--stages", "test", "--test-levels", "0", "1", "3"], capture_output=True, text=True,
-                         timeout=600)
-    assert res.returncode == 0, res.stderr[-3000:]
-    assert "test: levels 1x added" in res.stdout
-    test = json.loads((out / "test.json").read_text())
-    assert [r["noise_scale"] for r in test["learned"]] == [0.0, 0.0, 1.0, 1.0, 3.0, 3.0]  # 2 seeds each
-    assert [r["noise_scale"] for r in test["baselines"]["tuned_pd"]] == [0.0, 1.0, 3.0]
-    assert set(test["learned_table"]) == {"0.0", "1.0", "3.0"} and test["added"][0]["levels"] == [1.0]
-    assert (out / "policy_learned.npz").read_bytes() == shipped
-    res = subprocess.run(cmd + ["--stages", "test", "--test-levels", "2", "--test-num", "8"], capture_output=True,
-                         text=True, timeout=600)
-    assert res.returncode != 0 and "--test-num 4" in res.stderr  # other starts: refused, not merged
-    # a curriculum: consecutive programs at rising noise, one iteration each here, each its own run folder
-    res = subprocess.run(cmd + ["--stages", "ablation", "--ablation", "curriculum", "--dev-iterations", "3"],
-                         capture_output=True, text=True, timeout=600)
-    assert res.returncode == 0, res.stderr[-3000:]
-    abl = json.loads((out / "ablation.json").read_text())
-    assert abl["curriculum"]["trials"] == 3 * abl["base"]["trials"]  # base: 1 iteration at --quick
-    for k, lv in enumerate((2, 3, 4)):
-        c = json.loads((out / f"ablation/curriculum/seed1/stage{k}_{lv}x/config.json").read_text())
-        assert (c["phase_b"]["noise_scale"], c["phase_b"]["iterations"], c["seed"]) == (lv, 1, 1 + 1000 * k)
+    pd = json.loads((root / "robust_pd" / "pd_search.json").read_text())
+    assert (pd["seed"], pd["iterations"], pd["base_policy"]) == (11, 1, "reproduce_a_hand") and len(pd["history"]) == 1
+    fixed = {n: json.loads((root / f"robust_{n}" / "store.json").read_text())["fixed"]
+             for n in ("ablation", "final", "long")}
+    assert [v["label"] for v in fixed["ablation"]["values"]] == ["base", "start_zero"]
+    assert fixed["ablation"]["test_seed"] == fixed["long"]["test_seed"] == seeds.VALIDATION_SEED
+    assert fixed["final"]["test_seed"] == seeds.TEST_SEED
+    # the final seeds share no learning run with the ablation that chose the recipe
+    assert not set(fixed["final"]["seeds"]) & set(fixed["ablation"]["seeds"]) and fixed["final"]["seeds"] == [100, 101]
+    final = json.loads((root / "robust_final" / "table.json").read_text())
+    rows = [r for r in read_rows(root / "robust_final") if r["kind"] == "eval"]
+    assert {r["coupling"] for r in rows} == {"none", "first_guess_pd", "tuned_pd", "learned"}
+    assert all(r["num"] == 1 for r in rows if r["level"] == 0.0)  # the nominal start, once
+    cell = next(c for c in final["cells"] if c["level"] == 3.0)
+    want = sorted(r["success_rate"] for r in rows if r["coupling"] == "learned" and r["level"] == 3.0)
+    assert sorted(cell["per_seed"]) == want and cell["median"] == float(np.median(want))
+    long = json.loads((root / "robust_long" / "table.json").read_text())
+    assert long["points"] == [1, 2] and {h["iteration"] for h in long["heldout"]} == {1, 2, None}
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0 and "compiled in" not in res.stdout, res.stdout[-3000:]  # nothing left to run
