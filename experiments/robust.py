@@ -6,7 +6,8 @@ folder ``--root/robust_STUDY``; ``mjx-ballcup report DIR`` regenerates a study's
 
   pd        the PD coupling's seven gains (kp, kd per axis, onset) searched by CEM on training starts of seed 11 at 4x
             the paper's stds, from the shipped phase-(a) policy reproduce_a_hand: pd_search.json (the main job's PD,
-            mjx_ballcup.config.TUNED_PD, is this search's result: tests/test_config.py)
+            mjx_ballcup.config.TUNED_PD, is this search's result on MJX physics, results/robust/pd_search.json:
+            tests/test_config.py)
   ablation  PoWER phase (b) from reproduce_a_hand with the tuned PD coupling, one change at a time from the
             development recipe DEV, 2 learning seeds each, on 200 VALIDATION starts per level at 3x, 4x, 5x
   final     the final recipe (the main job's phase (b), mjx_ballcup.config.robust_phase_b: the ablation's
