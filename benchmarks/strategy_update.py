@@ -1,11 +1,11 @@
 """What each policy-search method's own update costs, without the rollouts, side by side in one run.
 
-The strategies of ``experiments/compare_strategies.py`` (the same settings, sigma at 1x) on the phase-(b) problem's
-parameter vector (the coupled primitive from the shipped phase-(a) policy, 471 numbers, the 198 coupling gains
-searched), S samples x P starts x T steps of made-up log-rewards: one jitted ``ask`` + ``tell``, vmapped over
---seeds seeds as the comparison runs them. Rows: the best of --repeats warm calls of --calls updates each (ms per
-update of all seeds), the methods taking turns; the last column puts it beside one rollout iteration of the same
-sizes when --iteration-s is given (the comparison's measured learning seconds per iteration).
+The strategies of the comparison's batched protocol (``mjx_ballcup.method_params``: the same settings, sigma at 1x)
+on the phase-(b) problem's parameter vector (the coupled primitive from the shipped phase-(a) policy, 471 numbers,
+the 198 coupling gains searched), S samples x P starts x T steps of made-up log-rewards: one jitted ``ask`` +
+``tell``, vmapped over --seeds seeds as the comparison runs them. Rows: the best of --repeats warm calls of --calls
+updates each (ms per update of all seeds), the methods taking turns; the last column puts it beside one rollout
+iteration of the same sizes when --iteration-s is given (the comparison's measured learning seconds per iteration).
 
 Writes ``<out>/strategy_update.json`` and ``.md``. Example:
   python benchmarks/strategy_update.py --out benchmarks/results/strategy_update
@@ -41,15 +41,12 @@ def main(argv=None):
     import jax
     import numpy as np
 
-    sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "experiments"))
-    import compare_strategies as cs
-
-    from mjx_ballcup import build, coupling, policyfile, provenance, strategies
+    from mjx_ballcup import build, coupling, method_params, policyfile, provenance, strategies
     from mjx_ballcup import config as config_lib
     from mjx_ballcup.types import Evaluation
 
     cfg = config_lib.default_config()
-    coupled, params_a, _ = policyfile.load_policy(cs.BASE_POLICY)
+    coupled, params_a, _ = policyfile.load_policy(method_params.START)
     w0 = coupling.hand_tuned(coupled, params_a.primitive, params_a.weights.w, **build.hand_gains(cfg))
     theta0, _, group = coupling.flatten(w0)
     dims = int(theta0.shape[0])
@@ -58,8 +55,10 @@ def main(argv=None):
 
     rows = {}
     fns = {}
-    for method, (settings, _, _) in cs.METHODS.items():
-        strat = strategies.make(strategies.config_class(method)(sigma=sigma, **settings), dims, S, group=group,
+    for method in method_params.METHODS:  # the batched protocol's fixed settings, sigma at 1x
+        st_cfg = config_lib.override(cfg, method_params.candidate("batched", method).changes).phase_b.strategy
+        assert tuple(st_cfg.sigma) == sigma
+        strat = strategies.make(st_cfg, dims, S, group=group,
                                 log_basis=coupling.parameter_log_basis(coupled, params_a.primitive, T))
         hp = strat.default_params()
 

@@ -97,7 +97,7 @@ def main(argv=None):
                                 out=os.path.join(args.root, f"strategies_{name}"), validation=val,
                                 tune_seeds=1 if args.quick else 2, seeds=changes.get("seeds", 10),
                                 extend_edges=1 if args.quick else s.get("extend_edges", 2), test=s.get("test", True),
-                                start=None if s.get("phases") == "a" else "reproduce_a_hand",
+                                start=None if s.get("phases") == "a" else method_params.START,
                                 phases=s.get("phases", "both"), name=f"strategies_{name}",
                                 log=lambda m: print(m, flush=True),
                                 command=["python", "experiments/compare_strategies.py"]

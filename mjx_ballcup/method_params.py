@@ -22,6 +22,7 @@ from __future__ import annotations
 from mjx_ballcup import config as config_lib
 from mjx_ballcup.selection import Candidate
 
+START = "reproduce_a_hand"  # the shipped phase-(a) policy every phase-(b) protocol starts from
 METHODS = ("power", "cem", "cmaes", "snes", "pibb", "reinforce", "enac", "rwr")
 SIZES = {"batched": {"phase_b.iterations": 10, "phase_b.samples": 24, "phase_b.conditions": 4},
          "few": {"phase_b.iterations": 120, "phase_b.samples": 8, "phase_b.conditions": 1},
