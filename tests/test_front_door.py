@@ -60,3 +60,17 @@ def test_the_front_door_is_discoverable(capsys):
     text = capsys.readouterr().out
     assert "(default: None)" not in text and "CFG__" not in text  # a flag's default once, a metavar that reads
     assert "{power,cem,cmaes,snes,pibb,reinforce,enac,rwr}" in text and "{auto,mjx,c}" in text
+
+
+def test_readme_test_times_are_the_last_ci_runs():
+    """The README's test counts and times are results/ci/times.json's (written by .ci/run)."""
+    import json
+
+    ci = json.load(open(os.path.join(os.path.dirname(README), "results", "ci", "times.json")))
+    text = " ".join(open(README).read().split())
+    fast = re.search(r"\((\d+) tests in (\d+) min (\d+) s on a fresh clone", text)
+    long = re.search(r"; (\d+) tests in (\d+) min; both times from", text)
+    assert fast and long, "the README states no test times"
+    assert (int(fast[1]), 60 * int(fast[2]) + int(fast[3])) == (ci["fast"]["passed"], ci["fast"]["seconds"])
+    assert (int(long[1]), int(long[2])) == (ci["long"]["passed"], round(ci["long"]["seconds"] / 60))
+    assert ci["fast"]["seconds"] <= 300, "the README's test command must finish within 5 minutes"
