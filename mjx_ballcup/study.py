@@ -219,14 +219,34 @@ class _Run:
         for v in self.values:
             groups.setdefault(_phase_a_key(v.config), []).append(v)
         for g, members in enumerate(groups.values()):
-            params_a = self.phase_a(g, members) if self.start_params is None else self.start_params
-            if self.phases == "a":
-                continue
             programs: dict = {}
             for v in members:  # with points every value is a run of its own (extended point by point)
                 programs.setdefault(_program_key(v.config) if not self.points else v.index, []).append(v)
+            # a program whose rows are all stored runs no more (its run folder may be gone: it is not evidence)
+            todo = {p: vs for p, vs in enumerate(programs.values())
+                    if self.phases == "both" and not all(self.finished(g, v) for v in vs)}
+            if self.start_params is not None:
+                params_a = self.start_params
+            elif todo or self.phases == "a" and self.store.missing(self.curve_keys("a", g, None, members[0]), None):
+                params_a = self.phase_a(g, members)
+            else:
+                self.log(f"phase (a), group {g}: every row is stored")
             for p, vs in enumerate(programs.values()):
-                self.phase_b(g, p, vs, params_a)
+                if p in todo:
+                    self.phase_b(g, p, vs, params_a)
+                elif self.phases == "both":
+                    self.log(f"phase (b), program {g}.{p}: every row of values {[v.index for v in vs]} is stored")
+
+    def curve_keys(self, phase, g, value, v) -> list[dict]:
+        n = (v.config.phase_a if phase == "a" else v.config.phase_b).iterations
+        return [dict(study=self.name, kind="curve", phase=phase, group=g, value=value, seed=s, coupling=None,
+                     level=None, test_seed=None, num=None, iteration=it + 1) for s in self.seed_list for it in range(n)]
+
+    def finished(self, g, v) -> bool:
+        """Whether value ``v`` has every row: its phase-(b) learning curves and its evaluations (at the end and at
+        the points)."""
+        return (not self.store.missing(self.curve_keys("b", g, v.index, v))
+                and not any(self.wanted(g, v, n) for n in (*self.points, None)))
 
     def phase_a(self, g, members) -> coupling.PolicyParams:
         first = members[0].config

@@ -93,6 +93,17 @@ def test_a_rerun_with_one_more_level_measures_only_that_level(swept, capsys, tmp
     (swept / "report.md").unlink()
     assert cli.main(["report", str(swept)]) == 0
     assert (swept / "report.md").read_text() == md and (swept / "table.json").read_text() == tj
+    # without its run folders (not evidence) a study whose rows are all stored learns nothing again
+    import shutil
+
+    shutil.move(swept / "runs", tmp_path / "runs")
+    capsys.readouterr()
+    assert cli.main(["sweep", "--out", str(swept)] + GRID + levels_flag([1, 2, 3])) == 0
+    out = capsys.readouterr().out
+    assert "phase (a), group 0: every row is stored" in out and "every row of values [0, 1] is stored" in out
+    assert "compiling" not in out and "success % per seed" not in out and not (swept / "runs").exists()
+    assert (swept / "rows.jsonl").read_text() == after
+    shutil.move(tmp_path / "runs", swept / "runs")
 
 
 def test_other_sizes_and_bad_grids_are_refused_in_one_line(swept, capsys):
