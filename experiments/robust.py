@@ -5,9 +5,11 @@ one does, and beyond. Studies of the engine (``mjx_ballcup.study.sweep``; ``mjx_
 folder ``--root/robust_STUDY``; ``mjx-ballcup report DIR`` regenerates a study's report from its store:
 
   pd        the PD coupling's seven gains (kp, kd per axis, onset) searched by CEM on training starts of seed 11 at 4x
-            the paper's stds, from the shipped phase-(a) policy reproduce_a_hand: pd_search.json (the main job's PD,
-            mjx_ballcup.config.TUNED_PD, is this search's result on MJX physics, results/robust/pd_search.json:
-            tests/test_config.py)
+            the paper's stds, from the shipped phase-(a) policy reproduce_a_hand: 3 runs of 16 iterations from 3
+            starts, each iteration's mean scored on 200 validation starts at 4x and 5x (convergence), a local grid
+            around the best and a plain two-gain grid; the shipped gains (mjx_ballcup.config.TUNED_PD, an earlier
+            one-run search on MJX physics) stay unless a candidate beats them there by more than 2 paired std
+            errors (mjx_ballcup.tuning.choose): pd_search.json, report.md
   ablation  PoWER phase (b) from reproduce_a_hand with the tuned PD coupling, one change at a time from the
             development recipe DEV, 2 learning seeds each, on 200 VALIDATION starts per level at 3x, 4x, 5x
   final     the final recipe (the main job's phase (b), mjx_ballcup.config.robust_phase_b: the ablation's
@@ -15,6 +17,9 @@ folder ``--root/robust_STUDY``; ``mjx-ballcup report DIR`` regenerates a study's
             at 0x-8x, with no coupling, the first-guess PD and the tuned PD on the same starts
   long      the final recipe continued to 84 iterations (20,160 trials), 3 seeds (200-202), the policy at 5, 10, 20 and
             40 iterations and at the end evaluated on the validation starts (a held-out learning curve)
+  ship      the final study's median learning seed by success on 200 validation starts at 3x-5x shipped as the
+            package's robust_learned policy, the tuned PD on its start as robust_tuned_pd, with their test rows
+            (mjx_ballcup.ship; results: robust_final/shipped.json)
 
 The physics is the configured one (--backend, default auto: C MuJoCo on the CPU). A rerun measures only what is
 missing; tiny sizes for a smoke test: ``python experiments/robust.py --root runs/rb --quick``.
@@ -30,9 +35,12 @@ from mjx_ballcup import seeds
 from mjx_ballcup.physics import CHOICES, DEFAULT
 
 START = "reproduce_a_hand"  # a shipped policy (mjx_ballcup/data/policies/): phase (a)'s w, ybar refitted
-PD_SEARCH = dict(noise_scale=4.0, seed=11, iterations=8, candidates=24, starts=96)
 VALIDATION = {"evaluation.seed": seeds.VALIDATION_SEED, "evaluation.num": 200,
               "evaluation.noise_scales": (3.0, 4.0, 5.0)}
+# three CEM runs from three starts, each iteration's mean scored on validation starts, then a local grid: the
+# incumbent (the shipped TUNED_PD) stays unless beaten on validation by more than 2 paired std errors
+PD_SEARCH = dict(noise_scale=4.0, seed=11, iterations=16, candidates=24, starts=96, restarts=3,
+                 validation=dict(seed=seeds.VALIDATION_SEED, num=200, levels=(4.0, 5.0)))
 # the test table's levels: 0, 0.5, ..., 5 x the paper's stds, then 6x and 8x (twice the 4x training noise: the
 # paper's "double the standard deviations seen in the reinforcement learning process")
 TEST = {"evaluation.seed": seeds.TEST_SEED, "evaluation.num": 1000,
@@ -85,7 +93,7 @@ QUICK = {"seeds": 2, f"{B}.iterations": 3, f"{B}.samples": 2, f"{B}.conditions":
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--root", default="results", help="the studies' folders: ROOT/robust_STUDY")
-    p.add_argument("--studies", nargs="+", choices=["pd"] + list(STUDIES), default=["pd"] + list(STUDIES))
+    p.add_argument("--studies", nargs="+", choices=["pd", *STUDIES, "ship"], default=["pd", *STUDIES, "ship"])
     p.add_argument("--ablation", nargs="+", choices=list(ABLATION), default=None, help="a subset of the variants "
                    "(the first is the reference)")
     p.add_argument("--backend", choices=CHOICES, default=DEFAULT, help="physics (auto: C MuJoCo on the CPU)")
@@ -100,8 +108,11 @@ def main(argv=None):
     log = lambda m: print(m, flush=True)  # noqa: E731
     command = ["python", "experiments/robust.py"] + (argv if argv is not None else sys.argv[1:])
     if "pd" in args.studies:
-        size = dict(iterations=1, candidates=4, starts=4) if args.quick else {}
+        size = dict(iterations=1, candidates=4, starts=4, restarts=2,
+                    validation=PD_SEARCH["validation"] | dict(num=4, levels=(3.0,))) if args.quick else {}
+        pd = config_lib.TUNED_PD
         rec = tuning.search_into(os.path.join(args.root, "robust_pd"), START, **(PD_SEARCH | size),
+                                 incumbent=dict(kp=list(pd["hand_kp"]), kd=list(pd["hand_kd"]), t_on=pd["hand_t_on"]),
                                  backend=args.backend, log=log, command=command)
         log(f"tuned PD: {rec['gains']}")
     for name in [s for s in args.studies if s in STUDIES]:
@@ -115,6 +126,19 @@ def main(argv=None):
         mb.sweep(config_lib.override(config_lib.default_config(), changes), values=values,
                  out=os.path.join(args.root, f"robust_{name}"), name=f"robust_{name}", start=START,
                  points=(1, 2) if args.quick and s.get("points") else s.get("points", ()), log=log, command=command)
+    if "ship" in args.studies:  # the final study's median seed on validation starts, and the tuned PD it started from
+        from mjx_ballcup import ship
+
+        final, folder = os.path.join(args.root, "robust_final"), os.path.join(args.root, "policies") if args.quick \
+            else ship.DATA
+        val = dict(seed=seeds.VALIDATION_SEED, num=4 if args.quick else 200, levels=(3.0, 4.0, 5.0))
+        rec = ship.ship_learned(final, 0, "robust_learned", validation=val, folder=folder, log=log, what=(
+            "the learned coupling of the robustness study's final recipe (experiments/robust.py final), the median "
+            "of its learning seeds by mean success on validation starts at 3x-5x"))
+        ship.ship_reference(final, 0, "tuned_pd", "robust_tuned_pd", start=START, folder=folder, what=(
+            "the tuned PD coupling (mjx_ballcup.config.TUNED_PD) on the w and refitted ybar phase (b) of the "
+            "robustness study starts from"))
+        log(f"shipped robust_learned (seed {rec['seed']}) and robust_tuned_pd into {folder}")
     return 0
 
 

@@ -48,15 +48,21 @@ def _evaluator(env, coupled, rollout_cfg, sharding, chunk_size, backend):
 
 
 
+def start_keys(num: int, seed: int, padded: bool = False):
+    """The keys of the ``num`` held-out starts of ``seed`` (``padded``: with extra keys to whole shards, the first
+    ``num`` the same for every device count)."""
+    ndev = len(jax.devices())
+    keys = jax.random.split(jax.random.key(seed), num + (-num) % ndev)
+    return keys if padded else keys[:num]
+
+
 def success_rows(evaluate, params_by_coupling: dict, noise_scales, num: int, seed: int, alpha: float = env_lib.ALPHA,
                  log=print) -> list[dict]:
     """Success with 95 % Wilson intervals for each coupling and noise level on ``num`` held-out starts of ``seed``.
 
     The batch is padded to whole shards; the extra starts are dropped (the first ``num`` are the same starts for
     every device count)."""
-    ndev = len(jax.devices())
-    n_ = num + (-num) % ndev
-    keys = jax.random.split(jax.random.key(seed), n_)
+    keys = start_keys(num, seed, padded=True)
     rows = []
     for which, params in params_by_coupling.items():
         for scale in noise_scales:

@@ -97,10 +97,13 @@ class SearchResult(NamedTuple):
 
 def search(env, coupled, params: coupling.PolicyParams, *, noise_scale: float, seed: int, iterations: int = 8,
            candidates: int = 24, starts: int = 96, elite_fraction: float = 0.25, return_weight: float = 100.0,
-           start=DEFAULT_START, sigma=DEFAULT_SIGMA, log=print, backend: str = physics.DEFAULT) -> SearchResult:
+           start=DEFAULT_START, sigma=DEFAULT_SIGMA, log=print, backend: str = physics.DEFAULT,
+           validate=None) -> SearchResult:
     """CEM over the PD coupling's seven gains on training starts of ``seed`` at ``noise_scale`` x the paper's stds.
 
     ``params`` gives the primitive and its w (the coupling is replaced). Returns the final mean's gains.
+    ``validate``: thetas (C, 7) -> success (C, levels) on held-out starts, applied to each iteration's mean (its
+    history's ``validation_success``: the search's convergence, measured on starts it never sees).
     """
     n = candidates * starts
     sharding = rollout_lib.sharding_for(n) if physics.shardable(backend) else None
@@ -126,27 +129,128 @@ def search(env, coupled, params: coupling.PolicyParams, *, noise_scale: float, s
         row = dict(iteration=it + 1, gains=as_dict(mean), elite_fitness=float(metrics.elite_fitness),
                    best_success=float(np.max(np.mean(sig.success, axis=1))),
                    mean_success=float(np.mean(sig.success)), seconds=time.perf_counter() - t0)
+        if validate is not None:
+            row["validation_success"] = [float(x) for x in validate(np.asarray(state.mean)[None])[0]]
         history.append(row)
         if log:
             g = row["gains"]
             log(f"  pd search {it + 1}/{iterations}: kp {g['kp'][0]:.0f} {g['kp'][1]:.0f} {g['kp'][2]:.0f}  "
                 f"kd {g['kd'][0]:.1f} {g['kd'][1]:.1f} {g['kd'][2]:.1f}  t_on {g['t_on']:.2f}  best candidate "
-                f"{100 * row['best_success']:.0f} %, all {100 * row['mean_success']:.0f} %  ({row['seconds']:.0f} s)")
+                f"{100 * row['best_success']:.0f} %, all {100 * row['mean_success']:.0f} %  ({row['seconds']:.0f} s)"
+                + (f"; mean on validation {' '.join(f'{100 * x:.1f}' for x in row['validation_success'])} %"
+                   if validate is not None else ""))
     return SearchResult(gains=from_vector(state.mean), history=history)
 
 
+RESTARTS = (DEFAULT_START, (300.0, 300.0, 60.0, 6.0, 6.0, 3.0, 0.0), (80.0, 80.0, -20.0, 0.0, 0.0, 0.0, 0.3))
+GRID_STEPS = tuple(x / 2 for x in DEFAULT_SIGMA)  # the local grid's step per group: half the search's initial std
+PLAIN_KP = (100.0, 150.0, 200.0, 250.0, 300.0, 400.0)  # the plain grid: kp on x and y only, kd 0, from t = 0
+MARGIN_SE = 2.0  # a candidate replaces the incumbent only if better on validation by this many paired std errors
+
+
+def _clip(theta) -> np.ndarray:
+    """theta as :func:`from_vector` reads it (the kept-positive entries clipped), float32."""
+    t = np.asarray(theta, np.float32).copy()
+    t[[0, 1, 3, 4, 5, 6]] = np.maximum(t[[0, 1, 3, 4, 5, 6]], 0.0)
+    return t
+
+
+def local_grid(theta) -> np.ndarray:
+    """(n, 7): ``theta``, then each group (:data:`GROUP`) moved by -2, -1, 1, 2 steps (:data:`GRID_STEPS`) with the
+    others fixed, then the plain two-gain grid (:data:`PLAIN_KP`); clipped as the coupling reads them, none twice."""
+    pts = [_clip(theta)]
+    for g, step in enumerate(GRID_STEPS):
+        for d in (-2, -1, 1, 2):
+            t = np.asarray(theta, np.float32).copy()
+            t[GROUP == g] += d * step
+            pts.append(_clip(t))
+    pts += [np.array([kp, kp, 0, 0, 0, 0, 0], np.float32) for kp in PLAIN_KP]
+    out = []
+    for t in pts:
+        if not any(np.array_equal(t, o) for o in out):
+            out.append(t)
+    return np.stack(out)
+
+
+def make_validator(env, coupled, params: coupling.PolicyParams, *, seed: int, num: int, levels,
+                   backend: str = physics.DEFAULT):
+    """thetas (C, 7) -> success (C, levels, num) of each gain vector on the ``num`` held-out starts of ``seed`` per
+    level: the starts :func:`mjx_ballcup.evaluation.success_rows` draws for that seed."""
+    from mjx_ballcup import evaluation
+
+    backend = physics.resolve(backend)
+    ev = make_candidate_evaluator(env, coupled, rollout_lib.RolloutConfig(control_dt=coupled.control_dt),
+                                  rollout_lib.sharding_for(num) if physics.shardable(backend) else None,
+                                  backend=backend)
+    keys = evaluation.start_keys(num, seed)
+    data = [jax.vmap(lambda k, s=s: env_lib.reset(k, env, env_lib.noise(s)))(keys) for s in levels]
+
+    def validate(thetas) -> np.ndarray:
+        thetas = jnp.asarray(thetas, jnp.float32)
+        return np.stack([np.asarray(jax.device_get(ev(*jax.device_get((params, thetas, d)))).success, bool)
+                         for d in data], axis=1)
+
+    return validate
+
+
+def choose(validate, runs: list, incumbent=None) -> tuple[np.ndarray, list, dict]:
+    """The gains a converged search ships: each run's final mean, the local grid around the best of them and the
+    ``incumbent`` scored on the same validation starts; the best by mean success, unless an incumbent is given and
+    the best beats it by no more than :data:`MARGIN_SE` paired standard errors (then the incumbent: the best of
+    ~30 candidates on one set of starts is flattered by its pick). Returns (theta, grid rows, choice)."""
+    finals = np.stack([np.asarray(r["theta"], np.float32) for r in runs])
+    s_fin = validate(finals)
+    best_run = int(np.argmax(s_fin.mean(axis=(1, 2))))
+    grid = local_grid(finals[best_run])
+    s_grid = validate(grid)
+    thetas = np.concatenate([finals, grid])
+    succ = np.concatenate([s_fin, s_grid]).reshape(len(thetas), -1).astype(float)  # (C, levels x starts)
+    names = [f"run {i}" for i in range(len(finals))] + [f"grid {i}" for i in range(len(grid))]
+    grid_rows = [dict(gains=as_dict(from_vector(t)), validation_success=[float(x) for x in s.mean(-1)])
+                 for t, s in zip(grid, s_grid, strict=True)]
+    best = int(np.argmax(succ.mean(1)))  # the first of equals: a run's final before a grid point
+    best_s = [float(x) for x in np.concatenate([s_fin, s_grid])[best].mean(-1)]
+    choice = dict(source=names[best], validation_success=best_s, best=names[best], best_validation_success=best_s)
+    theta = thetas[best]
+    if incumbent is not None:
+        s_inc = validate(np.asarray(incumbent, np.float32)[None])[0]
+        d = succ[best] - s_inc.reshape(-1).astype(float)
+        se = float(np.std(d, ddof=1) / np.sqrt(d.size)) if d.size > 1 else 0.0
+        choice |= dict(incumbent_validation_success=[float(x) for x in s_inc.mean(-1)],
+                       margin=float(d.mean()), paired_se=se)
+        if not d.mean() > MARGIN_SE * se:
+            choice |= dict(source="incumbent", validation_success=choice["incumbent_validation_success"])
+            theta = np.asarray(incumbent, np.float32)
+    return theta, grid_rows, choice
+
+
 def search_into(out: str, policy: str, *, noise_scale: float, seed: int, iterations: int, candidates: int,
-                starts: int, backend: str = physics.DEFAULT, log=print, command=None) -> dict:
+                starts: int, restarts: int = 1, validation: dict | None = None, incumbent: dict | None = None,
+                backend: str = physics.DEFAULT, log=print, command=None) -> dict:
     """:func:`search` on the w and primitive of ``policy`` (a file or a shipped name), its record written to
-    ``out/pd_search.json`` (gains, history, settings, seconds, the policy's name; provenance in ``out/meta.json``);
-    a rerun with the same settings returns the record without searching, one with other settings is refused."""
+    ``out/pd_search.json`` (gains, history, settings, seconds, the policy's name; provenance in ``out/meta.json``;
+    ``out/report.md``); a rerun with the same settings returns the record without searching, one with other
+    settings is refused.
+
+    ``restarts`` runs of the search from :data:`RESTARTS` (run r with seed ``seed + r``); with ``validation``
+    (dict seed, num, levels: held-out starts) each iteration's mean is scored on them (its convergence), and the
+    gains shipped are :func:`choose`'s: the runs' finals, a local grid and ``incumbent`` (gains as
+    :func:`as_dict` writes them) on those starts."""
     import os
 
     from mjx_ballcup import policyfile, provenance, runfolder
 
+    if not 1 <= restarts <= len(RESTARTS):
+        raise ValueError(f"restarts must be 1 to {len(RESTARTS)} (the starts of tuning.RESTARTS), got {restarts}")
+    if incumbent is not None and validation is None:
+        raise ValueError("an incumbent is compared on validation starts: give validation too")
+    val = None if validation is None else dict(seed=int(validation["seed"]), num=int(validation["num"]),
+                                               levels=[float(x) for x in validation["levels"]])
     settings = dict(noise_scale=float(noise_scale), seed=int(seed), iterations=int(iterations),
                     candidates=int(candidates), starts=int(starts), base_policy=policy,
                     physics=physics.resolve(backend))
+    if restarts > 1 or val is not None:  # the keys of a one-run search stay as they were: its record opens
+        settings |= dict(restarts=int(restarts), validation=val, incumbent=incumbent)
     path = os.path.join(out, "pd_search.json")
     held = runfolder.read_json(path, None)
     if held is not None:
@@ -157,9 +261,67 @@ def search_into(out: str, policy: str, *, noise_scale: float, seed: int, iterati
     os.makedirs(out, exist_ok=True)
     provenance.record_invocation(out, ["pd"], physics=settings["physics"], command=command)
     coupled, params, _ = policyfile.load_policy(policyfile.resolve(policy))
+    env = env_lib.load()
+    validate = None if val is None else make_validator(env, coupled, params, seed=val["seed"], num=val["num"],
+                                                       levels=val["levels"], backend=settings["physics"])
+    score = None if validate is None else (lambda th: validate(th).mean(-1))  # noqa: E731
     t0 = time.perf_counter()
-    res = search(env_lib.load(), coupled, params, noise_scale=noise_scale, seed=seed, iterations=iterations,
-                 candidates=candidates, starts=starts, log=log, backend=settings["physics"])
-    rec = settings | dict(gains=as_dict(res.gains), history=res.history, seconds=time.perf_counter() - t0)
+    runs = []
+    for r in range(restarts):
+        log(f"pd search run {r} from {list(RESTARTS[r])}, seed {seed + r}:")
+        res = search(env, coupled, params, noise_scale=noise_scale, seed=seed + r, iterations=iterations,
+                     candidates=candidates, starts=starts, log=log, backend=settings["physics"], start=RESTARTS[r],
+                     validate=score)
+        theta = np.concatenate([np.asarray(res.gains.kp), np.asarray(res.gains.kd), [float(res.gains.t_on)]])
+        runs.append(dict(start=list(RESTARTS[r]), seed=seed + r, gains=as_dict(res.gains), history=res.history,
+                         theta=[float(x) for x in theta]))
+    rec = settings | dict(gains=runs[0]["gains"], history=runs[0]["history"])
+    if validate is not None:
+        inc = None if incumbent is None else np.concatenate([incumbent["kp"], incumbent["kd"], [incumbent["t_on"]]])
+        theta, grid, choice = choose(validate, runs, inc)
+        rec |= dict(gains=as_dict(from_vector(theta)), runs=runs, grid=grid, choice=choice)
+        log(f"pd search: chose {choice['source']} {rec['gains']}")
+    rec["seconds"] = time.perf_counter() - t0
     runfolder.write_json(path, rec)
+    write_report(out)
     return rec
+
+
+def write_report(out: str) -> str:
+    """``out/report.md`` from ``out/pd_search.json``: the settings, each run's validation score per iteration (its
+    convergence), the local grid and the choice."""
+    import json
+    import os
+
+    rec = json.load(open(os.path.join(out, "pd_search.json")))
+    g = lambda d: (f"kp {' '.join(f'{x:.0f}' for x in d['kp'])}, kd {' '.join(f'{x:.1f}' for x in d['kd'])}, "  # noqa: E731
+                   f"t_on {d['t_on']:.3f}")
+    pct = lambda xs: " / ".join(f"{100 * x:.1f}" for x in xs)  # noqa: E731
+    lines = [f"# PD coupling search from `{rec['base_policy']}` ({rec['physics']} physics)", "",
+             f"CEM over seven gains, {rec['iterations']} iterations x {rec['candidates']} candidates x "
+             f"{rec['starts']} training starts (seed {rec['seed']}, x{rec['noise_scale']:g} the paper's stds), "
+             f"{rec.get('restarts', 1)} run(s); {rec['seconds']:.0f} s.", "", f"Shipped gains: {g(rec['gains'])}."]
+    val = rec.get("validation")
+    if val:
+        lv = ", ".join(f"x{x:g}" for x in val["levels"])
+        lines += ["", f"## Convergence: each iteration's mean on {val['num']} validation starts (seed {val['seed']}) "
+                  f"per level ({lv}), success %", "", "| iteration | " + " | ".join(
+                      f"run {i}" for i in range(len(rec["runs"]))) + " |", "|---" * (1 + len(rec["runs"])) + "|"]
+        for it in range(rec["iterations"]):
+            lines.append(f"| {it + 1} | " + " | ".join(pct(r["history"][it]["validation_success"])
+                                                      for r in rec["runs"]) + " |")
+        lines += ["", "Final means: " + "; ".join(f"run {i}: {g(r['gains'])}" for i, r in enumerate(rec["runs"])),
+                  "", "## The local grid around the best run's final mean, and the plain two-gain grid", "",
+                  "| point | gains | validation success % |", "|---|---|---|"]
+        lines += [f"| grid {i} | {g(r['gains'])} | {pct(r['validation_success'])} |" for i, r in enumerate(rec["grid"])]
+        c = rec["choice"]
+        lines += ["", f"Choice: {c['source']} ({pct(c['validation_success'])} %)."]
+        if "margin" in c:
+            lines[-1] += (f" The best candidate ({c['best']}, {pct(c['best_validation_success'])} %) against the "
+                          f"incumbent ({pct(c['incumbent_validation_success'])} %): "
+                          f"{100 * c['margin']:+.2f} points, paired std error {100 * c['paired_se']:.2f}; a candidate "
+                          f"replaces the incumbent beyond {MARGIN_SE:g} std errors.")
+    text = "\n".join(lines) + "\n"
+    with open(os.path.join(out, "report.md"), "w") as f:
+        f.write(text)
+    return text

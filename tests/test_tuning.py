@@ -24,8 +24,51 @@ def test_gain_vector_clips_what_must_be_non_negative_and_round_trips():
     np.testing.assert_allclose(np.asarray(g.kd), [1.0, 0.0, 0.5])
     assert float(g.t_on) == 0.0
     back = tuning.from_dict(json.loads(json.dumps(tuning.as_dict(g))))
-    for a, b in zip(back, g):
+    for a, b in zip(back, g, strict=True):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b))
+
+
+def test_the_local_grid_by_hand():
+    theta = np.array([200.0, 300.0, 30.0, 1.0, 0.0, 0.0, 0.1], np.float32)
+    grid = tuning.local_grid(theta)
+    np.testing.assert_array_equal(grid[0], theta)
+    kp_steps, kpz, kd, t_on = tuning.GRID_STEPS  # 40, 20, 1.5, 0.075
+    assert (kp_steps, kpz, kd, t_on) == (40.0, 20.0, 1.5, 0.075)
+    # kp_x and kp_y move together, the rest fixed
+    np.testing.assert_allclose(grid[1], [120.0, 220.0, 30.0, 1.0, 0.0, 0.0, 0.1])
+    np.testing.assert_allclose(grid[8], [200.0, 300.0, 70.0, 1.0, 0.0, 0.0, 0.1])
+    # kd - 3 and kd - 1.5 both clip to 0 (as the coupling reads them): one point, not two
+    np.testing.assert_allclose(grid[9], [200.0, 300.0, 30.0, 0.0, 0.0, 0.0, 0.1])
+    np.testing.assert_allclose(grid[10], [200.0, 300.0, 30.0, 2.5, 1.5, 1.5, 0.1])
+    np.testing.assert_allclose(grid[12], [200.0, 300.0, 30.0, 1.0, 0.0, 0.0, 0.0])  # t_on 0.1 - 0.15, clipped
+    np.testing.assert_allclose(grid[13, 6], 0.025, rtol=1e-6)
+    assert len(grid) == 1 + 4 + 4 + 3 + 4 + 6 and len({tuple(g) for g in grid}) == len(grid)
+    np.testing.assert_array_equal(grid[-6:, 0], tuning.PLAIN_KP)
+    assert not grid[-6:, 2:].any() and np.array_equal(grid[-6:, 0], grid[-6:, 1])
+
+
+def test_the_choice_keeps_the_incumbent_unless_clearly_beaten():
+    """choose() on a made-up validator: success per start decided by kp_x alone."""
+    def validate(thetas, table):
+        thetas = np.asarray(thetas)
+        return np.stack([[table.get(float(t[0]), np.zeros(8, bool))] for t in thetas])  # (C, 1 level, 8 starts)
+
+    runs = [dict(theta=[200.0, 200, 0, 0, 0, 0, 0]), dict(theta=[180.0, 180, 0, 0, 0, 0, 0])]
+    inc = np.array([150.0, 150, 0, 0, 0, 0, 0])
+    six = np.array([1, 1, 1, 1, 1, 1, 0, 0], bool)
+    table = {200.0: six, 150.0: np.array([1, 1, 1, 1, 1, 0, 0, 0], bool)}  # one start apart: not clear
+    theta, grid, c = tuning.choose(lambda th: validate(th, table), runs, inc)
+    assert c["source"] == "incumbent" and c["best"] == "run 0" and np.array_equal(theta, inc)
+    d = six.astype(float) - table[150.0]
+    assert c["margin"] == pytest.approx(1 / 8) and c["paired_se"] == pytest.approx(np.std(d, ddof=1) / np.sqrt(8))
+    assert c["validation_success"] == [5 / 8] and c["best_validation_success"] == [6 / 8]
+    assert grid[0]["gains"]["kp"][:2] == [200.0, 200.0]  # the grid is around the best run (run 0)
+    table[150.0] = np.zeros(8, bool)  # six starts apart: the best replaces it
+    theta, _, c = tuning.choose(lambda th: validate(th, table), runs, inc)
+    assert c["source"] == "run 0" and np.array_equal(theta, runs[0]["theta"])
+    table[120.0] = np.ones(8, bool)  # kp 120 is the grid's first kp step down from 200: a grid point wins
+    theta, _, c = tuning.choose(lambda th: validate(th, table), runs, inc)
+    assert c["source"] == "grid 1" and theta[0] == 120.0 and c["validation_success"] == [1.0]
 
 
 @pytest.mark.slow
@@ -66,6 +109,22 @@ def test_robust_script_tiny_end_to_end_and_a_rerun_that_skips(tmp_path):
     assert res.returncode == 0, res.stderr[-3000:]
     pd = json.loads((root / "robust_pd" / "pd_search.json").read_text())
     assert (pd["seed"], pd["iterations"], pd["base_policy"]) == (11, 1, "reproduce_a_hand") and len(pd["history"]) == 1
+    assert [r["seed"] for r in pd["runs"]] == [11, 12] and len(pd["grid"]) > 10
+    assert all(len(r["history"][-1]["validation_success"]) == 1 for r in pd["runs"])
+    # the incumbent's validation score is the package's evaluation of that PD on the same validation starts
+    from mjx_ballcup import config as config_lib
+
+    coupled, params, _ = policyfile.load_policy(POLICY_A)
+    inc = config_lib.TUNED_PD
+    w = tuning.pd_weights(coupled, params.primitive, params.weights.w, tuning.from_dict(dict(
+        kp=inc["hand_kp"], kd=inc["hand_kd"], t_on=inc["hand_t_on"])))
+    rcfg = rollout_lib.RolloutConfig(control_dt=coupled.control_dt)
+    row, = evaluation.success_by_level(env_lib.load(), coupled, rcfg, [coupling.PolicyParams(w, params.primitive)],
+                                       [3.0], 4, seeds.VALIDATION_SEED, backend="c")
+    c = pd["choice"]
+    assert c["incumbent_validation_success"] == [row["success_rate"]]
+    assert (c["source"] == "incumbent") == (not c["margin"] > tuning.MARGIN_SE * c["paired_se"])
+    assert "## Convergence" in (root / "robust_pd" / "report.md").read_text()
     fixed = {n: json.loads((root / f"robust_{n}" / "store.json").read_text())["fixed"]
              for n in ("ablation", "final", "long")}
     assert [v["label"] for v in fixed["ablation"]["values"]] == ["base", "start_zero"]
@@ -80,6 +139,19 @@ def test_robust_script_tiny_end_to_end_and_a_rerun_that_skips(tmp_path):
     cell = next(c for c in final["cells"] if c["level"] == 3.0)
     want = sorted(r["success_rate"] for r in rows if r["coupling"] == "learned" and r["level"] == 3.0)
     assert sorted(cell["per_seed"]) == want and cell["median"] == float(np.median(want))
+    # the shipped seed: the median by validation success (tiny: 4 starts), its test rows the study's
+    shipped = json.loads((root / "robust_final" / "shipped.json").read_text())
+    scores = {int(s): np.mean(v) for s, v in shipped["scores"].items()}
+    assert sorted(scores) == [100, 101] and shipped["seed"] == min(scores, key=lambda s: (scores[s], s))
+    learned = json.loads((root / "policies" / "robust_learned.json").read_text())
+    assert learned["seed"] == shipped["seed"] and learned["test"]["test_seed"] == seeds.TEST_SEED
+    assert [r["success_rate"] for r in learned["test"]["rows"]] == [
+        r["success_rate"] for r in sorted(rows, key=lambda r: r["level"])
+        if r["coupling"] == "learned" and r["seed"] == shipped["seed"]]
+    pd_policy = json.loads((root / "policies" / "robust_tuned_pd.json").read_text())
+    assert [r["success_rate"] for r in pd_policy["test"]["rows"]] == [
+        r["success_rate"] for r in sorted(rows, key=lambda r: r["level"]) if r["coupling"] == "tuned_pd"]
+    assert "/" + "work" not in json.dumps(learned)
     long = json.loads((root / "robust_long" / "table.json").read_text())
     assert long["points"] == [1, 2] and {h["iteration"] for h in long["heldout"]} == {1, 2, None}
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
