@@ -77,6 +77,16 @@ def _float(text):
     return v
 
 
+def _strategy_name(text: str) -> str:
+    from mjx_ballcup import strategies
+
+    try:
+        strategies.config_of(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
 def _none_or_str(text):
     return None if text in ("", "none", "None") else text
 
@@ -113,7 +123,8 @@ def _add_config_flags(p: argparse.ArgumentParser) -> dict:
         if path.endswith("strategy.name"):
             from mjx_ballcup import strategies
 
-            kw.update(choices=list(strategies.REGISTRY), metavar=None)
+            names = [n for n in strategies.REGISTRY if n != "evosax"] + ["evosax:ALGORITHM"]
+            kw.update(type=_strategy_name, metavar="{" + ",".join(names) + "}")
         elif path == "task.backend":
             from mjx_ballcup import physics
 

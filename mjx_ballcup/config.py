@@ -366,9 +366,10 @@ def override(cfg: Config, changes: dict) -> Config:
             node = node[p]
         last = parts[-1]
         if last == "name" and parts[-2] == "strategy":
-            if value != node.get("name"):
+            current = node.get("name") + (f":{node['algorithm']}" if node.get("name") == "evosax" else "")
+            if value not in (node.get("name"), current):
                 try:
-                    new = to_dict(strategies.config_class(value)())
+                    new = to_dict(strategies.config_of(str(value)))
                 except ValueError as exc:
                     raise ConfigError(f"{path}: {exc}") from None
                 if "sigma" in node and "sigma" in new:

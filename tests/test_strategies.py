@@ -233,6 +233,7 @@ TOY = {
     "reinforce": (dict(sigma=(0.05,), learning_rate=0.05, optimizer="adam", utility="rank"), 16, 400, 0.05, 0.2),
     "enac": (dict(sigma=(0.05,), learning_rate=0.05, optimizer="adam", utility="rank", ridge=0.1), 16, 400, 0.05, 0.2),
     "rwr": (dict(sigma=(0.3,), beta=3.0, utility="rank", adapt_std=True, std_floor=0.0), 16, 400, 0.3, 0.3),
+    "evosax": (dict(sigma=(0.3,), algorithm="CMA_ES"), 16, 400, 1e-8, 1e-6),  # evosax's CMA-ES through the adapter
 }
 
 

@@ -132,7 +132,8 @@ TOY_SETTINGS = {"power": dict(sigma=(0.3,)), "cem": dict(sigma=(0.3,), elite_fra
                 "cmaes": dict(sigma=(0.3,)), "snes": dict(sigma=(0.3,)), "pibb": dict(sigma=(0.3,)),
                 "reinforce": dict(sigma=(0.1,), learning_rate=0.5, optimizer="adam", utility="rank"),
                 "enac": dict(sigma=(0.1,), learning_rate=0.5, optimizer="adam", utility="rank", ridge=0.1),
-                "rwr": dict(sigma=(0.3,), beta=3.0, utility="rank", adapt_std=True)}
+                "rwr": dict(sigma=(0.3,), beta=3.0, utility="rank", adapt_std=True),
+                "evosax": dict(sigma=(0.3,), algorithm="SNES")}
 
 
 @pytest.mark.parametrize("name", list(strategies.REGISTRY))

@@ -9,7 +9,7 @@ the metric files, the configuration and the command line know only the interface
 
 from __future__ import annotations
 
-from mjx_ballcup.strategies import cem, cmaes, enac, pibb, power, reinforce, rwr, snes
+from mjx_ballcup.strategies import cem, cmaes, enac, evosax_es, pibb, power, reinforce, rwr, snes
 
 REGISTRY = {
     "power": power,
@@ -20,6 +20,7 @@ REGISTRY = {
     "reinforce": reinforce,
     "enac": enac,
     "rwr": rwr,
+    "evosax": evosax_es,  # any distribution-based evosax algorithm (name "evosax:SNES", or its algorithm field)
 }
 
 
@@ -33,6 +34,14 @@ def module(name: str):
 def config_class(name: str):
     """The ``Config`` dataclass of the strategy ``name``."""
     return module(name).Config
+
+
+def config_of(name: str):
+    """The default Config of ``name``; ``evosax:ALGORITHM`` is the evosax adapter with that algorithm."""
+    base, sep, algorithm = name.partition(":")
+    if sep and base != "evosax":
+        raise ValueError(f"unknown strategy {name!r}: only evosax takes an algorithm after ':' (evosax:SNES)")
+    return config_class(base)(algorithm=algorithm) if sep else config_class(base)()
 
 
 def make(config, num_dims: int, num_samples: int, *, group=None, log_basis=None):
