@@ -175,6 +175,11 @@ def test_the_c_engine_is_chosen_and_its_failures_named(monkeypatch, tmp_path):
     monkeypatch.setenv("CXX", "false")  # a compiler that fails: its command is named
     with pytest.raises(c_ffi.BuildError, match="building .*c_step.cc failed \\(false "):
         c_ffi.library_path()
+    monkeypatch.delenv("CXX")
+    (tmp_path / "a_file").write_text("")  # a cache folder that cannot be made (a read-only home, say)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "a_file"))
+    with pytest.raises(c_ffi.BuildError, match="cache folder .*a_file.* is not usable .*XDG_CACHE_HOME"):
+        c_ffi.library_path()
 
     def unavailable():
         raise c_ffi.BuildError("no compiler here")

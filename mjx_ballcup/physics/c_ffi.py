@@ -73,13 +73,18 @@ def library_path() -> str:
         return path
     if shutil.which(probe[0]) is None:
         raise BuildError(f"no C++ compiler {probe[0]!r} on PATH (set CXX) to build the C backend's native step")
-    os.makedirs(folder, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=folder) as tmp:
-        tmp_out = os.path.join(tmp, "lib.so")
-        res = subprocess.run(build_command(tmp_out), capture_output=True, text=True)
-        if res.returncode != 0:
-            raise BuildError(f"building {SOURCE} failed ({' '.join(build_command(tmp_out))}):\n{res.stderr[-4000:]}")
-        os.replace(tmp_out, path)  # atomic: a concurrent build leaves one complete library
+    try:
+        os.makedirs(folder, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=folder) as tmp:
+            tmp_out = os.path.join(tmp, "lib.so")
+            res = subprocess.run(build_command(tmp_out), capture_output=True, text=True)
+            if res.returncode != 0:
+                raise BuildError(f"building {SOURCE} failed ({' '.join(build_command(tmp_out))}):\n"
+                                 f"{res.stderr[-4000:]}")
+            os.replace(tmp_out, path)  # atomic: a concurrent build leaves one complete library
+    except OSError as e:  # a read-only home, XDG_CACHE_HOME naming a file, a full disk
+        raise BuildError(f"the native step's cache folder {folder} is not usable ({e}); point XDG_CACHE_HOME at a "
+                         f"writable folder") from e
     return path
 
 
