@@ -7,9 +7,9 @@ folder ``--root/robust_STUDY``; ``mjx-ballcup report DIR`` regenerates a study's
   pd        the PD coupling's seven gains (kp, kd per axis, onset) searched by CEM on training starts of seed 11 at 4x
             the paper's stds, from the shipped phase-(a) policy reproduce_a_hand: 3 runs of 16 iterations from 3
             starts, each iteration's mean scored on 200 validation starts at 4x and 5x (convergence), a local grid
-            around the best and a plain two-gain grid; the shipped gains (mjx_ballcup.config.TUNED_PD, an earlier
-            one-run search on MJX physics) stay unless a candidate beats them there by more than 2 paired std
-            errors (mjx_ballcup.tuning.choose): pd_search.json, report.md
+            around the best and a plain two-gain grid; the earlier gains (EARLIER_PD, a one-run search on MJX physics)
+            stay unless a candidate beats them there by more than 2 paired std errors (mjx_ballcup.tuning.choose;
+            a candidate did: mjx_ballcup.config.TUNED_PD holds it): pd_search.json, report.md
   ablation  PoWER phase (b) from reproduce_a_hand with the tuned PD coupling, one change at a time from the
             development recipe DEV, 2 learning seeds each, on 200 VALIDATION starts per level at 3x, 4x, 5x
   final     the final recipe (the main job's phase (b), mjx_ballcup.config.robust_phase_b: the ablation's
@@ -39,6 +39,10 @@ VALIDATION = {"evaluation.seed": seeds.VALIDATION_SEED, "evaluation.num": 200,
               "evaluation.noise_scales": (3.0, 4.0, 5.0)}
 # three CEM runs from three starts, each iteration's mean scored on validation starts, then a local grid: the
 # incumbent (the shipped TUNED_PD) stays unless beaten on validation by more than 2 paired std errors
+# the incumbent the search was compared with: the gains of the project's earlier one-run CEM search (on MJX physics),
+# which this search replaced (mjx_ballcup.config.TUNED_PD holds its choice; tests/test_config.py ties the two)
+EARLIER_PD = dict(kp=[194.1826171875, 352.82373046875, 32.778968811035156], kd=[2.79069185256958, 0.0, 0.0],
+                  t_on=0.12208212912082672)
 PD_SEARCH = dict(noise_scale=4.0, seed=11, iterations=16, candidates=24, starts=96, restarts=3,
                  validation=dict(seed=seeds.VALIDATION_SEED, num=200, levels=(4.0, 5.0)))
 # the test table's levels: 0, 0.5, ..., 5 x the paper's stds, then 6x and 8x (twice the 4x training noise: the
@@ -110,10 +114,8 @@ def main(argv=None):
     if "pd" in args.studies:
         size = dict(iterations=1, candidates=4, starts=4, restarts=2,
                     validation=PD_SEARCH["validation"] | dict(num=4, levels=(3.0,))) if args.quick else {}
-        pd = config_lib.TUNED_PD
         rec = tuning.search_into(os.path.join(args.root, "robust_pd"), START, **(PD_SEARCH | size),
-                                 incumbent=dict(kp=list(pd["hand_kp"]), kd=list(pd["hand_kd"]), t_on=pd["hand_t_on"]),
-                                 backend=args.backend, log=log, command=command)
+                                 incumbent=EARLIER_PD, backend=args.backend, log=log, command=command)
         log(f"tuned PD: {rec['gains']}")
     for name in [s for s in args.studies if s in STUDIES]:
         s = STUDIES[name]

@@ -141,11 +141,12 @@ class Config:
             raise ConfigError(f"seeds must be >= 1, got {self.seeds}")
 
 
-# The tuned PD coupling: the gains experiments/robust.py's CEM search found on training starts at 4x the paper's
-# noise for the reproduction's phase (a) policy (results/robust/pd_search.json; docs/robustness.md: they carry
-# over to the main job's own phase (a) policy). kp, kd per axis (x, y, z).
-TUNED_PD = dict(hand_kp=(194.1826171875, 352.82373046875, 32.778968811035156), hand_kd=(2.79069185256958, 0.0, 0.0),
-                hand_t_on=0.12208212912082672)
+# The tuned PD coupling: the gains experiments/robust.py's PD search chose (results/robust_pd/pd_search.json): CEM on
+# training starts at 4x the paper's noise for the reproduction's phase (a) policy, from three starts, then a local grid,
+# all scored on validation starts; it replaced the earlier one-run search's kp (194, 353, 33), kd (2.8, 0, 0), onset
+# 0.122 s, beating them by 10.5 points on average (98.0 / 95.0 against 91.0 / 81.0 % at 4x / 5x). kp, kd per axis (x, y, z); t_on in s.
+TUNED_PD = dict(hand_kp=(158.83352661132812, 56.56906509399414, 29.79288101196289), hand_kd=(0.0, 0.0, 0.0),
+                hand_t_on=0.31692174077033997)
 
 
 def robust_phase_b() -> PhaseConfig:

@@ -3,6 +3,7 @@
 import dataclasses
 import json
 
+import numpy as np
 import pytest
 
 from mjx_ballcup import config as config_lib
@@ -98,12 +99,24 @@ def test_auto_physics_is_c_mujoco_on_the_cpu_and_mjx_elsewhere(monkeypatch):
         physics.resolve("bullet")
 
 
-def test_the_tuned_pd_gains_are_the_searchs():
-    """TUNED_PD is typed into the config; it must be what the robustness study's search found (pd_search.json)."""
+def test_the_tuned_pd_gains_are_the_searchs_choice():
+    """TUNED_PD is typed into the config; it must be the gains the converged PD search chose
+    (results/robust_pd/pd_search.json): the incumbent it was compared with, kept, or the candidate that beat it."""
     import json
     import os
 
-    path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "results", "robust",
+    path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "results", "robust_pd",
                         "pd_search.json")
-    gains = json.load(open(path))["gains"]
-    assert config_lib.TUNED_PD == dict(hand_kp=tuple(gains["kp"]), hand_kd=tuple(gains["kd"]), hand_t_on=gains["t_on"])
+    rec = json.load(open(path))
+    typed = config_lib.TUNED_PD
+    flat = lambda g: np.float32([*g["kp"], *g["kd"], g["t_on"]])  # noqa: E731
+    np.testing.assert_array_equal(flat(dict(kp=typed["hand_kp"], kd=typed["hand_kd"], t_on=typed["hand_t_on"])),
+                                  flat(rec["gains"]))
+    if rec["choice"]["source"] == "incumbent":
+        np.testing.assert_array_equal(flat(rec["incumbent"]), flat(rec["gains"]))
+        from mjx_ballcup import tuning
+
+        assert not rec["choice"]["margin"] > tuning.MARGIN_SE * rec["choice"]["paired_se"]  # the rule that kept it
+    assert len(rec["runs"]) == rec["restarts"] >= 3  # converged: every run's mean scored on validation each iteration
+    assert all(len(r["history"]) == rec["iterations"] and all("validation_success" in h for h in r["history"])
+               for r in rec["runs"])
