@@ -70,6 +70,21 @@ def test_names_in_the_config_and_bad_ones_refused():
             config_lib.override(config_lib.default_config(), {"phase_b.strategy.name": name})
 
 
+def test_without_evosax_every_command_builds_and_evosax_says_it_is_missing(monkeypatch):
+    """evosax is an optional extra: without it the CLI (whose flags build every strategy's default config) works,
+    and asking for an evosax algorithm names the missing package."""
+    import sys
+
+    from mjx_ballcup import cli
+
+    monkeypatch.setitem(sys.modules, "evosax", None)  # import evosax -> ImportError
+    assert not evosax_es.installed()
+    cli.build_parser().parse_args(["evaluate", "--policy", "robust_learned", "--out", "x"])
+    cfg = evosax_es.Config(algorithm="CMA_ES")
+    with pytest.raises(ValueError, match="the evosax package is not installed"):
+        strategies.make(cfg, 6, 4, group=GROUP)
+
+
 @pytest.mark.slow
 def test_a_tiny_learn_with_evosax_runs_checkpoints_and_resumes_bit_for_bit(tmp_path, capsys, cut_run):
     from mjx_ballcup import cli

@@ -22,6 +22,15 @@ from mjx_ballcup.strategies import _common
 from mjx_ballcup.types import Evaluation, Strategy
 
 
+def installed() -> bool:
+    """Whether evosax can be imported (an optional extra)."""
+    try:
+        import evosax  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
 def algorithm_class(name: str):
     """The evosax distribution-based algorithm class ``name``; a ValueError naming what is wrong."""
     try:
@@ -46,7 +55,8 @@ class Config:
 
     def __post_init__(self):
         _common.check_sigma("evosax", self.sigma)
-        algorithm_class(self.algorithm)
+        if installed():  # the name checked where evosax is there; without it, make() says it is missing (the
+            algorithm_class(self.algorithm)  # config's defaults are built by every command, evosax or not)
 
 
 class EvosaxParams(NamedTuple):
