@@ -43,10 +43,30 @@ def cache_dir() -> str:
     return os.path.join(base, "mjx_ballcup", "jax")
 
 
+def unusable_cache(folder: str | None = None) -> str | None:
+    """Why ``folder`` (default :func:`cache_dir`) cannot hold a cache (it cannot be made or written: a read-only
+    home, ``XDG_CACHE_HOME`` naming a file, a full disk), or None where it can."""
+    folder = cache_dir() if folder is None else folder
+    try:
+        os.makedirs(folder, exist_ok=True)
+    except OSError as e:
+        return f"{type(e).__name__}: {e}"
+    return None if os.access(folder, os.W_OK | os.X_OK) else f"{folder} is not writable"
+
+
 def configure_cache() -> None:
-    """JAX's persistent compilation cache on (read by jax from the environment when it is imported)."""
+    """JAX's persistent compilation cache on (read by jax from the environment when it is imported). Where the
+    cache folder is not usable, one warning says why and nothing is cached (the C backend then builds its native
+    step in a temporary folder: :mod:`mjx_ballcup.physics.c_ffi`)."""
     if os.environ.get("MJX_BALLCUP_NO_CACHE", "") == "1":
         return
+    if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+        why = unusable_cache()
+        if why is not None:
+            warnings.warn(f"the cache folder {cache_dir()} is not usable ({why}): compiled programs are not kept "
+                          f"between runs; point XDG_CACHE_HOME at a writable folder, or set MJX_BALLCUP_NO_CACHE=1",
+                          RuntimeWarning, stacklevel=2)
+            return
     os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", cache_dir())
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
     if "jax" in sys.modules:  # jax read its environment already: set the options directly

@@ -5,6 +5,7 @@ the long set determinism whatever the batch or the devices, the one-device guard
 (Its closed loop against the NumPy/C reference loop and against the MJX backend: tests/test_reference.py.)"""
 
 import json
+import os
 
 import jax
 import jax.numpy as jnp
@@ -12,7 +13,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from mjx_ballcup import cli, reference
+from mjx_ballcup import _xla, cli, reference
 from mjx_ballcup import env as env_lib
 from mjx_ballcup import rollout as rollout_lib
 from mjx_ballcup.physics import c as c_physics
@@ -175,11 +176,15 @@ def test_the_c_engine_is_chosen_and_its_failures_named(monkeypatch, tmp_path):
     monkeypatch.setenv("CXX", "false")  # a compiler that fails: its command is named
     with pytest.raises(c_ffi.BuildError, match="building .*c_step.cc failed \\(false "):
         c_ffi.library_path()
-    monkeypatch.delenv("CXX")
-    (tmp_path / "a_file").write_text("")  # a cache folder that cannot be made (a read-only home, say)
-    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "a_file"))
-    with pytest.raises(c_ffi.BuildError, match="cache folder .*a_file.* is not usable .*XDG_CACHE_HOME"):
+    (tmp_path / "a_file").write_text("")  # a cache folder that cannot be made (a read-only home, say): the build
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "a_file"))  # goes to a temporary folder of the process
+    monkeypatch.setattr(c_ffi, "_TEMP", {})
+    with pytest.raises(c_ffi.BuildError, match="building .*c_step.cc failed \\(false .*mjx_ballcup_ffi_"):
         c_ffi.library_path()
+    with pytest.warns(RuntimeWarning, match="cache folder .*a_file.* is not usable .*NotADirectoryError"):
+        monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR", raising=False)
+        _xla.configure_cache()
+    assert "JAX_COMPILATION_CACHE_DIR" not in os.environ  # nothing cached rather than an error on every compile
 
     def unavailable():
         raise c_ffi.BuildError("no compiler here")

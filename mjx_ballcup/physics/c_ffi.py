@@ -27,6 +27,7 @@ TARGET = "mjx_ballcup_c_step"
 SOURCE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "c_step.cc")
 _LOCK = threading.Lock()
 _REGISTERED: list = []  # the loaded library, kept alive once registered
+_TEMP: dict = {}  # this process's build folder where the cache folder is not usable
 
 
 class BuildError(RuntimeError):
@@ -73,6 +74,11 @@ def library_path() -> str:
         return path
     if shutil.which(probe[0]) is None:
         raise BuildError(f"no C++ compiler {probe[0]!r} on PATH (set CXX) to build the C backend's native step")
+    if _xla.unusable_cache(folder) is not None:  # a read-only home, say (configure_cache warned): this process's own
+        folder = _TEMP.setdefault("folder", tempfile.mkdtemp(prefix="mjx_ballcup_ffi_"))
+        path = os.path.join(folder, "libmjx_ballcup_c_step.so")
+        if os.path.exists(path):
+            return path
     try:
         os.makedirs(folder, exist_ok=True)
         with tempfile.TemporaryDirectory(dir=folder) as tmp:
@@ -82,9 +88,8 @@ def library_path() -> str:
                 raise BuildError(f"building {SOURCE} failed ({' '.join(build_command(tmp_out))}):\n"
                                  f"{res.stderr[-4000:]}")
             os.replace(tmp_out, path)  # atomic: a concurrent build leaves one complete library
-    except OSError as e:  # a read-only home, XDG_CACHE_HOME naming a file, a full disk
-        raise BuildError(f"the native step's cache folder {folder} is not usable ({e}); point XDG_CACHE_HOME at a "
-                         f"writable folder") from e
+    except OSError as e:  # a full disk
+        raise BuildError(f"building the native step in {folder} failed ({e})") from e
     return path
 
 
