@@ -147,6 +147,7 @@ def _add_config_flags(p: argparse.ArgumentParser) -> dict:
 
 def build_parser() -> argparse.ArgumentParser:
     from mjx_ballcup import seeds
+    from mjx_ballcup.config import COUPLINGS
 
     p = argparse.ArgumentParser(prog="mjx-ballcup", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -206,13 +207,17 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--num", type=positive_int, default=1000, help="held-out starts per row")
     ev.add_argument("--noise-scale", type=_nonneg_float, nargs="+", default=[1.0, 2.0],
                     help="multiples of the paper's training stds")
-    ev.add_argument("--coupling", choices=["none", "hand", "learned"], nargs="+", default=["none", "hand", "learned"])
+    ev.add_argument("--coupling", choices=list(COUPLINGS), nargs="+",
+                    default=["none", "first_guess_pd", "tuned_pd", "learned"],
+                    help="rows: the policy's w with no coupling, the PD coupling with the first-guess gains (kp 20, "
+                         "kd 4), with the tuned gains (mjx_ballcup.config.TUNED_PD) or with the --hand-* gains "
+                         "(hand), or its own coupling (learned)")
     ev.add_argument("--seed", type=int, default=seeds.TEST_SEED,
                     help=f"held-out seed (test starts; {seeds.VALIDATION_SEED}: the validation starts)")
     ev.add_argument("--horizon", type=positive_int, default=200)
     _add_backend_flag(ev)
     ev.add_argument("--hand-kp", type=_float, nargs="+", default=[20.0],
-                    help="the PD coupling's position gain (hand rows): one for x and y, or three (x y z)")
+                    help="the hand rows' PD position gain: one for x and y, or three (x y z)")
     ev.add_argument("--hand-kd", type=_float, nargs="+", default=[4.0], help="its velocity gain (one or three)")
     ev.add_argument("--hand-t-on", type=_nonneg_float, default=0.0, help="its onset, s")
     ev.add_argument("--host-devices", type=positive_int, default=None)

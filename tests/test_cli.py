@@ -132,10 +132,13 @@ def test_evaluate_the_shipped_learned_policy(tmp_path, capsys):
     without coupling catches none of them."""
     out = tmp_path / "shipped"
     assert cli.main(["evaluate", "--policy", "robust_learned", "--out", str(out), "--num", "4",
-                     "--noise-scale", "1", "2", "--coupling", "none", "learned"]) == 0
+                     "--noise-scale", "1", "2"]) == 0  # the default rows: none, first-guess PD, tuned PD, learned
     rows = {(r["coupling"], r["noise_scale"]): r["successes"] for r in
             json.loads((out / "eval.json").read_text())["rows"]}
-    assert rows == {("none", 1.0): 0, ("none", 2.0): 0, ("learned", 1.0): 4, ("learned", 2.0): 4}
+    assert rows.keys() == {(c, s) for c in ("none", "first_guess_pd", "tuned_pd", "learned") for s in (1.0, 2.0)}
+    assert {k: v for k, v in rows.items() if k[0] != "first_guess_pd"} == {
+        ("none", 1.0): 0, ("none", 2.0): 0, ("tuned_pd", 1.0): 4, ("tuned_pd", 2.0): 4, ("learned", 1.0): 4,
+        ("learned", 2.0): 4}
     assert "learned  noise x2" in capsys.readouterr().out
 
 
