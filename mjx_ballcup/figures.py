@@ -7,6 +7,11 @@ import csv
 import os
 
 
+def _positive(rows: list[dict], key: str) -> list[float]:
+    """The column ``key`` for a log axis: a return of zero (no ball near the cup) is a gap, not a cliff."""
+    return [float(r[key]) if float(r[key]) > 0 else float("nan") for r in rows]
+
+
 def run_folder_curves(run: str) -> list[str]:
     """learning_curve.png beside every metrics.csv under ``run`` (checkpoints skipped); the paths written."""
     import matplotlib
@@ -28,16 +33,16 @@ def run_folder_curves(run: str) -> list[str]:
             rr = [r for r in rows if int(r.get("seed", 0) or 0) == s]
             trials = [int(r["trials"]) for r in rr]
             lab = "" if len(seeds) == 1 else f" (seed {s})"
-            ax[0].loglog(trials, [max(float(r["mean_policy_return"]), 1e-12) for r in rr], label=f"mean policy{lab}")
+            ax[0].loglog(trials, _positive(rr, "mean_policy_return"), label=f"mean policy{lab}")
             ax[1].plot(trials, [float(r["mean_policy_success"]) for r in rr], label=f"mean policy{lab}")
             if len(seeds) == 1:
-                ax[0].loglog(trials, [max(float(r["mean_return"]), 1e-12) for r in rr], label="exploration rollouts")
+                ax[0].loglog(trials, _positive(rr, "mean_return"), label="exploration rollouts")
                 ax[1].plot(trials, [float(r["success_rate"]) for r in rr], label="exploration rollouts")
         name = os.path.relpath(root, run)
-        ax[0].set(xlabel="trials (rollouts)", ylabel="return", title=name)
+        ax[0].set(xlabel="trials (rollouts)", ylabel="return (a gap: zero)", title=name)
         ax[1].set(xlabel="trials (rollouts)", ylabel="success rate", ylim=(-0.05, 1.05))
         for a in ax:
-            a.legend(fontsize=7)
+            a.legend(fontsize=8)
         fig.tight_layout()
         out = os.path.join(root, "learning_curve.png")
         fig.savefig(out, dpi=110)
@@ -128,7 +133,7 @@ def trajectories(path: str, env, coupled, policies: dict, *, seed: int, noise_sc
             ax[k].plot(t.time, np.asarray(t.ball_pos)[:, k], color=f"C{i}", ls="--", label=f"ball, {name}")
     for k, c in enumerate("xyz"):
         ax[k].set(xlabel="time (s)", ylabel=f"{c} (m)", title=c)
-    ax[0].legend(fontsize=7)
+    ax[0].legend(fontsize=8)
     fig.suptitle(f"start {pick} of seed {seed} at x{noise_scale:g} noise ({rule}): cup solid, ball dashed")
     fig.tight_layout()
     fig.savefig(path, dpi=110)

@@ -19,6 +19,9 @@ from mjx_ballcup import store as store_lib
 
 REFERENCE_NAMES = {"hand": "PD coupling", "tuned_pd": "tuned PD", "first_guess_pd": "first-guess PD",
                    "none": "no coupling"}
+# each reference coupling's colour and line style in the robustness figure
+REFERENCE_STYLES = {"none": ("0.55", ":"), "hand": ("0.3", "--"), "first_guess_pd": ("0.45", "-."),
+                    "tuned_pd": ("0.1", "--")}
 
 
 def fmt_p(p: float) -> str:
@@ -315,8 +318,9 @@ def plot_curves(t: dict, rows: list[dict], path: str) -> None:
     ax[0].set(xlabel=f"trials of phase ({phase}) (rollouts)", ylim=(-0.05, 1.05),
               ylabel="success of the mean policy (monitoring starts)" if phase == "b" else
               "nominal success of the mean policy", title=f"median and range over {len(t['seeds'])} seed(s)")
-    ax[1].set(xlabel=f"trials of phase ({phase}) (rollouts)", ylabel="return of the mean policy", yscale="log")
-    ax[0].legend(fontsize=7)
+    ax[1].set(xlabel=f"trials of phase ({phase}) (rollouts)", ylabel="return of the mean policy (a gap: zero)")
+    ax[1].set_yscale("log", nonpositive="mask")  # a zero return is a gap, not a cliff down to the float floor
+    ax[0].legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -347,7 +351,7 @@ def plot_heldout(t: dict, path: str) -> None:
                        label=f"{REFERENCE_NAMES.get(r['coupling'], r['coupling'])}, no learning")
         ax.set(xscale="log", xlabel="trials of phase (b) (rollouts)", ylabel="held-out success (%)", ylim=(-3, 103),
                title=f"noise x{lvl:g}, median and range of {len(t['seeds'])} seeds")
-    axes[0][0].legend(fontsize=7)
+    axes[0][0].legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -378,11 +382,16 @@ def plot_robustness(t: dict, path: str) -> None:
         if sig in shown:
             continue
         shown.add(sig)
-        ax.plot([q["level"] for q in rr], [100 * q["success_rate"] for q in rr], ls="--" if key == "hand" else ":",
-                color="0.4", label=f"{REFERENCE_NAMES.get(key, key)}, no learning (value {r['value']})")
+        style = REFERENCE_STYLES.get(key, ("0.4", ":"))
+        lx = [q["level"] for q in rr]
+        ax.plot(lx, [100 * q["success_rate"] for q in rr], color=style[0], ls=style[1],
+                label=f"{REFERENCE_NAMES.get(key, key)}, no learning (value {r['value']}; 95 % Wilson)")
+        if all("ci95" in q for q in rr):
+            ax.fill_between(lx, [100 * q["ci95"][0] for q in rr], [100 * q["ci95"][1] for q in rr], color=style[0],
+                            alpha=0.15, lw=0)
     ax.set(xlabel="start noise (x the paper's stds)", ylabel="held-out success (%)", ylim=(-3, 103),
            title=f"test starts of seed {t['test_seed']}")
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
