@@ -211,7 +211,7 @@ class _Run:
         self.env = build.load_env(cfg)
         self.coupled = build.coupled_config(cfg)
         self.seed_list = [cfg.seed + i for i in range(cfg.seeds)]
-        self.t_start, self.evaluated, self.to_evaluate = time.perf_counter(), 0, None
+        self.eval_s, self.evaluated, self.to_evaluate = 0.0, 0, None  # seconds spent evaluating, rows, rows planned
         self.reference = {}  # (coupling, level, start, settings) -> rows of a coupling without learning
 
     def all(self) -> None:
@@ -343,8 +343,10 @@ class _Run:
                 self.store.add([_eval_row(self.name, g, v.index, seeds_of[r["policy"]], c, r, ev.seed, iteration,
                                           trials) for r in rows])
                 self.evaluated += 1
-                done_s = time.perf_counter() - self.t_start
+                took = time.perf_counter() - t0
+                self.eval_s += took
                 rates = " ".join(f"{100 * r['success_rate']:.1f}" for r in rows)
-                eta = (done_s / self.evaluated) * max(0, self.to_evaluate - self.evaluated)
+                # the evaluations' own time only (the learning of values still to run is not in it)
+                eta = (self.eval_s / self.evaluated) * max(0, self.to_evaluate - self.evaluated)
                 self.log(f"  value {v.index} ({v.label}){at}, {c}, noise x{lvl:g}: success % per seed {rates} "
-                         f"({time.perf_counter() - t0:.1f} s; ETA {eta:.0f} s)")
+                         f"({took:.1f} s; evaluations left about {eta:.0f} s)")
