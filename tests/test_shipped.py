@@ -1,14 +1,16 @@
 """The policies the package ships: each loads, is the file its provenance names (sha256), and the numbers its
-provenance quotes are the study's (results/robust/test.json)."""
+provenance quotes are the study's (results/robust_final: its store's test rows, shipped.json's median seed)."""
 
 import hashlib
 import json
 import os
 
+import numpy as np
 import pytest
 
 from mjx_ballcup import config as config_lib
-from mjx_ballcup import policyfile
+from mjx_ballcup import policyfile, seeds
+from mjx_ballcup import store as store_lib
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -24,13 +26,26 @@ def test_a_shipped_policy_loads_and_is_the_file_its_provenance_names(name):
 
 
 def test_the_quoted_test_rows_are_the_studys():
-    test = json.load(open(os.path.join(ROOT, "results", "robust", "test.json")))
-    learned = json.load(open(policyfile.shipped("robust_learned")[:-4] + ".json"))["test"]
-    pd = json.load(open(policyfile.shipped("robust_tuned_pd")[:-4] + ".json"))["test"]
-    assert learned["test_seed"] == pd["test_seed"] == test["seed"]
-    seed0 = [r for r in test["learned"] if r["policy"] == test["median_seed"]]
-    assert [r["success_rate"] for r in learned["rows"]] == [r["success_rate"] for r in seed0]
-    assert [r["success_rate"] for r in pd["rows"]] == [r["success_rate"] for r in test["baselines"]["tuned_pd"]]
+    final = os.path.join(ROOT, "results", "robust_final")
+    rows = [r for r in store_lib.Store.read(final).rows() if r["kind"] == "eval" and r["iteration"] is None]
+    shipped = json.load(open(os.path.join(final, "shipped.json")))
+    learned = json.load(open(policyfile.shipped("robust_learned")[:-4] + ".json"))
+    pd = json.load(open(policyfile.shipped("robust_tuned_pd")[:-4] + ".json"))
+    assert learned["study"] == pd["study"] == os.path.relpath(final, ROOT)
+    assert learned["seed"] == shipped["seed"] and learned["validation_scores"] == shipped["scores"]
+    for rec, coupling, seed in ((learned, "learned", shipped["seed"]), (pd, "tuned_pd", None)):
+        mine = sorted((r for r in rows if r["coupling"] == coupling and r["seed"] == seed), key=lambda r: r["level"])
+        assert mine, (coupling, seed)
+        assert rec["test"]["test_seed"] == seeds.TEST_SEED and {r["test_seed"] for r in mine} == {seeds.TEST_SEED}
+        assert [(x["noise_scale"], x["n"], x["successes"]) for x in rec["test"]["rows"]] == [
+            (r["level"], r["num"], r["successes"]) for r in mine]
+
+
+def test_the_shipped_seed_is_the_median_on_validation_starts():
+    shipped = json.load(open(os.path.join(ROOT, "results", "robust_final", "shipped.json")))
+    assert shipped["validation"]["seed"] == seeds.VALIDATION_SEED != seeds.TEST_SEED
+    means = sorted((float(np.mean(v)), int(s)) for s, v in shipped["scores"].items())
+    assert len(means) == 10 and shipped["seed"] == means[(len(means) - 1) // 2][1]
 
 
 def test_the_tuned_pd_policy_carries_the_configs_tuned_gains():
