@@ -386,9 +386,10 @@ def plot_robustness(t: dict, path: str) -> None:
         lx = [q["level"] for q in rr]
         ax.plot(lx, [100 * q["success_rate"] for q in rr], color=style[0], ls=style[1],
                 label=f"{REFERENCE_NAMES.get(key, key)}, no learning (value {r['value']}; 95 % Wilson)")
-        if all("ci95" in q for q in rr):
-            ax.fill_between(lx, [100 * q["ci95"][0] for q in rr], [100 * q["ci95"][1] for q in rr], color=style[0],
-                            alpha=0.15, lw=0)
+        band = [q for q in rr if "ci95" in q and q.get("n_starts", 2) > 1]  # not the nominal start's one rollout
+        if band:
+            ax.fill_between([q["level"] for q in band], [100 * q["ci95"][0] for q in band],
+                            [100 * q["ci95"][1] for q in band], color=style[0], alpha=0.15, lw=0)
     ax.set(xlabel="start noise (x the paper's stds)", ylabel="held-out success (%)", ylim=(-3, 103),
            title=f"test starts of seed {t['test_seed']}")
     ax.legend(fontsize=8)

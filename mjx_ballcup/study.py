@@ -211,7 +211,7 @@ class _Run:
         self.env = build.load_env(cfg)
         self.coupled = build.coupled_config(cfg)
         self.seed_list = [cfg.seed + i for i in range(cfg.seeds)]
-        self.eval_s, self.evaluated, self.to_evaluate = 0.0, 0, None  # seconds spent evaluating, rows, rows planned
+        self.eval_s, self.evaluated, self.to_evaluate = 0.0, 0, None  # seconds spent evaluating, policy-rows done, planned
         self.reference = {}  # (coupling, level, start, settings) -> rows of a coupling without learning
 
     def all(self) -> None:
@@ -316,8 +316,9 @@ class _Run:
     def evaluate(self, g, p, v, res, params_a, weights, prim, iteration=None, trials=None) -> None:
         want = self.wanted(g, v, iteration)
         todo = sum(len(x) for x in want.values())
-        if self.to_evaluate is None:  # an estimate for the ETA: as many for every value and point
-            self.to_evaluate = todo * len(self.values) * (1 + len(self.points))
+        if self.to_evaluate is None:  # an estimate for the ETA, in policy-rows: as many for every value and point
+            rows = sum(len(x) * (len(self.seed_list) if c == "learned" else 1) for c, x in want.items())
+            self.to_evaluate = rows * len(self.values) * (1 + len(self.points))
         at = "" if iteration is None else f" at iteration {iteration}"
         if not todo:
             self.log(f"value {v.index} ({v.label}){at}: every evaluation row is stored")
@@ -342,7 +343,7 @@ class _Run:
                     self.reference[ref_key] = rows
                 self.store.add([_eval_row(self.name, g, v.index, seeds_of[r["policy"]], c, r, ev.seed, iteration,
                                           trials) for r in rows])
-                self.evaluated += 1
+                self.evaluated += len(policies)
                 took = time.perf_counter() - t0
                 self.eval_s += took
                 rates = " ".join(f"{100 * r['success_rate']:.1f}" for r in rows)
