@@ -15,6 +15,7 @@ import os
 import numpy as np
 
 from mjx_ballcup import runfolder, stats
+from mjx_ballcup import seeds as seeds_lib
 from mjx_ballcup import store as store_lib
 
 REFERENCE_NAMES = {"hand": "PD coupling", "tuned_pd": "tuned PD", "first_guess_pd": "first-guess PD",
@@ -167,7 +168,8 @@ def markdown(t: dict, invocations: list | None = None) -> str:
     n_starts = sorted({c["n_starts"] for c in t["cells"] if c["level"] != 0})
     lines = [f"# Study `{t['study']}`", "",
              f"{len(values)} value(s) x {len(t['seeds'])} learning seed(s) ({t['seeds'][0]} .. {t['seeds'][-1]})"
-             + (f"; each final policy evaluated on {', '.join(map(str, n_starts)) or 'no'} test starts of seed "
+             + (f"; each final policy evaluated on {', '.join(map(str, n_starts)) or 'no'} "
+                f"{seeds_lib.role(t['test_seed'])} starts of seed "
                 f"{t['test_seed']} per noise level (x the paper's start stds; level 0: the nominal start, n = 1)."
                 if t["cells"] else "; phase (a) only."), "",
              "Values: " + "; ".join(f"{v['index']}: `{v['label']}`" for v in values) + ".", ""]
@@ -259,9 +261,10 @@ def _heldout_lines(t: dict) -> list[str]:
     cell = {(h["value"], h["trials"], h["level"]): h for h in t["heldout"]}
     rows = sorted({(h["value"], h["trials"]) for h in t["heldout"]})
     lines = ["", "## Held-out success during learning (%)", "",
-             f"Each seed's mean policy at phase (b) iterations {t['points']} and at the end, on the same test starts: "
-             "the median (min, max) over seeds per level (every IQM with its interval is in `table.json`). Seeds "
-             "matching a coupling: at or above the lower end of its 95 % Wilson interval at that level, per level.", "",
+             f"Each seed's mean policy at phase (b) iterations {t['points']} and at the end, on the same "
+             f"{seeds_lib.role(t['test_seed'])} starts: the median (min, max) over seeds per level (every IQM with its "
+             "interval is in `table.json`). Seeds matching a coupling: at or above the lower end of its 95 % Wilson "
+             "interval at that level, per level.", "",
              "| value | trials | " + " | ".join(f"x{lv:g}" for lv in levels) + " | "
              + " | ".join(f"seeds matching {REFERENCE_NAMES.get(c, c)} ({' / '.join(f'x{lv:g}' for lv in levels)})"
                           for c in refs) + " |",
@@ -391,7 +394,7 @@ def plot_robustness(t: dict, path: str) -> None:
             ax.fill_between([q["level"] for q in band], [100 * q["ci95"][0] for q in band],
                             [100 * q["ci95"][1] for q in band], color=style[0], alpha=0.15, lw=0)
     ax.set(xlabel="start noise (x the paper's stds)", ylabel="held-out success (%)", ylim=(-3, 103),
-           title=f"test starts of seed {t['test_seed']}")
+           title=f"{seeds_lib.role(t['test_seed'])} starts of seed {t['test_seed']}")
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)

@@ -8,3 +8,8 @@ scripts name them).
 
 VALIDATION_SEED = 1_000_003
 TEST_SEED = 20_261_219
+
+
+def role(seed: int) -> str:
+    """What the starts of ``seed`` are for: ``"validation"`` (choices are made on them) or ``"test"`` (reported)."""
+    return "validation" if int(seed) == VALIDATION_SEED else "test"
