@@ -142,18 +142,19 @@ class Config:
 
 
 # The tuned PD coupling: the gains experiments/robust.py's PD search chose (results/robust_pd/pd_search.json): CEM on
-# training starts at 4x the paper's noise for the reproduction's phase (a) policy, from three starts, then a local grid,
-# all scored on validation starts; it replaced the earlier one-run search's kp (194, 353, 33), kd (2.8, 0, 0), onset
-# 0.122 s, beating them by 10.5 points on average (98.0 / 95.0 against 91.0 / 81.0 % at 4x / 5x). kp, kd per axis (x, y, z); t_on in s.
+# training starts at 4x the paper's noise for the reproduction's phase (a) policy, from three starts, then a local
+# grid, all scored on validation starts. It replaced the earlier one-run search's kp (194, 353, 33), kd (2.8, 0, 0),
+# onset 0.122 s, beating them by 10.5 points on average (98.0 / 95.0 against 91.0 / 81.0 % at 4x / 5x).
+# kp, kd per axis (x, y, z); t_on in s.
 TUNED_PD = dict(hand_kp=(158.83352661132812, 56.56906509399414, 29.79288101196289), hand_kd=(0.0, 0.0, 0.0),
                 hand_t_on=0.31692174077033997)
 
 
 def robust_phase_b() -> PhaseConfig:
     """Phase (b) of the main job: from the tuned PD, the coupling only (w frozen), at 4x the training noise, the
-    coupling's exploration std ~30 % of the tuned gains, 60 samples x 4 starts per iteration (the update over the
-    best 10 of 60: a stronger selection than of 15 x 16 at the same trials), chosen on validation starts
-    (docs/robustness.md)."""
+    coupling's exploration std 300 for kappa and 15 for delta, 60 samples x 4 starts per iteration (the update over
+    the best 10 of 60: a stronger selection than of 15 x 16 at the same trials); first on validation starts in the
+    ablation from the earlier PD gains and again from the converged ones (results/robust_ablation)."""
     return PhaseConfig(iterations=20, samples=60, conditions=4, noise_scale=4.0,
                        strategy=power.Config(sigma=(0.0, 300.0, 15.0), reuse_history=False))
 

@@ -211,7 +211,7 @@ class _Run:
         self.env = build.load_env(cfg)
         self.coupled = build.coupled_config(cfg)
         self.seed_list = [cfg.seed + i for i in range(cfg.seeds)]
-        self.eval_s, self.evaluated, self.to_evaluate = 0.0, 0, None  # seconds spent evaluating, policy-rows done, planned
+        self.eval_s, self.evaluated, self.to_evaluate = 0.0, 0, None  # seconds evaluating, policy-rows done, planned
         self.reference = {}  # (coupling, level, start, settings) -> rows of a coupling without learning
 
     def all(self) -> None:

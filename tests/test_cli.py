@@ -161,7 +161,9 @@ def test_learn_help_shows_every_default(capsys):
     (["rollout", "--out", "x", "--noise-scale", "nan"], ">= 0"),
     (["rollout", "--out", "x", "--policy", "dance"], "invalid choice"),
     (["learn", "--out", "x", "--phase-b.samples", "many"], "whole number"),
-    (["learn", "--out", "x", "--phase-b.strategy.name", "nope"], "invalid choice: 'nope'"),
+    (["learn", "--out", "x", "--phase-b.strategy.name", "nope"],
+         "--phase-b.strategy.name: unknown strategy 'nope'; known: power, cem, cmaes, snes, pibb, reinforce, enac, rwr, "
+         "evosax"),
     (["learn", "--out", "x", "--task.alpha", "inf"], "finite"),
     (["rollout"], "--out"),
     ([], "command"),

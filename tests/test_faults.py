@@ -292,8 +292,14 @@ def test_a_hyper_parameter_sweep_is_one_program_whose_runs_equal_separate_progra
         own = phase_run.run_in_folder(str(tmp_path / f"own_{ph.strategy.sigma[1]:g}"),
                                      dataclasses.replace(base, phase_b=ph), "b", env, coupled, start,
                                      params_a.primitive, log=lambda m: None)
+        # the same numbers up to float32 rounding: the law is float32 and a vmapped program rounds otherwise than a
+        # single one; the ball's contacts carry that to ~1e-4 relative in a near-zero return (measured: 9.5437e-7
+        # against 9.5447e-7, every success the same), and PoWER's weights normalise the returns, so the updates
+        # agree to 1e-4 of the exploration std (measured: 4.4e-5 of it, 0.013 in a kappa of 357)
         for a, b in zip(got.all_params, own.all_params):
-            np.testing.assert_allclose(np.asarray(a.weights.kappa), np.asarray(b.weights.kappa), rtol=1e-5, atol=1e-3)
+            np.testing.assert_allclose(np.asarray(a.weights.kappa), np.asarray(b.weights.kappa), rtol=0,
+                                       atol=1e-4 * ph.strategy.sigma[1])
+        np.testing.assert_array_equal(got.metrics["success_rate"], own.metrics["success_rate"])
         for k in ("mean_return", "mean_policy_return", "success_rate"):
             assert got.metrics[k].shape == (2, 2)
             np.testing.assert_allclose(got.metrics[k], own.metrics[k], rtol=1e-4, atol=1e-6)

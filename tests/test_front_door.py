@@ -59,7 +59,7 @@ def test_the_front_door_is_discoverable(capsys):
         cli.main(["learn", "--help"])
     text = capsys.readouterr().out
     assert "(default: None)" not in text and "CFG__" not in text  # a flag's default once, a metavar that reads
-    assert "{power,cem,cmaes,snes,pibb,reinforce,enac,rwr}" in text and "{auto,mjx,c}" in text
+    assert "{power,cem,cmaes,snes,pibb,reinforce,enac,rwr,evosax:ALGORITHM}" in text and "{auto,mjx,c}" in text
 
 
 def test_readme_test_times_are_the_last_ci_runs():
@@ -74,3 +74,25 @@ def test_readme_test_times_are_the_last_ci_runs():
     assert (int(fast[1]), 60 * int(fast[2]) + int(fast[3])) == (ci["fast"]["passed"], ci["fast"]["seconds"])
     assert (int(long[1]), int(long[2])) == (ci["long"]["passed"], round(ci["long"]["seconds"] / 60))
     assert ci["fast"]["seconds"] <= 300, "the README's test command must finish within 5 minutes"
+
+
+def test_readme_headline_table_is_the_final_studys():
+    """Every cell of the README's headline table is results/robust_final/table.json's, rounded as printed."""
+    import json
+
+    table = json.load(open(os.path.join(os.path.dirname(README), "results", "robust_final", "table.json")))
+    text = open(README).read()
+    section = text[text.index("## The headline result"):]
+    rows = re.findall(r"^\| (\d+)x[^|]*\| ([\d.]+) \| ([\d.]+) \[([\d.]+), ([\d.]+)\] \| \*\*([\d.]+)\*\* "
+                      r"\(([\d.]+), ([\d.]+)\) \|$", section, flags=re.M)
+    assert len(rows) >= 5, "the README's headline table has no rows"
+    pct = lambda x: f"{100 * x:.1f}"  # noqa: E731
+    for level, *cells in rows:
+        ref = {r["coupling"]: r for r in table["reference"] if r["level"] == float(level)}
+        (learned,) = [c for c in table["cells"] if c["level"] == float(level)]
+        pd = ref["tuned_pd"]
+        assert cells == [pct(ref["none"]["success_rate"]), pct(pd["success_rate"]), *map(pct, pd["ci95"]),
+                         pct(learned["median"]), pct(learned["min"]), pct(learned["max"])], level
+    from mjx_ballcup import seeds
+
+    assert table["seeds"] == list(range(100, 110)) and table["test_seed"] == seeds.TEST_SEED
