@@ -98,7 +98,7 @@ def figure(args, out):
     if not args.no_video:
         subprocess.run([sys.executable, os.path.join(os.path.dirname(os.path.abspath(__file__)), "render_video.py"),
                         "--policy", study.policy(out, value, seed), "--out", out, "--seed", str(t["test_seed"]),
-                        "--start-index", str(fig["start_index"]), "--noise-scale", "1", "--physics",
+                        "--start-index", str(fig["start_index"]), "--noise-scale", "1", "--backend",
                         cfg.task.backend], check=True)
         video = os.path.join(out, "catch.json")  # render_video's record, kept in fig5.json
         if os.path.exists(video):

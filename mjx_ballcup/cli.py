@@ -60,6 +60,13 @@ def _nonneg_float(text):
     return v
 
 
+def _nonneg_int(text):
+    v = _int(text)
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {v}")
+    return v
+
+
 def _int(text):
     try:
         return int(text)
@@ -199,6 +206,23 @@ def build_parser() -> argparse.ArgumentParser:
     rp = sub.add_parser("report", help="regenerate a study's report (or a tune-then-test folder's) from its store")
     rp.add_argument("folder", help="the study's folder (written by sweep)")
 
+    vd = sub.add_parser("video", help="a policy catching the ball, as a GIF and an image strip (offscreen, EGL or "
+                        "OSMesa; skipped with a note where neither renders)", formatter_class=_Help)
+    vd.add_argument("--policy", required=True, help="a policy.npz written by learn, or a shipped policy's name")
+    vd.add_argument("--out", required=True, help="folder for NAME.gif, NAME_strip.png and NAME.json")
+    vd.add_argument("--name", default="catch", help="the files' name")
+    vd.add_argument("--coupling", choices=list(COUPLINGS), default="learned", help="the policy's own coupling, or "
+                    "its w with another (as evaluate's rows)")
+    vd.add_argument("--noise-scale", type=_nonneg_float, default=1.0, help="multiple of the paper's start stds")
+    vd.add_argument("--seed", type=_int, default=seeds.TEST_SEED, help="the seed of the perturbed starts")
+    vd.add_argument("--start-index", type=_nonneg_int, default=0, help="which of the seed's starts")
+    vd.add_argument("--horizon", type=positive_int, default=200, help="control steps (100 Hz)")
+    vd.add_argument("--every", type=positive_int, default=2, help="render every k-th control step (100 / k fps)")
+    vd.add_argument("--width", type=positive_int, default=480)
+    vd.add_argument("--height", type=positive_int, default=360)
+    vd.add_argument("--gl", choices=["auto", "egl", "osmesa"], default="auto", help="the OpenGL platform")
+    vd.add_argument("--backend", choices=["auto", "mjx", "c"], default="auto", help="the rollout's physics")
+
     ev = sub.add_parser("evaluate", help="success rates of a saved policy",
                         formatter_class=_Help)
     ev.add_argument("--policy", required=True, help="a policy.npz written by learn, or a shipped policy's name "
@@ -277,7 +301,7 @@ def main(argv=None) -> int:
             print(f"error: {exc}", file=sys.stderr)
             return 2
     handlers = {"rollout": cmd_rollout, "make-demo": cmd_make_demo, "learn": cmd_learn, "evaluate": cmd_evaluate,
-                "plot": cmd_plot, "sweep": cmd_sweep, "report": cmd_report}
+                "plot": cmd_plot, "sweep": cmd_sweep, "report": cmd_report, "video": cmd_video}
     try:
         return handlers[args.command](args)
     except (ValueError, RuntimeError, OSError) as exc:
@@ -325,6 +349,15 @@ def cmd_sweep(args) -> int:
                       checkpoint_every=args.checkpoint_every, log=lambda s: print(s, flush=True), command=_command())
     print(f"wrote {os.path.join(res.out, 'report.md')}: {len(res.table['cells'])} cells, "
           f"{len(res.table['comparisons'])} comparisons")
+    return 0
+
+
+def cmd_video(args) -> int:
+    from mjx_ballcup import render  # imports no mujoco: the video chooses the OpenGL platform first
+
+    render.video(args.policy, args.out, name=args.name, which=args.coupling, noise_scale=args.noise_scale,
+                 seed=args.seed, start_index=args.start_index, horizon=args.horizon, every=args.every,
+                 width=args.width, height=args.height, gl=args.gl, physics=args.backend)
     return 0
 
 

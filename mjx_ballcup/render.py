@@ -2,7 +2,7 @@
 
 MuJoCo picks its OpenGL platform from ``MUJOCO_GL`` when it is first imported, so a process that has
 already imported mujoco cannot switch: :func:`find_backend` probes each platform in a fresh subprocess
-and the caller sets ``MUJOCO_GL`` before importing anything else (experiments/render_video.py does).
+and :func:`video` sets ``MUJOCO_GL`` before mujoco is imported (``mjx-ballcup video`` calls it first thing).
 Frames come from replaying recorded ``qpos`` (:class:`mjx_ballcup.rollout.RolloutConfig`
 ``record_qpos``) through ``mj_forward``: the picture is the MJX rollout's state, not a re-simulation.
 """
@@ -94,5 +94,63 @@ def write_strip(frames, path: str, count: int = 8, labels=None) -> None:
         draw = ImageDraw.Draw(img)
         w = frames.shape[2]
         for k, i in enumerate(idx):
-            draw.text((k * w + 6, 6), str(labels[i]), fill=(0, 0, 0))
+            draw.text((k * w + 6, 6), str(labels[i]), fill=(255, 255, 255), stroke_width=2, stroke_fill=(0, 0, 0))
     img.save(path)
+
+
+def video(policy: str, out: str, *, name: str = "catch", which: str = "learned", noise_scale: float = 1.0,
+          seed: int | None = None, start_index: int = 0, horizon: int = 200, every: int = 2, width: int = 480,
+          height: int = 360, gl: str = "auto", physics: str = "auto", log=print) -> dict:
+    """``policy`` (a file or a shipped name) catching the ball from start ``start_index`` of ``seed`` (default: the
+    test seed) at ``noise_scale``, its coupling ``which`` (:data:`mjx_ballcup.config.COUPLINGS`): the rollout on
+    ``physics``, its states replayed through C MuJoCo's offscreen renderer into ``out/NAME.gif``,
+    ``NAME_strip.png`` (8 frames, their times in white on black) and ``NAME.json`` (start, outcome, physics).
+    Where no OpenGL platform renders (``gl``: auto, egl or osmesa), ``NAME_skipped.txt`` says so and the record
+    has ``skipped``; nothing else fails. Call before anything imports mujoco."""
+    os.makedirs(out, exist_ok=True)
+    backend = find_backend(None if gl == "auto" else [gl])
+    if backend is None:
+        tried = [gl] if gl != "auto" else (([os.environ["MUJOCO_GL"]] if os.environ.get("MUJOCO_GL") else [])
+                                           + (os.environ.get("MJX_BALLCUP_GL_BACKENDS", "").split() or list(BACKENDS)))
+        msg = (f"no OpenGL platform for offscreen rendering (tried MUJOCO_GL={', '.join(tried)}); install EGL or "
+               "OSMesa (e.g. libegl1 / libosmesa6) to get the video. Skipped.")
+        log(msg)
+        with open(os.path.join(out, f"{name}_skipped.txt"), "w") as f:
+            f.write(msg + "\n")
+        return dict(skipped=msg)
+    if "mujoco" in sys.modules and os.environ.get("MUJOCO_GL") != backend:
+        raise RuntimeError(f"mujoco was imported before the video chose its OpenGL platform ({backend}): set "
+                           f"MUJOCO_GL={backend} before importing it")
+    os.environ["MUJOCO_GL"] = backend
+    import jax
+    import numpy as np
+
+    from mjx_ballcup import build, coupling, policyfile, runfolder, seeds
+    from mjx_ballcup import env as env_lib
+    from mjx_ballcup import physics as physics_lib
+    from mjx_ballcup import rollout as rollout_lib
+
+    path = policyfile.resolve(policy)
+    coupled, params, _ = policyfile.load_policy(path)
+    env = env_lib.load()
+    params = coupling.PolicyParams(build.coupling_variant(coupled, params.primitive, params.weights, which),
+                                   params.primitive)
+    seed = seeds.TEST_SEED if seed is None else int(seed)
+    key = jax.random.split(jax.random.key(seed), start_index + 1)[start_index]
+    data0 = env_lib.reset(key, env, env_lib.noise(noise_scale))
+    rcfg = rollout_lib.RolloutConfig(control_dt=coupled.control_dt, horizon=horizon)
+    resolved = physics_lib.resolve(physics)
+    traj, _ = build.single_rollout(env, coupled, rcfg, resolved)(params, data0)
+    sig = env_lib.signals(env, traj)
+    frames = render_qpos(env.mj_model, np.asarray(traj.qpos)[::every], width=width, height=height)
+    fps = 1.0 / (coupled.control_dt * every)
+    write_gif(frames, os.path.join(out, f"{name}.gif"), fps)
+    times = [f"t={t:.2f}s" for t in np.asarray(traj.time)[::every]]
+    write_strip(frames, os.path.join(out, f"{name}_strip.png"), count=8, labels=times)
+    info = dict(policy=os.path.relpath(os.path.abspath(path), os.path.abspath(out)), coupling=which,
+                noise_scale=float(noise_scale), seed=seed, start_index=int(start_index),
+                ball_in_cup=bool(sig.success), physics=resolved, backend=backend, frames=len(frames), fps=fps)
+    runfolder.write_json(os.path.join(out, f"{name}.json"), info)
+    log(f"wrote {name}.gif ({len(frames)} frames, {fps:g} fps, {backend}) and {name}_strip.png; "
+        f"ball in cup: {info['ball_in_cup']}")
+    return info

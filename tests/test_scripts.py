@@ -5,6 +5,7 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -170,7 +171,9 @@ def test_reproduce_tiny_with_fig5_video_and_a_rerun_that_measures_nothing(tmp_pa
     before = (out / "b" / "table.json").read_text()
     res = subprocess.run(cmd + ["--no-video"], capture_output=True, text=True, timeout=900)
     assert res.returncode == 0, res.stderr[-3000:]
-    assert res.stdout.count("finished earlier, skipped") == 6 and "success % per seed" not in res.stdout
+    # every program's rows are in the stores: none runs, none compiles (its run folder is not even read)
+    assert res.stdout.count("is stored") == 6 and "success % per seed" not in res.stdout
+    assert "compiling" not in res.stdout and "finished earlier" not in res.stdout
     assert (out / "b" / "table.json").read_text() == before
     assert json.loads((out / "b" / "fig5.json").read_text()) == fig  # the video's record kept without the video
 
@@ -402,3 +405,25 @@ def test_paper_protocol_tiny_end_to_end_and_a_rerun_that_skips(tmp_path):
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0 and "compiled in" not in res.stdout  # nothing left to run
     assert "success % per seed" not in res.stdout  # nothing left to measure
+
+
+@pytest.mark.slow  # a rollout program of its own and offscreen rendering, in a process of its own (mujoco picks
+# its OpenGL platform when first imported)
+def test_the_video_command_renders_a_shipped_policy_with_readable_labels(tmp_path):
+    res = subprocess.run(
+        [sys.executable, "-c", "import sys; from mjx_ballcup import cli; sys.exit(cli.main(sys.argv[1:]))", "video",
+         "--policy", "robust_learned", "--out", str(tmp_path), "--horizon", "40", "--every", "10", "--width", "64",
+         "--height", "48"], capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-2000:]
+    if (tmp_path / "catch_skipped.txt").exists():
+        pytest.skip("no OpenGL platform on this machine: " + (tmp_path / "catch_skipped.txt").read_text())
+    info = json.loads((tmp_path / "catch.json").read_text())
+    assert info["frames"] == 4 and info["fps"] == 10 and info["coupling"] == "learned" and info["physics"] == "c"
+    from PIL import Image
+
+    gif = Image.open(tmp_path / "catch.gif")
+    assert gif.n_frames == 4 and gif.size == (64, 48)
+    strip = np.asarray(Image.open(tmp_path / "catch_strip.png").convert("RGB"))
+    assert strip.shape == (48, 4 * 64, 3)
+    label = strip[4:20, 4:60].astype(int)  # the first frame's time: light text on a dark outline (antialiased)
+    assert (label.min(axis=-1) >= 200).sum() >= 20 and (label.max(axis=-1) <= 40).any()
