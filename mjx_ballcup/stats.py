@@ -66,6 +66,10 @@ def stratified_bootstrap(x, statistic=iqm, *, reps: int = BOOTSTRAP_REPS, seed: 
     rng = np.random.default_rng(seed)
     idx = rng.integers(0, runs, size=(reps, runs, tasks))
     resampled = np.take_along_axis(np.broadcast_to(a, (reps, runs, tasks)), idx, axis=1)
+    if statistic is iqm:  # all resamples at once: the same numbers as iqm on each (the same sort, slice and mean)
+        flat = np.sort(resampled.reshape(reps, -1), axis=1)
+        cut = int(0.25 * flat.shape[1])
+        return np.mean(flat[:, cut:flat.shape[1] - cut], axis=1)
     return np.array([statistic(r) for r in resampled])
 
 
@@ -92,12 +96,18 @@ def probability_of_improvement_ci(x, y, *, confidence: float = 0.95, reps: int =
                                   seed: int = 0) -> tuple[float, float]:
     """The percentile interval of :func:`probability_of_improvement` over stratified bootstraps of x and y."""
     a, b = _scores(x, "x"), _scores(y, "y")
+    if a.shape[1] != b.shape[1]:
+        raise ValueError(f"x and y must have the same tasks (columns), got {a.shape[1]} and {b.shape[1]}")
     rng = np.random.default_rng(seed)
-    vals = []
-    for _ in range(reps):
-        ia = rng.integers(0, a.shape[0], size=a.shape)
-        ib = rng.integers(0, b.shape[0], size=b.shape)
-        vals.append(probability_of_improvement(np.take_along_axis(a, ia, 0), np.take_along_axis(b, ib, 0)))
+    ia, ib = np.empty((reps, *a.shape), int), np.empty((reps, *b.shape), int)
+    for r in range(reps):  # the draws in the order of one resample after another
+        ia[r] = rng.integers(0, a.shape[0], size=a.shape)
+        ib[r] = rng.integers(0, b.shape[0], size=b.shape)
+    ra, rb = a[ia, np.arange(a.shape[1])], b[ib, np.arange(b.shape[1])]  # (reps, runs, tasks)
+    # probability_of_improvement of every resample at once: per task the mean over the run pairs, then over tasks
+    wins = (ra[:, :, None, :] > rb[:, None, :, :]) + 0.5 * (ra[:, :, None, :] == rb[:, None, :, :])
+    per_task = wins.reshape(reps, -1, a.shape[1]).mean(axis=1)
+    vals = per_task.mean(axis=1)
     lo, hi = np.percentile(vals, [50 * (1 - confidence), 50 * (1 + confidence)])
     return (float(lo), float(hi))
 
@@ -111,11 +121,39 @@ def permutation_p(a, b, *, seed: int = 0, resamples: int = 100_000) -> float:
     a, b = np.asarray(a, float).ravel(), np.asarray(b, float).ravel()
     if a.size == 0 or b.size == 0:
         raise ValueError(f"permutation_p needs two non-empty samples, got sizes {a.size} and {b.size}")
+    if min(a.size, b.size) < 2:
+        raise ValueError(f"permutation_p needs two or more observations in each sample, got {a.size} and {b.size}")
     exact = math.comb(a.size + b.size, a.size) <= EXACT_PERMUTATIONS
+    if exact:
+        return _exact_permutation_p(a, b)
     res = sps.permutation_test((a, b), lambda x, y, axis: np.mean(x, axis=axis) - np.mean(y, axis=axis),
                                permutation_type="independent", alternative="two-sided", vectorized=True,
                                n_resamples=np.inf if exact else resamples, rng=np.random.default_rng(seed))
     return float(res.pvalue)
+
+
+def _exact_permutation_p(a: np.ndarray, b: np.ndarray) -> float:
+    """scipy.stats.permutation_test's exact two-sided p of the difference of the means, the same numbers in one
+    vectorised pass: every split of the pooled samples into groups of a's and b's sizes (a's members in increasing
+    order, then the rest, as scipy enumerates them), the statistic by the same means of the same rows, and scipy's
+    relative tolerance for ties (100 machine epsilons of the observed statistic). scipy's own loop builds each split
+    in Python, about 3 s for 10 against 10 seeds; this takes about 0.1 s (tests/test_stats.py holds the two equal)."""
+    import itertools
+
+    na, n = a.size, a.size + b.size
+    count = math.comb(n, na)
+    first = np.fromiter(itertools.chain.from_iterable(itertools.combinations(range(n), na)), int,
+                        count=count * na).reshape(count, na)
+    rest = np.ones((count, n), bool)
+    rest[np.arange(count)[:, None], first] = False
+    idx = np.concatenate([first, np.nonzero(rest)[1].reshape(count, n - na)], axis=1)
+    batch = np.concatenate([a, b])[idx]
+    null = np.mean(batch[..., :na], axis=-1) - np.mean(batch[..., na:], axis=-1)
+    observed = np.mean(a, axis=-1) - np.mean(b, axis=-1)
+    gamma = abs(np.finfo(np.float64).eps * 100 * observed)
+    less = np.count_nonzero(null <= observed + gamma) / count
+    greater = np.count_nonzero(null >= observed - gamma) / count
+    return float(np.clip(min(less, greater) * 2, 0.0, 1.0))
 
 
 def holm(pvals) -> list:

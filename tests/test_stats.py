@@ -104,3 +104,21 @@ def test_bad_scores_are_refused_naming_the_problem():
         stats.iqm([])
     with pytest.raises(ValueError, match="same tasks"):
         stats.probability_of_improvement(np.zeros((3, 2)), np.zeros((3, 1)))
+
+
+def test_the_vectorised_exact_permutation_p_is_scipys_to_the_bit():
+    """stats' own exact enumeration (fast) against scipy.stats.permutation_test's (its loop), on success rates of
+    1000 starts with ties, equal samples and unequal sizes; and fewer than two observations refused."""
+    from scipy import stats as sps
+
+    rng = np.random.default_rng(7)
+    for na, nb in [(2, 2), (5, 7), (8, 8), (3, 9), (6, 6)]:
+        for same in (False, True):
+            a = rng.integers(900, 1000, na) / 1000
+            b = np.resize(a, nb) if same else rng.integers(900, 1000, nb) / 1000
+            want = sps.permutation_test((a, b), lambda x, y, axis: np.mean(x, axis=axis) - np.mean(y, axis=axis),
+                                        permutation_type="independent", alternative="two-sided", vectorized=True,
+                                        n_resamples=np.inf).pvalue
+            assert stats.permutation_p(a, b) == float(want), (na, nb, same)
+    with pytest.raises(ValueError, match="two or more observations in each sample, got 1 and 3"):
+        stats.permutation_p([0.5], [0.1, 0.2, 0.3])

@@ -111,13 +111,16 @@ def test_robust_script_tiny_end_to_end_and_a_rerun_that_skips(tmp_path):
     assert (pd["seed"], pd["iterations"], pd["base_policy"]) == (11, 1, "reproduce_a_hand") and len(pd["history"]) == 1
     assert [r["seed"] for r in pd["runs"]] == [11, 12] and len(pd["grid"]) > 10
     assert all(len(r["history"][-1]["validation_success"]) == 1 for r in pd["runs"])
-    # the incumbent's validation score is the package's evaluation of that PD on the same validation starts
-    from mjx_ballcup import config as config_lib
+    # the incumbent is the script's earlier gains, and its validation score the package's evaluation of that PD on
+    # the same validation starts
+    import importlib.util
 
+    spec = importlib.util.spec_from_file_location("robust_script", os.path.join(ROOT, "experiments/robust.py"))
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    assert pd["incumbent"] == script.EARLIER_PD
     coupled, params, _ = policyfile.load_policy(POLICY_A)
-    inc = config_lib.TUNED_PD
-    w = tuning.pd_weights(coupled, params.primitive, params.weights.w, tuning.from_dict(dict(
-        kp=inc["hand_kp"], kd=inc["hand_kd"], t_on=inc["hand_t_on"])))
+    w = tuning.pd_weights(coupled, params.primitive, params.weights.w, tuning.from_dict(pd["incumbent"]))
     rcfg = rollout_lib.RolloutConfig(control_dt=coupled.control_dt)
     row, = evaluation.success_by_level(env_lib.load(), coupled, rcfg, [coupling.PolicyParams(w, params.primitive)],
                                        [3.0], 4, seeds.VALIDATION_SEED, backend="c")
