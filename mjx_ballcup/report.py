@@ -407,9 +407,9 @@ def read_study(out: str) -> dict:
     return store_lib.Store.read(out).fixed
 
 
-def write(out: str, log=print) -> dict:
-    """table.json, report.md, curves.png and robustness.png of the study in ``out``, from its store; returns the
-    table. A StoreError when ``out`` holds no study."""
+def write(out: str, log=print, figures: bool = True) -> dict:
+    """table.json, report.md, curves.png and robustness.png of the study in ``out``, from its store (``figures``
+    False: the two files of numbers only); returns the table. A StoreError when ``out`` holds no study."""
     study = read_study(out)
     rows = store_lib.Store.read(out).rows()
     t = table(study, rows)
@@ -417,12 +417,14 @@ def write(out: str, log=print) -> dict:
     invocations = (runfolder.read_json(os.path.join(out, "meta.json"), {}) or {}).get("invocations", [])
     with open(os.path.join(out, "report.md"), "w") as f:
         f.write(markdown(t, invocations))
-    files = ["table.json", "report.md", "curves.png"]
-    plot_curves(t, rows, os.path.join(out, "curves.png"))
-    if t["cells"]:
+    files = ["table.json", "report.md"]
+    if figures:
+        plot_curves(t, rows, os.path.join(out, "curves.png"))
+        files.append("curves.png")
+    if figures and t["cells"]:
         plot_robustness(t, os.path.join(out, "robustness.png"))
         files.append("robustness.png")
-    if t.get("heldout"):
+    if figures and t.get("heldout"):
         plot_heldout(t, os.path.join(out, "heldout.png"))
         files.append("heldout.png")
     if log:

@@ -196,12 +196,13 @@ def is_selection(out: str) -> bool:
     return os.path.exists(os.path.join(out, CHOICE)) and os.path.isdir(os.path.join(out, TUNE))
 
 
-def write_report(out: str, log=print) -> dict:
-    """Every study's report in ``out`` regenerated from its store, choice.json recomputed from the tune studies and
-    ``out/report.md`` (the choice, then the test study's report) written; returns the choice."""
+def write_report(out: str, log=print, figures: bool = True) -> dict:
+    """Every study's report in ``out`` regenerated from its store (with its figures unless ``figures`` is False),
+    choice.json recomputed from the tune studies and ``out/report.md`` (the choice, then the test study's report)
+    written; returns the choice."""
     for d in sorted(os.listdir(out)):
         if os.path.exists(os.path.join(out, d, "store.json")):
-            report.write(os.path.join(out, d), log=log)
+            report.write(os.path.join(out, d), log=log, figures=figures)
     cands, phases = _candidates_of(out)
     chosen = choice(out, cands, phases)
     runfolder.write_json(os.path.join(out, CHOICE), chosen)

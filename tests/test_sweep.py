@@ -175,7 +175,7 @@ def test_the_committed_studies_reports_are_their_stores(tmp_path):
     for d in studies:
         copy = tmp_path / d
         shutil.copytree(os.path.join(root, d), copy, ignore=shutil.ignore_patterns("runs"))
-        report.write(str(copy), log=None)
+        report.write(str(copy), log=None, figures=False)  # the numbers (the figures are drawn from them)
         for name in ("report.md", "table.json"):
             assert (copy / name).read_bytes() == open(os.path.join(root, d, name), "rb").read(), (d, name)
     # a tune-then-test folder: its choice and its report.md regenerate from its studies' stores too
@@ -184,6 +184,6 @@ def test_the_committed_studies_reports_are_their_stores(tmp_path):
     for d in sorted(x for x in os.listdir(root) if selection.is_selection(os.path.join(root, x))):
         copy = tmp_path / "selections" / d
         shutil.copytree(os.path.join(root, d), copy, ignore=shutil.ignore_patterns("runs"))
-        selection.write_report(str(copy), log=None)
+        selection.write_report(str(copy), log=None, figures=False)
         for name in ("report.md", "choice.json"):
             assert (copy / name).read_bytes() == open(os.path.join(root, d, name), "rb").read(), (d, name)
