@@ -107,3 +107,15 @@ def test_a_tiny_learn_with_evosax_runs_checkpoints_and_resumes_bit_for_bit(tmp_p
         if "." in k:
             np.testing.assert_array_equal(a[k], b[k], err_msg=k)
     assert not np.array_equal(a["weights.kappa"], np.load(out / "phase_a" / "policy.npz")["weights.kappa"])
+
+
+def test_building_the_cli_leaves_jax_uninitialised():
+    """The default config (built by every command's flags) does not import evosax's algorithms, whose import
+    initialises jax's backend before setup_host_devices could ask for the devices of --host-devices."""
+    import subprocess
+    import sys
+
+    code = ("from mjx_ballcup import cli, _xla; cli.build_parser(); "
+            "assert not _xla.backend_initialised(), 'jax initialised by building the CLI'")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr[-2000:]

@@ -55,8 +55,11 @@ class Config:
 
     def __post_init__(self):
         _common.check_sigma("evosax", self.sigma)
-        if installed():  # the name checked where evosax is there; without it, make() says it is missing (the
-            algorithm_class(self.algorithm)  # config's defaults are built by every command, evosax or not)
+        # the name checked where evosax is there (without it, make() says it is missing); not the default's: every
+        # command builds the default config, and importing evosax's algorithms initialises jax's backend, which
+        # must wait for setup_host_devices (the CLI's --host-devices, a multi-process run)
+        if self.algorithm != "SNES" and installed():
+            algorithm_class(self.algorithm)
 
 
 class EvosaxParams(NamedTuple):
