@@ -58,7 +58,7 @@ class Config:
         # the name checked where evosax is there (without it, make() says it is missing); not the default's: every
         # command builds the default config, and importing evosax's algorithms initialises jax's backend, which
         # must wait for setup_host_devices (the CLI's --host-devices, a multi-process run)
-        if self.algorithm != "SNES" and installed():
+        if self.algorithm != type(self).__dataclass_fields__["algorithm"].default and installed():
             algorithm_class(self.algorithm)
 
 
