@@ -5,11 +5,12 @@ one does, and beyond. Studies of the engine (``mjx_ballcup.study.sweep``; ``mjx_
 folder ``--root/robust_STUDY``; ``mjx-ballcup report DIR`` regenerates a study's report from its store:
 
   pd        the PD coupling's seven gains (kp, kd per axis, onset) searched by CEM on training starts of seed 11 at 4x
-            the paper's stds, from the shipped phase-(a) policy reproduce_a_hand: 3 runs of 16 iterations from 3
+            the paper's stds, from the shipped phase-(a) policy reproduce_a_hand: 5 runs of 16 iterations from 5
             starts, each iteration's mean scored on 200 validation starts at 4x and 5x (convergence), a local grid
             around the best and a plain two-gain grid; the earlier gains (EARLIER_PD, a one-run search on MJX physics)
             stay unless a candidate beats them there by more than 2 paired std errors (mjx_ballcup.tuning.choose;
-            a candidate did: mjx_ballcup.config.TUNED_PD holds it): pd_search.json, report.md
+            a candidate did: mjx_ballcup.config.TUNED_PD holds it); runs 3 and 4 were added to the 3-run search
+            (the learner's tuning budget), its choice their incumbent by the same rule: pd_search.json, report.md
   ablation  PoWER phase (b) from reproduce_a_hand with the tuned PD coupling, one change at a time from the
             development recipe DEV, 2 learning seeds each, on 200 VALIDATION starts per level at 3x, 4x, 5x
   final     the final recipe (the main job's phase (b), mjx_ballcup.config.robust_phase_b: the ablation's
@@ -37,13 +38,13 @@ from mjx_ballcup.physics import CHOICES, DEFAULT
 START = "reproduce_a_hand"  # a shipped policy (mjx_ballcup/data/policies/): phase (a)'s w, ybar refitted
 VALIDATION = {"evaluation.seed": seeds.VALIDATION_SEED, "evaluation.num": 200,
               "evaluation.noise_scales": (3.0, 4.0, 5.0)}
-# three CEM runs from three starts, each iteration's mean scored on validation starts, then a local grid: the
+# five CEM runs from five starts, each iteration's mean scored on validation starts, then a local grid: the
 # incumbent (the shipped TUNED_PD) stays unless beaten on validation by more than 2 paired std errors
 # the incumbent the search was compared with: the gains of the project's earlier one-run CEM search (on MJX physics),
 # which this search replaced (mjx_ballcup.config.TUNED_PD holds its choice; tests/test_config.py ties the two)
 EARLIER_PD = dict(kp=[194.1826171875, 352.82373046875, 32.778968811035156], kd=[2.79069185256958, 0.0, 0.0],
                   t_on=0.12208212912082672)
-PD_SEARCH = dict(noise_scale=4.0, seed=11, iterations=16, candidates=24, starts=96, restarts=3,
+PD_SEARCH = dict(noise_scale=4.0, seed=11, iterations=16, candidates=24, starts=96, restarts=5,
                  validation=dict(seed=seeds.VALIDATION_SEED, num=200, levels=(4.0, 5.0)))
 # the test table's levels: 0, 0.5, ..., 5 x the paper's stds, then 6x and 8x (twice the 4x training noise: the
 # paper's "double the standard deviations seen in the reinforcement learning process")

@@ -142,7 +142,10 @@ def search(env, coupled, params: coupling.PolicyParams, *, noise_scale: float, s
     return SearchResult(gains=from_vector(state.mean), history=history)
 
 
-RESTARTS = (DEFAULT_START, (300.0, 300.0, 60.0, 6.0, 6.0, 3.0, 0.0), (80.0, 80.0, -20.0, 0.0, 0.0, 0.0, 0.3))
+# the runs' starts (kp x y z, kd x y z, t_on): the earlier search's basin; higher gains; low gains, a late onset;
+# moderate gains with damping, a middle onset; a strong y gain switched on latest
+RESTARTS = (DEFAULT_START, (300.0, 300.0, 60.0, 6.0, 6.0, 3.0, 0.0), (80.0, 80.0, -20.0, 0.0, 0.0, 0.0, 0.3),
+            (120.0, 120.0, 0.0, 3.0, 3.0, 0.0, 0.2), (40.0, 150.0, 10.0, 0.0, 0.0, 0.0, 0.45))
 GRID_STEPS = tuple(x / 2 for x in DEFAULT_SIGMA)  # the local grid's step per group: half the search's initial std
 PLAIN_KP = (100.0, 150.0, 200.0, 250.0, 300.0, 400.0)  # the plain grid: kp on x and y only, kd 0, from t = 0
 MARGIN_SE = 2.0  # a candidate replaces the incumbent only if better on validation by this many paired std errors
@@ -224,18 +227,34 @@ def choose(validate, runs: list, incumbent=None) -> tuple[np.ndarray, list, dict
     return theta, grid_rows, choice
 
 
+def rollouts_spent(rec: dict) -> dict:
+    """The rollouts a search's record spent: training (each run's iterations x candidates x starts) and validation
+    (each run's scored means, and every choice's candidates: the runs' finals, the grid and the incumbent)."""
+    val = rec.get("validation")
+    per = 0 if not val else val["num"] * len(val["levels"])
+    runs = rec.get("runs") or [dict(history=rec["history"])]
+    chosen = [e["choice"].get("candidates", e["restarts"] + len(e["grid"]) + ("margin" in e["choice"]))
+              for e in rec.get("earlier_choices", []) + ([dict(rec, restarts=len(runs))] if "choice" in rec else [])]
+    return dict(training=len(runs) * rec["iterations"] * rec["candidates"] * rec["starts"],
+                validation=per * (sum(len(r["history"]) for r in runs if "validation_success" in r["history"][-1])
+                                  + sum(chosen)))
+
+
 def search_into(out: str, policy: str, *, noise_scale: float, seed: int, iterations: int, candidates: int,
                 starts: int, restarts: int = 1, validation: dict | None = None, incumbent: dict | None = None,
                 backend: str = physics.DEFAULT, log=print, command=None) -> dict:
     """:func:`search` on the w and primitive of ``policy`` (a file or a shipped name), its record written to
-    ``out/pd_search.json`` (gains, history, settings, seconds, the policy's name; provenance in ``out/meta.json``;
-    ``out/report.md``); a rerun with the same settings returns the record without searching, one with other
-    settings is refused.
+    ``out/pd_search.json`` (gains, history, settings, seconds, rollouts spent, the policy's name; provenance in
+    ``out/meta.json``; ``out/report.md``); a rerun with the same settings returns the record without searching, one
+    with other settings is refused.
 
     ``restarts`` runs of the search from :data:`RESTARTS` (run r with seed ``seed + r``); with ``validation``
     (dict seed, num, levels: held-out starts) each iteration's mean is scored on them (its convergence), and the
     gains shipped are :func:`choose`'s: the runs' finals, a local grid and ``incumbent`` (gains as
-    :func:`as_dict` writes them) on those starts."""
+    :func:`as_dict` writes them) on those starts. A rerun with more restarts (all else the same, with validation)
+    extends the search: only the new runs run, and the choice over all runs replaces the record's earlier choice
+    only if it beats it by more than :data:`MARGIN_SE` paired std errors (the earlier choice is its incumbent; the
+    earlier choices stay in the record)."""
     import os
 
     from mjx_ballcup import policyfile, provenance, runfolder
@@ -254,10 +273,14 @@ def search_into(out: str, policy: str, *, noise_scale: float, seed: int, iterati
     path = os.path.join(out, "pd_search.json")
     held = runfolder.read_json(path, None)
     if held is not None:
-        if {k: held.get(k) for k in settings} != settings:
-            raise ValueError(f"{path} holds a search with {({k: held.get(k) for k in settings})}, not {settings}: "
-                             "name another folder")
-        return held
+        have = {k: held.get(k) for k in settings}
+        if have == settings:
+            return held
+        extends = (val is not None and held.get("runs") and have | dict(restarts=restarts) == settings
+                   and held["restarts"] < restarts)
+        if not extends:
+            raise ValueError(f"{path} holds a search with {have}, not {settings}: name another folder (a rerun "
+                             "may only add restarts to a validated search)")
     os.makedirs(out, exist_ok=True)
     provenance.record_invocation(out, ["pd"], physics=settings["physics"], command=command)
     coupled, params, _ = policyfile.load_policy(policyfile.resolve(policy))
@@ -266,8 +289,8 @@ def search_into(out: str, policy: str, *, noise_scale: float, seed: int, iterati
                                                        levels=val["levels"], backend=settings["physics"])
     score = None if validate is None else (lambda th: validate(th).mean(-1))  # noqa: E731
     t0 = time.perf_counter()
-    runs = []
-    for r in range(restarts):
+    runs = list(held["runs"]) if held else []
+    for r in range(len(runs), restarts):
         log(f"pd search run {r} from {list(RESTARTS[r])}, seed {seed + r}:")
         res = search(env, coupled, params, noise_scale=noise_scale, seed=seed + r, iterations=iterations,
                      candidates=candidates, starts=starts, log=log, backend=settings["physics"], start=RESTARTS[r],
@@ -277,11 +300,18 @@ def search_into(out: str, policy: str, *, noise_scale: float, seed: int, iterati
                          theta=[float(x) for x in theta]))
     rec = settings | dict(gains=runs[0]["gains"], history=runs[0]["history"])
     if validate is not None:
-        inc = None if incumbent is None else np.concatenate([incumbent["kp"], incumbent["kd"], [incumbent["t_on"]]])
+        earlier = held["gains"] if held else incumbent
+        inc = None if earlier is None else np.concatenate([earlier["kp"], earlier["kd"], [earlier["t_on"]]])
         theta, grid, choice = choose(validate, runs, inc)
+        choice["candidates"] = len(runs) + len(grid) + (inc is not None)
+        if held:
+            choice["incumbent"] = f"the choice of the first {held['restarts']} runs"
+            rec["earlier_choices"] = held.get("earlier_choices", []) + [dict(
+                restarts=held["restarts"], gains=held["gains"], grid=held["grid"], choice=held["choice"])]
         rec |= dict(gains=as_dict(from_vector(theta)), runs=runs, grid=grid, choice=choice)
         log(f"pd search: chose {choice['source']} {rec['gains']}")
-    rec["seconds"] = time.perf_counter() - t0
+    rec["seconds"] = (held["seconds"] if held else 0.0) + time.perf_counter() - t0
+    rec["rollouts"] = rollouts_spent(rec)
     runfolder.write_json(path, rec)
     write_report(out)
     return rec
@@ -294,13 +324,15 @@ def write_report(out: str) -> str:
     import os
 
     rec = json.load(open(os.path.join(out, "pd_search.json")))
+    spent = rollouts_spent(rec)
     g = lambda d: (f"kp {' '.join(f'{x:.0f}' for x in d['kp'])}, kd {' '.join(f'{x:.1f}' for x in d['kd'])}, "  # noqa: E731
                    f"t_on {d['t_on']:.3f}")
     pct = lambda xs: " / ".join(f"{100 * x:.1f}" for x in xs)  # noqa: E731
     lines = [f"# PD coupling search from `{rec['base_policy']}` ({rec['physics']} physics)", "",
              f"CEM over seven gains, {rec['iterations']} iterations x {rec['candidates']} candidates x "
              f"{rec['starts']} training starts (seed {rec['seed']}, x{rec['noise_scale']:g} the paper's stds), "
-             f"{rec.get('restarts', 1)} run(s); {rec['seconds']:.0f} s.", "", f"Shipped gains: {g(rec['gains'])}."]
+             f"{rec.get('restarts', 1)} run(s); {rec['seconds']:.0f} s; rollouts: {spent['training']:,} training, "
+             f"{spent['validation']:,} validation.", "", f"Shipped gains: {g(rec['gains'])}."]
     val = rec.get("validation")
     if val:
         lv = ", ".join(f"x{x:g}" for x in val["levels"])
@@ -321,6 +353,11 @@ def write_report(out: str) -> str:
                           f"incumbent ({pct(c['incumbent_validation_success'])} %): "
                           f"{100 * c['margin']:+.2f} points, paired std error {100 * c['paired_se']:.2f}; a candidate "
                           f"replaces the incumbent beyond {MARGIN_SE:g} std errors.")
+        if "incumbent" in c:
+            lines[-1] += f" The incumbent: {c['incumbent']}."
+        for e in rec.get("earlier_choices", []):
+            lines += ["", f"Earlier, from the first {e['restarts']} runs: {e['choice']['source']} "
+                      f"({pct(e['choice']['validation_success'])} %), {g(e['gains'])}."]
     text = "\n".join(lines) + "\n"
     with open(os.path.join(out, "report.md"), "w") as f:
         f.write(text)

@@ -112,11 +112,22 @@ def test_the_tuned_pd_gains_are_the_searchs_choice():
     flat = lambda g: np.float32([*g["kp"], *g["kd"], g["t_on"]])  # noqa: E731
     np.testing.assert_array_equal(flat(dict(kp=typed["hand_kp"], kd=typed["hand_kd"], t_on=typed["hand_t_on"])),
                                   flat(rec["gains"]))
-    if rec["choice"]["source"] == "incumbent":
-        np.testing.assert_array_equal(flat(rec["incumbent"]), flat(rec["gains"]))
-        from mjx_ballcup import tuning
+    from mjx_ballcup import tuning
 
+    if rec["choice"]["source"] == "incumbent":  # the search's incumbent, or after added runs the earlier choice
+        earlier = rec.get("earlier_choices")
+        np.testing.assert_array_equal(flat(earlier[-1]["gains"] if earlier else rec["incumbent"]), flat(rec["gains"]))
         assert not rec["choice"]["margin"] > tuning.MARGIN_SE * rec["choice"]["paired_se"]  # the rule that kept it
     assert len(rec["runs"]) == rec["restarts"] >= 3  # converged: every run's mean scored on validation each iteration
+    # the search's budget is at least the learner's tuning budget, in training rollouts and in all: the robust
+    # ablation's phase-(b) trials of every variant and seed, and its validation rollouts (starts x levels x runs)
+    abl = json.load(open(os.path.join(os.path.dirname(path), "..", "robust_ablation", "store.json")))["fixed"]
+    base = config_lib.from_dict(config_lib.Config, abl["base"])
+    cfgs = [config_lib.override(base, v["changes"]) for v in abl["values"]]
+    learner = dict(training=sum(c.phase_b.iterations * c.phase_b.samples * c.phase_b.conditions for c in cfgs)
+                   * len(abl["seeds"]), validation=len(cfgs) * len(abl["seeds"]) * abl["num"] * 3)  # 3x, 4x, 5x
+    spent = tuning.rollouts_spent(rec)
+    assert spent == rec["rollouts"] and spent["training"] >= learner["training"]
+    assert sum(spent.values()) >= sum(learner.values()), (spent, learner)
     assert all(len(r["history"]) == rec["iterations"] and all("validation_success" in h for h in r["history"])
                for r in rec["runs"])

@@ -159,3 +159,20 @@ def test_robust_script_tiny_end_to_end_and_a_rerun_that_skips(tmp_path):
     assert long["points"] == [1, 2] and {h["iteration"] for h in long["heldout"]} == {1, 2, None}
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0 and "compiled in" not in res.stdout, res.stdout[-3000:]  # nothing left to run
+    # a third restart extends the record: only the new run runs, the earlier choice is its incumbent and stays in
+    # the record, the rollouts add up; asking for fewer runs than the record holds is refused
+    size = dict(script.PD_SEARCH, iterations=1, candidates=4, starts=4, restarts=3,
+                validation=script.PD_SEARCH["validation"] | dict(num=4, levels=(3.0,)))
+    ext = tuning.search_into(str(root / "robust_pd"), "reproduce_a_hand", **size, incumbent=script.EARLIER_PD,
+                             backend="c", log=lambda m: None)
+    assert ext["runs"][:2] == pd["runs"] and ext["runs"][2]["seed"] == 13 and ext["restarts"] == 3
+    assert ext["earlier_choices"] == [dict(restarts=2, gains=pd["gains"], grid=pd["grid"], choice=pd["choice"])]
+    assert ext["choice"]["incumbent_validation_success"] == pd["choice"]["validation_success"]
+    # 4 starts x 1 level: the 3 runs' one scored mean each, then each choice's finals, grid and incumbent
+    assert ext["rollouts"] == dict(training=3 * 4 * 4, validation=4 * (3 + (2 + len(pd["grid"]) + 1)
+                                                                       + (3 + len(ext["grid"]) + 1)))
+    assert ext["rollouts"]["training"] == pd["rollouts"]["training"] + 16
+    assert "Earlier, from the first 2 runs" in (root / "robust_pd" / "report.md").read_text()
+    with pytest.raises(ValueError, match="may only add restarts"):
+        tuning.search_into(str(root / "robust_pd"), "reproduce_a_hand", **(size | dict(restarts=2)),
+                           incumbent=script.EARLIER_PD, backend="c", log=lambda m: None)
