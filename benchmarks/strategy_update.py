@@ -21,7 +21,7 @@ import time
 
 
 def parse(argv=None):
-    from mjx_ballcup.cli import positive_int
+    from mjx_ballcup.cli_flags import positive_int
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", required=True)

@@ -26,6 +26,33 @@ def coupled_config(cfg: config_lib.Config) -> coupling.CoupledConfig:
 
 
 
+def check_fits(cfg: config_lib.Config, memory_bytes: int | None = None) -> None:
+    """Refuse, before any work, sizes whose arrays cannot fit in this machine's memory (``memory_bytes``, default
+    its physical memory): per phase iteration the strategy's samples (seeds x samples x parameters) and the
+    rollouts' per-step signals (seeds x samples x conditions x horizon), and the evaluation's starts per level
+    (evaluation.num). The estimate errs low (what the program holds at least), so it refuses only the impossible,
+    with a :class:`mjx_ballcup.config.ConfigError` naming the flags."""
+    import os
+
+    total = memory_bytes or os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    p = cfg.primitive
+    dim = 3 * p.num_kernels + 2 * p.num_coupling_kernels * 3 * 3  # w, kappa, delta
+    gib = lambda b: f"{b / 2**30:.3g} GiB"  # noqa: E731
+    for phase in ("phase_a", "phase_b"):
+        ph = getattr(cfg, phase)
+        need = cfg.seeds * ph.samples * (4 * dim + 16 * ph.conditions * cfg.rollout.horizon)
+        if need > total // 2:
+            flag = "--" + phase.replace("_", "-")
+            raise config_lib.ConfigError(
+                f"{flag}.samples x {flag}.conditions x --seeds ({cfg.seeds} x {ph.samples} x {ph.conditions}) needs "
+                f"at least {gib(need)} per iteration, more than half of this machine's {gib(total)}")
+    need = 256 * cfg.evaluation.num  # a start's state and its results, per level
+    if need > total // 2:
+        raise config_lib.ConfigError(f"--evaluation.num {cfg.evaluation.num} needs at least {gib(need)} per level, "
+                                     f"more than half of this machine's {gib(total)}")
+
+
+
 def load_env(cfg: config_lib.Config) -> env_lib.BallCup:
     return env_lib.load(cfg.task.xml)
 

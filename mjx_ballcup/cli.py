@@ -22,139 +22,21 @@ import os
 import sys
 import time
 
-
-def _add_backend_flag(parser) -> None:
-    from mjx_ballcup import physics
-
-    parser.add_argument("--backend", choices=list(physics.CHOICES), default=physics.DEFAULT,
-                        help="physics: mjx (float32, any JAX device), c (C MuJoCo, float64, host threads) or auto "
-                             "(c on the CPU, mjx on an accelerator)")
-
-
-class _Help(argparse.ArgumentDefaultsHelpFormatter):
-    """Defaults shown where there is one (not for required flags, nor argparse's None)."""
-
-    def _get_help_string(self, action):
-        if action.required or action.default in (None, argparse.SUPPRESS) or action.default is False:
-            return action.help
-        return super()._get_help_string(action)
-
-
-def positive_int(text):
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
-    return v
-
-
-def _nonneg_float(text):
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not v >= 0 or v != v or v == float("inf"):
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
-    return v
-
-
-def _nonneg_int(text):
-    v = _int(text)
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {v}")
-    return v
-
-
-def _int(text):
-    try:
-        return int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-
-
-def _float(text):
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if v != v or v in (float("inf"), float("-inf")):
-        raise argparse.ArgumentTypeError(f"must be finite, got {text}")
-    return v
-
-
-def _strategy_name(text: str) -> str:
-    from mjx_ballcup import strategies
-
-    try:
-        strategies.config_of(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-    return text
-
-
-def _none_or_str(text):
-    return None if text in ("", "none", "None") else text
-
-
-def flag_name(path: str) -> str:
-    return "--" + path.replace("_", "-")
-
-
-def _add_config_flags(p: argparse.ArgumentParser) -> dict:
-    """One flag per setting of the Config tree (default None: not given), help showing the default."""
-    import types
-    import typing
-
-    from mjx_ballcup import config as config_lib
-
-    flags = {}
-    group = p.add_argument_group("configuration (defaults of the default preset; --config/--preset change them)")
-    for path, (value, hint) in config_lib.leaves(config_lib.default_config()).items():
-        origin = typing.get_origin(hint)
-        kw = {}
-        if hint is bool:
-            kw["action"] = argparse.BooleanOptionalAction
-        elif origin is tuple:
-            item = typing.get_args(hint)[0]
-            kw.update(nargs="+", type=_float if item is float else (_int if item is int else str),
-                      metavar="X" if item is float else ("N" if item is int else "NAME"))
-        elif origin in (typing.Union, types.UnionType) and float in typing.get_args(hint):
-            kw.update(nargs="+", type=_float, metavar="X")  # a number or one per axis
-        elif origin in (typing.Union, types.UnionType):
-            kw.update(type=_none_or_str, metavar="PATH|none")
-        else:
-            kw.update(type={int: _int, float: _float, str: str}[hint],
-                      metavar={int: "N", float: "X", str: "NAME"}[hint])
-        if path.endswith("strategy.name"):
-            from mjx_ballcup import strategies
-
-            names = [n for n in strategies.REGISTRY if n != "evosax"] + ["evosax:ALGORITHM"]
-            kw.update(type=_strategy_name, metavar="{" + ",".join(names) + "}")
-        elif path == "task.backend":
-            from mjx_ballcup import physics
-
-            kw.update(choices=list(physics.CHOICES), metavar=None)
-        owner = ""
-        if ".strategy." in path and not path.endswith(".name"):
-            from mjx_ballcup import strategies
-
-            owners = [n for n, m in strategies.REGISTRY.items() if path.rsplit(".", 1)[1] in
-                      {f for f in m.Config.__dataclass_fields__}]
-            owner = f" [{'/'.join(owners)}]"
-        shown = list(value) if isinstance(value, tuple) else value
-        dest = "cfg__" + path.replace(".", "__")
-        # SUPPRESS: a flag not given leaves no attribute (config_from_args reads only the given ones), and the help
-        # shows the config's default once, not argparse's None
-        group.add_argument(flag_name(path), dest=dest, default=argparse.SUPPRESS, help=f"default: {shown}{owner}", **kw)
-        flags[dest] = path
-    return flags
+from mjx_ballcup.cli_flags import (
+    HelpFormatter,
+    add_backend_flag,
+    add_config_flags,
+    finite_float,
+    nonneg_float,
+    nonneg_int,
+    positive_int,
+    whole_number,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
     from mjx_ballcup import seeds
-    from mjx_ballcup.config import COUPLINGS
+    from mjx_ballcup.config import COUPLINGS, EvaluationConfig
 
     p = argparse.ArgumentParser(prog="mjx-ballcup", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -164,7 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     learn = sub.add_parser("learn", help="the paper's pipeline into a run folder",
-                           formatter_class=_Help)
+                           formatter_class=HelpFormatter)
     learn.add_argument("--out", required=True, help="run folder")
     learn.add_argument("--config", default=None, help="a config.json to start from (e.g. a run folder's)")
     learn.add_argument("--preset", default=None, help="named configuration: default, paper or batched")
@@ -179,10 +61,10 @@ def build_parser() -> argparse.ArgumentParser:
                       help="processes in the run (on one or several machines); process k > 0 writes OUT/process_k")
     dist.add_argument("--process-id", type=int, default=0, help="this process's index, 0 .. NUM_PROCESSES - 1")
     dist.add_argument("--coordinator", default=None, help="host:port of process 0 (reachable from every process)")
-    learn.set_defaults(config_flags=_add_config_flags(learn))
+    learn.set_defaults(config_flags=add_config_flags(learn))
 
     sw = sub.add_parser("sweep", help="a study over a grid of settings and seeds, with its report",
-                        formatter_class=_Help)
+                        formatter_class=HelpFormatter)
     sw.add_argument("--out", required=True, help="the study's folder (its store, report and runs/)")
     sw.add_argument("--grid", action="append", default=[], metavar="FIELD=V1,V2,...",
                     help="a setting and its values (repeat for a product); tuple components joined by ':' "
@@ -201,21 +83,21 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--config", default=None, help="a config.json to start from")
     sw.add_argument("--preset", default=None, help="named configuration: default, paper or batched")
     sw.add_argument("--host-devices", type=positive_int, default=None)
-    sw.set_defaults(config_flags=_add_config_flags(sw))
+    sw.set_defaults(config_flags=add_config_flags(sw))
 
     rp = sub.add_parser("report", help="regenerate a study's report (or a tune-then-test folder's) from its store")
     rp.add_argument("folder", help="the study's folder (written by sweep)")
 
     vd = sub.add_parser("video", help="a policy catching the ball, as a GIF and an image strip (offscreen, EGL or "
-                        "OSMesa; skipped with a note where neither renders)", formatter_class=_Help)
+                        "OSMesa; skipped with a note where neither renders)", formatter_class=HelpFormatter)
     vd.add_argument("--policy", required=True, help="a policy.npz written by learn, or a shipped policy's name")
     vd.add_argument("--out", required=True, help="folder for NAME.gif, NAME_strip.png and NAME.json")
     vd.add_argument("--name", default="catch", help="the files' name")
     vd.add_argument("--coupling", choices=list(COUPLINGS), default="learned", help="the policy's own coupling, or "
                     "its w with another (as evaluate's rows)")
-    vd.add_argument("--noise-scale", type=_nonneg_float, default=1.0, help="multiple of the paper's start stds")
-    vd.add_argument("--seed", type=_int, default=seeds.TEST_SEED, help="the seed of the perturbed starts")
-    vd.add_argument("--start-index", type=_nonneg_int, default=0, help="which of the seed's starts")
+    vd.add_argument("--noise-scale", type=nonneg_float, default=1.0, help="multiple of the paper's start stds")
+    vd.add_argument("--seed", type=whole_number, default=seeds.TEST_SEED, help="the seed of the perturbed starts")
+    vd.add_argument("--start-index", type=nonneg_int, default=0, help="which of the seed's starts")
     vd.add_argument("--horizon", type=positive_int, default=200, help="control steps (100 Hz)")
     vd.add_argument("--every", type=positive_int, default=2, help="render every k-th control step (100 / k fps)")
     vd.add_argument("--width", type=positive_int, default=480)
@@ -224,49 +106,49 @@ def build_parser() -> argparse.ArgumentParser:
     vd.add_argument("--backend", choices=["auto", "mjx", "c"], default="auto", help="the rollout's physics")
 
     ev = sub.add_parser("evaluate", help="success rates of a saved policy",
-                        formatter_class=_Help)
+                        formatter_class=HelpFormatter)
     ev.add_argument("--policy", required=True, help="a policy.npz written by learn, or a shipped policy's name "
                     "(robust_learned, robust_tuned_pd, reproduce_a_hand, ...)")
     ev.add_argument("--out", required=True, help="folder for eval.json and meta.json")
     ev.add_argument("--num", type=positive_int, default=1000, help="held-out starts per row")
-    ev.add_argument("--noise-scale", type=_nonneg_float, nargs="+", default=[1.0, 2.0],
+    ev.add_argument("--noise-scale", type=nonneg_float, nargs="+", default=[1.0, 2.0],
                     help="multiples of the paper's training stds")
     ev.add_argument("--coupling", choices=list(COUPLINGS), nargs="+",
-                    default=["none", "first_guess_pd", "tuned_pd", "learned"],
+                    default=list(EvaluationConfig().couplings),
                     help="rows: the policy's w with no coupling, the PD coupling with the first-guess gains (kp 20, "
                          "kd 4), with the tuned gains (mjx_ballcup.config.TUNED_PD) or with the --hand-* gains "
                          "(hand), or its own coupling (learned)")
     ev.add_argument("--seed", type=int, default=seeds.TEST_SEED,
                     help=f"held-out seed (test starts; {seeds.VALIDATION_SEED}: the validation starts)")
     ev.add_argument("--horizon", type=positive_int, default=200)
-    _add_backend_flag(ev)
-    ev.add_argument("--hand-kp", type=_float, nargs="+", default=[20.0],
+    add_backend_flag(ev)
+    ev.add_argument("--hand-kp", type=finite_float, nargs="+", default=[20.0],
                     help="the hand rows' PD position gain: one for x and y, or three (x y z)")
-    ev.add_argument("--hand-kd", type=_float, nargs="+", default=[4.0], help="its velocity gain (one or three)")
-    ev.add_argument("--hand-t-on", type=_nonneg_float, default=0.0, help="its onset, s")
+    ev.add_argument("--hand-kd", type=finite_float, nargs="+", default=[4.0], help="its velocity gain (one or three)")
+    ev.add_argument("--hand-t-on", type=nonneg_float, default=0.0, help="its onset, s")
     ev.add_argument("--host-devices", type=positive_int, default=None)
 
     pl = sub.add_parser("plot", help="learning curves of every metrics.csv in a run folder")
     pl.add_argument("--run", required=True)
 
     r = sub.add_parser("rollout", help="batched closed-loop rollout of a fixed policy",
-                       formatter_class=_Help)
+                       formatter_class=HelpFormatter)
     r.add_argument("--out", required=True, help="run folder (created)")
     r.add_argument("--batch", type=positive_int, default=64, help="number of perturbed initial conditions")
     r.add_argument("--horizon", type=positive_int, default=200, help="control steps at 100 Hz (200 = 2 s)")
-    r.add_argument("--noise-scale", type=_nonneg_float, default=1.0, help="multiple of the paper's training stds")
+    r.add_argument("--noise-scale", type=nonneg_float, default=1.0, help="multiple of the paper's training stds")
     r.add_argument("--policy", choices=["circle", "hold"], default="circle")
     r.add_argument("--seed", type=int, default=0)
-    _add_backend_flag(r)
+    add_backend_flag(r)
     r.add_argument("--host-devices", type=positive_int, default=None)
 
     d = sub.add_parser("make-demo", help="make the teacher demonstration",
-                       formatter_class=_Help)
+                       formatter_class=HelpFormatter)
     d.add_argument("--out", required=True, help="the .npz to write")
     d.add_argument("--iterations", type=positive_int, default=15)
     d.add_argument("--population", type=positive_int, default=400)
     d.add_argument("--seed", type=int, default=0)
-    d.add_argument("--miss-range", type=_nonneg_float, nargs=2, default=[0.06, 0.10], metavar=("MIN", "MAX"),
+    d.add_argument("--miss-range", type=nonneg_float, nargs=2, default=[0.06, 0.10], metavar=("MIN", "MAX"),
                    help="how far (m) from the cup's centre the teacher's ball comes down (a near miss)")
     return p
 
@@ -294,18 +176,47 @@ def main(argv=None) -> int:
                 raise
     if getattr(args, "num_processes", 1) > 1 or getattr(args, "coordinator", None) or getattr(args, "process_id", 0):
         from mjx_ballcup import distributed
+        from mjx_ballcup.config import ConfigError
 
         try:
+            # what one process can tell alone is refused before it waits for the others: a bad config, C MuJoCo
+            # (it runs on one JAX device: each process would run the whole program)
+            if args.command == "learn" and config_from_args(args).task.backend == "c":
+                raise ConfigError(f"task.backend c runs on one JAX device and does not split over the "
+                                  f"{args.num_processes} processes (each would run the whole program): use "
+                                  "--task.backend mjx")
             distributed.initialize(args.coordinator, args.num_processes, args.process_id)
-        except distributed.DistributedError as exc:
+        except (distributed.DistributedError, ConfigError) as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 2
     handlers = {"rollout": cmd_rollout, "make-demo": cmd_make_demo, "learn": cmd_learn, "evaluate": cmd_evaluate,
                 "plot": cmd_plot, "sweep": cmd_sweep, "report": cmd_report, "video": cmd_video}
+    import errno
+    import signal
+
+    def terminate(signum, frame):  # SIGTERM as SIGINT: the run folder records the interruption, exit 143
+        raise KeyboardInterrupt(signal.Signals(signum).name)
+
+    previous = signal.signal(signal.SIGTERM, terminate)
     try:
         return handlers[args.command](args)
-    except (ValueError, RuntimeError, OSError) as exc:
+    except KeyboardInterrupt as exc:
+        name = str(exc) or "SIGINT"
+        print(f"error: interrupted ({name}); a run folder's checkpoints keep its progress (learn --resume, or the "
+              "same sweep again, continues)", file=sys.stderr)
+        return 143 if name == "SIGTERM" else 130
+    except OSError as exc:
+        if isinstance(exc, (FileNotFoundError, NotADirectoryError, FileExistsError)):
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        if exc.errno not in (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM):
+            raise
+        print(f"error: {exc.strerror}: {exc.filename or exc}", file=sys.stderr)  # a full disk, a read-only folder
+        return 2
+    except (ValueError, RuntimeError) as exc:
         from mjx_ballcup.config import ConfigError
+        from mjx_ballcup.distributed import DistributedError
+        from mjx_ballcup.env import ModelError
         from mjx_ballcup.imitation import DemonstrationError
         from mjx_ballcup.policyfile import PolicyFileError
         from mjx_ballcup.runfolder import RunFolderError
@@ -313,10 +224,12 @@ def main(argv=None) -> int:
         from mjx_ballcup.train import CheckpointError
 
         if isinstance(exc, (DemonstrationError, PolicyFileError, CheckpointError, ConfigError, RunFolderError,
-                            StoreError, FileNotFoundError, NotADirectoryError, FileExistsError)):
+                            StoreError, ModelError, DistributedError)):
             print(f"error: {exc}", file=sys.stderr)
             return 2
         raise
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def cmd_learn(args) -> int:
@@ -393,17 +306,14 @@ def cmd_evaluate(args) -> int:
 
     args.backend = physics.resolve(args.backend)  # written into eval.json as the physics it stands for
     args.policy = policyfile.resolve(args.policy)  # a shipped policy's name: its file
-    if os.path.exists(args.out) and not os.path.isdir(args.out):
-        print(f"error: --out {args.out!r} is a file, not a folder", file=sys.stderr)
-        return 2
+    runfolder.check_writable(args.out, refuse=("config.json", "status.json", "store.json"))  # before the work
+    gains = dict(kp=_gain(args.hand_kp, "--hand-kp"), kd=_gain(args.hand_kd, "--hand-kd"), t_on=args.hand_t_on)
     rows = evaluation.evaluate(args.policy, noise_scales=args.noise_scale, num=args.num, seed=args.seed,
-                               couplings=args.coupling, horizon=args.horizon, backend=args.backend,
-                               gains=dict(kp=_gain(args.hand_kp, "--hand-kp"), kd=_gain(args.hand_kd, "--hand-kd"),
-                                          t_on=args.hand_t_on))
-    os.makedirs(args.out, exist_ok=True)
+                               couplings=args.coupling, horizon=args.horizon, backend=args.backend, gains=gains)
     runfolder.write_json(os.path.join(args.out, "eval.json"),
                           dict(policy=os.path.relpath(os.path.abspath(args.policy), os.path.abspath(args.out)),
-                               seed=args.seed, backend=args.backend, rows=rows))
+                               seed=args.seed, backend=args.backend, rows=rows)
+                          | (dict(hand_gains=gains) if "hand" in args.coupling else {}))
     provenance.write_meta(args.out)
     return 0
 

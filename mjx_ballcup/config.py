@@ -23,8 +23,9 @@ import typing
 from typing import Any
 
 from mjx_ballcup import paper, physics, strategies
-from mjx_ballcup.seeds import TEST_SEED
+from mjx_ballcup.coupling import GROUPS as PARAMETER_GROUPS  # a strategy's sigma: one std per group
 from mjx_ballcup.rollout import RolloutConfig
+from mjx_ballcup.seeds import TEST_SEED
 from mjx_ballcup.strategies import power
 
 
@@ -100,8 +101,9 @@ class PhaseConfig:
         return self.samples * self.conditions
 
 
-# what the held-out evaluation measures (build.coupling_variant): no coupling, the PD phase (b) starts from, the PD
-# with the first-guess gains (PrimitiveConfig's kp 20, kd 4), the tuned PD (TUNED_PD), the learned coupling
+# what the held-out evaluation measures (build.coupling_variant), each PD row named by where its gains come from: no
+# coupling, the PD with this configuration's primitive.hand_* gains (where phase (b) starts), the PD with the
+# first-guess gains (PrimitiveConfig's kp 20, kd 4), the tuned PD (TUNED_PD), the learned coupling
 COUPLINGS = ("none", "hand", "first_guess_pd", "tuned_pd", "learned")
 
 
@@ -109,9 +111,9 @@ COUPLINGS = ("none", "hand", "first_guess_pd", "tuned_pd", "learned")
 class EvaluationConfig:
     num: int = 200  # held-out starts per noise level and coupling
     noise_scales: tuple[float, ...] = (1.0, 2.0, 3.0, 4.0, 5.0)
-    # the final w with no coupling / the PD coupling phase (b) starts from (primitive.hand_*) / the tuned PD
-    # (TUNED_PD) / the learned coupling
-    couplings: tuple[str, ...] = ("none", "hand", "learned")
+    # phase (a)'s w with no coupling / the first-guess PD / the tuned PD (TUNED_PD), and the learned policy (COUPLINGS;
+    # "hand": the PD with primitive.hand_*, the tuned gains in the default preset)
+    couplings: tuple[str, ...] = ("none", "first_guess_pd", "tuned_pd", "learned")
     seed: int = TEST_SEED  # held-out test starts (never used in training or in choosing a setting)
 
     def __post_init__(self):
@@ -122,6 +124,9 @@ class EvaluationConfig:
         bad = [c for c in self.couplings if c not in COUPLINGS]
         if bad:
             raise ConfigError(f"evaluation.couplings must be among {', '.join(COUPLINGS)}, got {bad}")
+
+
+MAX_SEED = 2**31 - 1  # seeds are 31-bit: jax.random.key of any of them, and JSON-exact
 
 
 @dataclasses.dataclass(frozen=True)
@@ -139,6 +144,16 @@ class Config:
     def __post_init__(self):
         if self.seeds < 1:
             raise ConfigError(f"seeds must be >= 1, got {self.seeds}")
+        if not 0 <= self.seed <= MAX_SEED - self.seeds + 1:
+            raise ConfigError(f"seed must be in 0 .. {MAX_SEED - self.seeds + 1} (seeds seed .. seed + seeds - 1 "
+                              f"are 31-bit), got {self.seed}")
+        if not 0 <= self.evaluation.seed <= MAX_SEED:
+            raise ConfigError(f"evaluation.seed must be in 0 .. {MAX_SEED}, got {self.evaluation.seed}")
+        for phase in ("phase_a", "phase_b"):
+            sigma = getattr(getattr(self, phase).strategy, "sigma", None)
+            if isinstance(sigma, (tuple, list)) and len(sigma) != len(PARAMETER_GROUPS):
+                raise ConfigError(f"{phase}.strategy.sigma takes {len(PARAMETER_GROUPS)} numbers, one per parameter "
+                                  f"group ({', '.join(PARAMETER_GROUPS)}), got {len(sigma)}: {list(sigma)}")
 
 
 # The tuned PD coupling: the gains experiments/robust.py's PD search chose (results/robust_pd/pd_search.json): CEM on
@@ -289,9 +304,10 @@ def from_dict(cls, data: dict, where: str = "config"):
 
 
 def save(cfg: Config, path: str) -> None:
-    with open(path, "w") as f:
-        json.dump(to_dict(cfg), f, indent=1)
-        f.write("\n")
+    """``cfg`` as JSON at ``path``, written atomically (a reader, a kill midway, never leaves half a file)."""
+    from mjx_ballcup import runfolder
+
+    runfolder.write_json(path, to_dict(cfg))
 
 
 def load(path: str) -> Config:

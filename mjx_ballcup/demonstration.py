@@ -205,6 +205,11 @@ def search(env: env_lib.BallCup, *, iterations: int = 20, population: int = 400,
     """
     if select not in ("best", "near_miss"):
         raise ValueError(f"select must be 'best' or 'near_miss', got {select!r}")
+    if not 2 <= elite <= population:
+        from mjx_ballcup.config import ConfigError
+
+        raise ConfigError(f"--population ({population}) must be at least the search's elite ({elite}), and the "
+                          "elite at least 2")
     import jax
     import jax.numpy as jnp
 
@@ -322,6 +327,11 @@ def load(path: str | None = None) -> DemoData:
                                  f"(expected an .npz with time, cup, ball, meta): {npz_problem(exc)}") from None
     validate(time_, cup, num_dofs=3, name=f"{path} (cup)")
     validate(time_, ball, num_dofs=3, name=f"{path} (ball)")
+    for name, a in (("cup", cup), ("ball", ball)):
+        far = float(np.max(np.abs(a), initial=0.0))
+        if far > env_lib.MAX_POSITION:
+            raise DemonstrationError(f"{path!r}: the {name} path reaches {far:.3g} from the arm's base, beyond "
+                                     f"{env_lib.MAX_POSITION:g} m: positions must be in metres (millimetres?)")
     return DemoData(time=time_, cup=cup, ball=ball, meta=meta)
 
 

@@ -49,8 +49,40 @@ def initialize(coordinator: str, num_processes: int, process_id: int, *, timeout
     import jax
 
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
-    jax.distributed.initialize(coordinator, num_processes=num_processes, process_id=process_id,
-                               initialization_timeout=timeout_s)
+    import sys
+
+    print(f"process {process_id} of {num_processes}: joining at {coordinator}, waiting up to {timeout_s} s for the "
+          f"other {num_processes - 1}", file=sys.stderr, flush=True)
+    try:
+        # process 0 serves the coordination on the address given, not on every interface (jax's default: [::]:port)
+        jax.distributed.initialize(coordinator, num_processes=num_processes, process_id=process_id,
+                                   initialization_timeout=timeout_s, coordinator_bind_address=coordinator)
+    except Exception as exc:  # noqa: BLE001 - jax's (gRPC's) errors are long: one line, naming what was awaited
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:300]
+        raise DistributedError(f"process {process_id} of {num_processes} could not join at {coordinator} within "
+                               f"{timeout_s} s (are all {num_processes} processes started, with the same "
+                               f"--coordinator?): {first}") from None
+
+
+def check_same(obj, what: str) -> None:
+    """Over several processes: every process's ``obj`` (JSON-able: its config and options) must be process 0's;
+    where one differs, every process raises a :class:`DistributedError` naming the processes and the keys."""
+    if process_count() == 1:
+        return
+    import json
+
+    from jax.experimental import multihost_utils
+
+    mine = json.dumps(obj, sort_keys=True)
+    theirs = broadcast_from_0(mine)
+    same = np.asarray(multihost_utils.process_allgather(np.array([int(mine == theirs)], np.int32))).reshape(-1)
+    if not same.all():
+        a, b = json.loads(mine), json.loads(theirs)
+        keys = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k)) if isinstance(a, dict) else []
+        bad = [int(i) for i in np.flatnonzero(same == 0)]
+        raise DistributedError(f"the processes were given different {what}: process(es) {bad} differ from process 0"
+                               + (f" here in {', '.join(keys)}" if keys else "") + "; every process runs the same "
+                               "command")
 
 
 def process_index() -> int:
@@ -135,17 +167,60 @@ def replicate(tree, mesh):
 
 
 def broadcast_from_0(obj):
-    """Process 0's ``obj`` (any picklable host object, e.g. a restored checkpoint) in every process; all must call
-    it together (the others pass anything)."""
+    """Process 0's ``obj`` in every process; all must call it together (the others pass anything). ``obj`` is
+    made of dicts with string keys, lists, tuples (received as lists), strings, numbers, None and NumPy arrays (a
+    restored checkpoint, an error's name and message): sent as a JSON header and the arrays' raw bytes (NumPy's
+    .npz without pickle), so nothing received is ever executed."""
     if process_count() == 1:
         return obj
-    import pickle
-
     from jax.experimental import multihost_utils
 
     barrier()
-    data = np.frombuffer(pickle.dumps(obj), np.uint8) if process_index() == 0 else np.zeros(0, np.uint8)
+    data = _encode(obj) if process_index() == 0 else np.zeros(0, np.uint8)
     size = int(multihost_utils.broadcast_one_to_all(np.array([data.size], np.int64))[0])
     buf = np.zeros(size, np.uint8)
     buf[:data.size] = data
-    return pickle.loads(np.asarray(multihost_utils.broadcast_one_to_all(buf)).tobytes())
+    return _decode(np.asarray(multihost_utils.broadcast_one_to_all(buf)).tobytes())
+
+
+def _encode(obj) -> np.ndarray:
+    import io
+    import json
+
+    arrays = []
+
+    def walk(x):
+        if isinstance(x, np.ndarray | np.generic):
+            arrays.append(np.asarray(x))
+            return {"__array__": len(arrays) - 1}
+        if isinstance(x, dict):
+            return {"__dict__": [[str(k), walk(v)] for k, v in x.items()]}
+        if isinstance(x, list | tuple):
+            return [walk(v) for v in x]
+        if x is None or isinstance(x, bool | int | float | str):
+            return x
+        raise TypeError(f"broadcast_from_0 sends no {type(x).__name__}")
+
+    header = json.dumps(walk(obj)).encode()
+    f = io.BytesIO()
+    np.savez(f, header=np.frombuffer(header, np.uint8), **{f"a{i}": a for i, a in enumerate(arrays)})
+    return np.frombuffer(f.getvalue(), np.uint8)
+
+
+def _decode(raw: bytes):
+    import io
+    import json
+
+    with np.load(io.BytesIO(raw), allow_pickle=False) as f:
+        arrays = {k: f[k] for k in f.files}
+
+    def walk(x):
+        if isinstance(x, dict) and "__array__" in x:
+            return arrays[f"a{x['__array__']}"]
+        if isinstance(x, dict):
+            return {k: walk(v) for k, v in x["__dict__"]}
+        if isinstance(x, list):
+            return [walk(v) for v in x]
+        return x
+
+    return walk(json.loads(arrays.pop("header").tobytes().decode()))

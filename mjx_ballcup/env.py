@@ -69,6 +69,15 @@ class Geometry:
     rest_length: float  # the string's length with the ball hanging at rest (L plus the sag of the soft limit)
 
 
+# m: no point of the task (the cup's path, the ball's, a primitive's start and goal) lies this far from the arm's
+# base (its reach is about 1.2 m): a position beyond it is in other units (millimetres) or garbage
+MAX_POSITION = 5.0
+
+
+class ModelError(ValueError):
+    """A task model (``--task.xml``) that MuJoCo cannot load, or that lacks what the task needs."""
+
+
 class BallCup:
     """The compiled MuJoCo model, its MJX twin, ids, geometry and the nominal start state.
 
@@ -87,7 +96,8 @@ class BallCup:
         try:
             self.mj_model = mujoco.MjModel.from_xml_path(xml_path)
         except ValueError as exc:
-            raise ValueError(f"could not load the Ball-in-a-Cup model {xml_path!r}: {exc}") from exc
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise ModelError(f"could not load the Ball-in-a-Cup model {xml_path!r} (--task.xml): {first}") from None
         m = self.mj_model
         if solver_iterations is not None:
             m.opt.iterations = int(solver_iterations)
@@ -97,9 +107,10 @@ class BallCup:
         for kind, name in [("site", "cup"), ("site", "rim"), ("site", "string_anchor"), ("site", "ball"),
                            ("body", "cup"), ("body", "ball"), ("tendon", "string"), ("key", "home")]:
             if mujoco.mj_name2id(m, getattr(mujoco.mjtObj, f"mjOBJ_{kind.upper()}"), name) < 0:
-                raise ValueError(f"{xml_path!r} has no {kind} named {name!r}, which the task needs")
+                raise ModelError(f"{xml_path!r} has no {kind} named {name!r}, which the task needs")
         if m.nu != NUM_ARM_DOFS or m.nv != NUM_ARM_DOFS + 6:
-            raise ValueError(f"expected a 7-DOF torque-driven arm and a free ball (nv=13, nu=7); got nv={m.nv}, nu={m.nu}")
+            raise ModelError(f"expected a 7-DOF torque-driven arm and a free ball (nv=13, nu=7); got nv={m.nv}, "
+                             f"nu={m.nu}")
         self.cup_site = m.site("cup").id
         self.rim_site = m.site("rim").id
         self.anchor_site = m.site("string_anchor").id

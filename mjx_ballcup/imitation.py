@@ -37,6 +37,9 @@ class Demonstration(NamedTuple):
 def validate(time, positions, *, num_dofs: int | None = None, min_samples: int = 10,
              name: str = "demonstration") -> Demonstration:
     """Check a demonstration and return it as float64 arrays; raises :class:`DemonstrationError`."""
+    for what, a in (("time stamps", time), ("positions", positions)):
+        if np.asarray(a).dtype.kind not in "fiu":
+            raise DemonstrationError(f"{name}: {what} must be real numbers, not {np.asarray(a).dtype}")
     time = np.asarray(time, np.float64)
     positions = np.asarray(positions, np.float64)
     if time.ndim != 1:

@@ -29,10 +29,19 @@ class RunResult(NamedTuple):
 
 
 
-def _check_folder(out: str, cfg: config_lib.Config, resume: bool) -> None:
+def _check_folder(out: str, cfg: config_lib.Config, resume: bool, phases: str = "both") -> None:
     if os.path.exists(out) and not os.path.isdir(out):
         raise runfolder.RunFolderError(f"--out {out!r} is a file, not a folder")
     cfg_path = os.path.join(out, "config.json")
+    if not resume:
+        # a new run into a folder holding another would mix the two: the checkpoints' steps are not newer, so none
+        # would be saved, and a later --resume would restore the earlier run under this run's config
+        held = [n for n in (("phase_b",) if phases == "b" else ("config.json", "status.json", "phase_a", "phase_b"))
+                if os.path.exists(os.path.join(out, n))]
+        if held:
+            raise runfolder.RunFolderError(
+                f"--out {out!r} holds a run ({', '.join(held)}): --resume continues it; give another --out, or "
+                "delete the folder to start again")
     if resume:
         if not os.path.exists(cfg_path):
             raise runfolder.RunFolderError(f"--resume: {cfg_path} does not exist (no run to resume)")
@@ -80,39 +89,56 @@ def run(cfg: config_lib.Config | None = None, out: str = "runs/default", *, phas
     cfg = config_lib.default_config() if cfg is None else cfg
     # "auto" physics becomes the backend it stands for here (C MuJoCo on the CPU), so that config.json names it and a
     # resume on another machine is refused rather than continued on other physics
-    cfg = dataclasses.replace(cfg, task=dataclasses.replace(cfg.task, backend=physics_lib.resolve(cfg.task.backend)))
+    backend = cfg.task.backend
+    if backend == "auto" and distributed.process_count() > 1:  # C MuJoCo does not split over processes
+        backend = "mjx"
+    cfg = dataclasses.replace(cfg, task=dataclasses.replace(cfg.task, backend=physics_lib.resolve(backend)))
     if distributed.process_count() > 1 and not physics_lib.shardable(cfg.task.backend):
         raise config_lib.ConfigError(
             f"task.backend {cfg.task.backend} runs on one JAX device and does not split over the "
             f"{distributed.process_count()} processes (each would run the whole program): use --task.backend mjx")
     if phases not in ("a", "b", "both"):
         raise ValueError(f"phases must be a, b or both, got {phases!r}")
+    build.check_fits(cfg)
+    distributed.check_same({k: v for k, (v, _) in config_lib.leaves(cfg).items()} | dict(
+        phases=phases, resume=resume, checkpoint_every=checkpoint_every), "configs")
     out = distributed.run_folder(out)  # over several processes: process k > 0 writes out/process_k
-    _check_folder(out, cfg, resume)
+    _check_folder(out, cfg, resume, phases)
     with runfolder.folder_lock(out):
-        _check_folder(out, cfg, resume)  # again, now that no other writer can change the folder
+        _check_folder(out, cfg, resume, phases)  # again, now that no other writer can change the folder
         return _run_locked(cfg, out, phases, resume, checkpoint_every, log, command)
 
 
 
 def _run_locked(cfg, out, phases, resume, checkpoint_every, log, command) -> RunResult:
-    status = runfolder.read_json(os.path.join(out, "status.json"), {}) if resume else {}
-    done = set(status.get("finished_phases", []))
+    status = runfolder.read_json(os.path.join(out, "status.json"), {}, damaged=log) if resume else {}
+    lost = []  # the finished phases are skipped on a resume with their summary; with a damaged one every phase is
+    # taken up again from its newest checkpoint (a finished phase: its last, nothing to run) and summarised anew
+    if resume:
+        runfolder.read_json(os.path.join(out, "summary.json"), {}, damaged=lambda m: (log(m), lost.append(m)))
+    done = set() if lost else set(status.get("finished_phases", []))
     if resume:
         _reopen_extended(out, cfg, done, log)
-        before = len((runfolder.read_json(os.path.join(out, "meta.json"), {}) or {}).get("devices", []))
+        for ph in ("a", "b"):  # a finished phase whose policy file is gone: written again from its final checkpoint
+            if ph in done and not os.path.exists(os.path.join(out, f"phase_{ph}", "policy.npz")):
+                log(f"phase ({ph}) finished, but its policy.npz is missing: rebuilt from its final checkpoint")
+                done.discard(ph)
+        before = len((runfolder.read_json(os.path.join(out, "meta.json"), {}, damaged=log) or {}).get("devices", []))
         if before and before != len(jax.devices()):
             log(f"resuming on {len(jax.devices())} host device(s), the run started on {before}: the checkpoints hold "
                 "no device layout, but the batch splits differently: float32 rounding differs and grows through the "
                 "contacts, so the result may differ from an uninterrupted run as much as a run on the other device "
                 "count does (measured: about 1e-5 of the largest coupling gain after one resumed tiny iteration)")
     config_lib.save(cfg, os.path.join(out, "config.json"))
-    provenance.write_meta(out, command)
+    provenance.record_invocation(out, [phases] + (["resume"] if resume else []), command=command,
+                                 damaged=log if resume else None)
     runfolder.set_status(out, "running", finished_phases=sorted(done))
     try:
         summary = _run(cfg, out, phases, resume, checkpoint_every, log, done)
-    except BaseException as exc:
-        runfolder.set_status(out, "failed", error=f"{type(exc).__name__}: {exc}"[:500])
+    except BaseException as exc:  # SIGINT and SIGTERM (the CLI turns it into KeyboardInterrupt) included
+        stopped = isinstance(exc, KeyboardInterrupt)
+        why = "interrupted: --resume continues" if stopped else f"{type(exc).__name__}: {exc}"[:500]
+        runfolder.set_status(out, "interrupted" if stopped else "failed", finished_phases=sorted(done), error=why)
         raise
     runfolder.set_status(out, "finished", finished_phases=sorted(done))
     policy = os.path.join(out, "phase_b" if phases in ("b", "both") else "phase_a", "policy.npz")
@@ -124,7 +150,7 @@ def _run(cfg, out, phases, resume, checkpoint_every, log, done: set) -> dict:
     env = build.load_env(cfg)
     coupled = build.coupled_config(cfg)
     sum_path = os.path.join(out, "summary.json")
-    summary = runfolder.read_json(sum_path, {}) if resume else {}
+    summary = (runfolder.read_json(sum_path, {}, damaged=lambda m: None) or {}) if resume else {}
     common = dict(checkpoint_every=checkpoint_every, log=log)
 
     def finish(phase):

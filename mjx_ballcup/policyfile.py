@@ -13,6 +13,7 @@ import numpy as np
 
 from mjx_ballcup import coupling, dmp
 from mjx_ballcup import demonstration as demo_lib
+from mjx_ballcup import env as env_lib
 
 # the policies the package ships (mjx_ballcup/data/policies/NAME.npz, each with NAME.json: where it was made, by
 # which commands and commit, its test rows where the study measured them)
@@ -64,6 +65,16 @@ def load_policy(path: str):
         raise PolicyFileError(f"no policy file at {path!r}") from None
     except Exception as exc:  # noqa: BLE001 - zipfile, pickle refusal, JSON, ...: all one message
         raise PolicyFileError(f"{path!r} is not a readable policy file ({demo_lib.npz_problem(exc)})") from None
+    bad = [k for k, v in arrays.items() if v.dtype.kind not in "fiu"]
+    if bad:
+        raise PolicyFileError(f"{path!r}: {', '.join(bad)} must hold real numbers, not {arrays[bad[0]].dtype}")
+    if not isinstance(config, dict):
+        raise PolicyFileError(f"{path!r}: its config is not a JSON object")
+    dt, sub = config.get("control_dt"), config.get("substeps")
+    if not (isinstance(dt, (int, float)) and np.isfinite(dt) and dt > 0):
+        raise PolicyFileError(f"{path!r}: control_dt must be a positive number of seconds, got {dt!r}")
+    if not (isinstance(sub, int) and not isinstance(sub, bool) and sub >= 1):
+        raise PolicyFileError(f"{path!r}: substeps must be a whole number >= 1, got {sub!r}")
     try:
         dcfg = dmp.DMPConfig(**{k: config[k] for k in ("num_kernels", "num_dofs", "alpha_h", "alpha_g", "beta_g",
                                                            "overlap")})
@@ -80,6 +91,12 @@ def load_policy(path: str):
     for name, shape in expect.items():
         if getattr(weights, name).shape != shape:
             raise PolicyFileError(f"{path!r}: {name} has shape {getattr(weights, name).shape}, expected {shape}")
+    dmp_shapes = dict(w=(n, k), start=(k,), goal=(k,), amp=(k,), tau=())
+    for group in ("cup", "ybar"):
+        for name, shape in dmp_shapes.items():
+            got = getattr(getattr(prim, group), name).shape
+            if got != shape:
+                raise PolicyFileError(f"{path!r}: {group}.{name} has shape {got}, expected {shape}")
     for leaf in jax.tree.leaves((weights, prim)):
         if not np.all(np.isfinite(np.asarray(leaf))):
             raise PolicyFileError(f"{path!r} contains NaN or inf parameters")
@@ -95,7 +112,7 @@ MAX_WEIGHT = 1e6
 
 
 
-MAX_POSITION = 5.0  # m, |start|, |goal| of a DMP in world coordinates
+MAX_POSITION = env_lib.MAX_POSITION  # m, |start|, |goal| of a DMP in world coordinates
 
 
 

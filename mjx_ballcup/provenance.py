@@ -17,11 +17,21 @@ from mjx_ballcup import runfolder
 
 
 def _git_commit() -> str | None:
+    """The commit of the package's own checkout (+dirty with uncommitted changes to tracked files), or None: an
+    installed package (its folder is not the top of a git checkout holding this project) records none, whatever
+    repository it sits in. Read-only: rev-parse, and status without optional locks (no index lock written)."""
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(os.environ, GIT_OPTIONAL_LOCKS="0")
+    git = lambda *a: subprocess.run(["git", "-C", root, *a], capture_output=True, text=True, timeout=10, env=env)  # noqa: E731
     try:
-        out = subprocess.run(["git", "-C", root, "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10)
-        dirty = subprocess.run(["git", "-C", root, "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, timeout=10)
+        with open(os.path.join(root, "pyproject.toml")) as f:
+            if 'name = "mjx_ballcup"' not in f.read():
+                return None
+        top = git("rev-parse", "--show-toplevel")
+        if top.returncode != 0 or os.path.realpath(top.stdout.strip()) != os.path.realpath(root):
+            return None
+        out = git("rev-parse", "HEAD")
+        dirty = git("status", "--porcelain", "--untracked-files=no")
     except (OSError, subprocess.SubprocessError):
         return None
     if out.returncode != 0:
@@ -77,12 +87,12 @@ def write_meta(folder: str, command: list[str] | None = None, **extra) -> dict:
 
 
 def record_invocation(out: str, stages, *, physics: str | None = None, command: list[str] | None = None,
-                      **extra) -> None:
+                      damaged=None, **extra) -> None:
     """``out/meta.json`` of a multi-stage experiment folder: the machine and versions of :func:`meta`, ``extra``, and
     every invocation so far in order (date, commit, command (default: sys.argv), stages). ``physics`` (a resolved
     backend) is recorded, and a folder whose results were computed on another physics is refused
-    (:class:`mjx_ballcup.runfolder.RunFolderError` naming both)."""
-    before = runfolder.read_json(os.path.join(out, "meta.json"), {}) or {}
+    (:class:`mjx_ballcup.runfolder.RunFolderError` naming both); ``damaged``: as :func:`runfolder.read_json`'s."""
+    before = runfolder.read_json(os.path.join(out, "meta.json"), {}, damaged=damaged) or {}
     if physics is not None:
         if before.get("physics") not in (None, physics):
             raise runfolder.RunFolderError(

@@ -18,7 +18,7 @@ from mjx_ballcup import runfolder, stats
 from mjx_ballcup import seeds as seeds_lib
 from mjx_ballcup import store as store_lib
 
-REFERENCE_NAMES = {"hand": "PD coupling", "tuned_pd": "tuned PD", "first_guess_pd": "first-guess PD",
+REFERENCE_NAMES = {"hand": "start PD (primitive.hand_*)", "tuned_pd": "tuned PD", "first_guess_pd": "first-guess PD",
                    "none": "no coupling"}
 # each reference coupling's colour and line style in the robustness figure
 REFERENCE_STYLES = {"none": ("0.55", ":"), "hand": ("0.3", "--"), "first_guess_pd": ("0.45", "-."),

@@ -30,18 +30,52 @@ import numpy as np
 def write_json(path: str, obj) -> None:
     """Write JSON atomically (a reader never sees half a file)."""
     tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1)
-        f.write("\n")
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "w") as f:
+            json.dump(obj, f, indent=1)
+            f.write("\n")
+        os.replace(tmp, path)
+    except BaseException:  # a full disk, an interrupt: no half-written temporary left behind
+        with contextlib.suppress(OSError):
+            os.remove(tmp)
+        raise
 
 
 
-def read_json(path: str, default=None):
+def check_writable(folder: str, refuse: tuple[str, ...] = ()) -> None:
+    """Create ``folder`` and check that files can be written into it, before any work is done there; refuse a
+    folder holding one of ``refuse`` (another command's folder: a run's config.json, a study's store.json)."""
+    if os.path.exists(folder) and not os.path.isdir(folder):
+        raise RunFolderError(f"--out {folder!r} is a file, not a folder")
+    held = [n for n in refuse if os.path.exists(os.path.join(folder, n))]
+    if held:
+        raise RunFolderError(f"--out {folder!r} is another command's folder (it holds {', '.join(held)}): give a "
+                             "folder of its own")
+    try:
+        os.makedirs(folder, exist_ok=True)
+        probe = os.path.join(folder, f".write_test{os.getpid()}")
+        with open(probe, "w") as f:
+            f.write("ok")
+        os.remove(probe)
+    except OSError as exc:
+        raise RunFolderError(f"--out {folder!r} cannot be written: {exc.strerror or exc}") from None
+
+
+def read_json(path: str, default=None, *, damaged=None):
+    """The JSON file at ``path`` (``default`` where there is none). A damaged file (not JSON, or not readable as
+    text) raises :class:`RunFolderError` naming it, or, with ``damaged`` (a log function), is reported there and
+    read as ``default``: for the files a run rebuilds (its status, its provenance)."""
     if not os.path.exists(path):
         return default
-    with open(path) as f:
-        return json.load(f)
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except (ValueError, UnicodeDecodeError) as exc:
+        if damaged is None:
+            raise RunFolderError(f"{path} is damaged ({type(exc).__name__}: {str(exc)[:80]}); restore it or delete "
+                                 "it") from None
+        damaged(f"warning: {path} is damaged ({type(exc).__name__}); rebuilt")
+        return default
 
 
 
@@ -67,7 +101,11 @@ def folder_lock(folder: str):
 
     os.makedirs(folder, exist_ok=True)
     path = os.path.join(folder, LOCK_FILE)
-    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as exc:
+        raise RunFolderError(f"{path} cannot be the run folder's lock file ({exc.strerror or exc}): remove it, or "
+                             "use another --out") from None
     try:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -91,8 +129,33 @@ def folder_lock(folder: str):
 
 
 def set_status(out: str, state: str, **fields) -> None:
-    old = read_json(os.path.join(out, "status.json"), {}) or {}
-    write_json(os.path.join(out, "status.json"), old | dict(state=state, updated=time.time()) | fields)
+    """``out/status.json``: the state, when, and which process (pid, host) wrote it (see :func:`read_status`)."""
+    import socket
+
+    old = read_json(os.path.join(out, "status.json"), {}, damaged=lambda m: None) or {}
+    write_json(os.path.join(out, "status.json"), old | dict(state=state, updated=time.time(), pid=os.getpid(),
+                                                            host=socket.gethostname()) | fields)
+
+
+def read_status(out: str) -> dict:
+    """``out/status.json`` as a reader should take it: a state 'running' whose folder lock no process holds (its
+    process was killed: SIGKILL, a lost machine) reads as 'stopped'; --resume continues such a run."""
+    import fcntl
+
+    status = read_json(os.path.join(out, "status.json"), {}, damaged=lambda m: None) or {}
+    if status.get("state") != "running":
+        return status
+    try:
+        fd = os.open(os.path.join(out, LOCK_FILE), os.O_RDONLY)
+    except OSError:
+        return status | dict(state="stopped")
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return status  # held: the run is alive
+    finally:
+        os.close(fd)  # (a lock taken here is dropped with the descriptor)
+    return status | dict(state="stopped")
 
 
 

@@ -162,6 +162,8 @@ def sweep(cfg: config_lib.Config, grid: dict | None = None, *, out: str, values:
     if (grid is None) == (values is None):
         raise config_lib.ConfigError("a sweep takes a grid or named values, one of the two")
     vals = values_of(cfg, grid) if grid is not None else values_from(cfg, values)
+    for v in vals:
+        build.check_fits(v.config)
     points = tuple(int(p) for p in points)
     _check(cfg, vals, start, phases, points)
     start_params = None

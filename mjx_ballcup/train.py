@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import shutil
 import time
 from collections.abc import Callable
 from typing import Any, NamedTuple
@@ -295,7 +296,7 @@ def load_checkpoint_here(directory: str, template: LearnerState, log: Callable[[
     if not steps:
         mgr.close()
         raise NoCheckpoint(f"no checkpoint in {directory!r}: nothing to resume")
-    failed = []
+    failed, broken = [], []
     try:
         for step in steps:
             try:
@@ -305,10 +306,18 @@ def load_checkpoint_here(directory: str, template: LearnerState, log: Callable[[
                 raise
             except Exception as exc:  # noqa: BLE001 - whatever broke it, try the next older one
                 failed.append(f"checkpoint {step} ({_short(exc)})")
+                broken.append(step)
+                # a fresh manager for the next: after restoring an empty step folder (a kill as orbax made it)
+                # orbax 0.11's manager returns the next step's tree wrapped as {'default': ...}
+                mgr.close()
+                mgr = ocp.CheckpointManager(directory, options=_manager_options())
                 continue
-            if failed and log:
-                log(f"warning: {'; '.join(failed)} in {directory!r} could not be restored; resumed from the newest "
-                    f"intact checkpoint, {step}")
+            if failed:
+                for b in broken:  # the run continues from ``step``: orbax would save no step up to the broken ones
+                    shutil.rmtree(os.path.join(directory, str(b)), ignore_errors=True)
+                if log:
+                    log(f"warning: {'; '.join(failed)} in {directory!r} could not be restored (removed); resumed "
+                        f"from the newest intact checkpoint, {step}")
             return step, state, metrics
     finally:
         mgr.close()

@@ -9,7 +9,7 @@ import shutil
 import numpy as np
 import pytest
 
-from mjx_ballcup import cli
+from mjx_ballcup import cli, cli_flags
 from mjx_ballcup import config as config_lib
 
 # one worker runs these files in order, so the README example reuses the programs the CLI test compiled
@@ -57,8 +57,8 @@ def test_learn_writes_a_complete_run_folder(learned, capsys):
     assert cfg == config_lib.override(config_lib.default_config(), TINY_CHANGES | {"task.backend": "c"})
     assert config_lib.default_config().task.backend == "auto"
     rows = json.loads((out / "eval.json").read_text())["rows"]
-    assert {(r["coupling"], r["noise_scale"]) for r in rows} == {(c, s) for c in ("none", "hand", "learned")
-                                                                  for s in (1.0, 2.0)}
+    assert {(r["coupling"], r["noise_scale"]) for r in rows} == {(c, s) for s in (1.0, 2.0) for c in (
+        "none", "first_guess_pd", "tuned_pd", "learned")}
     with open(out / "phase_b" / "metrics.csv") as f:
         m = list(csv.DictReader(f))
     assert [(int(r["trials"]), int(r["seed"])) for r in m] == [(4, 0), (4, 1), (8, 0), (8, 1)]
@@ -87,6 +87,42 @@ def test_resume_through_the_cli_is_bit_identical(learned, tmp_path, capsys, cut_
     # resuming with other settings is refused, naming the difference
     assert cli.main(["learn", "--out", str(out), "--resume", "--seed", "5"] + TINY) == 2
     assert "seed: 0 -> 5" in capsys.readouterr().err
+
+
+def test_resume_survives_an_empty_checkpoint_damaged_records_and_a_lost_policy(learned, tmp_path, capsys, cut_run):
+    """An empty newest checkpoint folder (a kill as orbax made it) is passed over for the intact one before it;
+    damaged status.json / meta.json / summary.json are reported and rebuilt; a finished phase whose policy.npz is
+    gone is written again from its final checkpoint; every invocation stays in meta.json; the same numbers."""
+    def same_policies(out):
+        for phase in ("phase_a", "phase_b"):
+            a, b = np.load(learned / phase / "policy.npz"), np.load(out / phase / "policy.npz")
+            for k in a.files:
+                if "." in k:
+                    np.testing.assert_array_equal(a[k], b[k], err_msg=f"{phase} {k}")
+        assert json.loads((out / "eval.json").read_text())["rows"] == json.loads(
+            (learned / "eval.json").read_text())["rows"]
+
+    out = cut_run(learned, tmp_path / "empty")
+    (out / "phase_b" / "checkpoints" / "2").mkdir()
+    assert cli.main(["learn", "--out", str(out), "--checkpoint-every", "1", "--resume"] + TINY) == 0
+    assert "resumed from iteration 1" in capsys.readouterr().out
+    same_policies(out)
+    runs = json.loads((out / "meta.json").read_text())["invocations"]
+    assert [r["stages"] for r in runs] == [["both"], ["both", "resume"]]
+    for name in ("status.json", "meta.json", "summary.json"):
+        out = tmp_path / name.split(".")[0]
+        shutil.copytree(learned, out)
+        (out / name).write_text('{"cut short')
+        assert cli.main(["learn", "--out", str(out), "--checkpoint-every", "1", "--resume"] + TINY) == 0, name
+        assert f"{name} is damaged" in capsys.readouterr().out
+        same_policies(out)
+        assert json.loads((out / "status.json").read_text())["state"] == "finished"
+    out = tmp_path / "lost"
+    shutil.copytree(learned, out)
+    os.remove(out / "phase_a" / "policy.npz")
+    assert cli.main(["learn", "--out", str(out), "--checkpoint-every", "1", "--resume"] + TINY) == 0
+    assert "phase (a) finished, but its policy.npz is missing" in capsys.readouterr().out
+    same_policies(out)
 
 
 def test_evaluate_plot_and_config_file(learned, tmp_path, capsys):
@@ -148,7 +184,7 @@ def test_learn_help_shows_every_default(capsys):
         cli.main(["learn", "--help"])
     text = capsys.readouterr().out
     for path, (value, _) in config_lib.leaves(config_lib.default_config()).items():
-        assert cli.flag_name(path) in text, path
+        assert cli_flags.flag_name(path) in text, path
     samples = config_lib.default_config().phase_b.samples
     assert "--phase-b.samples" in text and f"default: {samples}" in text and "[cem]" in text
 

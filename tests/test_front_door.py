@@ -96,3 +96,31 @@ def test_readme_headline_table_is_the_final_studys():
     from mjx_ballcup import seeds
 
     assert table["seeds"] == list(range(100, 110)) and table["test_seed"] == seeds.TEST_SEED
+
+
+def test_the_layout_stays_within_its_limits():
+    """Modules of one job, thin studies, a short README, results/ as evidence (no run folders) and no machine's
+    absolute path in the tree."""
+    import glob
+    import subprocess
+
+    root = os.path.dirname(README)
+
+    def lengths(pattern):
+        return {os.path.relpath(f, root): sum(1 for _ in open(f))
+                for f in glob.glob(os.path.join(root, pattern), recursive=True)}
+
+    modules, studies = lengths("mjx_ballcup/**/*.py"), lengths("experiments/*.py")
+    assert modules and max(modules.values()) <= 450, {f: n for f, n in modules.items() if n > 450}
+    assert studies and max(studies.values()) <= 200, {f: n for f, n in studies.items() if n > 200}
+    assert sum(1 for _ in open(README)) <= 150
+    assert [f for f in modules if "SystemExit" in open(os.path.join(root, f)).read()] == []  # the CLI returns 2
+    if not os.path.isdir(os.path.join(root, ".git")):
+        pytest.skip("not a git checkout: the tracked files are unknown")
+    tracked = subprocess.run(["git", "ls-files", "results"], cwd=root, capture_output=True, text=True,
+                             check=True).stdout.split()
+    assert len(tracked) <= 150, len(tracked)
+    assert not [f for f in tracked if "/runs/" in f or "checkpoint" in f]
+    found = subprocess.run(["git", "grep", "-l", "-E", "(/home/|/Users/|/work/|/tmp/pytest)[A-Za-z0-9_.-]+/"],
+                           cwd=root, capture_output=True, text=True).stdout.split()
+    assert found == [], found

@@ -243,11 +243,13 @@ def test_resume_matches_an_uninterrupted_run_bit_for_bit_and_checkpoint_errors(n
     assert len(warning) == 1 and "checkpoint 4" in warning[0] and "newest intact checkpoint, 2" in warning[0], said
     assert len(warning[0]) < 800  # named, not a TensorStore dump
     assert any("resumed from iteration 2" in m for m in said)
+    # the broken newer checkpoint is gone (orbax would save no step up to it), the intact one stays
+    assert sorted(os.listdir(ck)) == ["2"]
     for root, _, files in os.walk(ck):  # corrupt every stored file
         for f in files:
             with open(os.path.join(root, f), "wb") as fh:
                 fh.write(b"\x00garbage")
-    with pytest.raises(train.CheckpointError, match="no checkpoint .* can be restored: checkpoint 4 .*; checkpoint 2"):
+    with pytest.raises(train.NoIntactCheckpoint, match="checkpoint 2 is corrupt or unreadable"):
         train.load_checkpoint(ck, state0)
 
 

@@ -13,6 +13,7 @@ versions), once per machine; a failed build raises :class:`BuildError` with the 
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import glob
 import hashlib
@@ -70,14 +71,14 @@ def library_path() -> str:
                          f"{mujoco.__version__}".encode()).hexdigest()[:16]
     folder = os.path.join(os.path.dirname(_xla.cache_dir()), "ffi", key)
     path = os.path.join(folder, "libmjx_ballcup_c_step.so")
-    if os.path.exists(path):
+    if _verified(path):
         return path
     if shutil.which(probe[0]) is None:
         raise BuildError(f"no C++ compiler {probe[0]!r} on PATH (set CXX) to build the C backend's native step")
     if _xla.unusable_cache(folder) is not None:  # a read-only home, say (configure_cache warned): this process's own
         folder = _TEMP.setdefault("folder", tempfile.mkdtemp(prefix="mjx_ballcup_ffi_"))
         path = os.path.join(folder, "libmjx_ballcup_c_step.so")
-        if os.path.exists(path):
+        if _verified(path):
             return path
     try:
         os.makedirs(folder, exist_ok=True)
@@ -87,10 +88,41 @@ def library_path() -> str:
             if res.returncode != 0:
                 raise BuildError(f"building {SOURCE} failed ({' '.join(build_command(tmp_out))}):\n"
                                  f"{res.stderr[-4000:]}")
+            digest = _sha256(tmp_out)
             os.replace(tmp_out, path)  # atomic: a concurrent build leaves one complete library
+            with open(tmp_out + ".sha256", "w") as f:
+                f.write(digest)
+            os.replace(tmp_out + ".sha256", path + ".sha256")  # what is loaded is checked against it
     except OSError as e:  # a full disk
         raise BuildError(f"building the native step in {folder} failed ({e})") from e
     return path
+
+
+def _sha256(path: str) -> str:
+    with open(path, "rb") as f:
+        return hashlib.sha256(f.read()).hexdigest()
+
+
+def _verified(path: str) -> bool:
+    """Whether ``path`` is a library this package built, byte for byte (the checksum written beside it): a
+    truncated, empty or foreign file (loading a truncated one ends the process with SIGBUS) is removed with a
+    warning, and built again."""
+    if not os.path.exists(path):
+        return False
+    try:
+        with open(path + ".sha256") as f:
+            ok = f.read().strip() == _sha256(path)
+    except OSError:
+        ok = False
+    if not ok:
+        import warnings
+
+        warnings.warn(f"mjx_ballcup: {path} does not match its checksum (truncated, foreign or from an older "
+                      "version): building it again", stacklevel=3)
+        for p in (path, path + ".sha256"):
+            with contextlib.suppress(OSError):
+                os.remove(p)
+    return ok
 
 
 def model_key(mj_model) -> int:

@@ -114,9 +114,15 @@ def jacobians(m, d, site: int, body: int):
 
 
 def substeps_for(timestep: float, control_dt: float) -> int:
+    """Physics steps per control step; a control_dt (a config's rollout.control_dt, a policy file's) that is not a
+    whole multiple of the model's timestep is refused (rounded, the primitive and the physics would run at two
+    rates) with a :class:`mjx_ballcup.config.ConfigError`."""
+    from mjx_ballcup.config import ConfigError
+
     n = control_dt / timestep
     if round(n) < 1 or abs(n - round(n)) > 1e-6:
-        raise ValueError(f"control_dt={control_dt} must be a positive multiple of the model's timestep {timestep}")
+        raise ConfigError(f"control_dt {control_dt} s (--rollout.control-dt, or a policy file's) must be a whole "
+                          f"multiple of the model's timestep {timestep} s")
     return int(round(n))
 
 
