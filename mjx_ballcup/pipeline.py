@@ -111,6 +111,7 @@ def run(cfg: config_lib.Config | None = None, out: str = "runs/default", *, phas
 
 
 def _run_locked(cfg, out, phases, resume, checkpoint_every, log, command) -> RunResult:
+    t0 = time.perf_counter()
     status = runfolder.read_json(os.path.join(out, "status.json"), {}, damaged=log) if resume else {}
     lost = []  # the finished phases are skipped on a resume with their summary; with a damaged one every phase is
     # taken up again from its newest checkpoint (a finished phase: its last, nothing to run) and summarised anew
@@ -140,10 +141,21 @@ def _run_locked(cfg, out, phases, resume, checkpoint_every, log, command) -> Run
         why = "interrupted: --resume continues" if stopped else f"{type(exc).__name__}: {exc}"[:500]
         runfolder.set_status(out, "interrupted" if stopped else "failed", finished_phases=sorted(done), error=why)
         raise
+    summary["invocation"] = _invocation_cost(t0)  # this invocation's (a resume's: its own)
+    runfolder.write_json(os.path.join(out, "summary.json"), summary)
     runfolder.set_status(out, "finished", finished_phases=sorted(done))
     policy = os.path.join(out, "phase_b" if phases in ("b", "both") else "phase_a", "policy.npz")
     return RunResult(out, cfg, policy, summary)
 
+
+
+def _invocation_cost(t0: float) -> dict:
+    """Wall-clock seconds since ``t0`` (the run folder locked: imports and jax's start-up not counted) and the
+    process's peak resident memory so far (getrusage: KiB on Linux)."""
+    import resource
+
+    return dict(wall_s=round(time.perf_counter() - t0, 2),
+                max_rss_mib=round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024))
 
 
 def _run(cfg, out, phases, resume, checkpoint_every, log, done: set) -> dict:

@@ -4,14 +4,15 @@
 Layout of the main job's run folder (:func:`mjx_ballcup.pipeline.run`; paths inside are relative):
 
   config.json                 the Config (``config.load`` reads it back into an equal Config)
-  meta.json                   provenance (:mod:`mjx_ballcup.provenance`)
-  status.json                 running / finished / failed, the phase and iteration reached (written atomically)
+  meta.json                   provenance (:mod:`mjx_ballcup.provenance`), every invocation of the folder
+  status.json                 running / finished / failed / interrupted, the phase and iteration reached, the
+                              writer's pid and host (:func:`read_status`: a killed run reads as stopped)
   imitation.json              the imitated primitive's first nominal attempt
   phase_a/, phase_b/          metrics.csv (appended every iteration; a seed column with seeds > 1),
                               checkpoints/, policy.npz (policy_seedK.npz for every seed K with seeds > 1);
                               phase_a/nominal.npz, the nominal rollout ybar is fitted to
   eval.json                   held-out success of the final policy (none / PD / learned coupling) per noise level
-  summary.json                trials, success, timings
+  summary.json                trials, success, timings; the invocation's wall-clock and peak memory
 """
 
 from __future__ import annotations

@@ -77,7 +77,7 @@ def test_two_processes_equal_one_process_and_resume_bit_for_bit(one_process, tmp
     out = tmp_path / "two"
     logs = _two_processes(out)
     ref = _numbers(one_process)
-    assert ref["eval"].size == 6 and len(ref) > 20
+    assert ref["eval"].size == 8 and len(ref) > 20  # 4 couplings x 2 levels
     _assert_same(_numbers(out), ref)  # process 0's folder
     _assert_same(_numbers(out / "process_1"), ref)  # process 1 wrote the same run into its own folder
     meta = json.loads((out / "process_1" / "meta.json").read_text())
@@ -122,6 +122,40 @@ def test_the_c_backend_is_refused_over_several_processes(tmp_path):
         assert "task.backend c runs on one JAX device and does not split over the 2 processes" in log, log[-2000:]
         assert "use --task.backend mjx" in log
     assert not (tmp_path / "c").exists()
+
+
+def test_processes_given_different_configs_stop_naming_the_difference(tmp_path):
+    """Every process runs the same command: one given another --seed would learn a policy of neither seed; each
+    process compares its config with process 0's before any work and stops naming the field."""
+    port = _free_port()
+    cmd = [sys.executable, "-m", "mjx_ballcup", "learn", "--out", str(tmp_path / "x"), "--host-devices", "1",
+           "--num-processes", "2", "--coordinator", f"localhost:{port}", *TINY]
+    procs = [subprocess.Popen(cmd + ["--process-id", str(k), "--seed", str(k)], stdout=subprocess.PIPE,
+                              stderr=subprocess.STDOUT, text=True) for k in range(2)]
+    try:
+        logs = [p.communicate(timeout=300)[0] for p in procs]
+    finally:
+        for p in procs:
+            p.kill()
+    for p, log in zip(procs, logs, strict=True):
+        assert p.returncode == 2, log[-3000:]
+        assert "the processes were given different configs: process(es) [1] differ from process 0" in log, log[-2000:]
+        assert "Traceback" not in log
+    assert "here in seed" in logs[1]
+    assert not (tmp_path / "x" / "phase_a").exists()
+
+
+def test_a_lone_process_says_what_it_waits_for(tmp_path):
+    port = _free_port()
+    p = subprocess.Popen([sys.executable, "-m", "mjx_ballcup", "learn", "--out", str(tmp_path / "x"),
+                          "--num-processes", "2", "--process-id", "0", "--coordinator", f"localhost:{port}", *TINY],
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        line = p.stderr.readline()
+    finally:
+        p.kill()
+        p.communicate()
+    assert line.startswith(f"process 0 of 2: joining at localhost:{port}, waiting up to 300 s for the other 1"), line
 
 
 def test_one_process_helpers_are_plain():

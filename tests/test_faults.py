@@ -1,6 +1,7 @@
 """Faults a run folder meets: a second writer, a killed holder, absurd and corrupt input files, SIGKILL at any
 point (inside a checkpoint write too), resume on another device count."""
 
+import json
 import os
 import re
 import signal
@@ -312,3 +313,29 @@ def test_a_hyper_parameter_sweep_is_one_program_whose_runs_equal_separate_progra
                                   np.asarray(swept[1].all_params[1].weights.kappa))
     with pytest.raises(ValueError, match="samples differs"):
         phase_run.check_sweep([phases[0], dataclasses.replace(phases[1], samples=3)])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_sigint_and_sigterm_stop_with_one_line_and_a_resumable_status(tmp_path, sig, code):
+    """Ctrl-C (a traceback of 17-42 frames before) and a scheduler's SIGTERM (status.json left 'running') mid phase
+    (b): one line, the exit status of the signal, status.json 'interrupted'; --resume then finishes the run."""
+    out = tmp_path / "run"
+    run = ["learn", "--checkpoint-every", "1", *TINY_RUN, "--out", str(out), "--host-devices", "1"]
+    p = subprocess.Popen([sys.executable, "-m", "mjx_ballcup", *run], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    in_b = False
+    for line in p.stdout:
+        in_b = in_b or line.startswith("phase (b):")
+        if in_b and "iter    1/2" in line:
+            break
+    p.send_signal(sig)
+    _, err = p.communicate(timeout=300)
+    lines = [x for x in err.splitlines() if not x.startswith("WARNING") and "absl" not in x]
+    assert p.returncode == code, err[-3000:]
+    assert "Traceback" not in err and len(lines) == 1 and lines[0].startswith("error: interrupted"), err[-3000:]
+    status = json.loads((out / "status.json").read_text())
+    assert status["state"] == "interrupted" and status["finished_phases"] == ["a"]
+    r = _cli("learn", "--checkpoint-every", "1", *TINY_RUN, "--out", str(out), "--resume", devices=1)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert json.loads((out / "status.json").read_text())["state"] == "finished"
