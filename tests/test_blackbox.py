@@ -30,6 +30,7 @@ def test_the_objective_is_the_evaluator_on_the_same_starts(obj):
         obj(jnp.zeros((2, 3)), jax.random.key(0))
 
 
+@pytest.mark.slow  # in the long set: the README's test command stays within 5 minutes
 def test_an_evosax_strategy_searches_it(obj):
     from evosax.algorithms import SNES  # a dev dependency
 

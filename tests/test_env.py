@@ -55,6 +55,7 @@ def _scenario(env, name):
     return qpos, qvel
 
 
+@pytest.mark.slow  # in the long set (with tests/test_reference.py's MJX run): the README's command stays within 5 min
 @pytest.mark.parametrize("name", ["hanging", "swinging", "in_cup", "arm_moving"])
 def test_mjx_matches_c_mujoco(env, mjx_scan, name):
     qpos, qvel = _scenario(env, name)

@@ -267,6 +267,7 @@ def test_an_experiment_folder_refuses_results_of_another_physics(tmp_path):
     assert meta["physics"] == "c" and len(meta["invocations"]) == 2
 
 
+@pytest.mark.slow  # in the long set: the README's test command stays within 5 minutes
 def test_a_hyper_parameter_sweep_is_one_program_whose_runs_equal_separate_programs(tmp_path, env):
     """run_sweep: 2 values x 2 seeds as ONE vmapped program (the hyper-parameters batched with the states) give,
     per value, the policies and metrics of that value's own program of 2 seeds; a rerun reads it back; phases

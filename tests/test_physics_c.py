@@ -92,6 +92,7 @@ def test_an_unstable_c_simulation_is_reported_as_diverged(env, engine):
     assert not np.asarray(jax.vmap(lambda t: env_lib.signals(env, t))(traj).diverged).any()
 
 
+@pytest.mark.slow  # in the long set: the README's test command stays within 5 minutes
 def test_the_native_step_equals_the_python_host_bit_for_bit(env):
     """The native FFI engine against the Python host (``mujoco.batch``), the learned coupling over 2 s at 4x the
     training noise (the arm swinging, the ball in flight and caught): the same trajectories and final states bit for

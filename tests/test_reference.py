@@ -11,8 +11,9 @@ from mjx_ballcup import build, osc, policyfile, reference
 from mjx_ballcup import env as env_lib
 from mjx_ballcup import rollout as rollout_lib
 
-# with the CLI tests on one worker (the suite is balanced over two; the reference test reuses their programs)
-pytestmark = pytest.mark.xdist_group("pipeline")
+# with the CLI tests on one worker (the reference test reuses their programs); in the long set (-m slow), so that
+# the README's test command stays within 5 minutes
+pytestmark = [pytest.mark.xdist_group("pipeline"), pytest.mark.slow]
 
 
 POLICY = policyfile.shipped("reproduce_b_best")  # a learned coupling (kappa, delta != 0) that catches most starts

@@ -87,6 +87,7 @@ def test_bad_arguments(script, args):
     assert out.returncode == 2 and "error" in out.stderr
 
 
+@pytest.mark.slow  # in the long set: the README's test command stays within 5 minutes
 def test_c_backend_tiny_writes_its_rows(tmp_path):
     res = subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks/c_backend.py"), "--out", str(tmp_path),
                           "--batch-sizes", "4", "--horizon", "3", "--repeats", "1", "--rounds", "2", "--skip-mjx",
@@ -99,6 +100,7 @@ def test_c_backend_tiny_writes_its_rows(tmp_path):
     assert "the c row's engine: ffi" in (tmp_path / "c_backend.md").read_text()
 
 
+@pytest.mark.slow  # in the long set: the README's test command stays within 5 minutes
 def test_c_breakdown_tiny_writes_its_rows(tmp_path):
     res = subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks/c_breakdown.py"), "--out", str(tmp_path),
                           "--batch", "4", "--horizon", "3", "--repeats", "1", "--rounds", "2"], capture_output=True,

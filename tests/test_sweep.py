@@ -160,6 +160,7 @@ def test_a_program_killed_mid_sweep_continues_from_its_checkpoint_to_the_same_nu
     assert (cut / "table.json").read_text() == (out / "table.json").read_text()
 
 
+@pytest.mark.slow  # in the long set: the README's test command stays within 5 minutes
 def test_the_committed_studies_reports_are_their_stores(tmp_path):
     """Every study folder under results/ with a store: report.md and table.json regenerate from its rows alone
     (a copy without its run folders), byte for byte."""
