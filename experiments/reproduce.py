@@ -37,7 +37,9 @@ STUDIES = {
               values={"paper": {},  # the paper preset's phase (a): 40 iterations of 1 rollout, over the history
                       "batched": {"phase_a.iterations": 10, "phase_a.samples": 16,
                                   "phase_a.strategy.reuse_history": False}}),
-    "b": dict(phases="both", changes={"evaluation.noise_scales": (0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0)},
+    # the reference rows: no coupling and the PD phase (b) starts from (Config()'s first-guess gains, "hand")
+    "b": dict(phases="both", changes={"evaluation.noise_scales": (0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0),
+                                      "evaluation.couplings": ("none", "hand", "learned")},
               values={"paper": {"phase_b.iterations": 100, "phase_b.samples": 4, "phase_b.conditions": 1,
                                 "phase_b.eval_conditions": 8, "phase_b.strategy.reuse_history": True},
                       "batched": BATCHED_B,
