@@ -35,8 +35,8 @@ def check_fits(cfg: config_lib.Config, memory_bytes: int | None = None) -> None:
     import os
 
     total = memory_bytes or os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-    p = cfg.primitive
-    dim = 3 * p.num_kernels + 2 * p.num_coupling_kernels * 3 * 3  # w, kappa, delta
+    c = coupled_config(cfg)  # the parameters from the primitive's own sizes: w (N, K), kappa and delta (M, K, dy)
+    dim = c.dmp.num_kernels * c.dmp.num_dofs + 2 * c.num_coupling_kernels * c.dmp.num_dofs * c.external_dims
     gib = lambda b: f"{b / 2**30:.3g} GiB"  # noqa: E731
     for phase in ("phase_a", "phase_b"):
         ph = getattr(cfg, phase)
