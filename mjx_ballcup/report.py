@@ -105,6 +105,8 @@ def _phase_a(rows: list[dict], values: list[dict], seeds: list[int]) -> list[dic
             first.append(None if f is None else f * per_trial)
             consistent.append(None if c is None else c * per_trial)
             final.append(float(get[(s, its[-1])]["mean_policy_success"]))
+        # the final log-return orders runs that all miss (stores written before it was recorded lack it)
+        logs = [get[(s, its[-1])].get("mean_policy_log_return") for s in seeds]
         members = rr[0].get("values")
         im = next((r for r in rows if r["kind"] == "imitation" and r["group"] == g), None)
         out.append(dict(group=g, values=members, labels=[label[i] for i in members] if members else None,
@@ -112,6 +114,7 @@ def _phase_a(rows: list[dict], values: list[dict], seeds: list[int]) -> list[dic
                             "demonstration", "teacher_miss_m", "success", "imitation_miss_m")})),
                         trials=its[-1] * per_trial, trials_per_iteration=per_trial, first=first,
                         consistent=consistent, final_success=final,
+                        **({} if None in logs else dict(final_log_return=[float(x) for x in logs])),
                         median_first=_median_of(first), median_consistent=_median_of(consistent)))
     return out
 

@@ -9,7 +9,8 @@ validation=Starts(seeds.VALIDATION_SEED, 100, (4.0, 5.0)))``:
   learning seeds (``tune_seed``, +1, ...), evaluated on the validation starts; one candidate's values that differ in
   traced numbers only run as one vmapped program. A value's score: the median over seeds of its mean success over
   the validation levels; with ``phases='a'``, the median trials to consistent nominal success (a seed never there
-  counts as one iteration beyond the budget; fewer is better), then the median final nominal success;
+  counts as one iteration beyond the budget; fewer is better), then the median final nominal success, then the
+  median final log-return of the mean policy (it still orders values whose runs all miss);
 - **edges**: a best value at an edge of the values tried gets the next value beyond it (one step of the grid's
   ratio), a study of its own (``out/tune_edge1``, ...), up to ``extend_edges`` rounds; one still at an edge is
   flagged;
@@ -93,7 +94,8 @@ def _score(table: dict, values: list[dict], phases: str) -> dict:
             over = g["trials"] + g["trials_per_iteration"]  # never consistent: one iteration beyond the budget
             trials = [over if c is None else c for c in g["consistent"]]
             for i in g["values"] or []:
-                out[i] = [-float(np.median(trials)), float(np.median(g["final_success"]))]
+                out[i] = [-float(np.median(trials)), float(np.median(g["final_success"])),
+                          float(np.median(g.get("final_log_return", [-np.inf])))]
         return out
     for v in values:
         cells = [c for c in table["cells"] if c["value"] == v["index"]]

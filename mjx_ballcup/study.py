@@ -39,7 +39,8 @@ from mjx_ballcup.study_values import Value, values_from, values_of
 
 KEY_FIELDS = ("study", "kind", "phase", "group", "value", "seed", "coupling", "level", "test_seed", "num",
               "iteration")
-CURVE_METRICS = ("mean_policy_success", "mean_policy_return", "success_rate", "mean_return")
+CURVE_METRICS = ("mean_policy_success", "mean_policy_return", "mean_policy_log_return", "success_rate",
+                 "mean_return")
 
 
 class SweepResult(NamedTuple):

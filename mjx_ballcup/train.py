@@ -84,6 +84,8 @@ class IterationMetrics(NamedTuple):
     success_rate: jax.Array  # () of the exploration rollouts
     mean_policy_return: jax.Array  # () the strategy's mean on its starts
     mean_policy_success: jax.Array  # () its success rate
+    mean_policy_log_return: jax.Array  # () log of mean_policy_return, from the log-returns (a miss's return
+    #   underflows to 0 in float32, its log-return does not: it still orders policies that all miss)
     diverged: jax.Array  # () number of diverged rollouts (absurd ones included)
     absurd: jax.Array  # () number of absurd rollouts (targets out of reach or torques saturated; env.TaskSignals)
     strategy: Any  # the strategy's metrics NamedTuple (e.g. PowerMetrics)
@@ -155,6 +157,7 @@ def make_iteration(problem: Problem, sizes: IterationSizes, strategy: Strategy, 
         metrics = IterationMetrics(
             mean_return=sig.ret.mean(), max_return=sig.ret.max(), success_rate=sig.success.mean(),
             mean_policy_return=mean_sig.ret.mean(), mean_policy_success=mean_sig.success.mean(),
+            mean_policy_log_return=jax.nn.logsumexp(mean_sig.log_ret) - jnp.log(e),
             diverged=jnp.sum(sig.diverged) + jnp.sum(mean_sig.diverged),
             absurd=_count(sig, "absurd") + _count(mean_sig, "absurd"), strategy=sm)
         new_state = LearnerState(strategy=new_sstate, key=state.key, iteration=state.iteration + 1)

@@ -99,6 +99,18 @@ def test_beyond_the_edge_by_hand():
     assert selection.beyond_edge(t((1.0, 0.5), (2.0, 0.5)), (1.0, 2.0)) == 0.5  # a tie: the first tried
 
 
+def test_phase_a_scores_order_values_that_all_miss_by_their_log_return():
+    """Three values, every run missing (their returns underflow to 0 in float32): trials to consistent success and
+    the final success tie, so the final log-return of the mean policy decides; an older store without it scores
+    -inf there (the first value tried wins the tie, as before)."""
+    g = lambda vals, logs: dict(values=vals, trials=80, trials_per_iteration=8, consistent=[None, None],  # noqa: E731
+                                final_success=[0.0, 0.0], **({} if logs is None else dict(final_log_return=logs)))
+    table = dict(phase_a=[g([0], [-900.0, -700.0]), g([1], [-50.0, -30.0]), g([2], [-400.0, -20.0]), g([3], None)])
+    scores = selection._score(table, [], "a")
+    assert scores[0] == [-88.0, 0.0, -800.0] and scores[1] == [-88.0, 0.0, -40.0] and scores[3][2] == -np.inf
+    assert max(scores, key=scores.get) == 1
+
+
 @pytest.mark.parametrize("kw, words", [
     (dict(tune_seeds=2, seeds=2, test_seed=1), "include tuning seeds"),
     (dict(validation=selection.Starts(config_lib.Config().evaluation.seed, 4, (1.0,))), "share seed"),

@@ -95,6 +95,7 @@ def test_iteration_equals_a_plain_reference_of_the_update(e, common):
         np.testing.assert_allclose(float(m.mean_return), r.mean(), rtol=1e-5)
         np.testing.assert_allclose(float(m.max_return), r.max(), rtol=1e-5)
         np.testing.assert_allclose(float(m.mean_policy_return), mean_r.mean(), rtol=1e-5)
+        np.testing.assert_allclose(float(m.mean_policy_log_return), np.log(mean_r.mean()), rtol=1e-5, atol=1e-6)
         assert float(m.success_rate) == pytest.approx(np.mean(r > 0.1 / T))
     assert int(state.iteration) == 3
 
