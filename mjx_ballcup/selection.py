@@ -35,6 +35,7 @@ import numpy as np
 
 from mjx_ballcup import config as config_lib
 from mjx_ballcup import report, runfolder, study
+from mjx_ballcup import store as store_lib
 
 TUNE, TEST, CHOICE = "tune", "test", "choice.json"
 
@@ -112,9 +113,9 @@ def choice(out: str, candidates: dict, phases: str = "both") -> dict:
                              key=lambda d: int(d.rsplit("edge", 1)[1])) if os.path.isdir(out) else []
     for folder in rounds:
         path = os.path.join(out, folder)
-        if not os.path.exists(os.path.join(path, "table.json")):
+        if not os.path.exists(os.path.join(path, store_lib.HEADER)):
             continue
-        t = runfolder.read_json(os.path.join(path, "table.json"))
+        t = report.table(report.read_study(path), store_lib.Store.read(path).rows())  # the rows, not a derived file
         by_label = {v["label"]: v["index"] for v in t["values"]}
         scores = _score(t, t["values"], phases)
         for label, i in by_label.items():
@@ -161,7 +162,8 @@ def tune_and_test(cfg: config_lib.Config, candidates: dict, *, out: str, validat
     tcfg = _tune_cfg(cfg, validation, tune_seed, tune_seeds)
     kw = dict(start=start, phases=phases, log=log, command=command)
     study.sweep(tcfg, values={_label(n, c, v): c.changes | {c.field: float(v)} for n, c in candidates.items()
-                              for v in c.grid}, out=os.path.join(out, TUNE), name=f"{name}/{TUNE}", **kw)
+                              for v in c.grid}, out=os.path.join(out, TUNE), name=f"{name}/{TUNE}", figures=False,
+                **kw)
     for k in range(1, extend_edges + 1):
         chosen = choice(out, candidates, phases)
         more = {n: beyond_edge(chosen[n]["tried"], c.grid) for n, c in candidates.items()}
@@ -173,7 +175,7 @@ def tune_and_test(cfg: config_lib.Config, candidates: dict, *, out: str, validat
                                                        for n, v in more.items()))
         study.sweep(tcfg, values={_label(n, candidates[n], v): candidates[n].changes | {candidates[n].field: v}
                                   for n, v in more.items()}, out=os.path.join(out, f"{TUNE}_edge{k}"),
-                    name=f"{name}/{TUNE}_edge{k}", **kw)
+                    name=f"{name}/{TUNE}_edge{k}", figures=False, **kw)
     chosen = choice(out, candidates, phases)
     runfolder.write_json(os.path.join(out, CHOICE), chosen)
     table = None
@@ -199,25 +201,28 @@ def is_selection(out: str) -> bool:
 
 
 def write_report(out: str, log=print, figures: bool = True) -> dict:
-    """Every study's report in ``out`` regenerated from its store (with its figures unless ``figures`` is False),
-    choice.json recomputed from the tune studies and ``out/report.md`` (the choice, then the test study's report)
-    written; returns the choice."""
+    """Every study's report in ``out`` regenerated from its store (the test study's with its figures unless
+    ``figures`` is False; the tune studies' numbers only: their choice is in ``out/report.md``), choice.json
+    recomputed from the tune studies' stores and ``out/report.md`` (the choice, then the test study's report) written;
+    returns the choice."""
     for d in sorted(os.listdir(out)):
-        if os.path.exists(os.path.join(out, d, "store.json")):
-            report.write(os.path.join(out, d), log=log, figures=figures)
+        if os.path.exists(os.path.join(out, d, store_lib.HEADER)):
+            report.write(os.path.join(out, d), log=log, figures=figures and d == TEST)
     cands, phases = _candidates_of(out)
     chosen = choice(out, cands, phases)
     runfolder.write_json(os.path.join(out, CHOICE), chosen)
     tune = report.read_study(os.path.join(out, TUNE))
     where = (f"the nominal start (phase (a)), learning seeds {tune['seeds']}; score: the median trials to consistent "
-             "nominal success (a seed never there: the budget + 1 iteration), then the median final success (%)"
+             "nominal success (a seed never there: the budget + 1 iteration), then the median final success (%), then "
+             "the median final log-return of the mean policy"
              if phases == "a" else f"{tune['num']} validation starts per level of seed {tune['test_seed']}, learning "
              f"seeds {tune['seeds']}; score: the median over seeds of the mean success at the levels (%)")
     lines = ["# Tuned on validation, then tested on fresh seeds", "",
              f"Tuning: {where}. A choice at an edge of the values tried was extended beyond it (tune_edge*/); one "
              "still at an edge is marked.", "",
              "| candidate | searched | values tried: score | chosen |", "|---|---|---|---|"]
-    fmt = ((lambda sc: f"{-sc[0]:g} trials, {100 * sc[1]:.0f} %") if phases == "a"
+    fmt = ((lambda sc: f"{-sc[0]:g} trials, {100 * sc[1]:.0f} %" + (
+        f", log R {sc[2]:.4g}" if len(sc) > 2 and np.isfinite(sc[2]) else "")) if phases == "a"
            else (lambda sc: f"{100 * sc[0]:.1f}"))
     for n, c in chosen.items():
         scores = ", ".join(f"{t['value']:g}: {fmt(t['score'])}" for t in c["tried"])

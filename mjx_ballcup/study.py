@@ -138,7 +138,8 @@ def _eval_row(name, group, value, seed, which, r, test_seed, iteration=None, tri
 
 def sweep(cfg: config_lib.Config, grid: dict | None = None, *, out: str, values: dict | None = None,
           seeds: int | None = None, name: str = "sweep", start: str | None = None, phases: str = "both",
-          points=(), checkpoint_every: int = 10, log=print, command: list[str] | None = None) -> SweepResult:
+          points=(), checkpoint_every: int = 10, log=print, command: list[str] | None = None,
+          figures: bool = True) -> SweepResult:
     """Run the study (see the module docstring) into ``out``; returns the values and the report's table.
 
     ``grid``: {dotted field: [values]} (values as numbers or as the command line's text), every combination a
@@ -149,7 +150,8 @@ def sweep(cfg: config_lib.Config, grid: dict | None = None, *, out: str, values:
     iterations (below ``phase_b.iterations``) at which each seed's mean policy is evaluated too, on the same test
     starts (a held-out learning curve); one run extended point by point, the same numbers as one run to the end.
     Every program checkpoints each ``checkpoint_every`` iterations (with points: at each point), and a rerun after a
-    kill continues a program from its last checkpoint.
+    kill continues a program from its last checkpoint. ``figures`` False: the report's numbers only (table.json,
+    report.md).
     """
     if seeds is not None:
         cfg = dataclasses.replace(cfg, seeds=int(seeds))
@@ -177,7 +179,7 @@ def sweep(cfg: config_lib.Config, grid: dict | None = None, *, out: str, values:
             log(f"{store.path}: {store.dropped} line cut short by a kill dropped; it is measured again")
         provenance.record_invocation(out, ["sweep"], physics=cfg.task.backend, command=command)
         _Run(out, cfg, vals, levels, store, name, log, checkpoint_every, phases, points, start_params).all()
-        table = report.write(out, log=log)
+        table = report.write(out, log=log, figures=figures)
     return SweepResult(out, vals, table)
 
 

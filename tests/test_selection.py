@@ -39,7 +39,8 @@ def _scores(out):
     """{(candidate, value): median over tuning seeds of the mean validation success}, from the rows alone."""
     got = {}
     for folder in ("tune", "tune_edge1"):
-        labels = {v["index"]: v["label"] for v in json.loads((out / folder / "table.json").read_text())["values"]}
+        values = json.loads((out / folder / "store.json").read_text())["fixed"]["values"]
+        labels = {v["index"]: v["label"] for v in values}
         by = {}
         for r in read_rows(out / folder):
             if r["kind"] == "eval" and r["coupling"] == "learned":
@@ -84,9 +85,13 @@ def test_the_test_learns_the_choice_with_fresh_seeds_on_test_starts(chosen):
 def test_the_report_regenerates_from_the_stores(chosen):
     out, _ = chosen
     before = {p: (out / p).read_bytes() for p in ("report.md", "choice.json", "test/report.md", "tune/table.json")}
-    (out / "report.md").unlink()
+    # the tune studies draw no figures (their scores are the report's table); git keeps their stores only
+    assert not list(out.glob("tune*/*.png")) and (out / "test" / "curves.png").exists()
+    for p in ("report.md", "tune/table.json", "tune/report.md", "tune_edge1/table.json"):
+        (out / p).unlink()  # the choice is recomputed from the stores' rows, not from a derived file
     assert cli.main(["report", str(out)]) == 0
     assert {p: (out / p).read_bytes() for p in before} == before
+    assert not list(out.glob("tune*/*.png"))
     text = before["report.md"].decode()
     assert "| power | sigma |" in text and "## Test" in text
 

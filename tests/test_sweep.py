@@ -177,8 +177,9 @@ def test_the_committed_studies_reports_are_their_stores(tmp_path):
         copy = tmp_path / d
         shutil.copytree(os.path.join(root, d), copy, ignore=shutil.ignore_patterns("runs"))
         report.write(str(copy), log=None, figures=False)  # the numbers (the figures are drawn from them)
-        for name in ("report.md", "table.json"):
-            assert (copy / name).read_bytes() == open(os.path.join(root, d, name), "rb").read(), (d, name)
+        for name in ("report.md", "table.json"):  # a selection's tune studies keep their store only in git
+            if os.path.exists(os.path.join(root, d, name)):
+                assert (copy / name).read_bytes() == open(os.path.join(root, d, name), "rb").read(), (d, name)
     # a tune-then-test folder: its choice and its report.md regenerate from its studies' stores too
     from mjx_ballcup import selection
 
