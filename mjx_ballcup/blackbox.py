@@ -67,9 +67,11 @@ def objective(cfg: config_lib.Config | None = None, phase: str = "b", *, start: 
     else:
         coupled, params, _ = policyfile.load_policy(start or PHASE_B_START)
         weights, prim = build.phase_b_start(env, cfg, coupled, params, log=log or (lambda s: None))
-    problem, theta0, unravel = build.make_problem(env, coupled, prim, weights, cfg.rollout, backend)
+    problem, theta0, unravel = build.make_problem(env, coupled, prim, weights, cfg.rollout, backend,
+                                                  perceived=cfg.task.perceived)
     ph = getattr(cfg, f"phase_{phase}")
-    task = env_lib.noise(ph.noise_scale if noise_scale is None else noise_scale, cfg.task.alpha)
+    task = env_lib.noise(ph.noise_scale if noise_scale is None else noise_scale, cfg.task.alpha,
+                         cfg.perception_params())
     rollouts = train.evaluate_fn(problem)
     group = np.asarray(problem.group)
     sigma = np.broadcast_to(np.asarray(getattr(ph.strategy, "sigma", 1.0), np.float32), (3,))

@@ -12,7 +12,7 @@ import jax
 import numpy as np
 
 from mjx_ballcup import config as config_lib
-from mjx_ballcup import coupling, dmp, imitation, strategies, train
+from mjx_ballcup import coupling, dmp, imitation, perception, strategies, train
 from mjx_ballcup import demonstration as demo_lib
 from mjx_ballcup import env as env_lib
 from mjx_ballcup import physics as physics_lib
@@ -135,10 +135,28 @@ def evaluation_variants(cfg: config_lib.Config, coupled: coupling.CoupledConfig,
 
 
 def policy_rollout(env, coupled, rollout_cfg: rollout_lib.RolloutConfig, backend: str = physics_lib.DEFAULT, *,
-                   record_qpos: bool = False):
-    """The closed-loop rollout of the coupled primitive: (PolicyParams, data0) -> (Trajectory, final data)."""
-    return env_lib.make_rollout(env, coupling.make_policy(coupled, env_lib.external_variable), rollout_cfg,
-                                backend=backend, record_qpos=record_qpos)
+                   record_qpos: bool = False, perceived: bool = False):
+    """The closed-loop rollout of the coupled primitive: (PolicyParams, start) -> (Trajectory, final data). The
+    start is the physics data (:func:`start`); ``perceived``: (physics data, perception.Camera), the ball seen
+    through the camera and the tracker."""
+    policy = coupling.make_policy(coupled, env_lib.external_variable)
+    if not perceived:
+        return env_lib.make_rollout(env, policy, rollout_cfg, backend=backend, record_qpos=record_qpos)
+    ro = env_lib.make_rollout(env, env_lib.perceived(policy, rollout_cfg.control_dt), rollout_cfg, backend=backend,
+                              record_qpos=record_qpos)
+
+    def rollout(params, start, *args):
+        data0, camera = start
+        return ro(perception.Sensed(params, camera), data0, *args)
+
+    return rollout
+
+
+def start(env, key, task: env_lib.TaskParams, perceived: bool = False):
+    """The start a rollout runs from, drawn by ``key``: the physics data (env.reset), with the rollout's camera
+    where the task is perceived."""
+    data = env_lib.reset(key, env, task)
+    return (data, perception.camera(key, task.perception)) if perceived else data
 
 
 
@@ -165,12 +183,12 @@ def nominal_rollout(env, coupled, params, rollout_cfg=rollout_lib.RolloutConfig(
 
 def make_problem(env, coupled: coupling.CoupledConfig, primitive: coupling.Primitive,
                  weights: coupling.CoupledWeights, rollout_cfg: rollout_lib.RolloutConfig,
-                 backend: str = physics_lib.DEFAULT):
+                 backend: str = physics_lib.DEFAULT, perceived: bool = False):
     """The learning problem over the flat vector of ``weights``: (train.Problem, theta0 (D,), unravel)."""
     vec, unravel, group = coupling.flatten(weights)
-    ro = policy_rollout(env, coupled, rollout_cfg, backend)
+    ro = policy_rollout(env, coupled, rollout_cfg, backend, perceived=perceived)
     problem = train.Problem(
-        reset=lambda key, task: env_lib.reset(key, env, task),
+        reset=lambda key, task: start(env, key, task, perceived),
         rollout=lambda theta, d: ro(coupling.PolicyParams(unravel(theta), primitive), d),
         signals=lambda traj, task: env_lib.signals(env, traj, task.alpha),
         group=group, log_basis=coupling.parameter_log_basis(coupled, primitive, rollout_cfg.horizon))
@@ -190,8 +208,9 @@ def make_strategy(phase: config_lib.PhaseConfig, problem: train.Problem, num_dim
 
 
 
-def hyper_params(strategy, phase: config_lib.PhaseConfig, alpha: float) -> train.HyperParams:
-    return train.HyperParams(strategy=strategy.default_params(), task=env_lib.noise(phase.noise_scale, alpha))
+def hyper_params(strategy, phase: config_lib.PhaseConfig, alpha: float, perception_params=None) -> train.HyperParams:
+    return train.HyperParams(strategy=strategy.default_params(),
+                             task=env_lib.noise(phase.noise_scale, alpha, perception_params))
 
 
 

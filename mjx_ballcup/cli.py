@@ -127,6 +127,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--hand-kd", type=finite_float, nargs="+", default=[4.0], help="its velocity gain (one or three)")
     ev.add_argument("--hand-t-on", type=nonneg_float, default=0.0, help="its onset, s")
     ev.add_argument("--host-devices", type=positive_int, default=None)
+    ev.set_defaults(task_flags=add_config_flags(ev, only="task.", skip=("task.backend", "task.demonstration")))
 
     pl = sub.add_parser("plot", help="learning curves of every metrics.csv in a run folder")
     pl.add_argument("--run", required=True)
@@ -162,6 +163,14 @@ def config_from_args(args):
     cfg = config_lib.load(args.config) if args.config else config_lib.preset(args.preset or "default")
     changes = {path: getattr(args, dest) for dest, path in args.config_flags.items() if hasattr(args, dest)}
     return config_lib.override(cfg, changes) if changes else cfg
+
+
+def task_from_args(args):
+    """The TaskConfig of an ``evaluate`` command line: its --task.* flags over the defaults, the physics --backend."""
+    from mjx_ballcup import config as config_lib
+
+    changes = {path: getattr(args, dest) for dest, path in args.task_flags.items() if hasattr(args, dest)}
+    return config_lib.override(config_lib.Config(), {"task.backend": args.backend} | changes).task
 
 
 def main(argv=None) -> int:
@@ -302,18 +311,23 @@ def _gain(values, flag):
 
 
 def cmd_evaluate(args) -> int:
+    from mjx_ballcup import config as config_lib
     from mjx_ballcup import evaluation, physics, policyfile, provenance, runfolder
 
     args.backend = physics.resolve(args.backend)  # written into eval.json as the physics it stands for
     args.policy = policyfile.resolve(args.policy)  # a shipped policy's name: its file
     runfolder.check_writable(args.out, refuse=("config.json", "status.json", "store.json"))  # before the work
     gains = dict(kp=_gain(args.hand_kp, "--hand-kp"), kd=_gain(args.hand_kd, "--hand-kd"), t_on=args.hand_t_on)
+    task = task_from_args(args)
     rows = evaluation.evaluate(args.policy, noise_scales=args.noise_scale, num=args.num, seed=args.seed,
-                               couplings=args.coupling, horizon=args.horizon, backend=args.backend, gains=gains)
+                               couplings=args.coupling, horizon=args.horizon, backend=args.backend, gains=gains,
+                               task=task)
     runfolder.write_json(os.path.join(args.out, "eval.json"),
                           dict(policy=os.path.relpath(os.path.abspath(args.policy), os.path.abspath(args.out)),
                                seed=args.seed, backend=args.backend, rows=rows)
-                          | (dict(hand_gains=gains) if "hand" in args.coupling else {}))
+                          | (dict(hand_gains=gains) if "hand" in args.coupling else {})
+                          | (dict(task=config_lib.to_dict(task)) if task != config_lib.TaskConfig(backend=args.backend)
+                             else {}))
     provenance.write_meta(args.out)
     return 0
 

@@ -85,16 +85,20 @@ def flag_name(path: str) -> str:
     return "--" + path.replace("_", "-")
 
 
-def add_config_flags(p: argparse.ArgumentParser) -> dict:
-    """One flag per setting of the Config tree (default None: not given), help showing the default."""
+def add_config_flags(p: argparse.ArgumentParser, only: str = "", skip=()) -> dict:
+    """One flag per setting of the Config tree (default None: not given), help showing the default; ``only``: the
+    settings under that prefix (``"task."``), less those in ``skip``."""
     import types
     import typing
 
     from mjx_ballcup import config as config_lib
 
     flags = {}
-    group = p.add_argument_group("configuration (defaults of the default preset; --config/--preset change them)")
+    group = p.add_argument_group("configuration (defaults of the default preset; --config/--preset change them)"
+                                 if not only else f"{only.rstrip('.')} settings")
     for path, (value, hint) in config_lib.leaves(config_lib.default_config()).items():
+        if not path.startswith(only) or path in skip:
+            continue
         origin = typing.get_origin(hint)
         kw = {}
         if hint is bool:
@@ -103,8 +107,11 @@ def add_config_flags(p: argparse.ArgumentParser) -> dict:
             item = typing.get_args(hint)[0]
             kw.update(nargs="+", type=finite_float if item is float else (whole_number if item is int else str),
                       metavar="X" if item is float else ("N" if item is int else "NAME"))
+        elif origin in (typing.Union, types.UnionType) and any(typing.get_origin(a) is tuple
+                                                                for a in typing.get_args(hint)):
+            kw.update(nargs="+", type=finite_float, metavar="X")  # a number or one per axis, or several numbers
         elif origin in (typing.Union, types.UnionType) and float in typing.get_args(hint):
-            kw.update(nargs="+", type=finite_float, metavar="X")  # a number or one per axis
+            kw.update(type=finite_float, metavar="X")  # a number, or not set
         elif origin in (typing.Union, types.UnionType):
             kw.update(type=none_or_str, metavar="PATH|none")
         else:

@@ -22,7 +22,7 @@ import types
 import typing
 from typing import Any
 
-from mjx_ballcup import paper, physics, strategies
+from mjx_ballcup import paper, perception, physics, strategies
 from mjx_ballcup.coupling import GROUPS as PARAMETER_GROUPS  # a strategy's sigma: one std per group
 from mjx_ballcup.rollout import RolloutConfig
 from mjx_ballcup.seeds import TEST_SEED
@@ -39,12 +39,37 @@ class TaskConfig:
     demonstration: str | None = None  # demonstration .npz; None: the shipped data/demonstration.npz
     alpha: float = paper.ALPHA  # reward sharpness, 1/m^2
     backend: str = physics.DEFAULT  # physics backend (mjx_ballcup.physics.CHOICES; "auto": C MuJoCo on the CPU, else MJX)
+    # what the coupling perceives of the ball (mjx_ballcup.perception); every one None: the simulator's exact ball
+    # state each control step. Any one given (even 0) puts a camera and a tracker in the loop
+    latency: float | None = None  # s, from a frame's sample time to its use (0 .. perception.MAX_LATENCY)
+    ball_noise: float | None = None  # m, std of the imaged ball position per axis
+    camera_rate: float | None = None  # Hz, frames per second (None with a camera: one frame per control step)
+    frame_drop: float | None = None  # probability that a frame is lost
+    tracker: tuple[float, ...] | None = None  # the tracker's (alpha, beta); None: (1, 1), finite differences
 
     def __post_init__(self):
         if self.backend not in physics.CHOICES:
             raise ConfigError(f"task.backend must be one of {physics.CHOICES}, got {self.backend!r}")
         if not self.alpha > 0:
             raise ConfigError(f"task.alpha must be > 0, got {self.alpha}")
+        limits = dict(latency=(0.0, perception.MAX_LATENCY), ball_noise=(0.0, perception.MAX_NOISE),
+                      camera_rate=(perception.MIN_CAMERA_RATE, float("inf")), frame_drop=(0.0, 0.9))
+        for name, (lo, hi) in limits.items():
+            v = getattr(self, name)
+            if v is not None and not lo <= v <= hi:
+                raise ConfigError(f"task.{name} must be in {lo:g} .. {hi:g}, got {v}")
+        if self.tracker is not None:
+            if len(self.tracker) != 2:
+                raise ConfigError(f"task.tracker takes two numbers (alpha, beta), got {list(self.tracker)}")
+            a, b = self.tracker
+            if not (0 < a <= 1 and 0 < b <= 4 - 2 * a):  # the alpha-beta filter's stable gains
+                raise ConfigError(f"task.tracker (alpha, beta) must have 0 < alpha <= 1 and 0 < beta <= 4 - 2 alpha, "
+                                  f"got {list(self.tracker)}")
+
+    @property
+    def perceived(self) -> bool:
+        """Whether a camera and a tracker stand between the ball and the coupling."""
+        return any(getattr(self, n) is not None for n in perception.SETTINGS)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -154,6 +179,21 @@ class Config:
             if isinstance(sigma, (tuple, list)) and len(sigma) != len(PARAMETER_GROUPS):
                 raise ConfigError(f"{phase}.strategy.sigma takes {len(PARAMETER_GROUPS)} numbers, one per parameter "
                                   f"group ({', '.join(PARAMETER_GROUPS)}), got {len(sigma)}: {list(sigma)}")
+        rate = self.task.camera_rate
+        if rate is not None and rate > 1.0 / self.rollout.control_dt * (1 + 1e-6):
+            raise ConfigError(f"task.camera_rate {rate:g} Hz is faster than the control rate "
+                              f"({1.0 / self.rollout.control_dt:g} Hz, rollout.control_dt): at most one frame per "
+                              "control step")
+
+    def perception_params(self) -> perception.PerceptionParams | None:
+        """The perception's traced numbers; None for the simulator's exact ball state."""
+        t = self.task
+        if not t.perceived:
+            return None
+        return perception.PerceptionParams(
+            latency=t.latency or 0.0, noise=t.ball_noise or 0.0,
+            frame_period=1.0 / t.camera_rate if t.camera_rate else self.rollout.control_dt,
+            drop=t.frame_drop or 0.0, alpha=(t.tracker or (1.0, 1.0))[0], beta=(t.tracker or (1.0, 1.0))[1])
 
 
 # The tuned PD coupling: the gains experiments/robust.py's PD search chose (results/robust_pd/pd_search.json): CEM on

@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from mjx_ballcup import perception as perception_lib
 from mjx_ballcup.physics import mjx as mjx_physics
 from mjx_ballcup.types import Arm, ArmKinematics, EffectorTarget, Policy, Task
 
@@ -44,12 +45,17 @@ class TaskParams(NamedTuple):
     alpha: jax.Array | float = ALPHA  # () reward sharpness, 1/m^2
     pos_std: jax.Array | float = PAPER_POS_STD  # () std of the ball's initial x, y offset, m
     vel_std: jax.Array | float = PAPER_VEL_STD  # () std of the ball's initial x, y velocity, m/s
+    # the camera's and the tracker's numbers (used where the task is perceived: perception.wrap)
+    perception: perception_lib.PerceptionParams = perception_lib.PerceptionParams()
 
 
-def noise(scale, alpha=ALPHA) -> TaskParams:
-    """The task's numbers with the ball's start perturbed at ``scale`` times the paper's training stds."""
+def noise(scale, alpha=ALPHA, perception: perception_lib.PerceptionParams | None = None) -> TaskParams:
+    """The task's numbers with the ball's start perturbed at ``scale`` times the paper's training stds (and the
+    perception's numbers, where the task is perceived)."""
+    p = perception_lib.PerceptionParams() if perception is None else perception
     return TaskParams(alpha=jnp.float32(alpha), pos_std=jnp.float32(PAPER_POS_STD * scale),
-                      vel_std=jnp.float32(PAPER_VEL_STD * scale))
+                      vel_std=jnp.float32(PAPER_VEL_STD * scale),
+                      perception=perception_lib.PerceptionParams(*(jnp.float32(x) for x in p)))
 
 
 def describe_noise(scale) -> str:
@@ -329,6 +335,13 @@ class Trajectory(NamedTuple):
     target_pos: jax.Array  # (T, 3) the policy's desired cup position
     torque: jax.Array  # (T, 7) applied joint torques
     qpos: jax.Array | None  # (T, nq) after the step, if the task was made with record_qpos
+
+
+def perceived(policy: Policy, control_dt: float) -> Policy:
+    """``policy`` seeing the ball through the camera and the tracker (:func:`mjx_ballcup.perception.wrap`); the
+    cup's own state (the arm's joint sensors) stays exact. Its params: ``perception.Sensed(params, camera)``."""
+    return perception_lib.wrap(policy, control_dt, lambda o: (o.ball_pos, o.ball_vel),
+                               lambda o, pos, vel: o._replace(ball_pos=pos, ball_vel=vel))
 
 
 def external_variable(obs: Observation):

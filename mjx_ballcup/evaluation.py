@@ -18,24 +18,25 @@ from mjx_ballcup import rollout as rollout_lib
 
 
 def make_evaluator(env, coupled, rollout_cfg: rollout_lib.RolloutConfig = rollout_lib.RolloutConfig(),
-                   sharding=None, chunk_size: int = 256, backend: str = physics_lib.DEFAULT):
+                   sharding=None, chunk_size: int = 256, backend: str = physics_lib.DEFAULT, perceived: bool = False):
     """jitted (PolicyParams, keys (B,), TaskParams) -> TaskSignals (B,), the policy shared by the batch (one per
     structure: the policy's numbers are arguments, so every policy of that structure reuses it, however the
-    arguments were spelled: positional or keyword). A backend that cannot be sharded runs on one device."""
+    arguments were spelled: positional or keyword). A backend that cannot be sharded runs on one device.
+    ``perceived``: the ball seen through the camera and tracker of the TaskParams' ``perception`` numbers."""
     backend = physics_lib.resolve(backend)
     if not physics_lib.shardable(backend):
         sharding = None
-    return _evaluator(env, coupled, rollout_cfg, sharding, chunk_size, backend)
+    return _evaluator(env, coupled, rollout_cfg, sharding, chunk_size, backend, bool(perceived))
 
 
 
 @functools.lru_cache(maxsize=16)
-def _evaluator(env, coupled, rollout_cfg, sharding, chunk_size, backend):
-    ro = build.policy_rollout(env, coupled, rollout_cfg, backend)
+def _evaluator(env, coupled, rollout_cfg, sharding, chunk_size, backend, perceived):
+    ro = build.policy_rollout(env, coupled, rollout_cfg, backend, perceived=perceived)
 
     @jax.jit
     def evaluate(params, keys, task):
-        data = jax.vmap(lambda k: env_lib.reset(k, env, task))(keys)
+        data = jax.vmap(lambda k: build.start(env, k, task, perceived))(keys)
 
         def single(p, alpha, d):
             traj, _ = ro(p, d)
@@ -57,8 +58,9 @@ def start_keys(num: int, seed: int, padded: bool = False):
 
 
 def success_rows(evaluate, params_by_coupling: dict, noise_scales, num: int, seed: int, alpha: float = env_lib.ALPHA,
-                 log=print) -> list[dict]:
-    """Success with 95 % Wilson intervals for each coupling and noise level on ``num`` held-out starts of ``seed``.
+                 log=print, perception=None) -> list[dict]:
+    """Success with 95 % Wilson intervals for each coupling and noise level on ``num`` held-out starts of ``seed``
+    (``perception``: the camera's numbers, for an evaluator made ``perceived``).
 
     The batch is padded to whole shards; the extra starts are dropped (the first ``num`` are the same starts for
     every device count)."""
@@ -66,7 +68,8 @@ def success_rows(evaluate, params_by_coupling: dict, noise_scales, num: int, see
     rows = []
     for which, params in params_by_coupling.items():
         for scale in noise_scales:
-            args = distributed.replicate((params, keys, env_lib.noise(scale, alpha)), rollout_lib.batch_sharding().mesh)
+            args = distributed.replicate((params, keys, env_lib.noise(scale, alpha, perception)),
+                                         rollout_lib.batch_sharding().mesh)
             sig = distributed.to_host(evaluate(*args))
             k = int(np.sum(sig.success[:num]))
             lo, hi = stats.wilson_interval(k, num)
@@ -81,33 +84,41 @@ def success_rows(evaluate, params_by_coupling: dict, noise_scales, num: int, see
 
 
 def success_by_level(env, coupled, rollout_cfg, params_list, levels, num: int, seed: int,
-                     backend: str = physics_lib.DEFAULT) -> list[dict]:
+                     backend: str = physics_lib.DEFAULT, alpha: float = env_lib.ALPHA, perception=None) -> list[dict]:
     """:func:`success_rows` of each policy (``policy``: its index) at each noise level on ``num`` held-out starts of
-    ``seed``; level 0 is the nominal start, evaluated once (n = 1)."""
+    ``seed``; level 0 is the nominal start, evaluated once (n = 1). ``perception``: the camera's numbers (None: the
+    simulator's ball)."""
     rows = []
     for level in levels:
         n = 1 if level == 0 else num
         ev = make_evaluator(env, coupled, rollout_cfg, sharding=rollout_lib.sharding_for(n + (-n) % len(jax.devices())),
-                            chunk_size=256, backend=backend)
+                            chunk_size=256, backend=backend, perceived=perception is not None)
         for i, p in enumerate(params_list):
-            rows += [r | dict(policy=i) for r in success_rows(ev, {"p": p}, (level,), n, seed, log=None)]
+            rows += [r | dict(policy=i) for r in success_rows(ev, {"p": p}, (level,), n, seed, alpha, log=None,
+                                                              perception=perception)]
     return rows
 
 
 
 def evaluate(policy, *, noise_scales=(1.0, 2.0), num: int = 1000, seed: int = seeds.TEST_SEED,
              couplings=("learned",), gains: dict | None = None, horizon: int = 200, env=None, log=print,
-             backend: str = physics_lib.DEFAULT) -> list[dict]:
+             backend: str = physics_lib.DEFAULT, task=None) -> list[dict]:
     """Held-out success of a policy (a policy.npz path, or (CoupledConfig, PolicyParams)) per coupling and noise.
 
     ``gains`` are the PD coupling's (kp, kd, t_on) for the 'hand' rows (default: coupling.hand_tuned's);
-    ``backend`` the physics (:data:`mjx_ballcup.physics.CHOICES`)."""
+    ``backend`` the physics (:data:`mjx_ballcup.physics.CHOICES`); ``task`` a
+    :class:`mjx_ballcup.config.TaskConfig` (its model file, reward sharpness and perception; its backend is
+    ``backend``'s)."""
+    from mjx_ballcup import config as config_lib
+
     coupled, params = policyfile.load_policy(policy)[:2] if isinstance(policy, (str, os.PathLike)) else policy
-    env = env_lib.load() if env is None else env
     rcfg = rollout_lib.RolloutConfig(control_dt=coupled.control_dt, horizon=horizon)
+    cfg = config_lib.Config(task=task or config_lib.TaskConfig(), rollout=rcfg)  # checks the camera's rate
+    env = env_lib.load(cfg.task.xml) if env is None else env
     ev = make_evaluator(env, coupled, rcfg, sharding=rollout_lib.sharding_for(num + (-num) % len(jax.devices())),
-                        backend=backend)
+                        backend=backend, perceived=cfg.task.perceived)
     variants = {c: coupling.PolicyParams(build.coupling_variant(coupled, params.primitive, params.weights, c,
                                                           **(gains or {})), params.primitive) for c in couplings}
-    return success_rows(ev, variants, noise_scales, num, seed, log=log)
+    return success_rows(ev, variants, noise_scales, num, seed, cfg.task.alpha, log=log,
+                        perception=cfg.perception_params())
 

@@ -209,9 +209,10 @@ def _run(cfg, out, phases, resume, checkpoint_every, log, done: set) -> dict:
             variants = build.evaluation_variants(cfg, coupled_a, params_a.weights, params_b, cfg.evaluation.couplings)
             n = cfg.evaluation.num
             ev = evaluation.make_evaluator(env, coupled_a, cfg.rollout, backend=cfg.task.backend,
-                                sharding=rollout_lib.sharding_for(n + (-n) % len(jax.devices())))
+                                sharding=rollout_lib.sharding_for(n + (-n) % len(jax.devices())),
+                                perceived=cfg.task.perceived)
             rows = evaluation.success_rows(ev, variants, cfg.evaluation.noise_scales, n, cfg.evaluation.seed,
-                                cfg.task.alpha, log=log)
+                                cfg.task.alpha, log=log, perception=cfg.perception_params())
             runfolder.write_json(os.path.join(out, "eval.json"), dict(seed=cfg.evaluation.seed, rows=rows,
                                                             policy="phase_b/policy.npz"))
             summary["evaluation"] = dict(seconds=time.perf_counter() - t0, learned={

@@ -104,8 +104,8 @@ def flat_metrics(m: IterationMetrics) -> dict:
 class Problem(NamedTuple):
     """Everything fixed during a phase, as functions of one instance (the task is behind them)."""
 
-    reset: Callable  # (key, task_params) -> initial physics data
-    rollout: Callable  # (theta (D,), data0) -> (trajectory, final data)
+    reset: Callable  # (key, task_params) -> a start (the initial physics data, with the rollout's camera if any)
+    rollout: Callable  # (theta (D,), start) -> (trajectory, final data)
     signals: Callable  # (trajectory, task_params) -> task signals (ret, log_ret, log_rewards, success, diverged)
     group: np.ndarray  # (D,) group index per parameter
     log_basis: jax.Array  # (horizon, D) kernel activation per parameter, for the time-varying update
