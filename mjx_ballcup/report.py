@@ -127,8 +127,10 @@ def _complete(curve_rows: list[dict], seeds: list[int]) -> tuple[list, dict]:
 
 
 def _median_of(x: list) -> float | None:
-    """The median over seeds of a 'trials to' number, None where a seed never got there (not in the budget)."""
-    return None if any(v is None for v in x) else float(np.median(x))
+    """The median over seeds of a 'trials to' number, a seed that never got there (None) counted as beyond the
+    budget, above every other: None when the median itself lies beyond it (half the seeds or more never there)."""
+    m = float(np.median([np.inf if v is None else v for v in x]))
+    return None if not np.isfinite(m) else m
 
 
 def _heldout(rows: list[dict], values: list[dict], seeds: list[int], reference: list[dict]) -> list[dict]:
@@ -252,7 +254,8 @@ def _phase_a_lines(t: dict) -> list[str]:
                      f"{_trials(a['median_consistent'])}; {per(a['consistent'])} | "
                      f"{sum(x >= 1 for x in a['final_success'])} of {len(a['final_success'])} |")
     return lines + ["", "Consistent: the mean policy's nominal rollout succeeds at that iteration and every later "
-                    "one; - : not within the budget (the median then is not either).", ""]
+                    "one; - : not within the budget (counted as beyond it: the median is not within the budget where half the "
+                    "seeds or more never got there).", ""]
 
 
 def _heldout_lines(t: dict) -> list[str]:

@@ -104,6 +104,16 @@ def test_a_phase_a_study_tables_trials_to_first_and_consistent_success(tmp_path)
     assert not (out / "robustness.png").exists() and (out / "curves.png").exists()
 
 
+def test_the_median_trials_count_a_seed_never_there_as_beyond_the_budget():
+    """A seed that never got there lies above every other: the median is still the middle seed's while fewer than
+    half never got there, and not within the budget from half on."""
+    from mjx_ballcup.report import _median_of
+
+    assert _median_of([32, 48, None]) == 48.0 and _median_of([10, None, 20, 30]) == 25.0
+    assert _median_of([24, 24, 24, 32, 32, 32, 48, 48, 48, None]) == 32.0
+    assert _median_of([None, None, 10, 20]) is None and _median_of([None]) is None and _median_of([5, 7]) == 6.0
+
+
 @pytest.mark.parametrize("extra, message", [
     (["--points", "2"] + VALUES, "each must be below value 0's phase_b.iterations (2)"),
     (["--phases", "a"] + VALUES, "a study from a start policy runs phase (b)"),
