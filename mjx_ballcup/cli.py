@@ -284,10 +284,12 @@ def cmd_video(args) -> int:
 
 
 def cmd_report(args) -> int:
-    from mjx_ballcup import report, selection
+    from mjx_ballcup import conditions, report, selection
 
     if selection.is_selection(args.folder):  # a tune-then-test folder: its studies, the choice and report.md
         selection.write_report(args.folder)
+    elif conditions.is_conditions(args.folder):  # a policy under task conditions
+        conditions.write(args.folder)
     else:
         report.write(args.folder)
     return 0

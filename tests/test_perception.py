@@ -167,3 +167,35 @@ def test_a_perceived_rollout_records_the_true_ball():
     t_plain, _ = plain(params, build.start(env, key, ideal))
     assert bool(env_lib.signals(env, t_ideal).success) == bool(env_lib.signals(env, t_plain).success)
     np.testing.assert_allclose(t_ideal.ball_pos, t_plain.ball_pos, atol=0.02)
+
+
+@pytest.mark.slow  # compiles two evaluators and measures three times (about 20 s): the long set
+def test_a_policy_under_conditions_measures_only_what_is_missing(tmp_path):
+    """conditions.run: the rows equal evaluate's own on the same starts; a rerun with a condition and a level more
+    measures only those; a condition name given other settings is refused; the report regenerates from the rows."""
+    from mjx_ballcup import cli, conditions, evaluation, store
+
+    out = str(tmp_path / "c")
+    conds = {"ideal": {}, "latency 30 ms": {"task.latency": 0.03}}
+    kw = dict(policy="robust_learned", couplings=("tuned_pd", "learned"), num=8, log=None, backend="c")
+    t = conditions.run(out, conditions=conds, levels=(4.0,), **kw)
+    assert [c["name"] for c in t["conditions"]] == ["ideal", "latency 30 ms"] and len(t["cells"]) == 4
+    want = evaluation.evaluate("robust_learned", noise_scales=(4.0,), num=8, couplings=("tuned_pd", "learned"),
+                               backend="c", task=config_lib.TaskConfig(latency=0.03), log=None)
+    got = {c["coupling"]: c["successes"] for c in t["cells"] if c["condition"] == "latency 30 ms"}
+    assert got == {r["coupling"]: r["successes"] for r in want}
+    n_rows = len(store.Store.read(out).rows())
+    t2 = conditions.run(out, conditions=conds | {"noise 5 mm": {"task.ball_noise": 0.005}}, levels=(4.0, 2.0), **kw)
+    rows = store.Store.read(out).rows()
+    assert len(rows) == n_rows + 2 * 2 + 2 * 2  # level 2 for the two old conditions, both levels for the new one
+    assert [r for r in rows[:n_rows]] == store.Store.read(out).rows()[:n_rows]  # the old rows untouched
+    assert len(t2["cells"]) == 12 and t2["levels"] == [2.0, 4.0]
+    with pytest.raises(store.StoreError, match="changes"):
+        conditions.run(out, conditions={"ideal": {"task.latency": 0.01}}, levels=(4.0,), **kw)
+    with pytest.raises(config_lib.ConfigError, match="task settings only"):
+        conditions.run(out, conditions={"x": {"phase_b.samples": 3}}, levels=(4.0,), **kw)
+    before = {f: open(f"{out}/{f}", "rb").read() for f in ("table.json", "report.md")}
+    assert cli.main(["report", out]) == 0
+    assert {f: open(f"{out}/{f}", "rb").read() for f in before} == before
+    md = before["report.md"].decode()
+    assert "| latency 30 ms | latency 0.03 |" in md and (tmp_path / "c" / "conditions.png").exists() is False

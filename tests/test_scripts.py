@@ -16,6 +16,7 @@ SCRIPTS = [
     "experiments/robust.py",
     "experiments/compare_strategies.py",
     "experiments/paper_protocol.py",
+    "experiments/perception.py",
     "benchmarks/rollouts_per_second.py",
     "benchmarks/power_iteration.py",
     "benchmarks/c_backend.py",
@@ -407,6 +408,19 @@ def test_paper_protocol_tiny_end_to_end_and_a_rerun_that_skips(tmp_path):
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0 and "compiled in" not in res.stdout  # nothing left to run
     assert "success % per seed" not in res.stdout  # nothing left to measure
+
+
+@pytest.mark.slow  # compiles two evaluators on the C backend: the long set
+def test_perception_tiny_end_to_end_and_a_rerun_that_measures_nothing(tmp_path):
+    out = tmp_path / "perception"
+    cmd = [sys.executable, os.path.join(ROOT, "experiments/perception.py"), "--out", str(out), "--quick"]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+    assert res.returncode == 0, res.stderr[-3000:]
+    t = json.loads((out / "table.json").read_text())
+    assert [c["name"] for c in t["conditions"]] == ["simulator", "latency 0 ms", "latency 10 ms"]
+    assert t["couplings"] == ["tuned_pd", "learned"] and len(t["cells"]) == 6 and (out / "conditions.png").exists()
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0 and "condition '" not in res.stdout  # nothing left to measure
 
 
 @pytest.mark.slow  # a rollout program of its own and offscreen rendering, in a process of its own (mujoco picks

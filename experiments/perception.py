@@ -1,0 +1,61 @@
+"""The shipped couplings under realistic perception: each perception factor alone at several strengths, and the
+four together, on test starts at 1x-8x the paper's start noise; no learning, no retuning.
+
+One study of ``mjx_ballcup.conditions`` (``mjx-ballcup report DIR`` regenerates it): the shipped robust policy
+``robust_learned`` and, on its forcing weights, no coupling, the first-guess PD (kp 20, kd 4) and the tuned PD
+(``mjx_ballcup.config.TUNED_PD``), each under
+
+  simulator       the simulator's exact ball state every control step (what every policy was trained and tuned on)
+  latency         a camera at the control rate (100 Hz), no noise, frames used 0-60 ms after they were taken
+  noise           1-5 mm (std per axis) on every frame's ball position
+  camera          60 and 30 Hz frames, sample and hold (100 Hz: the control rate)
+  drop            2-30 % of the frames lost
+  realistic       20 ms, 2 mm, 60 Hz and 2 % together
+
+the velocity the coupling uses from the tracker (finite differences of the received frames) wherever a camera is in
+the loop. The physics is the configured one (--backend, default auto: C MuJoCo on the CPU). A rerun measures only
+what is missing; tiny sizes for a smoke test: ``python experiments/perception.py --out runs/perception --quick``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from mjx_ballcup.physics import CHOICES, DEFAULT
+
+REALISTIC = {"task.latency": 0.02, "task.ball_noise": 0.002, "task.camera_rate": 60.0, "task.frame_drop": 0.02}
+CONDITIONS = {"simulator": {}} | {
+    f"latency {ms} ms": {"task.latency": ms / 1000} for ms in (0, 10, 20, 30, 40, 60)} | {
+    f"noise {mm} mm": {"task.ball_noise": mm / 1000} for mm in (1, 2, 5)} | {
+    f"camera {hz} Hz": {"task.camera_rate": float(hz)} for hz in (100, 60, 30)} | {
+    f"drop {pc} %": {"task.frame_drop": pc / 100} for pc in (2, 10, 30)} | {
+    "realistic": REALISTIC}
+COUPLINGS = ("none", "first_guess_pd", "tuned_pd", "learned")
+LEVELS = (1.0, 2.0, 4.0, 5.0, 8.0)
+NUM = 500
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", default="results/perception")
+    p.add_argument("--backend", choices=CHOICES, default=DEFAULT, help="physics (auto: C MuJoCo on the CPU)")
+    p.add_argument("--quick", action="store_true", help="tiny sizes (smoke test)")
+    args = p.parse_args(argv)
+    import mjx_ballcup as mb
+
+    mb.setup_host_devices()
+    from mjx_ballcup import conditions
+
+    quick = args.quick
+    conditions.run(args.out, policy="robust_learned",
+                   conditions=dict(list(CONDITIONS.items())[:3]) if quick else CONDITIONS,
+                   couplings=COUPLINGS[-2:] if quick else COUPLINGS, levels=(4.0,) if quick else LEVELS,
+                   num=4 if quick else NUM, backend=args.backend, name="perception",
+                   log=lambda m: print(m, flush=True),
+                   command=["python", "experiments/perception.py"] + (argv if argv is not None else sys.argv[1:]))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,212 @@
+"""A policy under task conditions: held-out success of one policy and its reference couplings for each of named
+conditions (task settings: the perception's, the reward's), no learning, in a study store, its report generated
+from the rows.
+
+``conditions.run(out, policy="robust_learned", conditions={"ideal": {}, "latency 20 ms": {"task.latency": 0.02}},
+couplings=("tuned_pd", "learned"), levels=(4.0, 5.0), num=1000, seed=seeds.TEST_SEED)``
+
+- every row is keyed by (condition, coupling, start-noise level, test seed, number of starts) and records the
+  condition's settings; a rerun measures only what is missing (a condition, a level or a coupling more), refuses a
+  condition name given other settings, another policy, horizon or physics, and resumes after a kill;
+- every row of one condition is one compiled evaluator (the perception's numbers are traced: one program serves
+  every perceived condition), on the same test starts (``seed``) for every condition and coupling;
+- ``out/table.json`` and ``out/report.md`` (per condition and level each coupling's success with its 95 % Wilson
+  interval) and ``out/conditions.png`` (success against each setting varied alone, per coupling and level) are
+  generated from the rows (:func:`write`; ``mjx-ballcup report OUT``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+
+import numpy as np
+
+from mjx_ballcup import config as config_lib
+from mjx_ballcup import evaluation, policyfile, provenance, runfolder, seeds
+from mjx_ballcup import physics as physics_lib
+from mjx_ballcup import store as store_lib
+
+KEY_FIELDS = ("study", "condition", "coupling", "level", "test_seed", "num")
+KIND = "conditions"
+
+
+def _task(changes: dict, control_dt: float, backend: str) -> config_lib.TaskConfig:
+    bad = [k for k in changes if not k.startswith("task.") or k == "task.backend"]
+    if bad:
+        raise config_lib.ConfigError(f"a condition changes task settings only (not the physics), got {bad}")
+    base = config_lib.Config(rollout=config_lib.RolloutConfig(control_dt=control_dt))
+    return config_lib.override(base, {"task.backend": backend} | dict(changes)).task  # checked as a learn's
+
+
+def definition(name: str, policy: str, horizon: int, backend: str) -> dict:
+    """What every row shares (the store's fixed settings): the policy (by name and content), horizon, physics."""
+    path = policyfile.resolve(policy)
+    with open(path, "rb") as f:
+        digest = hashlib.sha256(f.read()).hexdigest()[:16]
+    return dict(kind=KIND, study=name, policy=policy if path != policy else os.path.basename(policy),
+                sha256=digest, horizon=int(horizon), backend=backend)
+
+
+def run(out: str, *, policy: str, conditions: dict, couplings=("tuned_pd", "learned"), levels=(1.0, 2.0, 4.0),
+        num: int = 1000, seed: int = seeds.TEST_SEED, horizon: int = 200, backend: str = physics_lib.DEFAULT,
+        name: str = "conditions", log=print, command: list[str] | None = None) -> dict:
+    """Measure what ``out``'s store lacks (see the module docstring); returns the table."""
+    backend = physics_lib.resolve(backend)
+    if not conditions:
+        raise config_lib.ConfigError("give at least one condition")
+    bad = [c for c in couplings if c not in config_lib.COUPLINGS]
+    if bad or not couplings:
+        raise config_lib.ConfigError(f"couplings must be among {', '.join(config_lib.COUPLINGS)}, got {list(couplings)}")
+    levels = [float(x) for x in levels]
+    if not levels or any(not x >= 0 for x in levels) or num < 1:
+        raise config_lib.ConfigError(f"give levels >= 0 and num >= 1, got levels {levels}, num {num}")
+    coupled = policyfile.load_policy(policyfile.resolve(policy))[0]
+    tasks = {c: _task(ch, coupled.control_dt, backend) for c, ch in conditions.items()}  # all checked first
+    fixed = definition(name, policy, horizon, backend)
+    with runfolder.folder_lock(out):
+        store = store_lib.Store.open(out, KEY_FIELDS, fixed)
+        held = {r["condition"]: r["changes"] for r in store.rows()}
+        for cond, changes in conditions.items():
+            if cond in held and held[cond] != _plain(changes):
+                raise store_lib.StoreError(f"{out} holds condition {cond!r} with the changes {held[cond]}; this run "
+                                           f"gives it {_plain(changes)}: name it otherwise")
+        provenance.record_invocation(out, ["conditions"], physics=backend, command=command)
+        for cond, changes in conditions.items():
+            have = store.keys()
+            for c in couplings:
+                todo = [lv for lv in levels if store.missing([dict(study=name, condition=cond, coupling=c, level=lv,
+                                                                   test_seed=seed, num=num)], have)]
+                if not todo:
+                    continue
+                if log:
+                    log(f"condition {cond!r} ({_describe(changes)}), {c}: levels {todo}")
+                rows = evaluation.evaluate(policyfile.resolve(policy), noise_scales=todo, num=num, seed=seed,
+                                           couplings=(c,), horizon=horizon, backend=backend, task=tasks[cond],
+                                           log=log and (lambda m: log("  " + m.strip())))
+                store.add([dict(study=name, condition=cond, coupling=c, level=float(r["noise_scale"]),
+                                test_seed=seed, num=num, changes=_plain(changes), successes=r["successes"],
+                                success_rate=r["success_rate"], ci95=r["ci95"], mean_return=r["mean_return"],
+                                diverged=r["diverged"]) for r in rows])
+        return write(out, log=log)
+
+
+def _plain(changes: dict) -> dict:
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in changes.items()}
+
+
+def _describe(changes: dict) -> str:
+    return ", ".join(f"{k.split('.', 1)[1]} {v}" for k, v in changes.items()) or "as the task is"
+
+
+def is_conditions(out: str) -> bool:
+    head = runfolder.read_json(os.path.join(out, store_lib.HEADER), {}) or {}
+    return (head.get("fixed") or {}).get("kind") == KIND
+
+
+def table(fixed: dict, rows: list[dict]) -> dict:
+    """The numbers of the report, from the rows alone."""
+    conds, couplings, levels = [], [], sorted({r["level"] for r in rows})
+    for r in rows:
+        if r["condition"] not in [c["name"] for c in conds]:
+            conds.append(dict(name=r["condition"], changes=r["changes"]))
+        if r["coupling"] not in couplings:
+            couplings.append(r["coupling"])
+    cells = [dict(condition=r["condition"], coupling=r["coupling"], level=r["level"], n=r["num"],
+                  successes=r["successes"], success_rate=r["success_rate"], ci95=r["ci95"], diverged=r["diverged"])
+             for r in sorted(rows, key=lambda r: ([c["name"] for c in conds].index(r["condition"]),
+                                                  couplings.index(r["coupling"]), r["level"]))]
+    return dict(study=fixed["study"], policy=fixed["policy"], sha256=fixed["sha256"], backend=fixed["backend"],
+                horizon=fixed["horizon"], test_seeds=sorted({r["test_seed"] for r in rows}), conditions=conds,
+                couplings=couplings, levels=levels, cells=cells)
+
+
+def markdown(t: dict, invocations: list) -> str:
+    get = {(c["condition"], c["coupling"], c["level"]): c for c in t["cells"]}
+    cols = [(c, lv) for lv in t["levels"] for c in t["couplings"]]
+    lines = [f"# Study `{t['study']}`: a policy under task conditions", "",
+             f"Policy `{t['policy']}` (sha256 {t['sha256']}), physics {t['backend']}, {t['horizon']} control steps; "
+             f"test starts of seed {', '.join(map(str, t['test_seeds']))}, the same for every condition and "
+             "coupling. Success in % of the starts, [95 % Wilson interval]; the start noise as a multiple of the "
+             "paper's training stds.", "",
+             "| condition | settings | " + " | ".join(f"{c} x{lv:g}" for c, lv in cols) + " |",
+             "|---|---|" + "---|" * len(cols)]
+    for cond in t["conditions"]:
+        cells = []
+        for c, lv in cols:
+            x = get.get((cond["name"], c, lv))
+            cells.append("" if x is None else f"{100 * x['success_rate']:.1f} [{100 * x['ci95'][0]:.1f}, "
+                         f"{100 * x['ci95'][1]:.1f}]")
+        lines.append(f"| {cond['name']} | {_describe(cond['changes'])} | " + " | ".join(cells) + " |")
+    n = sorted({c["n"] for c in t["cells"]})
+    lines += ["", f"{', '.join(map(str, n))} starts per cell. Every number here is in `table.json`, computed from the "
+              "rows of `rows.jsonl` by `mjx-ballcup report FOLDER`; `conditions.png` is drawn from the same rows.", "",
+              "Commands that measured these rows (a rerun measures only the missing ones):", ""]
+    lines += [f"- `{' '.join(i['command'])}`" for i in invocations if i.get("command")]
+    return "\n".join(lines) + "\n"
+
+
+def _alone(t: dict) -> dict:
+    """{setting: [(value, condition name)]} of the settings that conditions vary alone (the condition without
+    changes, where there is one, at the setting's ideal end)."""
+    out: dict = {}
+    for cond in t["conditions"]:
+        if len(cond["changes"]) == 1:
+            (k, v), = cond["changes"].items()
+            if isinstance(v, (int, float)):
+                out.setdefault(k, []).append((float(v), cond["name"]))
+    return {k: sorted(v) for k, v in out.items() if len(v) >= 2}
+
+
+def plot(t: dict, path: str) -> bool:
+    """Success against each setting varied alone (a panel each), per coupling (colour) and level (style); False
+    where no setting is varied alone."""
+    alone = _alone(t)
+    if not alone:
+        return False
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    get = {(c["condition"], c["coupling"], c["level"]): c for c in t["cells"]}
+    fig, axes = plt.subplots(1, len(alone), figsize=(4.2 * len(alone), 3.6), squeeze=False)
+    for ax, (setting, pts) in zip(axes[0], alone.items(), strict=True):
+        for i, c in enumerate(t["couplings"]):
+            for j, lv in enumerate(t["levels"]):
+                xy = [(x, get[(n, c, lv)]) for x, n in pts if (n, c, lv) in get]
+                if not xy:
+                    continue
+                x = np.array([p[0] for p in xy])
+                y = np.array([100 * p[1]["success_rate"] for p in xy])
+                lo = y - np.array([100 * p[1]["ci95"][0] for p in xy])
+                hi = np.array([100 * p[1]["ci95"][1] for p in xy]) - y
+                ax.errorbar(x, y, yerr=[lo, hi], color=f"C{i}", ls=["-", "--", ":", "-."][j % 4], marker="o", ms=3,
+                            capsize=2, label=f"{c} x{lv:g}")
+        ax.set_xlabel(setting.split(".", 1)[1])
+        ax.set_ylabel("success (%)")
+        ax.set_ylim(-3, 103)
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=7)
+    fig.suptitle(f"{t['policy']} under task conditions (95 % Wilson intervals)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+def write(out: str, log=print, figures: bool = True) -> dict:
+    """table.json, report.md and conditions.png of the study in ``out``, from its store."""
+    st = store_lib.Store.read(out)
+    t = table(st.fixed, st.rows())
+    runfolder.write_json(os.path.join(out, "table.json"), t)
+    invocations = (runfolder.read_json(os.path.join(out, "meta.json"), {}) or {}).get("invocations", [])
+    with open(os.path.join(out, "report.md"), "w") as f:
+        f.write(markdown(t, invocations))
+    drawn = figures and plot(t, os.path.join(out, "conditions.png"))
+    if log:
+        log(f"wrote {out}/table.json, {out}/report.md" + (f", {out}/conditions.png" if drawn else ""))
+    return t
+
+
+__all__ = ["run", "write", "table", "is_conditions", "KEY_FIELDS"]
