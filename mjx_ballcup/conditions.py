@@ -57,7 +57,8 @@ def run(out: str, *, policy: str, conditions: dict, couplings=("tuned_pd", "lear
         raise config_lib.ConfigError("give at least one condition")
     bad = [c for c in couplings if c not in config_lib.COUPLINGS]
     if bad or not couplings:
-        raise config_lib.ConfigError(f"couplings must be among {', '.join(config_lib.COUPLINGS)}, got {list(couplings)}")
+        raise config_lib.ConfigError(f"couplings must be among {', '.join(config_lib.COUPLINGS)}, "
+                                     f"got {list(couplings)}")
     levels = [float(x) for x in levels]
     if not levels or any(not x >= 0 for x in levels) or num < 1:
         raise config_lib.ConfigError(f"give levels >= 0 and num >= 1, got levels {levels}, num {num}")
