@@ -114,6 +114,20 @@ def test_the_median_trials_count_a_seed_never_there_as_beyond_the_budget():
     assert _median_of([None, None, 10, 20]) is None and _median_of([None]) is None and _median_of([5, 7]) == 6.0
 
 
+def test_phase_a_groups_are_compared_with_the_first_on_trials_to_consistent_success():
+    """By hand: a seed never consistent counts one iteration beyond the budget (40 of a 30-trial budget); group 1
+    gets there sooner than group 0 in 2 of the 9 seed pairs (a win, and two ties counted half)."""
+    from mjx_ballcup import stats
+    from mjx_ballcup.report import _phase_a_comparisons
+
+    g = lambda i, c: dict(group=i, trials=30, trials_per_iteration=10, consistent=c)  # noqa: E731
+    c1, c2 = _phase_a_comparisons([g(0, [10, 20, None]), g(1, [30, None, None]), g(2, [10, 20, None])])
+    assert c1["against"] == 0 and c1["prob_improvement"] == pytest.approx(2 / 9)
+    assert c1["permutation_p"] == pytest.approx(stats.permutation_p([30, 40, 40], [10, 20, 40]))
+    assert c2["prob_improvement"] == 0.5 and c2["permutation_p"] == 1.0
+    assert [c1["holm_p"], c2["holm_p"]] == stats.holm([c1["permutation_p"], c2["permutation_p"]])
+
+
 @pytest.mark.parametrize("extra, message", [
     (["--points", "2"] + VALUES, "each must be below value 0's phase_b.iterations (2)"),
     (["--phases", "a"] + VALUES, "a study from a start policy runs phase (b)"),
