@@ -63,11 +63,12 @@ _TABLES = {
         "rwr": (dict(utility="rank"), "beta", (5.0, 20.0, 80.0)),
     },
 }
-# the values validation chose (results/compare/test.json, results/compare_few/test.json, results/compare/a.json)
+# the values validation chose (results/strategies_batched/choice.json, results/strategies_a/choice.json; the few
+# protocol's from the earlier script's results/compare_few/test.json)
 TUNED = {
-    "batched": dict(power=1.0, cem=0.5, cmaes=1.0, snes=1.0, pibb=0.5, reinforce=0.03, enac=0.03, rwr=1280.0),
+    "batched": dict(power=1.0, cem=1.0, cmaes=0.5, snes=0.25, pibb=0.5, reinforce=0.03, enac=0.1, rwr=320.0),
     "few": dict(power=0.5, cem=1.0, cmaes=0.125, snes=0.125, pibb=0.25, reinforce=0.03, enac=0.1, rwr=5120.0),
-    "a": dict(power=4.0, cem=16.0, cmaes=2.0, snes=2.0, pibb=4.0, reinforce=1.0, enac=1.0, rwr=20.0),
+    "a": dict(power=4.0, cem=8.0, cmaes=2.0, snes=2.0, pibb=4.0, reinforce=1.0, enac=1.0, rwr=80.0),
 }
 
 

@@ -14,19 +14,27 @@ RESULTS = pathlib.Path(__file__).resolve().parents[1] / "results"
 HP = {"sigma": "sigma_scale", "learning_rate": "learning_rate", "beta": "beta"}
 
 
+@pytest.mark.parametrize("protocol", ["batched", "a"])
+def test_the_presets_are_the_candidates_and_choices_of_the_committed_studies(protocol):
+    """The study's choice.json names every candidate's fixed settings, searched field and grid, and the choice."""
+    chosen = json.loads((RESULTS / f"strategies_{protocol}" / "choice.json").read_text())
+    assert set(chosen) == set(mp.METHODS)
+    for m, c in chosen.items():
+        want = mp.candidate(protocol, m)
+        assert c["changes"] == {k: list(v) if isinstance(v, tuple) else v for k, v in want.changes.items()}, m
+        assert (c["field"], c["grid"]) == (want.field, list(want.grid)) and c["chosen"] == mp.TUNED[protocol][m], m
+
+
 def _evidence(protocol):
-    """(the method table recorded in meta.json, {method: the chosen value}) of the protocol's committed study."""
-    folder = RESULTS / ("compare_few" if protocol == "few" else "compare")
+    """(the method table recorded in meta.json, {method: the chosen value}) of the earlier script's study."""
+    folder = RESULTS / "compare_few"
     meta = json.loads((folder / "meta.json").read_text())
-    if protocol == "a":
-        a = json.loads((folder / "a.json").read_text())
-        return meta["methods_a"], {m: v["value"] for m, v in a["test"].items()}
     test = json.loads((folder / "test.json").read_text())
     return meta["methods"], {m: v["value"] for m, v in test.items() if m != "tuned_pd"}
 
 
-@pytest.mark.parametrize("protocol", ["batched", "few", "a"])
-def test_the_presets_are_the_tables_and_choices_of_the_committed_studies(protocol):
+@pytest.mark.parametrize("protocol", ["few"])
+def test_the_presets_are_the_tables_and_choices_of_the_earlier_study(protocol):
     table, chosen = _evidence(protocol)
     assert set(table) == set(mp.METHODS) and mp.TUNED[protocol] == chosen
     ph = "phase_a" if protocol == "a" else "phase_b"
@@ -43,7 +51,7 @@ def test_a_tuned_config_holds_the_chosen_value():
     assert (base.phase_b.iterations, base.phase_b.samples, base.phase_b.conditions) == (10, 24, 4)
     cem = mp.tuned_config("cem", "batched").phase_b.strategy
     assert cem.name == "cem" and cem.elite_fraction == 0.1
-    np.testing.assert_allclose(cem.sigma, [0.5 * s for s in base.phase_b.strategy.sigma])
+    np.testing.assert_allclose(cem.sigma, [1.0 * s for s in base.phase_b.strategy.sigma])
     rwr = mp.tuned_config("rwr", "few").phase_b.strategy  # a fixed std scale and the searched beta
     assert rwr.beta == 5120.0 and rwr.utility == "return"
     np.testing.assert_allclose(rwr.sigma, [0.0625 * s for s in base.phase_b.strategy.sigma])
