@@ -38,7 +38,7 @@ SIGMA_B = "phase_b.strategy.sigma"
 STUDIES = {
     "batched": dict(protocol="batched", changes=TESTED),
     "few": dict(protocol="few", changes=TESTED),
-    "few_power_no_history": dict(protocol="few", methods=("power",), changes=TESTED, fix={"power": {
+    "few_power_no_history": dict(protocol="few", methods=("power",), changes=TESTED, extend_edges=4, fix={"power": {
         "phase_b.strategy.reuse_history": False, "phase_b.strategy.buffer_size": 3}}),
     "full": dict(protocol="batched", full=True, changes=TESTED),
     "a": dict(protocol="a", phases="a", changes={}),

@@ -105,12 +105,15 @@ def _score(table: dict, values: list[dict], phases: str) -> dict:
     return out
 
 
-def choice(out: str, candidates: dict, phases: str = "both") -> dict:
+def choice(out: str, candidates: dict, phases: str = "both", before: int | None = None) -> dict:
     """choice.json's content from the tune studies in ``out``: per candidate the values tried (score, which study),
-    the chosen value, whether it lies at an edge of those tried."""
+    the chosen value, whether it lies at an edge of those tried. ``before``: from the tune study and the edge rounds
+    before that one only (what round ``before`` was chosen from, so a rerun asks each round for what it holds)."""
     tried = {name: [] for name in candidates}
-    rounds = [TUNE] + sorted((d for d in os.listdir(out) if d.startswith(TUNE + "_edge")),
-                             key=lambda d: int(d.rsplit("edge", 1)[1])) if os.path.isdir(out) else []
+    edges = sorted((d for d in os.listdir(out) if d.startswith(TUNE + "_edge")),
+                   key=lambda d: int(d.rsplit("edge", 1)[1])) if os.path.isdir(out) else []
+    rounds = ([TUNE] if os.path.isdir(out) else []) + [d for d in edges
+                                                       if before is None or int(d.rsplit("edge", 1)[1]) < before]
     for folder in rounds:
         path = os.path.join(out, folder)
         if not os.path.exists(os.path.join(path, store_lib.HEADER)):
@@ -165,7 +168,7 @@ def tune_and_test(cfg: config_lib.Config, candidates: dict, *, out: str, validat
                               for v in c.grid}, out=os.path.join(out, TUNE), name=f"{name}/{TUNE}", figures=False,
                 **kw)
     for k in range(1, extend_edges + 1):
-        chosen = choice(out, candidates, phases)
+        chosen = choice(out, candidates, phases, before=k)
         more = {n: beyond_edge(chosen[n]["tried"], c.grid) for n, c in candidates.items()}
         more = {n: v for n, v in more.items() if v is not None
                 and v not in [t["value"] for t in chosen[n]["tried"]]}

@@ -96,6 +96,24 @@ def test_the_report_regenerates_from_the_stores(chosen):
     assert "| power | sigma |" in text and "## Test" in text
 
 
+def test_a_rerun_with_more_extension_rounds_asks_each_round_for_what_it_holds(chosen, tmp_path):
+    """Round k is chosen from the rounds before it, so a rerun allowed more rounds finds round 1 complete (not a
+    store asked for another value) and adds rounds only beyond it."""
+    import shutil
+
+    out, _ = chosen
+    copy = tmp_path / "sel"
+    shutil.copytree(out, copy, ignore=shutil.ignore_patterns("runs"))
+    before = (copy / "tune_edge1" / "rows.jsonl").read_bytes()
+    first = selection.choice(str(copy), CANDIDATES, before=1)  # what round 1 was chosen from: the grid alone
+    assert all(t["study"] == "tune" for c in first.values() for t in c["tried"])
+    res = selection.tune_and_test(tiny(), CANDIDATES, out=str(copy), validation=VALIDATION, tune_seeds=2, seeds=2,
+                                  extend_edges=2, start="reproduce_a_hand", test=False, log=lambda m: None)
+    assert (copy / "tune_edge1" / "rows.jsonl").read_bytes() == before
+    rounds = {t["study"] for c in res["choice"].values() for t in c["tried"]}
+    assert {"tune", "tune_edge1"} <= rounds <= {"tune", "tune_edge1", "tune_edge2"}
+
+
 def test_beyond_the_edge_by_hand():
     t = lambda *vs: [dict(value=v, score=[s]) for v, s in vs]  # noqa: E731
     assert selection.beyond_edge(t((1.0, 0.5), (2.0, 0.7)), (1.0, 2.0)) == 4.0
