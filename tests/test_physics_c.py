@@ -236,3 +236,29 @@ def test_c_evaluations_run_on_one_device_even_when_asked_to_shard(env):
     task = env_lib.noise(2.0)
     sig = jax.block_until_ready(ev(params, keys, task))
     assert sig.diverged.shape == (512,) and not bool(np.asarray(sig.diverged).any())
+
+
+@pytest.mark.slow  # two processes compiling a rollout program each: the long set
+@pytest.mark.parametrize("engine, cached", [("ffi", True), ("python", False)])
+def test_a_program_with_the_native_engine_is_kept_by_the_persistent_cache(tmp_path, engine, cached):
+    """No Python callback in a native-engine program, start state included: JAX's persistent cache writes it (and a
+    second process reads it back instead of compiling); the Python host's callbacks keep a program out of it."""
+    import subprocess
+    import sys
+
+    code = ("import mjx_ballcup, jax\n"
+            "from mjx_ballcup import env as E\n"
+            "jax.config.update('jax_persistent_cache_min_compile_time_secs', 0)\n"
+            "env = E.load()\n"
+            "ro = E.make_rollout(env, E.circle_policy(env), backend='c')\n"
+            "d = jax.vmap(lambda k: E.reset(k, env, E.noise(1.0)))(jax.random.split(jax.random.key(0), 4))\n"
+            "def rollouts(d):\n"
+            "    return jax.vmap(lambda x: ro(0.05, x)[1].qpos)(d)\n"
+            "print(float(jax.jit(rollouts)(d).sum()))\n")
+    env_vars = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(tmp_path / "jax"), MJX_BALLCUP_C_ENGINE=engine)
+    runs = [subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env_vars, timeout=600)
+            for _ in range(2)]
+    assert all(r.returncode == 0 for r in runs), runs[0].stderr[-2000:]
+    assert runs[0].stdout == runs[1].stdout  # the same numbers from the cached program
+    entries = list((tmp_path / "jax").glob("jit_rollouts-*"))
+    assert len(entries) == (1 if cached else 0), sorted(p.name for p in (tmp_path / "jax").glob("*"))

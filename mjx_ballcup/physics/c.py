@@ -24,7 +24,8 @@ Two engines answer the control step, with the same numbers: ``"ffi"`` (:mod:`mjx
 XLA FFI handler stepping the batch on its own threads with no Python in the loop, and ``"python"``, MuJoCo's
 ``mujoco.batch`` reached through ``jax.pure_callback``. :func:`engine` chooses (``MJX_BALLCUP_C_ENGINE``: ``auto``,
 the default, takes ``ffi`` where it builds and says so otherwise; ``ffi``; ``python``). The start state's stages
-always come from the Python host (one call per rollout).
+come from the same engine (the native one: a second handler, so a program with the native engine holds no Python
+callback and JAX's persistent compilation cache keeps it).
 
 Under ``vmap`` either engine sees the whole batch (``vmap_method="broadcast_all"``). Sharded over several host
 devices (:func:`mjx_ballcup.rollout.map_batch`; not used, :func:`mjx_ballcup.physics.shardable`) each device calls
@@ -236,6 +237,10 @@ def make(mj_model, mjx_model, timestep: float, control_dt: float, *, site: int, 
     def init(d):
         if isinstance(d, CData):
             return d
+        if native:  # no Python in the program: JAX's persistent cache keeps it
+            call = jax.ffi.ffi_call(c_ffi.START_TARGET, tuple(shapes), vmap_method="broadcast_all")
+            return CData(*call(*(jnp.asarray(x, jnp.float32) for x in (d.time, d.qpos, d.qvel, d.qacc_warmstart)),
+                               model=np.int64(model_key), site=np.int64(site), nthread=np.int64(host.threads)))
         return callback(host_init, d.time, d.qpos, d.qvel, d.qacc_warmstart)
 
     def kinematics(d: CData) -> ArmKinematics:

@@ -25,6 +25,7 @@ import tempfile
 import threading
 
 TARGET = "mjx_ballcup_c_step"
+START_TARGET = "mjx_ballcup_c_start"  # a rollout's start state and its stages (no Python: the program caches)
 SOURCE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "c_step.cc")
 _LOCK = threading.Lock()
 _REGISTERED: list = []  # the loaded library, kept alive once registered
@@ -162,4 +163,5 @@ def register() -> None:
         except OSError as e:
             raise BuildError(f"loading {path} failed: {e}") from e
         jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(lib.MjxBallcupCStep), platform="cpu")
+        jax.ffi.register_ffi_target(START_TARGET, jax.ffi.pycapsule(lib.MjxBallcupCStart), platform="cpu")
         _REGISTERED.append(lib)

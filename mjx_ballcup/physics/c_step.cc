@@ -200,10 +200,11 @@ struct Out {
   float *time, *qpos, *qvel, *site_xpos, *site_xmat, *cdof, *cdof_dot, *cvel, *subtree_com, *mass, *bias;
 };
 
+void WriteOut(const mjModel* m, Slot& s, int nstate, int site, const Out& o, int64_t i);
+
 void StepOne(const mjModel* m, Slot& s, int nstate, const double* row, const float* tau, int substeps, int site,
              const Out& o, int64_t i) {
   mjData* d = s.d;
-  int nq = m->nq, nv = m->nv;
   bool same = s.row.size() == static_cast<size_t>(nstate) && std::memcmp(s.row.data(), row, nstate * 8) == 0;
   ClearBad(d);  // counted afresh: MuJoCo's reset after an instability may clear the counts it had
   if (!same) {
@@ -214,6 +215,30 @@ void StepOne(const mjModel* m, Slot& s, int nstate, const double* row, const flo
   mj_step2(m, d);
   for (int k = 1; k < substeps; ++k) mj_step(m, d);
   mj_step1(m, d);
+  WriteOut(m, s, nstate, site, o, i);
+}
+
+// The start of a rollout: the integration state zero but for the time, qpos, qvel and the solver's warm start (the
+// task's start state, float32 from JAX), and the position and velocity stages there (mj_step1's), as the Python
+// host's mujoco.batch forward to mjSTAGE_VEL computes them; the slot then holds that row, so the first step goes
+// straight to mj_step2.
+void StartOne(const mjModel* m, Slot& s, int nstate, float time, const float* qpos, const float* qvel,
+              const float* warm, int site, const Out& o, int64_t i) {
+  mjData* d = s.d;
+  ClearBad(d);
+  std::vector<double> zero(nstate, 0.0);
+  mj_setState(m, d, zero.data(), kSig);
+  d->time = static_cast<double>(time);
+  for (int k = 0; k < m->nq; ++k) d->qpos[k] = static_cast<double>(qpos[k]);
+  for (int k = 0; k < m->nv; ++k) d->qvel[k] = static_cast<double>(qvel[k]);
+  for (int k = 0; k < m->nv; ++k) d->qacc_warmstart[k] = static_cast<double>(warm[k]);
+  mj_step1(m, d);
+  WriteOut(m, s, nstate, site, o, i);
+}
+
+void WriteOut(const mjModel* m, Slot& s, int nstate, int site, const Out& o, int64_t i) {
+  mjData* d = s.d;
+  int nq = m->nq, nv = m->nv;
   double* out_row = reinterpret_cast<double*>(o.bits + i * 2 * nstate);
   mj_getState(m, d, out_row, kSig);
   bool bad = AnyBad(d);
@@ -248,30 +273,10 @@ void Discard(Slot& s) {
   s.row.clear();
 }
 
-ffi::Error StepImpl(ffi::Buffer<ffi::U32> bits, ffi::Buffer<ffi::F32> tau, ffi::ResultBuffer<ffi::U32> bits_out,
-                    ffi::ResultBuffer<ffi::F32> time, ffi::ResultBuffer<ffi::F32> qpos,
-                    ffi::ResultBuffer<ffi::F32> qvel, ffi::ResultBuffer<ffi::F32> site_xpos,
-                    ffi::ResultBuffer<ffi::F32> site_xmat, ffi::ResultBuffer<ffi::F32> cdof,
-                    ffi::ResultBuffer<ffi::F32> cdof_dot, ffi::ResultBuffer<ffi::F32> cvel,
-                    ffi::ResultBuffer<ffi::F32> subtree_com, ffi::ResultBuffer<ffi::F32> mass,
-                    ffi::ResultBuffer<ffi::F32> bias, int64_t model, int64_t substeps, int64_t site,
-                    int64_t nthread) {
-  const mjModel* m = ModelFor(model);
-  if (!m) return ffi::Error::InvalidArgument("c_step: no model registered under key " + std::to_string(model));
-  Host* host = HostFor(m);
-  int nstate = host->nstate;
-  if (bits.element_count() % (2 * nstate) != 0 || tau.element_count() % m->nu != 0) {
-    return ffi::Error::InvalidArgument("c_step: the state rows or the torques do not match the model");
-  }
-  int64_t n = bits.element_count() / (2 * nstate);
-  if (static_cast<int64_t>(tau.element_count() / m->nu) != n) {
-    return ffi::Error::InvalidArgument("c_step: as many torque rows as state rows are needed");
-  }
-  if (substeps < 1 || site < 0 || site >= m->nsite) return ffi::Error::InvalidArgument("c_step: bad substeps or site");
-  Out o{bits_out->typed_data(), time->typed_data(),      qpos->typed_data(),        qvel->typed_data(),
-        site_xpos->typed_data(), site_xmat->typed_data(), cdof->typed_data(),        cdof_dot->typed_data(),
-        cvel->typed_data(),      subtree_com->typed_data(), mass->typed_data(),      bias->typed_data()};
-  std::lock_guard<std::mutex> lock(host->mu);
+// Runs one(i) for every instance of the batch on the pool's threads, each slot's mjData made first; the first
+// failure (a MuJoCo error raised as an exception by the Python bindings' handler) is returned, its slot discarded.
+ffi::Error RunBatch(const mjModel* m, Host* host, int64_t n, int64_t nthread,
+                    const std::function<void(int64_t)>& one) {
   if (static_cast<int64_t>(host->slots.size()) < n) host->slots.resize(n);
   for (int64_t i = 0; i < n; ++i) {
     if (!host->slots[i].d) {
@@ -279,16 +284,13 @@ ffi::Error StepImpl(ffi::Buffer<ffi::U32> bits, ffi::Buffer<ffi::F32> tau, ffi::
       if (!host->slots[i].d) return ffi::Error::Internal("c_step: mj_makeData failed");
     }
   }
-  const double* rows = reinterpret_cast<const double*>(bits.typed_data());
-  const float* taus = tau.typed_data();
   std::atomic<int64_t> next{0};
   std::mutex error_mu;
-  std::string error;  // the first failure (a MuJoCo error raised as an exception by the Python bindings' handler)
+  std::string error;
   std::function<void()> work = [&]() {
     for (int64_t i = next++; i < n; i = next++) {
       try {
-        StepOne(m, host->slots[i], nstate, rows + i * nstate, taus + i * m->nu, static_cast<int>(substeps),
-                static_cast<int>(site), o, i);
+        one(i);
       } catch (const std::exception& e) {
         std::lock_guard<std::mutex> lock(error_mu);
         if (error.empty()) error = "instance " + std::to_string(i) + ": " + e.what();
@@ -303,6 +305,62 @@ ffi::Error StepImpl(ffi::Buffer<ffi::U32> bits, ffi::Buffer<ffi::F32> tau, ffi::
   PoolOf(static_cast<int>(std::max<int64_t>(1, nthread)) - 1)->Run(work);
   if (!error.empty()) return ffi::Error::Internal("c_step: MuJoCo failed on " + error);
   return ffi::Error::Success();
+}
+
+#define MJX_BALLCUP_OUTS                                                                                             \
+  ffi::ResultBuffer<ffi::U32> bits_out, ffi::ResultBuffer<ffi::F32> time, ffi::ResultBuffer<ffi::F32> qpos,        \
+      ffi::ResultBuffer<ffi::F32> qvel, ffi::ResultBuffer<ffi::F32> site_xpos,                                      \
+      ffi::ResultBuffer<ffi::F32> site_xmat, ffi::ResultBuffer<ffi::F32> cdof,                                      \
+      ffi::ResultBuffer<ffi::F32> cdof_dot, ffi::ResultBuffer<ffi::F32> cvel,                                       \
+      ffi::ResultBuffer<ffi::F32> subtree_com, ffi::ResultBuffer<ffi::F32> mass, ffi::ResultBuffer<ffi::F32> bias
+
+#define MJX_BALLCUP_OUT_STRUCT                                                                                       \
+  Out{bits_out->typed_data(), time->typed_data(),        qpos->typed_data(),  qvel->typed_data(),                \
+      site_xpos->typed_data(), site_xmat->typed_data(),  cdof->typed_data(),  cdof_dot->typed_data(),            \
+      cvel->typed_data(),      subtree_com->typed_data(), mass->typed_data(), bias->typed_data()}
+
+ffi::Error StepImpl(ffi::Buffer<ffi::U32> bits, ffi::Buffer<ffi::F32> tau, MJX_BALLCUP_OUTS, int64_t model,
+                    int64_t substeps, int64_t site, int64_t nthread) {
+  const mjModel* m = ModelFor(model);
+  if (!m) return ffi::Error::InvalidArgument("c_step: no model registered under key " + std::to_string(model));
+  Host* host = HostFor(m);
+  int nstate = host->nstate;
+  if (bits.element_count() % (2 * nstate) != 0 || tau.element_count() % m->nu != 0) {
+    return ffi::Error::InvalidArgument("c_step: the state rows or the torques do not match the model");
+  }
+  int64_t n = bits.element_count() / (2 * nstate);
+  if (static_cast<int64_t>(tau.element_count() / m->nu) != n) {
+    return ffi::Error::InvalidArgument("c_step: as many torque rows as state rows are needed");
+  }
+  if (substeps < 1 || site < 0 || site >= m->nsite) return ffi::Error::InvalidArgument("c_step: bad substeps or site");
+  Out o = MJX_BALLCUP_OUT_STRUCT;
+  std::lock_guard<std::mutex> lock(host->mu);
+  const double* rows = reinterpret_cast<const double*>(bits.typed_data());
+  const float* taus = tau.typed_data();
+  return RunBatch(m, host, n, nthread, [&](int64_t i) {
+    StepOne(m, host->slots[i], nstate, rows + i * nstate, taus + i * m->nu, static_cast<int>(substeps),
+            static_cast<int>(site), o, i);
+  });
+}
+
+ffi::Error StartImpl(ffi::Buffer<ffi::F32> t, ffi::Buffer<ffi::F32> q, ffi::Buffer<ffi::F32> v,
+                     ffi::Buffer<ffi::F32> warm, MJX_BALLCUP_OUTS, int64_t model, int64_t site, int64_t nthread) {
+  const mjModel* m = ModelFor(model);
+  if (!m) return ffi::Error::InvalidArgument("c_start: no model registered under key " + std::to_string(model));
+  Host* host = HostFor(m);
+  int64_t n = t.element_count();
+  if (static_cast<int64_t>(q.element_count()) != n * m->nq || static_cast<int64_t>(v.element_count()) != n * m->nv ||
+      static_cast<int64_t>(warm.element_count()) != n * m->nv) {
+    return ffi::Error::InvalidArgument("c_start: the start states do not match the model");
+  }
+  if (site < 0 || site >= m->nsite) return ffi::Error::InvalidArgument("c_start: bad site");
+  Out o = MJX_BALLCUP_OUT_STRUCT;
+  std::lock_guard<std::mutex> lock(host->mu);
+  const float *ts = t.typed_data(), *qs = q.typed_data(), *vs = v.typed_data(), *ws = warm.typed_data();
+  return RunBatch(m, host, n, nthread, [&](int64_t i) {
+    StartOne(m, host->slots[i], host->nstate, ts[i], qs + i * m->nq, vs + i * m->nv, ws + i * m->nv,
+             static_cast<int>(site), o, i);
+  });
 }
 
 }  // namespace
@@ -325,6 +383,28 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(MjxBallcupCStep, StepImpl,
                                   .Ret<ffi::Buffer<ffi::F32>>()
                                   .Attr<int64_t>("model")  // the model's key (MjxBallcupCRegisterModel)
                                   .Attr<int64_t>("substeps")
+                                  .Attr<int64_t>("site")
+                                  .Attr<int64_t>("nthread"));
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(MjxBallcupCStart, StartImpl,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // time (B,)
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // qpos (B, nq)
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // qvel (B, nv)
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // qacc_warmstart (B, nv)
+                                  .Ret<ffi::Buffer<ffi::U32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Attr<int64_t>("model")
                                   .Attr<int64_t>("site")
                                   .Attr<int64_t>("nthread"));
 
