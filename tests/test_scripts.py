@@ -26,6 +26,7 @@ SCRIPTS = [
     "benchmarks/optimisations.py",
     "benchmarks/strategy_update.py",
     "benchmarks/run_all.py",
+    "benchmarks/warm_start.py",
 ]
 
 
