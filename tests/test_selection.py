@@ -96,6 +96,7 @@ def test_the_report_regenerates_from_the_stores(chosen):
     assert "| power | sigma |" in text and "## Test" in text
 
 
+@pytest.mark.slow  # compiles another round of tune programs: the long set
 def test_a_rerun_with_more_extension_rounds_asks_each_round_for_what_it_holds(chosen, tmp_path):
     """Round k is chosen from the rounds before it, so a rerun allowed more rounds finds round 1 complete (not a
     store asked for another value) and adds rounds only beyond it."""
