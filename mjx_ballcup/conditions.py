@@ -160,8 +160,9 @@ def _alone(t: dict) -> dict:
 
 
 def plot(t: dict, path: str) -> bool:
-    """Success against each setting varied alone (a panel each), per coupling (colour) and level (style); False
-    where no setting is varied alone."""
+    """Success against each setting varied alone (a panel each), per coupling (colour; not the uncoupled one, which
+    perceives nothing) at the lowest, the middle and the highest level (style); False where no setting is varied
+    alone."""
     alone = _alone(t)
     if not alone:
         return False
@@ -171,25 +172,31 @@ def plot(t: dict, path: str) -> bool:
     import matplotlib.pyplot as plt
 
     get = {(c["condition"], c["coupling"], c["level"]): c for c in t["cells"]}
-    fig, axes = plt.subplots(1, len(alone), figsize=(4.2 * len(alone), 3.6), squeeze=False)
+    lvs = t["levels"]
+    shown = sorted({lvs[0], lvs[len(lvs) // 2], lvs[-1]})
+    fig, axes = plt.subplots(1, len(alone), figsize=(3.6 * len(alone) + 1.6, 3.4), squeeze=False)
     for ax, (setting, pts) in zip(axes[0], alone.items(), strict=True):
         for i, c in enumerate(t["couplings"]):
-            for j, lv in enumerate(t["levels"]):
+            if c == "none":
+                continue
+            for j, lv in enumerate(shown):
                 xy = [(x, get[(n, c, lv)]) for x, n in pts if (n, c, lv) in get]
                 if not xy:
                     continue
                 x = np.array([p[0] for p in xy])
                 y = np.array([100 * p[1]["success_rate"] for p in xy])
-                lo = y - np.array([100 * p[1]["ci95"][0] for p in xy])
-                hi = np.array([100 * p[1]["ci95"][1] for p in xy]) - y
+                # the interval holds the rate; rounding can put a bound a hair inside it
+                lo = np.maximum(y - np.array([100 * p[1]["ci95"][0] for p in xy]), 0.0)
+                hi = np.maximum(np.array([100 * p[1]["ci95"][1] for p in xy]) - y, 0.0)
                 ax.errorbar(x, y, yerr=[lo, hi], color=f"C{i}", ls=["-", "--", ":", "-."][j % 4], marker="o", ms=3,
                             capsize=2, label=f"{c} x{lv:g}")
         ax.set_xlabel(setting.split(".", 1)[1])
         ax.set_ylabel("success (%)")
         ax.set_ylim(-3, 103)
         ax.grid(alpha=0.3)
-    axes[0][0].legend(fontsize=7)
-    fig.suptitle(f"{t['policy']} under task conditions (95 % Wilson intervals)", fontsize=9)
+    axes[0][-1].legend(fontsize=7, loc="center left", bbox_to_anchor=(1.02, 0.5))
+    fig.suptitle(f"{t['policy']} under task conditions, x the paper's start noise (95 % Wilson intervals)",
+                 fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
