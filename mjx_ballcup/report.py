@@ -311,8 +311,12 @@ def _heldout_lines(t: dict) -> list[str]:
 
 def read_study(out: str) -> dict:
     """The study in ``out``: what every row of its store shares (study.sweep's definition, in store.json); a
-    StoreError when ``out`` holds no study."""
-    return store_lib.Store.read(out).fixed
+    StoreError when ``out`` holds no study, or one of another kind (a policy under conditions: its own report)."""
+    fixed = store_lib.Store.read(out).fixed
+    if fixed.get("kind") is not None:
+        raise store_lib.StoreError(f"{out} holds a {fixed['kind']!r} study, not a sweep: `mjx-ballcup report {out}` "
+                                   "writes its report")
+    return fixed
 
 
 def write(out: str, log=print, figures: bool = True) -> dict:
