@@ -7,7 +7,7 @@ One study of ``mjx_ballcup.conditions`` (``mjx-ballcup report DIR`` regenerates 
 
   simulator       the simulator's exact ball state every control step (what every policy was trained and tuned on)
   latency         a camera at the control rate (100 Hz), no noise, frames used 0-60 ms after they were taken
-  noise           1-5 mm (std per axis) on every frame's ball position
+  noise           1-20 mm (std per axis) on every frame's ball position
   camera          60 and 30 Hz frames, sample and hold (100 Hz: the control rate)
   drop            2-30 % of the frames lost
   realistic       20 ms, 2 mm, 60 Hz and 2 % together
@@ -26,8 +26,8 @@ from mjx_ballcup.physics import CHOICES, DEFAULT
 
 REALISTIC = {"task.latency": 0.02, "task.ball_noise": 0.002, "task.camera_rate": 60.0, "task.frame_drop": 0.02}
 CONDITIONS = {"simulator": {}} | {
-    f"latency {ms} ms": {"task.latency": ms / 1000} for ms in (0, 10, 20, 30, 40, 60)} | {
-    f"noise {mm} mm": {"task.ball_noise": mm / 1000} for mm in (1, 2, 5)} | {
+    f"latency {ms} ms": {"task.latency": ms / 1000} for ms in (0, 2, 5, 10, 20, 30, 40, 60)} | {
+    f"noise {mm} mm": {"task.ball_noise": mm / 1000} for mm in (1, 2, 5, 10, 20)} | {
     f"camera {hz} Hz": {"task.camera_rate": float(hz)} for hz in (100, 60, 30)} | {
     f"drop {pc} %": {"task.frame_drop": pc / 100} for pc in (2, 10, 30)} | {
     "realistic": REALISTIC}

@@ -105,6 +105,24 @@ def is_conditions(out: str) -> bool:
     return (head.get("fixed") or {}).get("kind") == KIND
 
 
+def _ordered(conds: list[dict]) -> list[dict]:
+    """Conditions grouped by the settings they change (groups in the order first measured), within a group of one
+    numeric setting by its value (a condition added later lands beside its kind)."""
+    groups: list = []
+    for c in conds:
+        g = tuple(sorted(c["changes"]))
+        if g not in groups:
+            groups.append(g)
+
+    def key(ic):
+        i, c = ic
+        vals = list(c["changes"].values())
+        numeric = len(vals) == 1 and isinstance(vals[0], (int, float)) and not isinstance(vals[0], bool)
+        return (groups.index(tuple(sorted(c["changes"]))), float(vals[0]) if numeric else 0.0, i)
+
+    return [c for _, c in sorted(enumerate(conds), key=key)]
+
+
 def table(fixed: dict, rows: list[dict]) -> dict:
     """The numbers of the report, from the rows alone."""
     conds, couplings, levels = [], [], sorted({r["level"] for r in rows})
@@ -113,6 +131,7 @@ def table(fixed: dict, rows: list[dict]) -> dict:
             conds.append(dict(name=r["condition"], changes=r["changes"]))
         if r["coupling"] not in couplings:
             couplings.append(r["coupling"])
+    conds = _ordered(conds)
     cells = [dict(condition=r["condition"], coupling=r["coupling"], level=r["level"], n=r["num"],
                   successes=r["successes"], success_rate=r["success_rate"], ci95=r["ci95"], diverged=r["diverged"])
              for r in sorted(rows, key=lambda r: ([c["name"] for c in conds].index(r["condition"]),

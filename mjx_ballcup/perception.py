@@ -8,12 +8,13 @@ sees the tracker's estimate.
 
 The camera (all numbers traced: one compiled program serves every latency, noise, rate and loss):
 
-- frame ``n`` images the ball at ``t_n = n / camera_rate`` (sample times on the camera's own clock, from the start),
-  its true position interpolated linearly between the two control steps around ``t_n`` (the latency is not
-  rounded to control steps), plus Gaussian noise of std ``noise`` per axis;
+- frame ``n`` images the ball at ``t_n = n / camera_rate`` (the camera's clock starts with the controller's), its
+  true position interpolated linearly between the two control steps around ``t_n``, plus Gaussian noise of std
+  ``noise`` per axis;
 - it reaches the controller ``latency`` seconds later: a control step at time ``t`` uses the newest frame with
   ``t_n + latency <= t``, held until the next one arrives (sample and hold); the camera is no faster than the
-  control rate, so at most one new frame arrives per control step;
+  control rate, so at most one new frame arrives per control step. The age of what the policy sees is so the
+  latency rounded up to the frames' grid (at the control rate: any latency in (0, control_dt] is one step);
 - a frame is lost with probability ``drop`` (the tracker then holds its estimate).
 
 The tracker is an alpha-beta filter on the received frames: predicted ``p + v dt`` (``dt`` the time between the

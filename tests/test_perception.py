@@ -199,3 +199,14 @@ def test_a_policy_under_conditions_measures_only_what_is_missing(tmp_path):
     assert {f: open(f"{out}/{f}", "rb").read() for f in before} == before
     md = before["report.md"].decode()
     assert "| latency 30 ms | latency 0.03 |" in md and (tmp_path / "c" / "conditions.png").exists() is False
+
+
+def test_conditions_are_reported_by_kind_then_value():
+    """A condition measured later lands beside its kind, in the order of its setting's value."""
+    from mjx_ballcup.conditions import _ordered
+
+    c = [dict(name=n, changes=ch) for n, ch in [
+        ("sim", {}), ("l0", {"task.latency": 0.0}), ("l10", {"task.latency": 0.01}), ("n1", {"task.ball_noise": 1e-3}),
+        ("all", {"task.latency": 0.02, "task.ball_noise": 2e-3}), ("l2", {"task.latency": 0.002}),
+        ("n10", {"task.ball_noise": 0.01})]]
+    assert [x["name"] for x in _ordered(c)] == ["sim", "l0", "l2", "l10", "n1", "n10", "all"]

@@ -418,7 +418,7 @@ def test_perception_tiny_end_to_end_and_a_rerun_that_measures_nothing(tmp_path):
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
     assert res.returncode == 0, res.stderr[-3000:]
     t = json.loads((out / "table.json").read_text())
-    assert [c["name"] for c in t["conditions"]] == ["simulator", "latency 0 ms", "latency 10 ms"]
+    assert [c["name"] for c in t["conditions"]] == ["simulator", "latency 0 ms", "latency 2 ms"]
     assert t["couplings"] == ["tuned_pd", "learned"] and len(t["cells"]) == 6 and (out / "conditions.png").exists()
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0 and "condition '" not in res.stdout  # nothing left to measure
