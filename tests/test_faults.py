@@ -322,13 +322,16 @@ def test_sigint_and_sigterm_stop_with_one_line_and_a_resumable_status(tmp_path, 
     """Ctrl-C (a traceback of 17-42 frames before) and a scheduler's SIGTERM (status.json left 'running') mid phase
     (b): one line, the exit status of the signal, status.json 'interrupted'; --resume then finishes the run."""
     out = tmp_path / "run"
-    run = ["learn", "--checkpoint-every", "1", *TINY_RUN, "--out", str(out), "--host-devices", "1"]
+    # phase (b) long enough that the signal lands inside it whatever the machine's load (its programs may come from
+    # the compilation cache, and the tiny run's last iteration and evaluation then take milliseconds)
+    sizes = [*TINY_RUN, "--phase-b.iterations", "60"]
+    run = ["learn", "--checkpoint-every", "1", *sizes, "--out", str(out), "--host-devices", "1"]
     p = subprocess.Popen([sys.executable, "-m", "mjx_ballcup", *run], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                          text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"))
     in_b = False
     for line in p.stdout:
         in_b = in_b or line.startswith("phase (b):")
-        if in_b and "iter    1/2" in line:
+        if in_b and "iter    1/60" in line:
             break
     p.send_signal(sig)
     _, err = p.communicate(timeout=300)
@@ -337,6 +340,6 @@ def test_sigint_and_sigterm_stop_with_one_line_and_a_resumable_status(tmp_path, 
     assert "Traceback" not in err and len(lines) == 1 and lines[0].startswith("error: interrupted"), err[-3000:]
     status = json.loads((out / "status.json").read_text())
     assert status["state"] == "interrupted" and status["finished_phases"] == ["a"]
-    r = _cli("learn", "--checkpoint-every", "1", *TINY_RUN, "--out", str(out), "--resume", devices=1)
+    r = _cli("learn", "--checkpoint-every", "1", *sizes, "--out", str(out), "--resume", devices=1)
     assert r.returncode == 0, r.stderr[-2000:]
     assert json.loads((out / "status.json").read_text())["state"] == "finished"
