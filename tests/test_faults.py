@@ -326,8 +326,12 @@ def test_sigint_and_sigterm_stop_with_one_line_and_a_resumable_status(tmp_path, 
     # the compilation cache, and the tiny run's last iteration and evaluation then take milliseconds)
     sizes = [*TINY_RUN, "--phase-b.iterations", "60"]
     run = ["learn", "--checkpoint-every", "1", *sizes, "--out", str(out), "--host-devices", "1"]
+    # the signals' default handling in the child: a job started in the background by a non-interactive shell
+    # inherits SIGINT ignored, and Python then keeps it ignored (the test would measure its launcher)
     p = subprocess.Popen([sys.executable, "-m", "mjx_ballcup", *run], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                         text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+                         text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"),
+                         preexec_fn=lambda: (signal.signal(signal.SIGINT, signal.SIG_DFL),
+                                             signal.signal(signal.SIGTERM, signal.SIG_DFL)))
     in_b = False
     for line in p.stdout:
         in_b = in_b or line.startswith("phase (b):")
