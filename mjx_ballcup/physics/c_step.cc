@@ -365,22 +365,19 @@ ffi::Error StartImpl(ffi::Buffer<ffi::F32> t, ffi::Buffer<ffi::F32> q, ffi::Buff
 
 }  // namespace
 
+// What both handlers return: the state rows (uint32 bits of float64) and the 11 float32 outputs of struct Out.
+#define MJX_BALLCUP_RETS                                                                                             \
+  Ret<ffi::Buffer<ffi::U32>>()                                                                                       \
+      .Ret<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>()                        \
+      .Ret<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>()                        \
+      .Ret<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>()                        \
+      .Ret<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>()
+
 XLA_FFI_DEFINE_HANDLER_SYMBOL(MjxBallcupCStep, StepImpl,
                               ffi::Ffi::Bind()
                                   .Arg<ffi::Buffer<ffi::U32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::U32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .MJX_BALLCUP_RETS
                                   .Attr<int64_t>("model")  // the model's key (MjxBallcupCRegisterModel)
                                   .Attr<int64_t>("substeps")
                                   .Attr<int64_t>("site")
@@ -392,18 +389,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(MjxBallcupCStart, StartImpl,
                                   .Arg<ffi::Buffer<ffi::F32>>()  // qpos (B, nq)
                                   .Arg<ffi::Buffer<ffi::F32>>()  // qvel (B, nv)
                                   .Arg<ffi::Buffer<ffi::F32>>()  // qacc_warmstart (B, nv)
-                                  .Ret<ffi::Buffer<ffi::U32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .MJX_BALLCUP_RETS
                                   .Attr<int64_t>("model")
                                   .Attr<int64_t>("site")
                                   .Attr<int64_t>("nthread"));
