@@ -13,6 +13,9 @@
 // A simulation that MuJoCo finds unstable (a bad qpos, qvel or qacc warning during the call: MuJoCo then resets
 // it) comes back as NaN everywhere, the row included.
 //
+// A third handler (MjxBallcupCGenericStep, mjx_ballcup.physics.cstep) steps any model: float64 state rows and
+// controls in, the rows after `nstep` calls of mj_step out, on the same threads.
+//
 // Built on first use by mjx_ballcup.physics.c_ffi (g++, jaxlib's FFI headers, the mujoco wheel's headers and
 // library); the Python host (mujoco.batch through jax.pure_callback) computes the same numbers without it.
 
@@ -154,8 +157,8 @@ struct Host {
 };
 
 std::mutex hosts_mu;
-std::map<const mjModel*, std::unique_ptr<Host>>& Hosts() {
-  static auto* hosts = new std::map<const mjModel*, std::unique_ptr<Host>>();
+std::map<std::pair<const mjModel*, int>, std::unique_ptr<Host>>& Hosts() {
+  static auto* hosts = new std::map<std::pair<const mjModel*, int>, std::unique_ptr<Host>>();
   return *hosts;
 }
 
@@ -174,11 +177,16 @@ const mjModel* ModelFor(int64_t key) {
   return it == Models().end() ? nullptr : it->second;
 }
 
-Host* HostFor(const mjModel* m) {
+// The task's step and the generic step (any model, mjx_ballcup.physics.cstep) keep their slots apart: a generic call
+// would leave a slot's mjData away from the row the task step expects to continue from.
+enum Kind { kTask = 0, kGeneric = 1 };
+
+Host* HostFor(const mjModel* m, Kind kind = kTask) {
   std::lock_guard<std::mutex> lock(hosts_mu);
   auto& hosts = Hosts();
-  auto it = hosts.find(m);
-  if (it == hosts.end()) it = hosts.emplace(m, std::make_unique<Host>(m)).first;
+  auto key = std::make_pair(m, static_cast<int>(kind));
+  auto it = hosts.find(key);
+  if (it == hosts.end()) it = hosts.emplace(key, std::make_unique<Host>(m)).first;
   return it->second.get();
 }
 
@@ -363,9 +371,47 @@ ffi::Error StartImpl(ffi::Buffer<ffi::F32> t, ffi::Buffer<ffi::F32> q, ffi::Buff
   });
 }
 
+// The generic step of one instance: its row set afresh (no stages are carried between calls: a row holds all that
+// mj_step needs), the controls, `nstep` calls of mj_step, the row after; NaN where MuJoCo found it unstable.
+void GenericOne(const mjModel* m, Slot& s, int nstate, const double* row, const double* ctrl, int nstep,
+                double* out) {
+  mjData* d = s.d;
+  ClearBad(d);
+  mj_setState(m, d, row, kSig);
+  for (int j = 0; j < m->nu; ++j) d->ctrl[j] = ctrl[j];
+  for (int k = 0; k < nstep; ++k) mj_step(m, d);
+  mj_getState(m, d, out, kSig);
+  if (AnyBad(d)) {
+    for (int k = 0; k < nstate; ++k) out[k] = std::numeric_limits<double>::quiet_NaN();
+  }
+}
+
+ffi::Error GenericImpl(ffi::Buffer<ffi::F64> state, ffi::Buffer<ffi::F64> ctrl, ffi::ResultBuffer<ffi::F64> out,
+                       int64_t model, int64_t nstep, int64_t nthread) {
+  const mjModel* m = ModelFor(model);
+  if (!m) return ffi::Error::InvalidArgument("cstep: no model registered under key " + std::to_string(model));
+  Host* host = HostFor(m, kGeneric);
+  int nstate = host->nstate;
+  if (nstate == 0 || state.element_count() % nstate != 0) {
+    return ffi::Error::InvalidArgument("cstep: the state rows do not match the model");
+  }
+  int64_t n = state.element_count() / nstate;
+  if (static_cast<int64_t>(ctrl.element_count()) != n * m->nu) {
+    return ffi::Error::InvalidArgument("cstep: one control row of nu numbers per state row is needed");
+  }
+  if (nstep < 1) return ffi::Error::InvalidArgument("cstep: nstep must be at least 1");
+  std::lock_guard<std::mutex> lock(host->mu);
+  const double *rows = state.typed_data(), *ctrls = ctrl.typed_data();
+  double* outs = out->typed_data();
+  return RunBatch(m, host, n, nthread, [&](int64_t i) {
+    GenericOne(m, host->slots[i], nstate, rows + i * nstate, ctrls + i * m->nu, static_cast<int>(nstep),
+               outs + i * nstate);
+  });
+}
+
 }  // namespace
 
-// What both handlers return: the state rows (uint32 bits of float64) and the 11 float32 outputs of struct Out.
+// What the task's two handlers return: the state rows (uint32 bits of float64) and the 11 float32 outputs of struct Out.
 #define MJX_BALLCUP_RETS                                                                                             \
   Ret<ffi::Buffer<ffi::U32>>()                                                                                       \
       .Ret<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>()                        \
@@ -394,6 +440,14 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(MjxBallcupCStart, StartImpl,
                                   .Attr<int64_t>("site")
                                   .Attr<int64_t>("nthread"));
 
+XLA_FFI_DEFINE_HANDLER_SYMBOL(MjxBallcupCGenericStep, GenericImpl,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F64>>()  // mjSTATE_INTEGRATION rows (B, nstate)
+                                  .Arg<ffi::Buffer<ffi::F64>>()  // controls (B, nu)
+                                  .Ret<ffi::Buffer<ffi::F64>>()  // the rows after nstep calls of mj_step
+                                  .Attr<int64_t>("model")
+                                  .Attr<int64_t>("nstep")
+                                  .Attr<int64_t>("nthread"));
 
 // Registers model m under key (the caller keeps m alive for the process's lifetime). Returns 0, or 1 where the key
 // already names another model.
