@@ -55,7 +55,8 @@ def build_parser() -> argparse.ArgumentParser:
     learn.add_argument("--resume", action="store_true", help="continue from the run folder's checkpoints")
     learn.add_argument("--checkpoint-every", type=positive_int, default=10, help="iterations between checkpoints")
     learn.add_argument("--host-devices", type=positive_int, default=None,
-                       help="XLA CPU devices to shard over (default: one per core, at most 8)")
+                       help="XLA CPU devices to shard over (default: one per core, at most 8; one per process "
+                            "with --num-processes and C MuJoCo, whose physics runs on native threads)")
     dist = learn.add_argument_group("several processes (jax.distributed; every process runs the same command)")
     dist.add_argument("--num-processes", type=positive_int, default=1,
                       help="processes in the run (on one or several machines); process k > 0 writes OUT/process_k")
@@ -165,6 +166,16 @@ def config_from_args(args):
     return config_lib.override(cfg, changes) if changes else cfg
 
 
+def _backend_of(args):
+    """The physics a ``learn`` command line names, None where its config is bad (the caller reports it)."""
+    from mjx_ballcup.config import ConfigError
+
+    try:
+        return config_from_args(args).task.backend
+    except ConfigError:
+        return None
+
+
 def task_from_args(args):
     """The TaskConfig of an ``evaluate`` command line: its --task.* flags over the defaults, the physics --backend."""
     from mjx_ballcup import config as config_lib
@@ -178,8 +189,11 @@ def main(argv=None) -> int:
     import mjx_ballcup
 
     if args.command in ("learn", "sweep", "evaluate", "rollout"):
+        devices = args.host_devices
+        if getattr(args, "num_processes", 1) > 1 and devices is None and _backend_of(args) in ("c", "auto"):
+            devices = 1  # C MuJoCo over processes: one JAX device each (its physics on native threads)
         try:
-            mjx_ballcup.setup_host_devices(args.host_devices)
+            mjx_ballcup.setup_host_devices(devices)
         except RuntimeError:
             if args.host_devices:  # asked for explicitly: it must hold
                 raise
@@ -189,11 +203,12 @@ def main(argv=None) -> int:
 
         try:
             # what one process can tell alone is refused before it waits for the others: a bad config, C MuJoCo
-            # (it runs on one JAX device: each process would run the whole program)
-            if args.command == "learn" and config_from_args(args).task.backend == "c":
-                raise ConfigError(f"task.backend c runs on one JAX device and does not split over the "
-                                  f"{args.num_processes} processes (each would run the whole program): use "
-                                  "--task.backend mjx")
+            # on several devices per process (it would run the whole program in each)
+            if (args.command == "learn" and config_from_args(args).task.backend == "c"
+                    and args.host_devices not in (None, 1) and args.num_processes > 1):
+                raise ConfigError(f"task.backend c splits over the {args.num_processes} processes with one JAX device "
+                                  f"per process (its physics runs on native threads): --host-devices 1, not "
+                                  f"{args.host_devices}")
             distributed.initialize(args.coordinator, args.num_processes, args.process_id)
         except (distributed.DistributedError, ConfigError) as exc:
             print(f"error: {exc}", file=sys.stderr)

@@ -90,13 +90,14 @@ def run(cfg: config_lib.Config | None = None, out: str = "runs/default", *, phas
     # "auto" physics becomes the backend it stands for here (C MuJoCo on the CPU), so that config.json names it and a
     # resume on another machine is refused rather than continued on other physics
     backend = cfg.task.backend
-    if backend == "auto" and distributed.process_count() > 1:  # C MuJoCo does not split over processes
-        backend = "mjx"
+    if backend == "auto" and distributed.process_count() > 1 and not physics_lib.shardable("auto"):
+        backend = "mjx"  # C MuJoCo splits over processes only with one device each and the native engine
     cfg = dataclasses.replace(cfg, task=dataclasses.replace(cfg.task, backend=physics_lib.resolve(backend)))
     if distributed.process_count() > 1 and not physics_lib.shardable(cfg.task.backend):
         raise config_lib.ConfigError(
-            f"task.backend {cfg.task.backend} runs on one JAX device and does not split over the "
-            f"{distributed.process_count()} processes (each would run the whole program): use --task.backend mjx")
+            f"task.backend c splits over the {distributed.process_count()} processes only with one JAX device per "
+            "process (--host-devices 1) and the native engine (MJX_BALLCUP_C_ENGINE ffi or auto, a C++ compiler); "
+            "or use --task.backend mjx")
     if phases not in ("a", "b", "both"):
         raise ValueError(f"phases must be a, b or both, got {phases!r}")
     build.check_fits(cfg)

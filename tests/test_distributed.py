@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 from test_cli import TINY as _TINY
 
-# MJX physics, whose batch splits over the processes' devices (the C backend runs the whole program in each process)
-TINY = _TINY + ["--task.backend", "mjx"]
-
 from mjx_ballcup import cli, distributed
+
+# MJX physics, whose batch splits over the processes' devices (C MuJoCo: one device per process, tested below)
+TINY = _TINY + ["--task.backend", "mjx"]
 
 pytestmark = pytest.mark.slow
 
@@ -114,13 +114,46 @@ def test_bad_multi_process_settings_are_named(args, message, tmp_path, capsys):
     assert not (tmp_path / "x").exists()
 
 
-def test_the_c_backend_is_refused_over_several_processes(tmp_path):
-    """The C backend runs on one JAX device: over two processes each would run the whole program; both stop, saying
-    which backend splits, before writing anything."""
-    logs = _two_processes(tmp_path / "c", "--task.backend", "c", tiny=_TINY, returncode=2, timeout=300)
+def test_c_physics_over_two_processes_is_one_process_to_float32_rounding(tmp_path):
+    """C MuJoCo over two processes (one JAX device each, the native engine on each process's own threads): one
+    seed's batch split over the processes. Both processes hold the same numbers bit for bit. Against one process
+    stepping the whole batch on one device the numbers are not bit for bit: the control law's float32 arithmetic is
+    compiled for the per-device batch, and XLA rounds a batch of n differently from a batch of 2n (one process shows
+    the same by evaluating one batch whole and in halves, below). Over this two-iteration run every array and metric
+    stays within 1e-3 relative of the one-process run, the phase (a) policy is the same, and so are the held-out
+    success counts; over a long run the difference grows as any float32 rounding does in contact dynamics."""
+    c, one = _TINY + ["--task.backend", "c"], ["--seeds", "1"]
+    assert cli.main(["learn", "--out", str(tmp_path / "one"), "--checkpoint-every", "1"] + c + one) == 0
+    logs = _two_processes(tmp_path / "two", *one, tiny=c)
+    assert json.loads((tmp_path / "two" / "config.json").read_text())["task"]["backend"] == "c"
+    assert "learned coupling, held-out success" in logs[0]
+    two = _numbers(tmp_path / "two")
+    _assert_same(_numbers(tmp_path / "two" / "process_1"), two)
+    ref = _numbers(tmp_path / "one")
+    assert two.keys() == ref.keys()
+    for k in ref:
+        exact = k.startswith("phase_a/policy") or k == "eval"
+        np.testing.assert_allclose(two[k], ref[k], rtol=0 if exact else 1e-3, atol=0, err_msg=k)
+
+    from mjx_ballcup import env as env_lib
+    from mjx_ballcup import evaluation, policyfile
+
+    coupled, params = policyfile.load_policy(str(tmp_path / "one" / "phase_b" / "policy.npz"))[:2]
+    ev = evaluation.make_evaluator(env_lib.load(), coupled, backend="c")
+    keys, task = evaluation.start_keys(8, 5), env_lib.noise(4.0)
+    whole = np.asarray(ev(params, keys, task).ret)
+    halves = np.concatenate([np.asarray(ev(params, k, task).ret) for k in (keys[:4], keys[4:])])
+    np.testing.assert_allclose(halves, whole, rtol=1e-3, atol=0)
+
+
+def test_c_physics_over_processes_with_several_devices_each_is_refused(tmp_path):
+    """Each process's C physics runs from one JAX device: with two each, every process would run the whole
+    program; both stop, naming the flag, before writing anything."""
+    logs = _two_processes(tmp_path / "c", "--task.backend", "c", "--host-devices", "2", tiny=_TINY, returncode=2,
+                          timeout=300)
     for log in logs:
-        assert "task.backend c runs on one JAX device and does not split over the 2 processes" in log, log[-2000:]
-        assert "use --task.backend mjx" in log
+        assert "task.backend c splits over the 2 processes with one JAX device per process" in log, log[-2000:]
+        assert "--host-devices 1, not 2" in log
     assert not (tmp_path / "c").exists()
 
 

@@ -25,15 +25,26 @@ def resolve(name: str) -> str:
 
 
 def shardable(name: str) -> bool:
-    """Whether the backend's rollouts may be split over several host devices (``shard_map``).
+    """Whether the backend's rollouts may be split over several JAX devices (``shard_map``).
 
-    Not the C backend: on jax 0.10.2 a ``jax.pure_callback`` inside a ``lax.scan`` inside ``shard_map`` over two CPU
-    devices deadlocks (every thread idle) once a callback moves more than about 100 KB per device
+    MJX: always. The C backend: only over several processes with one JAX device each and the native engine
+    (:func:`mjx_ballcup.physics.c.engine`), each process stepping its own shard on its own native threads. Not within
+    one process: its physics already runs on all cores from one device (117k env-steps/s on one JAX device against
+    122k split over two, batch 256; the native engine serves one call at a time per model), and on jax 0.10.2 a
+    ``jax.pure_callback`` (the Python engine) inside a ``lax.scan`` inside ``shard_map`` over two CPU devices
+    deadlocks (every thread idle) once a callback moves more than about 100 KB per device
     (``benchmarks/callback_shard_map_hang.py``, without this package: 64 x 300 float32 per device finishes, 128 x 300
-    hangs, one device finishes 1024 x 300). The C backend's physics runs on MuJoCo's own threads anyway: on one JAX
-    device it measured 117k env-steps/s against 122k split over two (batch 256).
+    hangs, one device finishes 1024 x 300).
     """
-    return resolve(name) != "c"
+    if resolve(name) != "c":
+        return True
+    import jax
+
+    if jax.process_count() == 1 or jax.local_device_count() != 1:
+        return False
+    from mjx_ballcup.physics import c as c_physics
+
+    return c_physics.engine() == "ffi"
 
 
 def make(name: str, env, control_dt: float, *, reuse_kinematics: bool = True, c_engine: str | None = None):

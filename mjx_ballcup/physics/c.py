@@ -28,9 +28,10 @@ come from the same engine (the native one: a second handler, so a program with t
 callback and JAX's persistent compilation cache keeps it).
 
 Under ``vmap`` either engine sees the whole batch (``vmap_method="broadcast_all"``). Sharded over several host
-devices (:func:`mjx_ballcup.rollout.map_batch`; not used, :func:`mjx_ballcup.physics.shardable`) each device calls
-with its shard: the Python engine on a batch of its own from a free list; the native engine one call at a time per
-model (a probe at B = 512 over two devices finished, at half the speed of one device).
+devices of one process (:func:`mjx_ballcup.rollout.map_batch`; not used, :func:`mjx_ballcup.physics.shardable`) each
+device calls with its shard: the Python engine on a batch of its own from a free list; the native engine one call at
+a time per model (a probe at B = 512 over two devices finished, at half the speed of one device). Over several
+processes of one device each, every process's native engine steps its own shard on its own threads.
 """
 
 from __future__ import annotations
