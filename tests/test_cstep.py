@@ -200,3 +200,22 @@ def test_bad_input_is_named():
         cstep.make_step(m, threads=0)
     with pytest.raises(TypeError, match="MjModel is needed"):
         cstep.make_step(mujoco.MjData(m))
+
+
+def test_the_readme_block_runs_as_written(tmp_path):
+    """The README's "C MuJoCo inside jit" block, in a fresh process (it turns on jax_enable_x64 for good), on a model
+    file named as there; its rows are then mj_step's."""
+    import re
+    import subprocess
+    import sys
+
+    readme = open(os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "README.md")).read()
+    section = readme[readme.index("## C MuJoCo inside jit"):]
+    (code,) = re.findall(r"```python\n(.*?)```", section, re.S)[:1]
+    (tmp_path / "model.xml").write_text(CONTACTS)
+    check = ("\nimport numpy as np\nd = mujoco.MjData(m)\nmujoco.mj_step(m, d)\n"
+             "assert rows.shape == (8, cstep.state_size(m)) and rows.dtype == np.float64\n"
+             "assert all(np.array_equal(np.asarray(r), cstep.get_state(m, d)) for r in rows)\nprint('ok')\n")
+    res = subprocess.run([sys.executable, "-c", code + check], cwd=tmp_path, capture_output=True, text=True,
+                         timeout=300)
+    assert res.returncode == 0 and res.stdout.strip().endswith("ok"), res.stderr[-3000:]
