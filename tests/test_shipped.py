@@ -58,3 +58,25 @@ def test_the_tuned_pd_policy_carries_the_configs_tuned_gains():
 def test_an_unknown_shipped_name_lists_the_known_ones():
     with pytest.raises(policyfile.PolicyFileError, match="the package ships robust_learned"):
         policyfile.shipped("robust")
+
+
+@pytest.mark.slow
+def test_the_main_job_prints_and_writes_what_results_main_job_holds(tmp_path):
+    """The README's main job, run as written (a fresh process, the default configuration), prints the line
+    results/main_job/run.json quotes and writes its eval.json rows: a change to the compiled programs that moves the
+    one-seed result (float32 rounding grows over phase (b)) fails here rather than leaving the quoted numbers
+    stale."""
+    import subprocess
+    import sys
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    res = subprocess.run([sys.executable, "-m", "mjx_ballcup", "learn", "--out", str(tmp_path / "default")],
+                         capture_output=True, text=True, timeout=1500)
+    assert res.returncode == 0, res.stderr[-3000:]
+    quoted = json.load(open(os.path.join(root, "results", "main_job", "run.json")))["printed"]
+    assert res.stdout.strip().splitlines()[-1] == quoted
+    got = json.loads((tmp_path / "default" / "eval.json").read_text())
+    want = json.load(open(os.path.join(root, "results", "main_job", "eval.json")))
+    assert got["rows"] == want["rows"]
+    readme = open(os.path.join(root, "README.md")).read()
+    assert quoted in readme
