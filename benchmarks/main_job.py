@@ -6,7 +6,8 @@ per phase its compile and wall seconds, the evaluation's seconds). The floor is 
 each part's rollouts (phase (a) and (b): iterations x (samples x starts + the mean's starts); the evaluation:
 couplings x levels x starts) times the physics steps of a rollout, at the open-loop rate of ``mujoco.rollout`` on
 all cores replaying the torques the learned coupling applies at that part's batch size and start noise (the same
-trajectories, contacts and solver work, without JAX). Prints and writes the table: per part its wall, its floor and
+trajectories, contacts and solver work, without JAX), measured before and after the two runs (this VM's speed
+drifts; the mean is the floor, both are written). Prints and writes the table: per part its wall, its floor and
 their ratio, and the whole job's.
 
 Writes ``<out>/main_job.json`` and ``.md``. Example (about 5 min here, nothing else on the cores):
@@ -82,9 +83,6 @@ def main(argv=None):
     from mjx_ballcup.bench import LEARNED_POLICY, machine_meta, write_markdown
 
     cfg = cli.config_from_args(cli.build_parser().parse_args(["learn", "--out", "x", *args.flags]))
-    with tempfile.TemporaryDirectory() as tmp:
-        cache = os.path.join(tmp, "jax")
-        runs = {name: one_run(os.path.join(tmp, name), cache, args.flags) for name in ("cold", "warm")}
     env = env_lib.load(cfg.task.xml)
     coupled, params, _ = policyfile.load_policy(LEARNED_POLICY)
     sub = round(cfg.rollout.control_dt / env.timestep)
@@ -96,10 +94,20 @@ def main(argv=None):
     n_eval = len(cfg.evaluation.couplings) * len(cfg.evaluation.noise_scales) * cfg.evaluation.num
     parts["evaluation"] = dict(batch=cfg.evaluation.num, rollouts=n_eval,
                                noise=float(max(cfg.evaluation.noise_scales)))
+
+    def floors(when):
+        for part in parts.values():
+            part.setdefault("floor_rates", {})[when] = floor_rate(env, coupled, params, cfg.rollout.horizon,
+                                                                  part["batch"], part["noise"], args.repeats)
+
+    floors("before")  # the floor before and after the two runs: this VM's speed drifts, the mean is used
+    with tempfile.TemporaryDirectory() as tmp:
+        cache = os.path.join(tmp, "jax")
+        runs = {name: one_run(os.path.join(tmp, name), cache, args.flags) for name in ("cold", "warm")}
+    floors("after")
     for part in parts.values():
         part["physics_steps"] = part["rollouts"] * steps
-        part["floor_rate"] = floor_rate(env, coupled, params, cfg.rollout.horizon, part["batch"], part["noise"],
-                                        args.repeats)
+        part["floor_rate"] = sum(part["floor_rates"].values()) / 2
         part["floor_s"] = part["physics_steps"] / part["floor_rate"]
     floor = sum(p["floor_s"] for p in parts.values())
     table = []
@@ -122,10 +130,10 @@ def main(argv=None):
     m = res["meta"]
     lines = [f"# The main job against its physics floor ({m.get('cpu_model', '?')}, {m.get('cpu_count')} cores, "
              f"commit {m.get('git_commit', '?')})", "",
-             "| part | batch | rollouts | physics steps | floor rate (steps/s) | floor s |",
+             "| part | batch | rollouts | physics steps | floor rate (steps/s): before, after the runs | floor s |",
              "|---|---|---|---|---|---|"]
-    lines += [f"| {k} | {v['batch']} | {v['rollouts']} | {v['physics_steps']:,} | {v['floor_rate']:,.0f} | "
-              f"{v['floor_s']:.1f} |" for k, v in parts.items()]
+    lines += [f"| {k} | {v['batch']} | {v['rollouts']} | {v['physics_steps']:,} | {v['floor_rates']['before']:,.0f}, "
+              f"{v['floor_rates']['after']:,.0f} | {v['floor_s']:.1f} |" for k, v in parts.items()]
     lines += ["", "| run | part | wall s | floor s | wall / floor |", "|---|---|---|---|---|"]
     ratio = lambda r: "" if r["ratio"] is None else f"{r['ratio']:.2f}x"  # noqa: E731
     lines += [f"| {r['run']} | {r['part']} | {r['wall_s']:.1f} | {r['floor_s']:.1f} | {ratio(r)} |" for r in table]
