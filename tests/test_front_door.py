@@ -124,3 +124,26 @@ def test_the_layout_stays_within_its_limits():
     found = subprocess.run(["git", "grep", "-l", "-E", "(/home/|/Users/|/work/|/tmp/pytest)[A-Za-z0-9_.-]+/"],
                            cwd=root, capture_output=True, text=True).stdout.split()
     assert found == [], found
+
+
+def test_the_seed_counts_and_margins_quoted_with_the_headline_table_are_the_studys():
+    """The README's "+2.6 points at 4x, +4.5 at 5x", "every seed above it from 2x to 4x (9 of 10 at 5x, 6 of 10 at
+    8x)" and docs/robustness.md's "seeds above the tuned PD" column, from results/robust_final/table.json."""
+    import json
+
+    root = os.path.dirname(README)
+    table = json.load(open(os.path.join(root, "results", "robust_final", "table.json")))
+    pd = {r["level"]: r["success_rate"] for r in table["reference"] if r["coupling"] == "tuned_pd"}
+    above = {c["level"]: sum(x > pd[c["level"]] for x in c["per_seed"]) for c in table["cells"]}
+    margin = {c["level"]: round(100 * (c["median"] - pd[c["level"]]), 1) for c in table["cells"]}
+    text = " ".join(open(README).read().split())
+    m = re.search(r"\(\+([\d.]+) points at the 4x training noise, \+([\d.]+) at 5x\), and every seed is above it from "
+                  r"2x to 4x \((\d+) of 10 at 5x, (\d+) of 10 at 8x\)", text)
+    assert m, "the README's margins and seed counts moved"
+    assert (float(m[1]), float(m[2])) == (margin[4.0], margin[5.0])
+    assert all(above[lv] == 10 for lv in (2.0, 2.5, 3.0, 3.5, 4.0)) and (int(m[3]), int(m[4])) == (above[5.0],
+                                                                                                    above[8.0])
+    doc = open(os.path.join(root, "docs", "robustness.md")).read()
+    rows = re.findall(r"^\| ([\d.]+)x[^|]*\|(?:[^|]*\|){4} (\d+) \|$", doc, flags=re.M)
+    assert len(rows) == len(above)
+    assert {float(lv): int(k) for lv, k in rows} == above
