@@ -46,10 +46,19 @@ def check_fits(cfg: config_lib.Config, memory_bytes: int | None = None) -> None:
             raise config_lib.ConfigError(
                 f"{flag}.samples x {flag}.conditions x --seeds ({cfg.seeds} x {ph.samples} x {ph.conditions}) needs "
                 f"at least {gib(need)} per iteration, more than half of this machine's {gib(total)}")
-    need = 256 * cfg.evaluation.num  # a start's state and its results, per level
+    check_evaluation_fits(cfg.evaluation.num, "--evaluation.num", total)
+
+
+def check_evaluation_fits(num: int, flag: str = "--num", memory_bytes: int | None = None) -> None:
+    """Refuse ``num`` held-out starts per level whose states and results cannot fit in half of this machine's memory
+    (``memory_bytes``, default its physical memory), a :class:`mjx_ballcup.config.ConfigError` naming ``flag``."""
+    import os
+
+    total = memory_bytes or os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    need = 256 * num  # a start's state and its results, per level
     if need > total // 2:
-        raise config_lib.ConfigError(f"--evaluation.num {cfg.evaluation.num} needs at least {gib(need)} per level, "
-                                     f"more than half of this machine's {gib(total)}")
+        raise config_lib.ConfigError(f"{flag} {num} needs at least {need / 2**30:.3g} GiB per level, more than half "
+                                     f"of this machine's {total / 2**30:.3g} GiB")
 
 
 

@@ -328,9 +328,10 @@ def _gain(values, flag):
 
 
 def cmd_evaluate(args) -> int:
+    from mjx_ballcup import build, evaluation, physics, policyfile, provenance, runfolder
     from mjx_ballcup import config as config_lib
-    from mjx_ballcup import evaluation, physics, policyfile, provenance, runfolder
 
+    build.check_evaluation_fits(args.num)  # before the folder is made
     args.backend = physics.resolve(args.backend)  # written into eval.json as the physics it stands for
     args.policy = policyfile.resolve(args.policy)  # a shipped policy's name: its file
     runfolder.check_writable(args.out, refuse=("config.json", "status.json", "store.json"))  # before the work

@@ -111,6 +111,7 @@ def evaluate(policy, *, noise_scales=(1.0, 2.0), num: int = 1000, seed: int = se
     ``backend``'s)."""
     from mjx_ballcup import config as config_lib
 
+    build.check_evaluation_fits(num)
     coupled, params = policyfile.load_policy(policy)[:2] if isinstance(policy, (str, os.PathLike)) else policy
     rcfg = rollout_lib.RolloutConfig(control_dt=coupled.control_dt, horizon=horizon)
     cfg = config_lib.Config(task=task or config_lib.TaskConfig(), rollout=rcfg)  # checks the camera's rate

@@ -57,6 +57,18 @@ def test_evaluate_refuses_another_commands_folder_and_an_unwritable_one_before_t
     one_line_error(capsys, "cannot be written")
 
 
+def test_evaluate_refuses_more_starts_than_memory_holds_before_making_its_folder(tmp_path, capsys):
+    out = tmp_path / "e"
+    assert cli.main(["evaluate", "--policy", "robust_learned", "--out", str(out), "--num", str(10**11)]) == 2
+    one_line_error(capsys, f"--num {10**11} needs at least", "GiB per level, more than half of this machine's")
+    assert not out.exists()
+    from mjx_ballcup import config as config_lib
+    from mjx_ballcup import evaluation
+
+    with pytest.raises(config_lib.ConfigError, match="--num 100000000000 needs"):  # the Python front door too
+        evaluation.evaluate("robust_learned", num=10**11)
+
+
 def _demo_copy(tmp_path, name, **change):
     demo = demo_lib.load(None)
     arrays = dict(time=demo.time, cup=demo.cup, ball=demo.ball) | change
