@@ -19,24 +19,17 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 import tempfile
-import time
 
 
 def one_run(out: str, cache: str, flags: list[str]) -> dict:
-    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=cache)
-    env.pop("MJX_BALLCUP_NO_CACHE", None)
-    t0 = time.perf_counter()
-    res = subprocess.run([sys.executable, "-m", "mjx_ballcup", "learn", "--out", out, *flags], capture_output=True,
-                         text=True, env=env)
-    wall = time.perf_counter() - t0
-    if res.returncode != 0:
-        raise SystemExit(f"learn failed ({res.returncode}):\n{res.stderr[-3000:]}")
+    from mjx_ballcup.bench import learn_in_fresh_process
+
+    wall, printed = learn_in_fresh_process(out, cache, flags)
     with open(os.path.join(out, "summary.json")) as f:
         summary = json.load(f)
-    return dict(process_wall_s=wall, printed=res.stdout.strip().splitlines()[-2:], phase_a=summary["phase_a"],
+    return dict(process_wall_s=wall, printed=printed.strip().splitlines()[-2:], phase_a=summary["phase_a"],
                 phase_b=summary["phase_b"], evaluation_s=summary["evaluation"]["seconds"])
 
 

@@ -14,25 +14,18 @@ import argparse
 import json
 import os
 import re
-import subprocess
 import sys
 import tempfile
-import time
 
 QUICK = ["--seeds", "1", "--phase-a.iterations", "2", "--phase-b.iterations", "2", "--phase-b.samples", "2",
          "--phase-b.conditions", "2", "--evaluation.num", "4", "--evaluation.noise-scales", "1"]
 
 
 def one_run(out: str, cache: str, flags: list[str]) -> dict:
-    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=cache)
-    env.pop("MJX_BALLCUP_NO_CACHE", None)
-    t0 = time.perf_counter()
-    res = subprocess.run([sys.executable, "-m", "mjx_ballcup", "learn", "--out", out, *flags], capture_output=True,
-                         text=True, env=env)
-    wall = time.perf_counter() - t0
-    if res.returncode != 0:
-        raise SystemExit(f"learn failed ({res.returncode}):\n{res.stderr[-3000:]}")
-    compiles = [float(x) for x in re.findall(r"compiled in ([0-9.]+) s", res.stdout)]
+    from mjx_ballcup.bench import learn_in_fresh_process
+
+    wall, printed = learn_in_fresh_process(out, cache, flags)
+    compiles = [float(x) for x in re.findall(r"compiled in ([0-9.]+) s", printed)]
     return dict(wall_s=wall, compile_s=compiles, cache_entries=len(os.listdir(cache)))
 
 

@@ -50,6 +50,23 @@ def open_loop_inputs(m, d0, torque, substeps: int):
     return init, np.repeat(np.asarray(torque, np.float64), substeps, axis=1)
 
 
+def learn_in_fresh_process(out: str, cache: str, flags: list[str]) -> tuple[float, str]:
+    """``mjx-ballcup learn --out out *flags`` in a fresh Python process with JAX's compilation cache at ``cache``:
+    (its wall-clock seconds, what it printed); a failed run ends the benchmark with its error output."""
+    import subprocess
+    import sys
+
+    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=cache)
+    env.pop("MJX_BALLCUP_NO_CACHE", None)
+    t0 = time.perf_counter()
+    res = subprocess.run([sys.executable, "-m", "mjx_ballcup", "learn", "--out", out, *flags], capture_output=True,
+                         text=True, env=env)
+    wall = time.perf_counter() - t0
+    if res.returncode != 0:
+        raise SystemExit(f"learn failed ({res.returncode}):\n{res.stderr[-3000:]}")
+    return wall, res.stdout
+
+
 def write_markdown(out, name, lines) -> None:
     """``<out>/<name>.md`` from table lines, also printed."""
     with open(os.path.join(out, f"{name}.md"), "w") as f:

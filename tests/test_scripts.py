@@ -27,6 +27,8 @@ SCRIPTS = [
     "benchmarks/strategy_update.py",
     "benchmarks/run_all.py",
     "benchmarks/warm_start.py",
+    "benchmarks/main_job.py",
+    "benchmarks/cstep.py",
 ]
 
 
@@ -444,3 +446,29 @@ def test_the_video_command_renders_a_shipped_policy_with_readable_labels(tmp_pat
     assert strip.shape == (48, 4 * 64, 3)
     label = strip[4:20, 4:60].astype(int)  # the first frame's time: light text on a dark outline (antialiased)
     assert (label.min(axis=-1) >= 200).sum() >= 20 and (label.max(axis=-1) <= 40).any()
+
+
+@pytest.mark.slow
+def test_cstep_and_main_job_benchmarks_tiny_write_their_tables(tmp_path):
+    """benchmarks/cstep.py finds cstep's final states equal to mujoco.rollout's; benchmarks/main_job.py puts each
+    part of a tiny main job beside its floor."""
+    import json
+
+    out = tmp_path / "cstep"
+    res = subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks/cstep.py"), "--out", str(out), "--models",
+                          "ball_cup", "--batch-sizes", "4", "--steps", "20", "--mjx-steps", "2", "--rounds", "1",
+                          "--repeats", "1"], capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    data = json.loads((out / "cstep.json").read_text())
+    assert {r["kind"] for r in data["rows"]} == {"rollout", "rollout_held", "cstep_nstep1", "cstep_nstep10", "mjx"}
+    assert len(data["checks"]) == 2 and all(c["final_state_identical"] for c in data["checks"])
+    out = tmp_path / "main_job"
+    tiny = ["--seeds", "1", "--phase-a.iterations", "2", "--phase-b.iterations", "2", "--phase-b.samples", "2",
+            "--phase-b.conditions", "2", "--evaluation.num", "4", "--evaluation.noise-scales", "1"]
+    res = subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks/main_job.py"), "--out", str(out),
+                          "--repeats", "1", "--", *tiny], capture_output=True, text=True, timeout=900)
+    assert res.returncode == 0, res.stderr[-3000:]
+    data = json.loads((out / "main_job.json").read_text())
+    assert data["parts"]["phase_b"]["rollouts"] == 2 * (2 * 2 + 2) and data["parts"]["evaluation"]["rollouts"] == 16
+    whole = [r for r in data["table"] if r["part"] == "whole job (process)"]
+    assert [r["run"] for r in whole] == ["cold", "warm"] and all(r["ratio"] > 1 for r in whole)
