@@ -29,6 +29,7 @@ SCRIPTS = [
     "benchmarks/warm_start.py",
     "benchmarks/main_job.py",
     "benchmarks/cstep.py",
+    "benchmarks/ffi_overlap.py",
 ]
 
 
