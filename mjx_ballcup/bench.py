@@ -52,7 +52,7 @@ def open_loop_inputs(m, d0, torque, substeps: int):
 
 def learn_in_fresh_process(out: str, cache: str, flags: list[str]) -> tuple[float, str]:
     """``mjx-ballcup learn --out out *flags`` in a fresh Python process with JAX's compilation cache at ``cache``:
-    (its wall-clock seconds, what it printed); a failed run ends the benchmark with its error output."""
+    (its wall-clock seconds, what it printed); a failed run raises RuntimeError with its error output."""
     import subprocess
     import sys
 
