@@ -63,7 +63,7 @@ def learn_in_fresh_process(out: str, cache: str, flags: list[str]) -> tuple[floa
                          text=True, env=env)
     wall = time.perf_counter() - t0
     if res.returncode != 0:
-        raise SystemExit(f"learn failed ({res.returncode}):\n{res.stderr[-3000:]}")
+        raise RuntimeError(f"learn failed ({res.returncode}):\n{res.stderr[-3000:]}")
     return wall, res.stdout
 
 
