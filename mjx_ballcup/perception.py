@@ -131,19 +131,23 @@ def sense(state: TrackerState, ball_pos, p: PerceptionParams, key, control_dt: f
     return out, pos, vel
 
 
+def start(camera: Camera, pos, vel, control_dt: float) -> TrackerState:
+    """The tracker on the start state (``inner`` None): the start's image with frame 0's noise, its velocity; then
+    :func:`sense` at every control step from the first (t = 0) on."""
+    noise, _ = _frame_draws(camera.key, jnp.int32(0), camera.perception)
+    return TrackerState(history=jnp.broadcast_to(pos, (history_length(control_dt), 3)), pos=pos + noise, vel=vel,
+                        frame=jnp.int32(0), frame_time=jnp.float32(0.0), step=jnp.int32(0), inner=None)
+
+
 def wrap(policy: Policy, control_dt: float, observe_ball, replace_ball) -> Policy:
     """``policy`` behind the camera and the tracker; its params become :class:`Sensed`.
 
     ``observe_ball(obs) -> (position, velocity)`` reads the true ball from the task's observation,
     ``replace_ball(obs, position, velocity)`` gives the observation the policy sees. The rollout calls ``init_fn``
     and then ``step_fn`` at every control step from the first (t = 0) on."""
-    h = history_length(control_dt)
 
     def init_fn(params: Sensed, obs):
-        pos, vel = observe_ball(obs)
-        noise, _ = _frame_draws(params.camera.key, jnp.int32(0), params.camera.perception)
-        state = TrackerState(history=jnp.broadcast_to(pos, (h, 3)), pos=pos + noise, vel=vel, frame=jnp.int32(0),
-                             frame_time=jnp.float32(0.0), step=jnp.int32(0), inner=None)
+        state = start(params.camera, *observe_ball(obs), control_dt)
         return state._replace(inner=policy.init_fn(params.policy, replace_ball(obs, state.pos, state.vel)))
 
     def step_fn(state: TrackerState, obs, params: Sensed):
