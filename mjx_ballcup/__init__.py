@@ -35,6 +35,7 @@ _LAZY = {
     "Candidate": ("mjx_ballcup.selection", "Candidate"),
     "Starts": ("mjx_ballcup.selection", "Starts"),
     "objective": ("mjx_ballcup.blackbox", "objective"),
+    "make_env": ("mjx_ballcup.stepenv", "make_env"),
     "stats": ("mjx_ballcup.stats", None),
     "strategies": ("mjx_ballcup.strategies", None),
 }
