@@ -30,6 +30,7 @@ SCRIPTS = [
     "benchmarks/main_job.py",
     "benchmarks/cstep.py",
     "benchmarks/ffi_overlap.py",
+    "benchmarks/stepenv.py",
 ]
 
 
@@ -473,3 +474,16 @@ def test_cstep_and_main_job_benchmarks_tiny_write_their_tables(tmp_path):
     assert data["parts"]["phase_b"]["rollouts"] == 2 * (2 * 2 + 2) and data["parts"]["evaluation"]["rollouts"] == 16
     whole = [r for r in data["table"] if r["part"] == "whole job (process)"]
     assert [r["run"] for r in whole] == ["cold", "warm"] and all(r["ratio"] > 1 for r in whole)
+
+
+@pytest.mark.slow
+def test_stepenv_benchmark_tiny_writes_its_table(tmp_path):
+    import json
+
+    out = tmp_path / "stepenv"
+    res = subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks/stepenv.py"), "--out", str(out), "--batch",
+                          "2", "--repeats", "1"], capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    row, = json.loads((out / "stepenv.json").read_text())["rows"]
+    assert row["batch"] == 2 and row["env_steps_per_s"] > 0 and row["replayed_steps_per_s"] > 0
+    assert "| 2 |" in (out / "stepenv.md").read_text()
