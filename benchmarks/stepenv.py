@@ -4,9 +4,9 @@ The learned coupling's episodic rollouts (one ``lax.scan`` over 200 control step
 episodic loop replaying their targets (a policy that reads the next target from a table: no primitive computed); and
 the step-wise environment (``mjx_ballcup.stepenv``, ``"target"`` actions) replaying them: reset, then 200
 ``env.step`` calls in a ``lax.scan``, vmapped over the same starts. All compiled ahead, best of ``--repeats``, C
-MuJoCo unless ``--backend mjx``. Step-wise against the replaying loop is what the environment's bookkeeping (its
-observation, reward and termination every step) costs; against the coupling's loop, what a policy network would have
-to beat to run as fast as the primitive.
+MuJoCo unless ``--backend mjx``, the three timed in interleaved rounds. Step-wise against the replaying loop is what
+the environment's bookkeeping (its observation, reward and termination every step) costs; against the coupling's
+loop, what a policy network would have to beat to run as fast as the primitive.
 
 Writes ``<out>/stepenv.json`` and ``.md``. Example (about a minute):
   python benchmarks/stepenv.py --out benchmarks/results/stepenv
@@ -79,9 +79,13 @@ def main(argv=None):
         target, _ = episodic(params, keys)
         acts = jnp.concatenate([target.pos - home, target.vel, target.acc], axis=-1)
         steps = b * cfg.rollout.horizon
-        _, t_ep = best_of(lambda k=keys: jax.block_until_ready(episodic(params, k)), args.repeats)
-        _, t_rep = best_of(lambda k=keys, t=target: jax.block_until_ready(replayed(t, k)), args.repeats)
-        _, t_env = best_of(lambda k=keys, a=acts: jax.block_until_ready(stepwise(k, a)), args.repeats)
+        fns = [lambda k=keys: episodic(params, k), lambda k=keys, t=target: replayed(t, k),
+               lambda k=keys, a=acts: stepwise(k, a)]
+        best = [float("inf")] * 3
+        for _ in range(args.repeats):  # interleaved rounds: a drift of the machine's speed hits all three alike
+            for i, fn in enumerate(fns):
+                best[i] = min(best[i], best_of(lambda fn=fn: jax.block_until_ready(fn()), 1)[1])
+        t_ep, t_rep, t_env = best
         row = dict(batch=b, episodic_s=t_ep, replayed_s=t_rep, env_s=t_env, episodic_steps_per_s=steps / t_ep,
                    replayed_steps_per_s=steps / t_rep, env_steps_per_s=steps / t_env, ratio_replayed=t_rep / t_env,
                    ratio=t_ep / t_env)
