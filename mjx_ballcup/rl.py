@@ -19,11 +19,15 @@ from its own key, as the episodic learners draw fresh starts every iteration.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 BRAX_VERSION = "0.14.2"  # the brax these functions were checked with (pyproject's rl extra)
+_POLICY_TAG = 0x706F6C  # "pol": a stochastic policy's key in an evaluation episode, folded into its start's key
 
 
 def _device_put_replicated(x, devices):
@@ -102,3 +106,63 @@ def train_ppo(env, num_timesteps: int, **kwargs):
     kwargs.setdefault("episode_length", env.episode_length)
     kwargs.setdefault("max_devices_per_host", 1)
     return ppo.train(environment=env, num_timesteps=num_timesteps, wrap_env_fn=wrap_for_training, **kwargs)
+
+
+class StepPolicy(NamedTuple):
+    """A policy acting step by step on the environment's observation: ``init(key) -> state``, ``act(state, obs, key) ->
+    (state, action)`` (one instance; a stateless network keeps ``()``)."""
+
+    init: Callable[[jax.Array], Any]
+    act: Callable[[Any, jax.Array, jax.Array], tuple[Any, jax.Array]]
+
+
+def brax_policy(make_policy, params, deterministic: bool = True) -> StepPolicy:
+    """The policy brax's trainers return (``make_policy(params, deterministic)``: ``(obs, key) -> (action, extras)``,
+    batched) as a :class:`StepPolicy`."""
+    fn = make_policy(params, deterministic=deterministic)
+    return StepPolicy(init=lambda key: (), act=lambda s, obs, key: (s, fn(obs[None], key)[0][0]))
+
+
+def episodes(env, policy: StepPolicy, keys: jax.Array):
+    """``policy`` on ``env`` for one episode from each start ``keys`` draws (vmapped, one compiled program): the task's
+    success, return and divergence per start, from the environment's metrics summed over each episode."""
+
+    def one(key):
+        s = env.reset(key)  # the start the key draws: the evaluator's starts, start for start
+        k_policy = jax.random.fold_in(key, _POLICY_TAG)
+
+        def body(c, k):
+            s, ps, live, sums = c
+            ps, a = policy.act(ps, s.obs, jax.random.fold_in(k_policy, k))
+            s = env.step(s, a)
+            sums = {name: sums[name] + live * s.metrics[name] for name in sums}
+            return (s, ps, live * (1.0 - s.done), sums), None
+
+        sums = {name: jnp.float32(0.0) for name in ("success", "return", "diverged")}
+        (s, _, _, sums), _ = jax.lax.scan(body, (s, policy.init(k_policy), jnp.float32(1.0), sums),
+                                          jnp.arange(env.episode_length))
+        return sums
+
+    return jax.jit(jax.vmap(one))(keys)
+
+
+def success_rows(cfg, policy: StepPolicy, noise_scales, num: int, seed: int, name: str = "policy", log=print,
+                 **env_settings) -> list[dict]:
+    """Success with 95 % Wilson intervals of a step policy at each noise level on the ``num`` held-out starts of
+    ``seed``: the starts :func:`mjx_ballcup.evaluation.success_rows` runs a coupling on, row for row in its format."""
+    from mjx_ballcup import evaluation, stats, stepenv
+
+    keys = evaluation.start_keys(num, seed)
+    rows = []
+    for scale in noise_scales:
+        env = stepenv.make_env(cfg, **(env_settings | dict(noise_scale=float(scale))))
+        out = jax.device_get(episodes(env, policy, keys))
+        k = int(np.sum(out["success"] > 0))
+        lo, hi = stats.wilson_interval(k, num)
+        rows.append(dict(coupling=name, noise_scale=float(scale), n=num, successes=k, success_rate=k / num,
+                         ci95=[lo, hi], mean_return=float(np.mean(out["return"])),
+                         diverged=int(np.sum(out["diverged"] > 0))))
+        if log:
+            log(f"  {name:8s} noise x{scale:g}: success {100 * k / num:5.1f} % [{100 * lo:.1f}, {100 * hi:.1f}] "
+                f"of {num}")
+    return rows

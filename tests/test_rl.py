@@ -73,3 +73,35 @@ def test_ppo_trains_at_tiny_sizes():
     action, _ = jax.jit(policy)(s.obs[None], jax.random.PRNGKey(2))
     assert action.shape == (1, 3) and bool(jnp.all(jnp.abs(action) <= 1.0))
     assert dataclasses.is_dataclass(s)
+
+
+def coupling_step_policy(env):
+    """The learned coupling acting on the environment's observation (target actions): a stateful StepPolicy."""
+    from mjx_ballcup import coupling
+
+    coupled, params, _ = mb.load_policy("robust_learned")
+    names = stepenv.observation_fields(env.config)
+    iy, iv = names.index("ball_rel_x"), names.index("ball_rel_vel_x")
+    home = jnp.asarray(env.task.cup_home_pos)
+
+    def act(cstate, obs, key):
+        cstate, t = coupling.step(coupled, params, cstate, obs[iy:iy + 3], obs[iv:iv + 3])
+        return cstate, jnp.concatenate([t.pos - home, t.vel, t.acc])
+
+    return rl.StepPolicy(init=lambda key: coupling.init_state(params.primitive), act=act)
+
+
+def test_a_step_policy_is_scored_on_the_evaluators_starts():
+    """The coupling run step by step through rl.success_rows scores what mb.evaluate scores for it, start for start
+    (the same held-out starts, the task's success, return and divergence)."""
+    cfg = mb.default_config()
+    env = stepenv.make_env(cfg, action="target")
+    rows = rl.success_rows(cfg, coupling_step_policy(env), (5.0, 8.0), num=24, seed=7, name="learned", log=None,
+                           action="target")
+    ref = mb.evaluate("robust_learned", noise_scales=(5.0, 8.0), num=24, seed=7, log=None)
+    for r, e in zip(rows, ref, strict=True):
+        assert (r["noise_scale"], r["n"], r["successes"], r["diverged"]) == (e["noise_scale"], 24, e["successes"],
+                                                                               e["diverged"])
+        assert r["ci95"] == e["ci95"] and r["coupling"] == e["coupling"]
+        np.testing.assert_allclose(r["mean_return"], e["mean_return"], rtol=1e-4)
+    assert rows[1]["successes"] < 24  # 8x: not every start caught, so the counts say something
