@@ -35,9 +35,11 @@ makes the rollout diverged (a non-finite state, the ball in a wall or faster tha
   (``r_k = exp(-alpha |cup - ball|_xy^2)``, paper section IV-A), 0 elsewhere; the step that ends a diverged
   rollout returns minus what was given before. The episode's sum is the task's return, exactly.
 - ``"shaped"``: the paper's term plus ``(shaping_weight * exp(-d^2 / (2 shaping_width^2)) + inside_weight *
-  inside_k) / horizon``, ``d`` the ball's distance from the centre of the cup's rim plane, ``inside_k`` whether the
-  ball is in the cup at state ``k`` (the task's success test), and the same cancellation on divergence: a dense
-  pull towards the opening and a reward for staying in, so that step-based RL has a gradient before its first catch.
+  inside_k - saturation_weight * saturated) / horizon``, ``d`` the ball's distance from the centre of the cup's rim
+  plane, ``inside_k`` whether the ball is in the cup at state ``k`` (the task's success test), ``saturated`` whether
+  the step's torque reached a joint's limit, and the same cancellation on divergence: a dense pull towards the
+  opening, a reward for staying in and a cost at the limits the task judges only at the end, so that step-based RL
+  has a gradient before its first catch.
 
 ``metrics`` (summed over an episode by Brax's ``EpisodeWrapper``): ``success`` and ``return`` (the task's, 1 and
 its return at the episode's last step, else 0) and ``diverged`` (1 at the step that ends a diverged rollout).
@@ -76,6 +78,7 @@ class EnvConfig:
     shaping_weight: float = 0.5  # the shaped reward's pull towards the rim's centre (per step, x 1/horizon)
     shaping_width: float = 0.2  # m, its width
     inside_weight: float = 1.0  # the shaped reward for the ball inside the cup (per step, x 1/horizon)
+    saturation_weight: float = 1.0  # the shaped reward's cost of a step with a joint torque at its limit (x 1/horizon)
 
     def __post_init__(self):
         if self.action not in ACTIONS:
@@ -87,7 +90,7 @@ class EnvConfig:
         for name in ("accel_scale", "shaping_width"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        for name in ("shaping_weight", "inside_weight"):
+        for name in ("shaping_weight", "inside_weight", "saturation_weight"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
 
@@ -259,7 +262,8 @@ def make_env(cfg: config_lib.Config | None = None, env_config: EnvConfig | None 
         if ec.reward == "shaped":
             rim = jnp.nan_to_num(kin.pos + geom.cup_depth * kin.rot[:, 2])
             near = jnp.exp(-jnp.sum((jnp.nan_to_num(pos) - rim) ** 2) / (2 * ec.shaping_width**2))
-            gain = gain + jnp.where(last, 0.0, ec.shaping_weight * near + ec.inside_weight * inside(local_z)) * inv_t
+            gain = gain + (jnp.where(last, 0.0, ec.shaping_weight * near + ec.inside_weight * inside(local_z))
+                           - ec.saturation_weight * at_limit) * inv_t
         reward = jnp.where(diverged, -ps.total, gain).astype(jnp.float32)
         done = diverged | last
         success = last & ~diverged & inside(ps.local)

@@ -214,6 +214,8 @@ def test_divergence_cancels_what_was_given_and_the_shaped_reward_pulls_up():
     step = jax.jit(env.step)
     s1 = step(s, jnp.zeros(9))
     assert 0 < float(s1.reward) < 1.5 / env.episode_length  # the pull towards the rim, no catch
+    hard = step(s, jnp.array([0, 0, 0, 0, 0, 0, 1e4, 0, 0]))  # a torque at its limit: the shaped cost
+    assert float(hard.reward) < float(s1.reward) - 0.9 / env.episode_length and float(hard.done) == 0
     given = s1.replace(pipeline_state=s1.pipeline_state._replace(total=jnp.float32(0.25)))
     far = step(given, jnp.array([5.0, 0, 0, 0, 0, 0, 0, 0, 0]))  # a target beyond the reach
     assert float(far.reward) == -0.25 and float(far.done) == 1 and float(far.metrics["diverged"]) == 1
