@@ -31,6 +31,7 @@ SCRIPTS = [
     "benchmarks/cstep.py",
     "benchmarks/ffi_overlap.py",
     "benchmarks/stepenv.py",
+    "experiments/ppo.py",
 ]
 
 
