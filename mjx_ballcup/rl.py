@@ -1,4 +1,4 @@
-"""Brax's step-based trainers (PPO) on the step-wise environment (:mod:`mjx_ballcup.stepenv`): the optional extra
+"""Brax's step-based trainers (PPO, SAC) on the step-wise environment (:mod:`mjx_ballcup.stepenv`): the optional extra
 ``pip install -e ".[rl]"``.
 
     from mjx_ballcup import rl, stepenv
@@ -100,12 +100,22 @@ def train_ppo(env, num_timesteps: int, **kwargs):
     """``brax.training.agents.ppo.train`` on ``env`` (a :class:`mjx_ballcup.stepenv.Env`): episodes of its length,
     fresh starts (:func:`wrap_for_training`), one JAX device (the C physics steps the whole batch on all cores
     itself; ``max_devices_per_host`` may say otherwise). Returns brax's ``(make_policy, params, metrics)``."""
-    install_jax_compat()
-    from brax.training.agents.ppo import train as ppo
+    return _train("ppo", env, num_timesteps, kwargs)
 
+
+def train_sac(env, num_timesteps: int, **kwargs):
+    """``brax.training.agents.sac.train`` on ``env``, as :func:`train_ppo` runs PPO."""
+    return _train("sac", env, num_timesteps, kwargs)
+
+
+def _train(agent: str, env, num_timesteps: int, kwargs: dict):
+    install_jax_compat()
+    import importlib
+
+    trainer = importlib.import_module(f"brax.training.agents.{agent}.train")
     kwargs.setdefault("episode_length", env.episode_length)
     kwargs.setdefault("max_devices_per_host", 1)
-    return ppo.train(environment=env, num_timesteps=num_timesteps, wrap_env_fn=wrap_for_training, **kwargs)
+    return trainer.train(environment=env, num_timesteps=num_timesteps, wrap_env_fn=wrap_for_training, **kwargs)
 
 
 class StepPolicy(NamedTuple):

@@ -75,6 +75,18 @@ def test_ppo_trains_at_tiny_sizes():
     assert dataclasses.is_dataclass(s)
 
 
+@pytest.mark.slow
+def test_sac_trains_at_tiny_sizes():
+    env = stepenv.make_env(mb.default_config(), reward="shaped")
+    make_policy, params, metrics = rl.train_sac(env, num_timesteps=4000, num_envs=8, batch_size=64,
+                                                min_replay_size=256, max_replay_size=10_000, grad_updates_per_step=1,
+                                                num_evals=2, num_eval_envs=8, normalize_observations=True, seed=0)
+    assert 0.0 <= float(metrics["eval/episode_success"]) <= 1.0 and np.isfinite(float(metrics["eval/episode_reward"]))
+    rows = rl.success_rows(mb.default_config(), rl.brax_policy(make_policy, params), (4.0,), num=4, seed=1, log=None,
+                           reward="shaped")
+    assert rows[0]["n"] == 4
+
+
 def coupling_step_policy(env):
     """The learned coupling acting on the environment's observation (target actions): a stateful StepPolicy."""
     from mjx_ballcup import coupling
