@@ -165,10 +165,10 @@ def plot(t: dict, path: str) -> None:
     fig, axes = plt.subplots(1, len(levels), figsize=(3.2 * len(levels), 3.2), sharey=True, squeeze=False)
     for ax, x in zip(axes[0], levels, strict=True):
         for name, by_level in t["curves"].items():
-            pts = by_level.get(x, {}).get("points", [])
+            pts = [p for p in by_level.get(x, {}).get("points", []) if p["steps"] > 0]  # (a log axis: no step 0)
             if not pts:
                 continue
-            s = np.maximum([p["steps"] for p in pts], 1)
+            s = [p["steps"] for p in pts]
             ax.plot(s, [p["median"] for p in pts], label=f"PPO {name}")
             ax.fill_between(s, [p["min"] for p in pts], [p["max"] for p in pts], alpha=0.2)
         for name, ref in t["references"].items():

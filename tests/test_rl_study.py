@@ -77,3 +77,25 @@ def test_a_tiny_study_runs_resumes_and_reports(tmp_path):
     assert again.returncode == 0 and "shaped seed 0: stored" in again.stdout
     assert len(store_lib.Store.read(out).rows()) == len(rows)
     assert "| PPO shaped (1 seeds) |" in open(os.path.join(out, "report.md")).read()
+
+
+def test_readme_and_docs_quote_the_committed_tuning():
+    """The PPO numbers in the README and docs/rl.md are results/ppo_tune/table.json's."""
+    import re
+
+    t = json.load(open(os.path.join(ROOT, "results/ppo_tune/table.json")))
+    best = t["curves"]["shaped"]["4.0"]["points"][-1]
+    learned = t["references"]["learned"]["4.0"]
+    readme = " ".join(open(os.path.join(ROOT, "README.md")).read().split())
+    m = re.search(r"catches (\d+) % at 4x after ([\d.]+)M env steps .*?PoWER's coupling: ([\d.]+) % after ([\d.]+)M",
+                  readme)
+    assert m, "the README's PPO sentence"
+    assert (float(m[1]), float(m[2]), float(m[3]), float(m[4])) == (
+        round(best["median"]), round(best["steps"] / 1e6, 1), learned["success"], round(learned["steps"] / 1e6, 2))
+    docs = " ".join(open(os.path.join(ROOT, "docs/rl.md")).read().split())
+    shaped = t["curves"]["shaped"]
+    assert " / ".join(f"{shaped[str(x)]['points'][-1]['median']:.1f}" for x in t["fixed"]["levels"]) in docs
+    assert f"after {best['wall_s']:.0f} s of training" in docs
+    for name in ("shaped_gamma0.99", "shaped_lr3e-4"):
+        assert f"{t['curves'][name]['4.0']['points'][-1]['median']:.1f} %" in docs, name
+    assert f"tuned PD catches {t['references']['tuned_pd']['4.0']['success']:.1f} %" in docs
