@@ -114,8 +114,14 @@ def table(out: str) -> dict:
     return dict(fixed=fixed, curves=curves, references=refs)
 
 
-def write_report(out: str, log=print) -> dict:
-    """``table.json``, ``report.md`` and ``curves.png`` in ``out`` from its store."""
+def is_rl_study(out: str) -> bool:
+    """Whether ``out`` holds a store of this kind of study (its key fields say so)."""
+    head = runfolder.read_json(os.path.join(out, store_lib.HEADER), {}) or {}
+    return list(head.get("key_fields") or []) == list(KEY_FIELDS)
+
+
+def write_report(out: str, log=print, figures: bool = True) -> dict:
+    """``table.json``, ``report.md`` and (``figures``) ``curves.png`` in ``out`` from its store."""
     t = table(out)
     runfolder.write_json(os.path.join(out, "table.json"), t)
     f = t["fixed"]
@@ -140,10 +146,12 @@ def write_report(out: str, log=print) -> dict:
         n = len(next(iter(by_level.values()))["seeds"]) if by_level else 0
         lines.append(f"| PPO {name} ({n} seeds) | " + " | ".join(cells) + " |")
     lines += ["", "![success against env steps](curves.png)", "",
-              f"Generated from `rows.jsonl` by `python experiments/ppo.py report --out {out}`; the runs: `meta.json`."]
+              "Generated from this folder's `rows.jsonl` by `python experiments/ppo.py report --out FOLDER`; the runs: "
+              "`meta.json`."]
     with open(os.path.join(out, "report.md"), "w") as fh:
         fh.write("\n".join(lines) + "\n")
-    plot(t, os.path.join(out, "curves.png"))
+    if figures:
+        plot(t, os.path.join(out, "curves.png"))
     if log:
         log(f"wrote {out}/report.md")
     return t

@@ -167,17 +167,18 @@ def test_the_committed_studies_reports_are_their_stores(tmp_path):
     import os
     import shutil
 
-    from mjx_ballcup import conditions, report
+    from mjx_ballcup import conditions, report, rl_study
 
     root = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "results")
     studies = sorted(os.path.relpath(d, root) for d, sub, files in os.walk(root)
                      if "store.json" in files and "runs" not in d.split(os.sep))
-    assert {"sweep_sigma", "paper_protocol/a", "paper_protocol/b", "perception"} <= set(studies), studies
+    assert {"sweep_sigma", "paper_protocol/a", "paper_protocol/b", "perception", "ppo_tune"} <= set(studies), studies
     for d in studies:
         copy = tmp_path / d
         shutil.copytree(os.path.join(root, d), copy, ignore=shutil.ignore_patterns("runs"))
         # the numbers (the figures are drawn from them), by the study's own kind
-        write = conditions.write if conditions.is_conditions(str(copy)) else report.write
+        write = (conditions.write if conditions.is_conditions(str(copy)) else
+                 rl_study.write_report if rl_study.is_rl_study(str(copy)) else report.write)
         write(str(copy), log=None, figures=False)
         for name in ("report.md", "table.json"):  # a selection's tune studies keep their store only in git
             if os.path.exists(os.path.join(root, d, name)):
