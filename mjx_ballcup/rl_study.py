@@ -21,7 +21,7 @@ import time
 
 import numpy as np
 
-from mjx_ballcup import provenance, runfolder, stats
+from mjx_ballcup import provenance, runfolder, seeds, stats
 from mjx_ballcup import store as store_lib
 
 KEY_FIELDS = ("setting", "seed", "steps", "level", "starts_seed", "num")
@@ -125,7 +125,7 @@ def write_report(out: str, log=print, figures: bool = True) -> dict:
     t = table(out)
     runfolder.write_json(os.path.join(out, "table.json"), t)
     f = t["fixed"]
-    role = "validation" if f["starts_seed"] == _validation_seed() else "test"
+    role = seeds.role(f["starts_seed"])
     lines = ["# PPO (Brax) on the step-wise environment against the episodic learners", "",
              f"{f['num']} {role} starts of seed {f['starts_seed']} per level; budget {f['steps']:,} env (control) "
              f"steps per run ({f['steps'] / f['power_steps']:.1f}x the {f['power_steps']:,} the main job's PoWER "
@@ -155,12 +155,6 @@ def write_report(out: str, log=print, figures: bool = True) -> dict:
     if log:
         log(f"wrote {out}/report.md")
     return t
-
-
-def _validation_seed() -> int:
-    from mjx_ballcup import seeds
-
-    return seeds.VALIDATION_SEED
 
 
 def plot(t: dict, path: str) -> None:
