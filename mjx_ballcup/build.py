@@ -7,12 +7,13 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from typing import NamedTuple
 
 import jax
 import numpy as np
 
 from mjx_ballcup import config as config_lib
-from mjx_ballcup import coupling, dmp, imitation, perception, strategies, train
+from mjx_ballcup import coupling, dmp, imitation, perception, strategies, train, uncertainty
 from mjx_ballcup import demonstration as demo_lib
 from mjx_ballcup import env as env_lib
 from mjx_ballcup import physics as physics_lib
@@ -143,30 +144,44 @@ def evaluation_variants(cfg: config_lib.Config, coupled: coupling.CoupledConfig,
     return out
 
 
-def policy_rollout(env, coupled, rollout_cfg: rollout_lib.RolloutConfig, backend: str = physics_lib.DEFAULT, *,
-                   record_qpos: bool = False, perceived: bool = False):
-    """The closed-loop rollout of the coupled primitive: (PolicyParams, start) -> (Trajectory, final data). The
-    start is the physics data (:func:`start`); ``perceived``: (physics data, perception.Camera), the ball seen
-    through the camera and the tracker."""
-    policy = coupling.make_policy(coupled, env_lib.external_variable)
-    if not perceived:
-        return env_lib.make_rollout(env, policy, rollout_cfg, backend=backend, record_qpos=record_qpos)
-    ro = env_lib.make_rollout(env, env_lib.perceived(policy, rollout_cfg.control_dt), rollout_cfg, backend=backend,
-                              record_qpos=record_qpos)
+class Start(NamedTuple):
+    """A rollout's start where the task is perceived or its model uncertain: the physics data, the rollout's camera
+    (``()`` where not perceived) and its drawn model (``()`` where nominal)."""
 
-    def rollout(params, start, *args):
-        data0, camera = start
-        return ro(perception.Sensed(params, camera), data0, *args)
+    data: object
+    camera: object = ()
+    model: object = ()
+
+
+def policy_rollout(env, coupled, rollout_cfg: rollout_lib.RolloutConfig, backend: str = physics_lib.DEFAULT, *,
+                   record_qpos: bool = False, perceived: bool = False, uncertain: bool = False):
+    """The closed-loop rollout of the coupled primitive: (PolicyParams, start) -> (Trajectory, final data). The
+    start (:func:`start`) is the physics data, or a :class:`Start` where the task is ``perceived`` (the ball seen
+    through the camera and the tracker) or its model ``uncertain`` (each rollout on its drawn model)."""
+    policy = coupling.make_policy(coupled, env_lib.external_variable)
+    if perceived:
+        policy = env_lib.perceived(policy, rollout_cfg.control_dt)
+    ro = env_lib.make_rollout(env, policy, rollout_cfg, backend=backend, record_qpos=record_qpos)
+    if not (perceived or uncertain):
+        return ro
+
+    def rollout(params, start: Start, *args):
+        return ro(perception.Sensed(params, start.camera) if perceived else params, start.data, *args,
+                  model=start.model if uncertain else None)
 
     return rollout
 
 
-def start(env, key, task: env_lib.TaskParams, perceived: bool = False):
-    """The start a rollout runs from, drawn by ``key``: the physics data (env.reset), with the rollout's camera
-    where the task is perceived."""
-    data = env_lib.reset(key, env, task)
-    return (data, perception.camera(key, task.perception)) if perceived else data
-
+def start(env, key, task: env_lib.TaskParams, perceived: bool = False, uncertain: bool = False):
+    """The start a rollout runs from, drawn by ``key``: the physics data (env.reset); a :class:`Start` with the
+    rollout's camera where the task is perceived and its drawn model where it is uncertain (the ball then hangs at
+    the drawn string's rest length)."""
+    if not uncertain:
+        data = env_lib.reset(key, env, task)
+        return Start(data, perception.camera(key, task.perception)) if perceived else data
+    model = uncertainty.draw(key, task.model, uncertainty.nominal(env))
+    data = env_lib.reset(key, env, task, string_change=model.string_length - env.geometry.string_length)
+    return Start(data, perception.camera(key, task.perception) if perceived else (), model)
 
 
 def single_rollout(env, coupled, rollout_cfg=rollout_lib.RolloutConfig(), backend=physics_lib.DEFAULT):
@@ -192,12 +207,12 @@ def nominal_rollout(env, coupled, params, rollout_cfg=rollout_lib.RolloutConfig(
 
 def make_problem(env, coupled: coupling.CoupledConfig, primitive: coupling.Primitive,
                  weights: coupling.CoupledWeights, rollout_cfg: rollout_lib.RolloutConfig,
-                 backend: str = physics_lib.DEFAULT, perceived: bool = False):
+                 backend: str = physics_lib.DEFAULT, perceived: bool = False, uncertain: bool = False):
     """The learning problem over the flat vector of ``weights``: (train.Problem, theta0 (D,), unravel)."""
     vec, unravel, group = coupling.flatten(weights)
-    ro = policy_rollout(env, coupled, rollout_cfg, backend, perceived=perceived)
+    ro = policy_rollout(env, coupled, rollout_cfg, backend, perceived=perceived, uncertain=uncertain)
     problem = train.Problem(
-        reset=lambda key, task: start(env, key, task, perceived),
+        reset=lambda key, task: start(env, key, task, perceived, uncertain),
         rollout=lambda theta, d: ro(coupling.PolicyParams(unravel(theta), primitive), d),
         signals=lambda traj, task: env_lib.signals(env, traj, task.alpha),
         group=group, log_basis=coupling.parameter_log_basis(coupled, primitive, rollout_cfg.horizon))
@@ -217,9 +232,10 @@ def make_strategy(phase: config_lib.PhaseConfig, problem: train.Problem, num_dim
 
 
 
-def hyper_params(strategy, phase: config_lib.PhaseConfig, alpha: float, perception_params=None) -> train.HyperParams:
+def hyper_params(strategy, phase: config_lib.PhaseConfig, alpha: float, perception_params=None,
+                 model_params=None) -> train.HyperParams:
     return train.HyperParams(strategy=strategy.default_params(),
-                             task=env_lib.noise(phase.noise_scale, alpha, perception_params))
+                             task=env_lib.noise(phase.noise_scale, alpha, perception_params, model_params))
 
 
 

@@ -2,16 +2,15 @@
 
     Config
       seed, seeds            the run's seed; seeds > 1 runs seeds seed, seed+1, ... as one vmapped program
-      task: TaskConfig       model, demonstration, reward sharpness, physics backend
+      task: TaskConfig       model, demonstration, reward sharpness, physics backend, perception, uncertain model
       primitive              kernels of the primitive and of the coupling, the PD coupling's gains, phase (b)'s start
       rollout: RolloutConfig control rate, horizon (static: a change recompiles)
       phase_a, phase_b       PhaseConfig: iterations, samples, starts per sample, noise, and the strategy
       evaluation             held-out starts of the final policy: how many, which noise levels, which seed
 
-Noise levels are multiples of the paper's training stds (:data:`mjx_ballcup.paper.PAPER_POS_STD`,
-:data:`~mjx_ballcup.paper.PAPER_VEL_STD`); the reward sharpness is :data:`mjx_ballcup.paper.ALPHA`.
-``to_dict`` / ``from_dict`` (and ``save`` / ``load``) round-trip through JSON exactly; ``from_dict`` names
-any unknown or ill-typed field. Presets: :data:`PRESETS` (``default``, ``paper``, ``batched``).
+Noise levels are multiples of the paper's training stds (:data:`mjx_ballcup.paper.PAPER_POS_STD`, ``PAPER_VEL_STD``);
+the reward sharpness is :data:`mjx_ballcup.paper.ALPHA`. ``to_dict`` / ``from_dict`` (and ``save`` / ``load``)
+round-trip through JSON exactly; ``from_dict`` names any unknown or ill-typed field. Presets: :data:`PRESETS`.
 """
 
 from __future__ import annotations
@@ -22,7 +21,7 @@ import types
 import typing
 from typing import Any
 
-from mjx_ballcup import paper, perception, physics, strategies
+from mjx_ballcup import paper, perception, physics, strategies, uncertainty
 from mjx_ballcup.coupling import GROUPS as PARAMETER_GROUPS  # a strategy's sigma: one std per group
 from mjx_ballcup.rollout import RolloutConfig
 from mjx_ballcup.seeds import TEST_SEED
@@ -46,6 +45,11 @@ class TaskConfig:
     camera_rate: float | None = None  # Hz, frames per second (None with a camera: one frame per control step)
     frame_drop: float | None = None  # probability that a frame is lost
     tracker: tuple[float, ...] | None = None  # the tracker's (alpha, beta); None: (1, 1), finite differences
+    # an uncertain model drawn per rollout (mjx_ballcup.uncertainty); any one given (even 0) draws one, none: nominal
+    string_length_std: float | None = None  # m, std of the string's length
+    ball_mass_std: float | None = None  # relative std of the ball's mass
+    damping_std: float | None = None  # relative std of each arm joint's damping
+    torque_noise: float | None = None  # std of each joint's torque noise per control step, a share of its limit
 
     def __post_init__(self):
         if self.backend not in physics.CHOICES:
@@ -53,23 +57,24 @@ class TaskConfig:
         if not self.alpha > 0:
             raise ConfigError(f"task.alpha must be > 0, got {self.alpha}")
         limits = dict(latency=(0.0, perception.MAX_LATENCY), ball_noise=(0.0, perception.MAX_NOISE),
-                      camera_rate=(perception.MIN_CAMERA_RATE, float("inf")), frame_drop=(0.0, 0.9))
+                      camera_rate=(perception.MIN_CAMERA_RATE, float("inf")), frame_drop=(0.0, 0.9),
+                      **{n: (0.0, hi) for n, hi in uncertainty.LIMITS.items()})
         for name, (lo, hi) in limits.items():
             v = getattr(self, name)
             if v is not None and not lo <= v <= hi:
                 raise ConfigError(f"task.{name} must be in {lo:g} .. {hi:g}, got {v}")
-        if self.tracker is not None:
-            if len(self.tracker) != 2:
-                raise ConfigError(f"task.tracker takes two numbers (alpha, beta), got {list(self.tracker)}")
-            a, b = self.tracker
-            if not (0 < a <= 1 and 0 < b <= 4 - 2 * a):  # the alpha-beta filter's stable gains
-                raise ConfigError(f"task.tracker (alpha, beta) must have 0 < alpha <= 1 and 0 < beta <= 4 - 2 alpha, "
-                                  f"got {list(self.tracker)}")
+        bad = None if self.tracker is None else perception.tracker_error(self.tracker)
+        if bad:
+            raise ConfigError(f"task.tracker {bad}")
 
     @property
     def perceived(self) -> bool:
         """Whether a camera and a tracker stand between the ball and the coupling."""
         return any(getattr(self, n) is not None for n in perception.SETTINGS)
+
+    @property
+    def uncertain(self) -> bool:  # whether each rollout steps its own drawn model
+        return any(getattr(self, n) is not None for n in uncertainty.SETTINGS)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -187,13 +192,12 @@ class Config:
 
     def perception_params(self) -> perception.PerceptionParams | None:
         """The perception's traced numbers; None for the simulator's exact ball state."""
-        t = self.task
-        if not t.perceived:
-            return None
-        return perception.PerceptionParams(
-            latency=t.latency or 0.0, noise=t.ball_noise or 0.0,
-            frame_period=1.0 / t.camera_rate if t.camera_rate else self.rollout.control_dt,
-            drop=t.frame_drop or 0.0, alpha=(t.tracker or (1.0, 1.0))[0], beta=(t.tracker or (1.0, 1.0))[1])
+        return perception.params_of(self.task, self.rollout.control_dt) if self.task.perceived else None
+
+    def model_params(self) -> uncertainty.ModelParams | None:
+        """The uncertain model's traced stds; None for the nominal model."""
+        return uncertainty.ModelParams(*(getattr(self.task, n) or 0.0 for n in uncertainty.SETTINGS)) \
+            if self.task.uncertain else None
 
 
 # The tuned PD coupling: the gains experiments/robust.py's PD search chose (results/robust_pd/pd_search.json): CEM on
@@ -221,6 +225,16 @@ def default_config() -> Config:
     return dataclasses.replace(Config(), primitive=PrimitiveConfig(**TUNED_PD), phase_b=robust_phase_b())
 
 
+# the realistic preset's task: a 60 Hz camera 20 ms late, 2 mm noise, 2 % lost frames; a model known roughly
+REALISTIC = dict(latency=0.02, ball_noise=0.002, camera_rate=60.0, frame_drop=0.02, string_length_std=0.005,
+                 ball_mass_std=0.05, damping_std=0.2)
+
+
+def realistic_config() -> Config:
+    """The main job under :data:`REALISTIC` perception and model (the ``realistic`` preset)."""
+    return dataclasses.replace(default_config(), task=TaskConfig(**REALISTIC))
+
+
 def paper_config() -> Config:
     """The paper's protocol in both phases: few rollouts per iteration, importance sampling over the history."""
     return dataclasses.replace(
@@ -237,7 +251,7 @@ def batched_config() -> Config:
                             strategy=power.Config(sigma=(2.0, 20.0, 4.0), reuse_history=False)))
 
 
-PRESETS = {"default": default_config, "paper": paper_config, "batched": batched_config}
+PRESETS = {"default": default_config, "paper": paper_config, "batched": batched_config, "realistic": realistic_config}
 
 
 def preset(name: str) -> Config:
@@ -282,13 +296,11 @@ def _coerce(where: str, hint, value):
         if not isinstance(value, (list, tuple)):
             raise ConfigError(f"{where} must be a list, got {value!r}")
         return tuple(_coerce(f"{where}[{i}]", item, v) for i, v in enumerate(value))
-    if hint is bool:
-        if not isinstance(value, bool):
-            raise ConfigError(f"{where} must be true or false, got {value!r}")
-        return value
-    if hint is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{where} must be a whole number, got {value!r}")
+    exact = {bool: (lambda v: isinstance(v, bool), "true or false"), str: (lambda v: isinstance(v, str), "a string"),
+             int: (lambda v: isinstance(v, int) and not isinstance(v, bool), "a whole number")}
+    if hint in exact:
+        if not exact[hint][0](value):
+            raise ConfigError(f"{where} must be {exact[hint][1]}, got {value!r}")
         return value
     if hint is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
@@ -296,10 +308,6 @@ def _coerce(where: str, hint, value):
         if value != value or value in (float("inf"), float("-inf")):
             raise ConfigError(f"{where} must be finite, got {value!r}")
         return float(value)
-    if hint is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{where} must be a string, got {value!r}")
-        return value
     raise ConfigError(f"{where}: unsupported field type {hint}")  # pragma: no cover
 
 

@@ -23,6 +23,7 @@ import mujoco
 import numpy as np
 
 from mjx_ballcup import perception as perception_lib
+from mjx_ballcup import uncertainty
 from mjx_ballcup.physics import mjx as mjx_physics
 from mjx_ballcup.types import Arm, ArmKinematics, EffectorTarget, Policy, Task
 
@@ -47,15 +48,20 @@ class TaskParams(NamedTuple):
     vel_std: jax.Array | float = PAPER_VEL_STD  # () std of the ball's initial x, y velocity, m/s
     # the camera's and the tracker's numbers (used where the task is perceived: perception.wrap)
     perception: perception_lib.PerceptionParams = perception_lib.PerceptionParams()
+    # the uncertain model's stds (used where the task's model is uncertain: mjx_ballcup.uncertainty)
+    model: uncertainty.ModelParams = uncertainty.ModelParams()
 
 
-def noise(scale, alpha=ALPHA, perception: perception_lib.PerceptionParams | None = None) -> TaskParams:
+def noise(scale, alpha=ALPHA, perception: perception_lib.PerceptionParams | None = None,
+          model: uncertainty.ModelParams | None = None) -> TaskParams:
     """The task's numbers with the ball's start perturbed at ``scale`` times the paper's training stds (and the
-    perception's numbers, where the task is perceived)."""
+    perception's numbers where the task is perceived, the model's stds where it is uncertain)."""
     p = perception_lib.PerceptionParams() if perception is None else perception
+    u = uncertainty.ModelParams() if model is None else model
     return TaskParams(alpha=jnp.float32(alpha), pos_std=jnp.float32(PAPER_POS_STD * scale),
                       vel_std=jnp.float32(PAPER_VEL_STD * scale),
-                      perception=perception_lib.PerceptionParams(*(jnp.float32(x) for x in p)))
+                      perception=perception_lib.PerceptionParams(*(jnp.float32(x) for x in p)),
+                      model=uncertainty.ModelParams(*(jnp.float32(x) for x in u)))
 
 
 def describe_noise(scale) -> str:
@@ -123,6 +129,7 @@ class BallCup:
         self.ball_site = m.site("ball").id
         self.cup_body = m.body("cup").id
         self.ball_body = m.body("ball").id
+        self.string_tendon = m.tendon("string").id
         self.ball_qpos = m.jnt_qposadr[m.body("ball").jntadr[0]]  # first of 7 (pos, quat)
         self.ball_dof = m.jnt_dofadr[m.body("ball").jntadr[0]]  # first of 6 (lin vel, ang vel)
         self.torque_limit = np.asarray(m.actuator_ctrlrange[:, 1], np.float32)
@@ -204,7 +211,7 @@ def ball_offsets(key: jax.Array, params: TaskParams) -> tuple[jax.Array, jax.Arr
     return dpos, dvel
 
 
-def place_ball(env: BallCup, dpos: jax.Array, dvel: jax.Array) -> tuple[jax.Array, jax.Array]:
+def place_ball(env: BallCup, dpos: jax.Array, dvel: jax.Array, string_change=0.0) -> tuple[jax.Array, jax.Array]:
     """Ball position and velocity for given x, y offsets, consistent with the string.
 
     The ball stays on the sphere of the rest length around the anchor (so the string is never longer than
@@ -215,10 +222,12 @@ def place_ball(env: BallCup, dpos: jax.Array, dvel: jax.Array) -> tuple[jax.Arra
     Args:
       dpos: (2,) x, y offset from straight below the anchor, m.
       dvel: (2,) x, y velocity, m/s.
+      string_change: m, the string's length minus the model's (a drawn model's, :mod:`mjx_ballcup.uncertainty`):
+        the rest length changes by as much.
     Returns:
       pos (3,), vel (3,) of the ball in world coordinates.
     """
-    rest = env.geometry.rest_length
+    rest = env.geometry.rest_length + string_change
     rho = jnp.linalg.norm(dpos)
     dpos = dpos * jnp.minimum(1.0, 0.9 * rest / jnp.maximum(rho, 1e-12))
     dz = -jnp.sqrt(rest**2 - jnp.sum(dpos**2))  # below the anchor
@@ -229,15 +238,15 @@ def place_ball(env: BallCup, dpos: jax.Array, dvel: jax.Array) -> tuple[jax.Arra
     return pos, vel
 
 
-def reset(key: jax.Array, env: BallCup, params: TaskParams = TaskParams()) :
+def reset(key: jax.Array, env: BallCup, params: TaskParams = TaskParams(), string_change=0.0) :
     """The nominal start state (arm at home, ball at rest below the cup) with a perturbed ball; vmappable."""
     dpos, dvel = ball_offsets(key, params)
-    return reset_from_offsets(env, dpos, dvel)
+    return reset_from_offsets(env, dpos, dvel, string_change)
 
 
-def reset_from_offsets(env: BallCup, dpos: jax.Array, dvel: jax.Array) :
+def reset_from_offsets(env: BallCup, dpos: jax.Array, dvel: jax.Array, string_change=0.0) :
     """The start state for given ball offsets, see :func:`place_ball`."""
-    pos, vel = place_ball(env, dpos, dvel)
+    pos, vel = place_ball(env, dpos, dvel, string_change)
     d = env.mjx_data0
     qpos = d.qpos.at[env.ball_qpos:env.ball_qpos + 3].set(pos)
     qvel = d.qvel.at[env.ball_dof:env.ball_dof + 3].set(vel)

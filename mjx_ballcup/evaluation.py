@@ -18,25 +18,27 @@ from mjx_ballcup import rollout as rollout_lib
 
 
 def make_evaluator(env, coupled, rollout_cfg: rollout_lib.RolloutConfig = rollout_lib.RolloutConfig(),
-                   sharding=None, chunk_size: int = 256, backend: str = physics_lib.DEFAULT, perceived: bool = False):
+                   sharding=None, chunk_size: int = 256, backend: str = physics_lib.DEFAULT, perceived: bool = False,
+                   uncertain: bool = False):
     """jitted (PolicyParams, keys (B,), TaskParams) -> TaskSignals (B,), the policy shared by the batch (one per
     structure: the policy's numbers are arguments, so every policy of that structure reuses it, however the
     arguments were spelled: positional or keyword). A backend that cannot be sharded runs on one device.
-    ``perceived``: the ball seen through the camera and tracker of the TaskParams' ``perception`` numbers."""
+    ``perceived``: the ball seen through the camera and tracker of the TaskParams' ``perception`` numbers;
+    ``uncertain``: each rollout on a model drawn with its ``model`` stds."""
     backend = physics_lib.resolve(backend)
     if not physics_lib.shardable(backend):
         sharding = None
-    return _evaluator(env, coupled, rollout_cfg, sharding, chunk_size, backend, bool(perceived))
+    return _evaluator(env, coupled, rollout_cfg, sharding, chunk_size, backend, bool(perceived), bool(uncertain))
 
 
 
 @functools.lru_cache(maxsize=16)
-def _evaluator(env, coupled, rollout_cfg, sharding, chunk_size, backend, perceived):
-    ro = build.policy_rollout(env, coupled, rollout_cfg, backend, perceived=perceived)
+def _evaluator(env, coupled, rollout_cfg, sharding, chunk_size, backend, perceived, uncertain):
+    ro = build.policy_rollout(env, coupled, rollout_cfg, backend, perceived=perceived, uncertain=uncertain)
 
     @jax.jit
     def evaluate(params, keys, task):
-        data = jax.vmap(lambda k: build.start(env, k, task, perceived))(keys)
+        data = jax.vmap(lambda k: build.start(env, k, task, perceived, uncertain))(keys)
 
         def single(p, alpha, d):
             traj, _ = ro(p, d)
@@ -58,9 +60,10 @@ def start_keys(num: int, seed: int, padded: bool = False):
 
 
 def success_rows(evaluate, params_by_coupling: dict, noise_scales, num: int, seed: int, alpha: float = env_lib.ALPHA,
-                 log=print, perception=None) -> list[dict]:
+                 log=print, perception=None, model=None) -> list[dict]:
     """Success with 95 % Wilson intervals for each coupling and noise level on ``num`` held-out starts of ``seed``
-    (``perception``: the camera's numbers, for an evaluator made ``perceived``).
+    (``perception``: the camera's numbers, for an evaluator made ``perceived``; ``model``: the uncertain model's
+    stds, for one made ``uncertain``).
 
     The batch is padded to whole shards; the extra starts are dropped (the first ``num`` are the same starts for
     every device count)."""
@@ -68,7 +71,7 @@ def success_rows(evaluate, params_by_coupling: dict, noise_scales, num: int, see
     rows = []
     for which, params in params_by_coupling.items():
         for scale in noise_scales:
-            args = distributed.replicate((params, keys, env_lib.noise(scale, alpha, perception)),
+            args = distributed.replicate((params, keys, env_lib.noise(scale, alpha, perception, model)),
                                          rollout_lib.batch_sharding().mesh)
             sig = distributed.to_host(evaluate(*args))
             k = int(np.sum(sig.success[:num]))
@@ -84,18 +87,20 @@ def success_rows(evaluate, params_by_coupling: dict, noise_scales, num: int, see
 
 
 def success_by_level(env, coupled, rollout_cfg, params_list, levels, num: int, seed: int,
-                     backend: str = physics_lib.DEFAULT, alpha: float = env_lib.ALPHA, perception=None) -> list[dict]:
+                     backend: str = physics_lib.DEFAULT, alpha: float = env_lib.ALPHA, perception=None,
+                     model=None) -> list[dict]:
     """:func:`success_rows` of each policy (``policy``: its index) at each noise level on ``num`` held-out starts of
     ``seed``; level 0 is the nominal start, evaluated once (n = 1). ``perception``: the camera's numbers (None: the
-    simulator's ball)."""
+    simulator's ball); ``model``: the uncertain model's stds (None: the nominal model)."""
     rows = []
     for level in levels:
         n = 1 if level == 0 else num
         ev = make_evaluator(env, coupled, rollout_cfg, sharding=rollout_lib.sharding_for(n + (-n) % len(jax.devices())),
-                            chunk_size=256, backend=backend, perceived=perception is not None)
+                            chunk_size=256, backend=backend, perceived=perception is not None,
+                            uncertain=model is not None)
         for i, p in enumerate(params_list):
             rows += [r | dict(policy=i) for r in success_rows(ev, {"p": p}, (level,), n, seed, alpha, log=None,
-                                                              perception=perception)]
+                                                              perception=perception, model=model)]
     return rows
 
 
@@ -107,8 +112,8 @@ def evaluate(policy, *, noise_scales=(1.0, 2.0), num: int = 1000, seed: int = se
 
     ``gains`` are the PD coupling's (kp, kd, t_on) for the 'hand' rows (default: coupling.hand_tuned's);
     ``backend`` the physics (:data:`mjx_ballcup.physics.CHOICES`); ``task`` a
-    :class:`mjx_ballcup.config.TaskConfig` (its model file, reward sharpness and perception; its backend is
-    ``backend``'s)."""
+    :class:`mjx_ballcup.config.TaskConfig` (its model file, reward sharpness, perception and uncertain model; its
+    backend is ``backend``'s)."""
     from mjx_ballcup import config as config_lib
 
     build.check_evaluation_fits(num)
@@ -117,9 +122,9 @@ def evaluate(policy, *, noise_scales=(1.0, 2.0), num: int = 1000, seed: int = se
     cfg = config_lib.Config(task=task or config_lib.TaskConfig(), rollout=rcfg)  # checks the camera's rate
     env = env_lib.load(cfg.task.xml) if env is None else env
     ev = make_evaluator(env, coupled, rcfg, sharding=rollout_lib.sharding_for(num + (-num) % len(jax.devices())),
-                        backend=backend, perceived=cfg.task.perceived)
+                        backend=backend, perceived=cfg.task.perceived, uncertain=cfg.task.uncertain)
     variants = {c: coupling.PolicyParams(build.coupling_variant(coupled, params.primitive, params.weights, c,
                                                           **(gains or {})), params.primitive) for c in couplings}
     return success_rows(ev, variants, noise_scales, num, seed, cfg.task.alpha, log=log,
-                        perception=cfg.perception_params())
+                        perception=cfg.perception_params(), model=cfg.model_params())
 

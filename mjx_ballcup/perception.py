@@ -82,6 +82,26 @@ class TrackerState(NamedTuple):
     inner: object  # the wrapped policy's state
 
 
+def tracker_error(tracker) -> str | None:
+    """What is wrong with a tracker's (alpha, beta) (None: nothing): two numbers, the alpha-beta filter's stable
+    gains."""
+    if len(tracker) != 2:
+        return f"takes two numbers (alpha, beta), got {list(tracker)}"
+    a, b = tracker
+    if not (0 < a <= 1 and 0 < b <= 4 - 2 * a):
+        return f"(alpha, beta) must have 0 < alpha <= 1 and 0 < beta <= 4 - 2 alpha, got {list(tracker)}"
+    return None
+
+
+def params_of(task, control_dt: float) -> PerceptionParams:
+    """The traced numbers of a task config's (:class:`mjx_ballcup.config.TaskConfig`) perception settings, each not
+    given at its ideal value (a camera at the control rate)."""
+    tracker = task.tracker or (1.0, 1.0)
+    return PerceptionParams(latency=task.latency or 0.0, noise=task.ball_noise or 0.0,
+                            frame_period=1.0 / task.camera_rate if task.camera_rate else control_dt,
+                            drop=task.frame_drop or 0.0, alpha=tracker[0], beta=tracker[1])
+
+
 def history_length(control_dt: float) -> int:
     """Control steps of true positions kept: the latency plus one frame period at their limits, and one more for
     the interpolation."""

@@ -93,19 +93,20 @@ def run_phase(name: str, out: str, cfg: config_lib.Config, phase: config_lib.Pha
     host_sharding = host_sharding and physics_lib.shardable(cfg.task.backend)
     # the compiled step closes over the primitive's numbers: one per (structure, numbers), reused in this process
     # (the strategy's traced numbers, e.g. a learning rate of a sweep, are arguments: they share the program)
-    program_key = (env, coupled, cfg.rollout, cfg.task.backend, cfg.task.alpha, cfg.task.perceived, dataclasses.replace(
-        phase, iterations=1, strategy=None), strategies.program_key(phase.strategy), nseeds, ndev, host_sharding,
-        digest((weights, primitive)), len(values) if sweep and runs > 1 else None)
+    program_key = (env, coupled, cfg.rollout, cfg.task.backend, cfg.task.alpha, cfg.task.perceived,
+                   cfg.task.uncertain, dataclasses.replace(phase, iterations=1, strategy=None),
+                   strategies.program_key(phase.strategy), nseeds, ndev, host_sharding, digest((weights, primitive)),
+                   len(values) if sweep and runs > 1 else None)
     cached = _PROGRAMS.get(program_key)
     if cached is None:
         problem, theta0, unravel = build.make_problem(env, coupled, primitive, weights, cfg.rollout, cfg.task.backend,
-                                                      perceived=cfg.task.perceived)
+                                                      perceived=cfg.task.perceived, uncertain=cfg.task.uncertain)
         strategy = build.make_strategy(phase, problem, theta0.size)
     else:
         problem, theta0, unravel, strategy, step = cached
     sz = build.sizes(phase)
     hps = [build.hyper_params(build.make_strategy(v, problem, theta0.size), v, cfg.task.alpha,  # the numbers
-                              cfg.perception_params())
+                              cfg.perception_params(), cfg.model_params())
            for v in values]
     batched = bool(sweep) and runs > 1  # the hyper-parameters carry the runs' axis
     hp = jax.tree.map(lambda *a: jnp.stack([x for x in a for _ in range(nseeds)]), *hps) if batched else hps[0]

@@ -211,9 +211,10 @@ def _run(cfg, out, phases, resume, checkpoint_every, log, done: set) -> dict:
             n = cfg.evaluation.num
             ev = evaluation.make_evaluator(env, coupled_a, cfg.rollout, backend=cfg.task.backend,
                                 sharding=rollout_lib.sharding_for(n + (-n) % len(jax.devices())),
-                                perceived=cfg.task.perceived)
+                                perceived=cfg.task.perceived, uncertain=cfg.task.uncertain)
             rows = evaluation.success_rows(ev, variants, cfg.evaluation.noise_scales, n, cfg.evaluation.seed,
-                                cfg.task.alpha, log=log, perception=cfg.perception_params())
+                                cfg.task.alpha, log=log, perception=cfg.perception_params(),
+                                model=cfg.model_params())
             runfolder.write_json(os.path.join(out, "eval.json"), dict(seed=cfg.evaluation.seed, rows=rows,
                                                             policy="phase_b/policy.npz"))
             summary["evaluation"] = dict(seconds=time.perf_counter() - t0, learned={

@@ -48,27 +48,30 @@ class RolloutConfig:
 
 
 def make_rollout(physics: Physics, task: Task, policy: Policy, config: RolloutConfig = RolloutConfig()):
-    """Return ``rollout(params, data0, gains=OSCGains()) -> (records stacked over steps, final data)``.
+    """Return ``rollout(params, data0, gains=OSCGains(), model=None) -> (records stacked over steps, final data)``;
+    ``model``: the rollout's drawn model (:class:`mjx_ballcup.uncertainty.ModelDraw`, ``Physics.with_model``), None
+    for the nominal one.
 
     One instance, pure and unjitted: jit and vmap it where it is used.
     """
 
-    def control_step(carry, _, params, gains):
+    def control_step(phys, carry, params, gains):
         d, pstate = carry
-        dk = physics.prepare(d)
-        kin = physics.kinematics(dk)
+        dk = phys.prepare(d)
+        kin = phys.kinematics(dk)
         obs = task.observe(dk, kin)
         pstate, target = policy.step_fn(pstate, obs, params)
         tau = osc.osc_torque(task.arm, kin, target, gains)
-        d = physics.advance(d, dk, tau)
+        d = phys.advance(d, dk, tau)
         return (d, pstate), task.record(obs, kin, target, tau, d)
 
-    def rollout(params, data0, gains: osc.OSCGains = osc.OSCGains()):
-        if physics.init is not None:
-            data0 = physics.init(data0)
-        d = physics.prepare(data0)
-        pstate = policy.init_fn(params, task.observe(d, physics.kinematics(d)))
-        (d, _), traj = jax.lax.scan(lambda c, x: control_step(c, x, params, gains), (data0, pstate), None,
+    def rollout(params, data0, gains: osc.OSCGains = osc.OSCGains(), model=None):
+        phys = physics if model is None else physics.with_model(model)
+        if phys.init is not None:
+            data0 = phys.init(data0)
+        d = phys.prepare(data0)
+        pstate = policy.init_fn(params, task.observe(d, phys.kinematics(d)))
+        (d, _), traj = jax.lax.scan(lambda c, _: control_step(phys, c, params, gains), (data0, pstate), None,
                                     length=config.horizon, unroll=config.unroll)
         return traj, d
 

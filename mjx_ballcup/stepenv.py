@@ -103,6 +103,7 @@ class EnvState(NamedTuple):
     ball: jax.Array  # (2, 3) the ball's position and velocity as the policy sees them
     tracker: Any  # perception.TrackerState (inner None), or () where the task is not perceived
     camera: Any  # perception.Camera of the episode, or ()
+    model: Any  # uncertainty.ModelDraw of the episode where the task's model is uncertain, or ()
     ref: jax.Array  # (2, 3) the acceleration reference's position and velocity
     local: jax.Array  # (3,) the ball in the cup's frame (the task's reward and success read it)
     step: jax.Array  # () int32, steps taken
@@ -167,9 +168,9 @@ def make_env(cfg: config_lib.Config | None = None, env_config: EnvConfig | None 
     arm = task.arm
     home = jnp.asarray(task.cup_home_pos)
     geom = task.geometry
-    perceived = cfg.task.perceived
+    perceived, uncertain = cfg.task.perceived, cfg.task.uncertain
     params = env_lib.noise(cfg.phase_b.noise_scale if ec.noise_scale is None else ec.noise_scale, cfg.task.alpha,
-                           cfg.perception_params())
+                           cfg.perception_params(), cfg.model_params())
     action_size = 3 if ec.action == "acceleration" else 9
     obs_size = len(observation_fields(ec))
     inv_t = 1.0 / horizon
@@ -186,10 +187,14 @@ def make_env(cfg: config_lib.Config | None = None, env_config: EnvConfig | None 
         obs = jnp.concatenate(parts + [kin.q - arm.home_q, kin.qd]).astype(jnp.float32)
         return jnp.where(jnp.all(jnp.isfinite(obs)), obs, 0.0)
 
-    def row(d, tracker, camera):
+    def physics_of(model):
+        return phys.with_model(model) if uncertain else phys
+
+    def row(d, tracker, camera, model):
         """The control step's state: kinematics, what the policy sees of the ball, the ball in the cup's frame."""
-        dk = phys.prepare(d)
-        kin = phys.kinematics(dk)
+        ph = physics_of(model)
+        dk = ph.prepare(d)
+        kin = ph.kinematics(dk)
         pos, vel = true_ball(dk)
         if perceived:
             tracker, pos_seen, vel_seen = perception.sense(tracker, pos, camera.perception, camera.key, dt)
@@ -201,15 +206,16 @@ def make_env(cfg: config_lib.Config | None = None, env_config: EnvConfig | None 
     def reset(key: jax.Array) -> State:
         if not jnp.issubdtype(key.dtype, jax.dtypes.prng_key):  # a raw uint32 key, as Brax passes
             key = jax.random.wrap_key_data(key)
-        start = build.start(task, key, params, perceived)
-        data0, camera = start if perceived else (start, ())
-        d = data0 if phys.init is None else phys.init(data0)
+        start = build.start(task, key, params, perceived, uncertain)
+        data0, camera, model = start if perceived or uncertain else (start, (), ())
+        ph = physics_of(model)
+        d = data0 if ph.init is None else ph.init(data0)
         tracker = ()
         if perceived:
-            dk = phys.prepare(d)
+            dk = ph.prepare(d)
             tracker = perception.start(camera, *true_ball(dk), dt)
-        dk, kin, ball, tracker, local = row(d, tracker, camera)
-        ps = EnvState(data=dk, kin=kin, ball=ball, tracker=tracker, camera=camera,
+        dk, kin, ball, tracker, local = row(d, tracker, camera, model)
+        ps = EnvState(data=dk, kin=kin, ball=ball, tracker=tracker, camera=camera, model=model,
                       ref=jnp.stack([kin.pos, jnp.zeros(3, jnp.float32)]), local=local, step=jnp.int32(0),
                       total=jnp.float32(0.0), paper=jnp.float32(0.0), saturated=jnp.int32(0))
         zero = jnp.float32(0.0)
@@ -236,8 +242,8 @@ def make_env(cfg: config_lib.Config | None = None, env_config: EnvConfig | None 
         ps = state.pipeline_state
         target, ref = target_of(ps, action)
         tau = osc.osc_torque(arm, ps.kin, target)
-        d = phys.advance(ps.data, ps.data, tau)
-        dk, kin, ball, tracker, local = row(d, ps.tracker, ps.camera)
+        d = physics_of(ps.model).advance(ps.data, ps.data, tau)
+        dk, kin, ball, tracker, local = row(d, ps.tracker, ps.camera, ps.model)
         k = ps.step + 1
         last = k >= horizon
         # what the task judges at the state this step started from: its target's reach, its torque's saturation
@@ -268,9 +274,9 @@ def make_env(cfg: config_lib.Config | None = None, env_config: EnvConfig | None 
         done = diverged | last
         success = last & ~diverged & inside(ps.local)
         ret = jnp.where(last & ~diverged, ps.paper, 0.0)  # (no crossing counts at the last step)
-        new = EnvState(data=dk, kin=kin, ball=ball, tracker=tracker, camera=ps.camera, ref=ref, local=local_z, step=k,
-                       total=(ps.total + reward).astype(jnp.float32), paper=(ps.paper + paper).astype(jnp.float32),
-                       saturated=saturated)
+        new = EnvState(data=dk, kin=kin, ball=ball, tracker=tracker, camera=ps.camera, model=ps.model, ref=ref,
+                       local=local_z, step=k, total=(ps.total + reward).astype(jnp.float32),
+                       paper=(ps.paper + paper).astype(jnp.float32), saturated=saturated)
         f32 = lambda b: b.astype(jnp.float32)  # noqa: E731
         return state.replace(pipeline_state=new, obs=observe(new), reward=reward, done=f32(done),
                              metrics={**state.metrics, "success": f32(success), "return": f32(ret),

@@ -341,11 +341,12 @@ class _Run:
                 # values with the same start (and PD gains, rollout, physics, perception) share these rows
                 ref_key = (c, lvl, phase_run.digest((params_a.weights, prim)),
                            repr((build.hand_gains(v.config), v.config.rollout, v.config.task.backend,
-                                 v.config.task.alpha, v.config.perception_params())))
+                                 v.config.task.alpha, v.config.perception_params(), v.config.model_params())))
                 shared = self.reference.get(ref_key) if c != "learned" else None
                 rows = shared or evaluation.success_by_level(
                     self.env, self.coupled, v.config.rollout, policies, [lvl], ev.num, ev.seed,
-                    backend=v.config.task.backend, alpha=v.config.task.alpha, perception=v.config.perception_params())
+                    backend=v.config.task.backend, alpha=v.config.task.alpha, perception=v.config.perception_params(),
+                    model=v.config.model_params())
                 if c != "learned":
                     self.reference[ref_key] = rows
                 self.store.add([_eval_row(self.name, g, v.index, seeds_of[r["policy"]], c, r, ev.seed, iteration,

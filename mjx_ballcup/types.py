@@ -72,6 +72,8 @@ class Physics(NamedTuple):
     substeps: int  # physics steps per control step
     timestep: float  # s, one physics step
     init: Callable[[PyTree], PyTree] | None = None  # the task's start state (MJX data) -> the backend's data; None: as is
+    # one rollout's drawn model (mjx_ballcup.uncertainty.ModelDraw) -> this backend stepping it; None: not supported
+    with_model: Callable[[PyTree], Physics] | None = None
 
 
 class Task(NamedTuple):

@@ -103,6 +103,7 @@ def coupling_step_policy(env):
     return rl.StepPolicy(init=lambda key: coupling.init_state(params.primitive), act=act)
 
 
+@pytest.mark.slow  # 22 s: in the long set, so that the README's test command stays within 5 minutes
 def test_a_step_policy_is_scored_on_the_evaluators_starts():
     """The coupling run step by step through rl.success_rows scores what mb.evaluate scores for it, start for start
     (the same held-out starts, the task's success, return and divergence)."""

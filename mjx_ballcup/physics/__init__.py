@@ -49,16 +49,30 @@ def shardable(name: str) -> bool:
 
 def make(name: str, env, control_dt: float, *, reuse_kinematics: bool = True, c_engine: str | None = None):
     """The physics backend ``name`` for a task ``env`` (:class:`mjx_ballcup.env.BallCup`) at ``control_dt``
-    (``c_engine``: the C backend's engine, :func:`mjx_ballcup.physics.c.engine`)."""
+    (``c_engine``: the C backend's engine, :func:`mjx_ballcup.physics.c.engine`). Its ``with_model(draw)`` steps one
+    rollout's drawn model (:mod:`mjx_ballcup.uncertainty`) under the controller's nominal law, with the draw's
+    torque noise."""
+    from mjx_ballcup import uncertainty
+
     name = resolve(name)
     if name == "mjx":
         from mjx_ballcup.physics import mjx as mjx_physics
 
-        return mjx_physics.make(env.mjx_model, env.timestep, control_dt, site=env.cup_site, body=env.cup_body,
-                                num_arm_dofs=env.num_arm_dofs, reuse_kinematics=reuse_kinematics)
-    if name == "c":
+        drawn = lambda m, draw: uncertainty.mjx_model(m, draw, tendon=env.string_tendon,  # noqa: E731
+                                                      ball_body=env.ball_body)
+        phys = mjx_physics.make(env.mjx_model, env.timestep, control_dt, site=env.cup_site, body=env.cup_body,
+                                num_arm_dofs=env.num_arm_dofs, reuse_kinematics=reuse_kinematics, drawn_model=drawn)
+    elif name == "c":
         from mjx_ballcup.physics import c as c_physics
 
-        return c_physics.make(env.mj_model, env.mjx_model, env.timestep, control_dt, site=env.cup_site,
-                              body=env.cup_body, num_arm_dofs=env.num_arm_dofs, engine_name=c_engine)
-    raise AssertionError(name)
+        phys = c_physics.make(env.mj_model, env.mjx_model, env.timestep, control_dt, site=env.cup_site,
+                              body=env.cup_body, num_arm_dofs=env.num_arm_dofs, engine_name=c_engine,
+                              model_fields=(env.string_tendon, env.ball_body))
+    else:
+        raise AssertionError(name)
+    nom = uncertainty.nominal(env)
+    backend_with_model = phys.with_model
+    if backend_with_model is None:
+        return phys
+    return phys._replace(with_model=lambda draw: uncertainty.perturbed(backend_with_model(draw), draw, nom,
+                                                                       phys.substeps * phys.timestep))

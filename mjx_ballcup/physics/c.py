@@ -190,9 +190,10 @@ def host_for(mj_model, site: int, substeps: int, threads: int | None = None) -> 
 
 
 def make(mj_model, mjx_model, timestep: float, control_dt: float, *, site: int, body: int, num_arm_dofs: int,
-         threads: int | None = None, engine_name: str | None = None) -> Physics:
+         threads: int | None = None, engine_name: str | None = None, model_fields=None) -> Physics:
     """C MuJoCo behind :class:`mjx_ballcup.types.Physics` (``mjx_model``: only its static tree, for the Jacobians);
-    ``engine_name``: see :func:`engine`."""
+    ``engine_name``: see :func:`engine`. ``model_fields``: (the string's tendon, the ball's body) that a drawn model
+    (:mod:`mjx_ballcup.uncertainty`) changes, for ``with_model`` (native engine only); None: no uncertain model."""
     from mjx_ballcup.physics.mjx import effector_kinematics, substeps_for
 
     substeps = substeps_for(timestep, control_dt)
@@ -235,26 +236,49 @@ def make(mj_model, mjx_model, timestep: float, control_dt: float, *, site: int, 
     def callback(fn, *args):
         return CData(*jax.pure_callback(fn, tuple(shapes), *args, vmap_method="broadcast_all"))
 
-    def init(d):
+    def init(d, drawn=None):
         if isinstance(d, CData):
             return d
         if native:  # no Python in the program: JAX's persistent cache keeps it
-            call = jax.ffi.ffi_call(c_ffi.START_TARGET, tuple(shapes), vmap_method="broadcast_all")
-            return CData(*call(*(jnp.asarray(x, jnp.float32) for x in (d.time, d.qpos, d.qvel, d.qacc_warmstart)),
-                               model=np.int64(model_key), site=np.int64(site), nthread=np.int64(host.threads)))
+            start = tuple(jnp.asarray(x, jnp.float32) for x in (d.time, d.qpos, d.qvel, d.qacc_warmstart))
+            attrs = dict(model=np.int64(model_key), site=np.int64(site), nthread=np.int64(host.threads))
+            if drawn is None:
+                return CData(*jax.ffi.ffi_call(c_ffi.START_TARGET, tuple(shapes), vmap_method="broadcast_all")(
+                    *start, **attrs))
+            return CData(*jax.ffi.ffi_call(c_ffi.START_MODEL_TARGET, tuple(shapes), vmap_method="broadcast_all")(
+                *start, drawn, **attrs, **fields))
         return callback(host_init, d.time, d.qpos, d.qvel, d.qacc_warmstart)
 
     def kinematics(d: CData) -> ArmKinematics:
         mass = jnp.concatenate([d.mass_csr, jnp.zeros((1,), d.mass_csr.dtype)])[arm_index]
         return effector_kinematics(mjx_model, d, d.site_xpos[site], d.site_xmat, body, n, mass, d.bias[:n])
 
-    def native_step(bits, tau):
-        call = jax.ffi.ffi_call(c_ffi.TARGET, tuple(shapes), vmap_method="broadcast_all")
-        return CData(*call(bits, tau.astype(jnp.float32), model=np.int64(model_key), substeps=np.int64(substeps),
-                           site=np.int64(site), nthread=np.int64(host.threads)))
+    def native_step(bits, tau, drawn=None):
+        attrs = dict(model=np.int64(model_key), substeps=np.int64(substeps), site=np.int64(site),
+                     nthread=np.int64(host.threads))
+        if drawn is None:
+            call = jax.ffi.ffi_call(c_ffi.TARGET, tuple(shapes), vmap_method="broadcast_all")
+            return CData(*call(bits, tau.astype(jnp.float32), **attrs))
+        call = jax.ffi.ffi_call(c_ffi.STEP_MODEL_TARGET, tuple(shapes), vmap_method="broadcast_all")
+        return CData(*call(bits, tau.astype(jnp.float32), drawn, **attrs, **fields))
 
     def advance(d, dk, tau):
         return native_step(dk.bits, tau) if native else callback(host_step, dk.bits, tau)
 
+    fields = None if model_fields is None else dict(tendon=np.int64(model_fields[0]), ball=np.int64(model_fields[1]),
+                                                     ndamping=np.int64(n))
+
+    def with_model(draw):
+        if not native:
+            raise ValueError("an uncertain model (task.string_length_std, ...) on the C backend needs its native "
+                             f"engine (ffi; {ENGINE_ENV} or the caller chose python), or the MJX backend")
+        from mjx_ballcup import uncertainty
+
+        drawn = uncertainty.values(draw)
+        init_drawn = lambda d: init(d, drawn)  # noqa: E731
+        return Physics(prepare=init_drawn, kinematics=kinematics,
+                       advance=lambda d, dk, tau: native_step(dk.bits, tau, drawn), substeps=substeps,
+                       timestep=timestep, init=init_drawn)
+
     return Physics(prepare=init, kinematics=kinematics, advance=advance, substeps=substeps, timestep=timestep,
-                   init=init)
+                   init=init, with_model=None if fields is None else with_model)

@@ -26,6 +26,8 @@ import threading
 
 TARGET = "mjx_ballcup_c_step"
 START_TARGET = "mjx_ballcup_c_start"  # a rollout's start state and its stages (no Python: the program caches)
+STEP_MODEL_TARGET = "mjx_ballcup_c_step_model"  # the two above, each instance on its drawn model's numbers
+START_MODEL_TARGET = "mjx_ballcup_c_start_model"
 GENERIC_TARGET = "mjx_ballcup_cstep"  # any model's mj_step over its state rows (mjx_ballcup.physics.cstep)
 SOURCE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "c_step.cc")
 _LOCK = threading.Lock()
@@ -165,5 +167,8 @@ def register() -> None:
             raise BuildError(f"loading {path} failed: {e}") from e
         jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(lib.MjxBallcupCStep), platform="cpu")
         jax.ffi.register_ffi_target(START_TARGET, jax.ffi.pycapsule(lib.MjxBallcupCStart), platform="cpu")
+        jax.ffi.register_ffi_target(STEP_MODEL_TARGET, jax.ffi.pycapsule(lib.MjxBallcupCStepModel), platform="cpu")
+        jax.ffi.register_ffi_target(START_MODEL_TARGET, jax.ffi.pycapsule(lib.MjxBallcupCStartModel),
+                                    platform="cpu")
         jax.ffi.register_ffi_target(GENERIC_TARGET, jax.ffi.pycapsule(lib.MjxBallcupCGenericStep), platform="cpu")
         _REGISTERED.append(lib)

@@ -13,7 +13,10 @@
 // A simulation that MuJoCo finds unstable (a bad qpos, qvel or qacc warning during the call: MuJoCo then resets
 // it) comes back as NaN everywhere, the row included.
 //
-// A third handler (MjxBallcupCGenericStep, mjx_ballcup.physics.cstep) steps any model: float64 state rows and
+// Two more (MjxBallcupCStepModel, MjxBallcupCStartModel) do the same for instances that each step their own drawn
+// model (mjx_ballcup.uncertainty), on per-instance copies of the model.
+//
+// A fifth handler (MjxBallcupCGenericStep, mjx_ballcup.physics.cstep) steps any model: float64 state rows and
 // controls in, the rows after `nstep` calls of mj_step out, on the same threads.
 //
 // Built on first use by mjx_ballcup.physics.c_ffi (g++, jaxlib's FFI headers, the mujoco wheel's headers and
@@ -141,6 +144,8 @@ Pool* PoolOf(int n) {
 struct Slot {
   mjData* d = nullptr;
   std::vector<double> row;  // the row this slot returned last (empty: none)
+  mjModel* own = nullptr;  // the drawn model's handlers: this instance's copy of the model, its values
+  std::vector<float> values;
 };
 
 struct Host {
@@ -152,6 +157,7 @@ struct Host {
   ~Host() {
     for (Slot& s : slots) {
       if (s.d) mj_deleteData(s.d);
+      if (s.own) mj_deleteModel(s.own);
     }
   }
 };
@@ -179,7 +185,8 @@ const mjModel* ModelFor(int64_t key) {
 
 // The task's step and the generic step (any model, mjx_ballcup.physics.cstep) keep their slots apart: a generic call
 // would leave a slot's mjData away from the row the task step expects to continue from.
-enum Kind { kTask = 0, kGeneric = 1 };
+// The drawn model's handlers keep theirs apart too: a slot's stages depend on its model's numbers.
+enum Kind { kTask = 0, kGeneric = 1, kTaskModel = 2 };
 
 Host* HostFor(const mjModel* m, Kind kind = kTask) {
   std::lock_guard<std::mutex> lock(hosts_mu);
@@ -371,6 +378,117 @@ ffi::Error StartImpl(ffi::Buffer<ffi::F32> t, ffi::Buffer<ffi::F32> q, ffi::Buff
   });
 }
 
+// The drawn model of one instance (mjx_ballcup.uncertainty.values): the string's length (the upper limit of tendon
+// `tendon`), the ball's mass (body `ball`, its inertia scaled with it), the string's invweight0 at that mass and the
+// damping of dofs 0 .. ndamping - 1, written into the slot's own copy of the model with the constants mj_setConst
+// derives from the ball's mass (subtree masses, the ball's invweight0 and dof_M0). A slot whose numbers change
+// forgets its row, so its stages are computed afresh under the new model.
+struct Drawn {
+  int tendon, ball, ndamping;
+};
+
+const mjModel* ApplyDrawn(const mjModel* base, Slot& s, const float* v, const Drawn& f) {
+  int nv = 3 + f.ndamping;
+  if (!s.own) {
+    s.own = mj_copyModel(nullptr, base);
+    if (!s.own) throw MujocoError("mj_copyModel failed");
+    s.values.clear();
+  }
+  if (s.values.size() == static_cast<size_t>(nv) && std::memcmp(s.values.data(), v, nv * sizeof(float)) == 0) {
+    return s.own;
+  }
+  mjModel* m = s.own;
+  m->tendon_range[2 * f.tendon + 1] = static_cast<double>(v[0]);
+  double scale = static_cast<double>(v[1]) / base->body_mass[f.ball];
+  double added = static_cast<double>(v[1]) - base->body_mass[f.ball];
+  m->body_mass[f.ball] = static_cast<double>(v[1]);
+  // the subtree masses C MuJoCo's com-based dynamics read (mj_comPos), the ball's body and its ancestors'
+  for (int b = f.ball;; b = base->body_parentid[b]) {
+    m->body_subtreemass[b] = base->body_subtreemass[b] + added;
+    if (b == 0) break;
+  }
+  for (int k = 0; k < 3; ++k) m->body_inertia[3 * f.ball + k] = base->body_inertia[3 * f.ball + k] * scale;
+  // and the constants mj_setConst derives from the ball's mass (mjx_ballcup.uncertainty.mjx_model writes the same)
+  for (int k = 0; k < 2; ++k) m->body_invweight0[2 * f.ball + k] = base->body_invweight0[2 * f.ball + k] / scale;
+  for (int j = base->body_dofadr[f.ball]; j < base->body_dofadr[f.ball] + base->body_dofnum[f.ball]; ++j) {
+    m->dof_invweight0[j] = base->dof_invweight0[j] / scale;
+    m->dof_M0[j] = base->dof_M0[j] * scale;
+  }
+  m->tendon_invweight0[f.tendon] = static_cast<double>(v[2]);
+  for (int j = 0; j < f.ndamping; ++j) m->dof_damping[j] = static_cast<double>(v[3 + j]);
+  s.values.assign(v, v + nv);
+  s.row.clear();
+  return m;
+}
+
+ffi::Error CheckDrawn(const mjModel* m, ffi::Buffer<ffi::F32>& values, int64_t n, int64_t tendon, int64_t ball,
+                      int64_t ndamping) {
+  if (tendon < 0 || tendon >= m->ntendon || ball < 0 || ball >= m->nbody || ndamping < 0 || ndamping > m->nv) {
+    return ffi::Error::InvalidArgument("c_step: the drawn model's tendon, body or damping count is not the model's");
+  }
+  if (static_cast<int64_t>(values.element_count()) != n * (3 + ndamping)) {
+    return ffi::Error::InvalidArgument("c_step: one row of 3 + ndamping drawn numbers per instance is needed");
+  }
+  return ffi::Error::Success();
+}
+
+ffi::Error StepModelImpl(ffi::Buffer<ffi::U32> bits, ffi::Buffer<ffi::F32> tau, ffi::Buffer<ffi::F32> values,
+                         MJX_BALLCUP_OUTS, int64_t model, int64_t substeps, int64_t site, int64_t nthread,
+                         int64_t tendon, int64_t ball, int64_t ndamping) {
+  const mjModel* m = ModelFor(model);
+  if (!m) return ffi::Error::InvalidArgument("c_step: no model registered under key " + std::to_string(model));
+  Host* host = HostFor(m, kTaskModel);
+  int nstate = host->nstate;
+  if (bits.element_count() % (2 * nstate) != 0 || tau.element_count() % m->nu != 0) {
+    return ffi::Error::InvalidArgument("c_step: the state rows or the torques do not match the model");
+  }
+  int64_t n = bits.element_count() / (2 * nstate);
+  if (static_cast<int64_t>(tau.element_count() / m->nu) != n) {
+    return ffi::Error::InvalidArgument("c_step: as many torque rows as state rows are needed");
+  }
+  if (substeps < 1 || site < 0 || site >= m->nsite) return ffi::Error::InvalidArgument("c_step: bad substeps or site");
+  ffi::Error bad = CheckDrawn(m, values, n, tendon, ball, ndamping);
+  if (bad.failure()) return bad;
+  Out o = MJX_BALLCUP_OUT_STRUCT;
+  std::lock_guard<std::mutex> lock(host->mu);
+  const double* rows = reinterpret_cast<const double*>(bits.typed_data());
+  const float *taus = tau.typed_data(), *vs = values.typed_data();
+  Drawn f{static_cast<int>(tendon), static_cast<int>(ball), static_cast<int>(ndamping)};
+  return RunBatch(m, host, n, nthread, [&](int64_t i) {
+    Slot& s = host->slots[i];
+    const mjModel* mi = ApplyDrawn(m, s, vs + i * (3 + ndamping), f);
+    StepOne(mi, s, nstate, rows + i * nstate, taus + i * m->nu, static_cast<int>(substeps), static_cast<int>(site),
+            o, i);
+  });
+}
+
+ffi::Error StartModelImpl(ffi::Buffer<ffi::F32> t, ffi::Buffer<ffi::F32> q, ffi::Buffer<ffi::F32> v,
+                          ffi::Buffer<ffi::F32> warm, ffi::Buffer<ffi::F32> values, MJX_BALLCUP_OUTS, int64_t model,
+                          int64_t site, int64_t nthread, int64_t tendon, int64_t ball, int64_t ndamping) {
+  const mjModel* m = ModelFor(model);
+  if (!m) return ffi::Error::InvalidArgument("c_start: no model registered under key " + std::to_string(model));
+  Host* host = HostFor(m, kTaskModel);
+  int64_t n = t.element_count();
+  if (static_cast<int64_t>(q.element_count()) != n * m->nq || static_cast<int64_t>(v.element_count()) != n * m->nv ||
+      static_cast<int64_t>(warm.element_count()) != n * m->nv) {
+    return ffi::Error::InvalidArgument("c_start: the start states do not match the model");
+  }
+  if (site < 0 || site >= m->nsite) return ffi::Error::InvalidArgument("c_start: bad site");
+  ffi::Error bad = CheckDrawn(m, values, n, tendon, ball, ndamping);
+  if (bad.failure()) return bad;
+  Out o = MJX_BALLCUP_OUT_STRUCT;
+  std::lock_guard<std::mutex> lock(host->mu);
+  const float *ts = t.typed_data(), *qs = q.typed_data(), *vs = v.typed_data(), *ws = warm.typed_data();
+  const float* dv = values.typed_data();
+  Drawn f{static_cast<int>(tendon), static_cast<int>(ball), static_cast<int>(ndamping)};
+  return RunBatch(m, host, n, nthread, [&](int64_t i) {
+    Slot& s = host->slots[i];
+    const mjModel* mi = ApplyDrawn(m, s, dv + i * (3 + ndamping), f);
+    StartOne(mi, s, host->nstate, ts[i], qs + i * m->nq, vs + i * m->nv, ws + i * m->nv, static_cast<int>(site), o,
+             i);
+  });
+}
+
 // The generic step of one instance: its row set afresh (no stages are carried between calls: a row holds all that
 // mj_step needs), the controls, `nstep` calls of mj_step, the row after; NaN where MuJoCo found it unstable.
 void GenericOne(const mjModel* m, Slot& s, int nstate, const double* row, const double* ctrl, int nstep,
@@ -439,6 +557,35 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(MjxBallcupCStart, StartImpl,
                                   .Attr<int64_t>("model")
                                   .Attr<int64_t>("site")
                                   .Attr<int64_t>("nthread"));
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(MjxBallcupCStepModel, StepModelImpl,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::U32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // the drawn model's numbers (B, 3 + ndamping)
+                                  .MJX_BALLCUP_RETS
+                                  .Attr<int64_t>("model")
+                                  .Attr<int64_t>("substeps")
+                                  .Attr<int64_t>("site")
+                                  .Attr<int64_t>("nthread")
+                                  .Attr<int64_t>("tendon")
+                                  .Attr<int64_t>("ball")
+                                  .Attr<int64_t>("ndamping"));
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(MjxBallcupCStartModel, StartModelImpl,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // the drawn model's numbers (B, 3 + ndamping)
+                                  .MJX_BALLCUP_RETS
+                                  .Attr<int64_t>("model")
+                                  .Attr<int64_t>("site")
+                                  .Attr<int64_t>("nthread")
+                                  .Attr<int64_t>("tendon")
+                                  .Attr<int64_t>("ball")
+                                  .Attr<int64_t>("ndamping"));
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(MjxBallcupCGenericStep, GenericImpl,
                               ffi::Ffi::Bind()

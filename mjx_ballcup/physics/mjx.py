@@ -127,12 +127,14 @@ def substeps_for(timestep: float, control_dt: float) -> int:
 
 
 def make(m, timestep: float, control_dt: float, *, site: int, body: int, num_arm_dofs: int,
-         reuse_kinematics: bool = True) -> Physics:
+         reuse_kinematics: bool = True, drawn_model=None) -> Physics:
     """MJX behind :class:`mjx_ballcup.types.Physics` for the MJX model ``m``.
 
     ``reuse_kinematics=False`` runs a full ``mjx.step`` after the control law's kinematics (the benchmarks'
-    baseline) instead of finishing the step already begun.
+    baseline) instead of finishing the step already begun. ``drawn_model(m, draw)``: ``m`` with one rollout's drawn
+    fields (:func:`mjx_ballcup.uncertainty.mjx_model`), for ``with_model``; None: no uncertain model.
     """
+    kwargs = dict(site=site, body=body, num_arm_dofs=num_arm_dofs, reuse_kinematics=reuse_kinematics)
     substeps = substeps_for(timestep, control_dt)
 
     def prepare(d):
@@ -150,4 +152,7 @@ def make(m, timestep: float, control_dt: float, *, site: int, body: int, num_arm
             d = jax.lax.fori_loop(0, substeps - 1, lambda _, x: mjx.step(m, x), d)
         return d
 
-    return Physics(prepare=prepare, kinematics=kinematics, advance=advance, substeps=substeps, timestep=timestep)
+    with_model = None if drawn_model is None else (
+        lambda draw: make(drawn_model(m, draw), timestep, control_dt, **kwargs))
+    return Physics(prepare=prepare, kinematics=kinematics, advance=advance, substeps=substeps, timestep=timestep,
+                   with_model=with_model)

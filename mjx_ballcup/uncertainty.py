@@ -1,0 +1,177 @@
+"""An uncertain model: the string's length, the ball's mass, the arm's joint damping and torque noise drawn per
+rollout, the same draws under either physics backend.
+
+Every std at 0 (the default) is the nominal model, and no part of this is compiled at all (the programs are those
+of a task without it). Otherwise each rollout draws its own model from its start's key (:func:`draw`, folded with
+its own tag, so the start and the camera's draws stay what they were):
+
+- the string's length ``L + std * z`` (m);
+- the ball's mass ``m (1 + std * z)`` (its inertia scaled with it: a uniform sphere of the same radius);
+- each arm joint's damping ``b_j (1 + std * z_j)``, independently per joint;
+- torque noise: at every control step, each joint's commanded torque plus ``std * limit_j * z`` (``limit_j`` the
+  joint's torque limit, so one std is a share of each joint's range), held over the control step's physics steps
+  with the torque; MuJoCo then clips to the limits as it does the commanded torque.
+
+Each ``z`` is a standard normal truncated at +-3 (no negative length, mass or damping at the stds a config accepts).
+
+Who knows what: the physics steps the drawn model; the controller keeps the nominal one. The operational-space
+law reads the arm's inertia and bias forces from the simulator, which for the arm's joints depend on the drawn
+model only through the damping (the ball hangs from a string, outside the arm's tree): its passive term is put
+back to the nominal damping's (:func:`nominal_law`). The start places the ball at the drawn string's rest length
+(the nominal rest length plus the drawn change of ``L``; the sag of the string's soft limit under a 5 % heavier
+ball changes it by micrometres and is not redrawn).
+
+Where the model reaches the backends: MJX runs each rollout on its own copy of the model's fields under ``vmap``
+(:func:`mjx_model`); C MuJoCo gets the numbers per instance (:func:`values`) and writes them into that instance's
+own copy of the model (the native engine, :mod:`mjx_ballcup.physics.c`). Both write the constants MuJoCo's
+``mj_setConst`` derives from the ball's mass (which MJX cannot run under jit): the subtree masses (C MuJoCo's
+com-based dynamics read them: without them a 30 % heavier ball moved 0.15 m off its path in 1 s, measured), the
+ball's ``invweight0`` and ``dof_M0`` (scaled with its mass) and the string's ``invweight0`` (the arm's share plus
+the ball's, which scales with one over its mass; the constraint's softness follows it). The string's length and
+the damping enter no constant.
+
+Not drawn (yet): the cup's inner radius and the joints' dry friction (MJX compiles friction rows only for joints
+whose nominal friction is not zero).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+SETTINGS = ("string_length_std", "ball_mass_std", "damping_std", "torque_noise")  # their names in the task config
+LIMITS = dict(string_length_std=0.02, ball_mass_std=0.3, damping_std=0.3, torque_noise=0.2)  # the largest accepted
+TRUNCATION = 3.0  # each draw's standard normal is truncated at +-TRUNCATION
+_TAG = 0x6D6F646C  # "modl": the model key of a rollout, folded into the key of its start
+_TORQUE_TAG = 0x74617571  # "tauq": its torque noise's key
+
+
+class ModelParams(NamedTuple):
+    """Traced stds of the uncertain model (a change never recompiles)."""
+
+    string_length: jax.Array | float = 0.0  # () m
+    ball_mass: jax.Array | float = 0.0  # () relative
+    damping: jax.Array | float = 0.0  # () relative, per arm joint
+    torque: jax.Array | float = 0.0  # () share of each joint's torque limit, per control step
+
+
+class Nominal(NamedTuple):
+    """The nominal model's numbers the draws scale (read once from the task, :func:`nominal`)."""
+
+    string_length: float
+    ball_mass: float
+    damping: np.ndarray  # (n,) the arm's joints
+    torque_limit: np.ndarray  # (n,)
+    start_time: float  # s, the simulated time of the task's start (its step 0)
+    string_invweight: tuple[float, float]  # the string's invweight0: the arm's share, the ball's share at its mass
+
+
+class ModelDraw(NamedTuple):
+    """One rollout's model, part of its start."""
+
+    string_length: jax.Array  # () m
+    ball_mass: jax.Array  # () kg
+    damping: jax.Array  # (n,) N m s / rad, the arm's joints
+    torque_std: jax.Array  # (n,) N m, per control step
+    string_invweight: jax.Array  # () the string's invweight0 at the drawn mass (as mj_setConst computes it)
+    key: jax.Array  # raw key data, uint32 (2,): the torque noise's
+
+
+def nominal(env) -> Nominal:
+    """The task's (:class:`mjx_ballcup.env.BallCup`) nominal numbers (read once per task)."""
+    if not hasattr(env, "_uncertainty_nominal"):
+        env._uncertainty_nominal = _nominal(env)
+    return env._uncertainty_nominal
+
+
+def _nominal(env) -> Nominal:
+    import copy
+
+    import mujoco
+
+    m, n = env.mj_model, env.num_arm_dofs
+    # MuJoCo's invweight0 of the string (J M^-1 J^T at qpos0) is the arm's share plus the ball's, which scales with
+    # one over the ball's mass: read from mj_setConst of the model with the ball twice as heavy
+    heavy = copy.deepcopy(m)
+    heavy.body_mass[env.ball_body] *= 2
+    heavy.body_inertia[env.ball_body] *= 2
+    mujoco.mj_setConst(heavy, mujoco.MjData(heavy))
+    inv, inv2 = float(m.tendon_invweight0[env.string_tendon]), float(heavy.tendon_invweight0[env.string_tendon])
+    ball = 2.0 * (inv - inv2)
+    return Nominal(string_length=env.geometry.string_length, ball_mass=float(m.body_mass[env.ball_body]),
+                   damping=np.asarray(m.dof_damping[:n], np.float32), torque_limit=np.asarray(env.torque_limit),
+                   start_time=float(env.mjx_data0.time), string_invweight=(inv - ball, ball))
+
+
+def draw(start_key: jax.Array, params: ModelParams, nom: Nominal) -> ModelDraw:
+    """The model of the rollout whose start ``start_key`` (a typed key) draws."""
+    key = jax.random.fold_in(start_key, _TAG)
+    kl, km, kd = jax.random.split(key, 3)
+    z = lambda k, shape=(): jax.random.truncated_normal(k, -TRUNCATION, TRUNCATION, shape, jnp.float32)  # noqa: E731
+    n = nom.damping.shape[0]
+    scale = 1.0 + params.ball_mass * z(km)
+    return ModelDraw(string_length=nom.string_length + params.string_length * z(kl), ball_mass=nom.ball_mass * scale,
+                     string_invweight=nom.string_invweight[0] + nom.string_invweight[1] / scale,
+                     damping=jnp.asarray(nom.damping) * (1.0 + params.damping * z(kd, (n,))),
+                     torque_std=params.torque * jnp.asarray(nom.torque_limit),
+                     key=jax.random.key_data(jax.random.fold_in(key, _TORQUE_TAG)))
+
+
+def torque_noise(model: ModelDraw, step) -> jax.Array:
+    """(n,) the torque noise of control step ``step``, drawn from ``fold_in(model.key, step)``."""
+    k = jax.random.fold_in(jax.random.wrap_key_data(model.key), step)
+    return model.torque_std * jax.random.normal(k, model.torque_std.shape, jnp.float32)
+
+
+def step_index(time, nom: Nominal, control_dt: float) -> jax.Array:
+    """The control step (0 at the start) that begins at simulated ``time`` (s): the physics' own clock, read on
+    either backend."""
+    return jnp.round((time - nom.start_time) / control_dt).astype(jnp.int32)
+
+
+def nominal_law(kin, model: ModelDraw, nom: Nominal):
+    """The arm's kinematics as the controller's nominal model sees them: the simulator's bias forces minus its
+    passive forces, with the drawn damping's passive term replaced by the nominal damping's."""
+    return kin._replace(bias=kin.bias + (jnp.asarray(nom.damping) - model.damping) * kin.qd)
+
+
+def perturbed(phys, model: ModelDraw, nom: Nominal, control_dt: float):
+    """``phys`` (a :class:`mjx_ballcup.types.Physics` stepping the drawn model) under the controller's nominal law
+    (:func:`nominal_law`), each control step's torques plus the draw's torque noise."""
+    def kinematics(dk):
+        return nominal_law(phys.kinematics(dk), model, nom)
+
+    def advance(d, dk, tau):
+        return phys.advance(d, dk, tau + torque_noise(model, step_index(d.time, nom, control_dt)))
+
+    return phys._replace(kinematics=kinematics, advance=advance, with_model=None)
+
+
+def values(model: ModelDraw) -> jax.Array:
+    """(3 + n,) float32, what the C backend's native engine writes into its instance's model: the string's length,
+    the ball's mass, the string's invweight0, the arm's damping."""
+    return jnp.concatenate([model.string_length[None], model.ball_mass[None], model.string_invweight[None],
+                            model.damping]).astype(jnp.float32)
+
+
+def mjx_model(m, model: ModelDraw, *, tendon: int, ball_body: int):
+    """The MJX model ``m`` with one rollout's drawn fields (vmap it for a batch of draws)."""
+    n = model.damping.shape[0]
+    scale = model.ball_mass / m.body_mass[ball_body]
+    chain = [ball_body]  # the ball's body and its ancestors: their subtree masses (MJX's sensors read them)
+    while chain[-1] != 0:
+        chain.append(int(m.body_parentid[chain[-1]]))
+    dofs = np.arange(m.body_dofadr[ball_body], m.body_dofadr[ball_body] + m.body_dofnum[ball_body])
+    added = model.ball_mass - m.body_mass[ball_body]
+    return m.replace(tendon_range=m.tendon_range.at[tendon, 1].set(model.string_length),
+                     tendon_invweight0=m.tendon_invweight0.at[tendon].set(model.string_invweight),
+                     body_mass=m.body_mass.at[ball_body].set(model.ball_mass),
+                     body_subtreemass=m.body_subtreemass.at[np.asarray(chain)].add(added),
+                     body_invweight0=m.body_invweight0.at[ball_body].divide(scale),
+                     dof_invweight0=m.dof_invweight0.at[dofs].divide(scale),
+                     dof_M0=m.dof_M0.at[dofs].multiply(scale),
+                     body_inertia=m.body_inertia.at[ball_body].multiply(scale),
+                     dof_damping=m.dof_damping.at[:n].set(model.damping))

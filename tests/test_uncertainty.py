@@ -1,0 +1,240 @@
+"""The uncertain model (mjx_ballcup/uncertainty.py): its draws, each backend stepping them (C MuJoCo's per-instance
+models against MuJoCo models edited by hand, MJX's fields against MuJoCo's own copy to MJX), the controller's
+nominal law, the torque noise, the two backends against each other under randomization, and the front doors."""
+
+import copy
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+import mjx_ballcup as mb
+from mjx_ballcup import build, config, physics, policyfile, stepenv, uncertainty
+from mjx_ballcup import env as env_lib
+from mjx_ballcup import rollout as rollout_lib
+from mjx_ballcup.physics import c as c_physics
+from mjx_ballcup.physics import mjx as mjx_physics
+
+WIDE = uncertainty.ModelParams(string_length=0.02, ball_mass=0.3, damping=0.3, torque=0.0)
+TRUNC_STD = 0.9866  # the std of a standard normal truncated at +-3
+
+
+def draws(env, params, n, seed=0):
+    keys = jax.random.split(jax.random.key(seed), n)
+    return jax.vmap(lambda k: uncertainty.draw(k, params, uncertainty.nominal(env)))(keys)
+
+
+def test_the_draws_have_the_stated_stds_and_zero_is_the_nominal_model(env):
+    nom = uncertainty.nominal(env)
+    p = uncertainty.ModelParams(string_length=0.005, ball_mass=0.05, damping=0.2, torque=0.01)
+    d = draws(env, p, 20_000)
+    for value, base, std in [(d.string_length, nom.string_length, 0.005),
+                             (d.ball_mass / nom.ball_mass, 1.0, 0.05),
+                             (np.asarray(d.damping) / nom.damping, 1.0, 0.2)]:
+        value = np.asarray(value)
+        assert abs(value.mean() - base) < 4 * std / np.sqrt(value.size)
+        assert abs(value.std() / (std * TRUNC_STD) - 1) < 0.03
+        assert np.abs(value - base).max() <= 3 * std * (1 + 1e-5)  # truncated at 3 std
+    # each joint its own damping; torque noise at the stated share of each joint's limit, fresh per step
+    z = np.asarray(d.damping) / nom.damping
+    assert abs(np.corrcoef(z[:, 0], z[:, 1])[0, 1]) < 0.03
+    tau = np.asarray(jax.vmap(lambda m: jax.vmap(lambda k: uncertainty.torque_noise(m, k))(jnp.arange(3)))(
+        jax.tree.map(lambda a: a[:2000], d)))
+    np.testing.assert_allclose(tau.std(axis=(0, 1)) / (0.01 * nom.torque_limit), 1.0, atol=0.05)
+    assert not np.allclose(tau[:, 0], tau[:, 1])
+    zero = draws(env, uncertainty.ModelParams(), 3)
+    np.testing.assert_array_equal(zero.string_length, np.float32(nom.string_length))
+    np.testing.assert_array_equal(zero.ball_mass, np.float32(nom.ball_mass))
+    np.testing.assert_array_equal(zero.damping, np.broadcast_to(nom.damping, (3, 7)))
+
+
+def test_the_start_is_the_nominal_starts_ball_at_the_drawn_strings_rest_length(env):
+    key = jax.random.key(5)
+    task = env_lib.noise(2.0, model=uncertainty.ModelParams(string_length=0.01))
+    plain, start = build.start(env, key, task), build.start(env, key, task, uncertain=True)
+    ball = slice(env.ball_qpos, env.ball_qpos + 3)
+    anchor = np.asarray(env.anchor_home)
+    r0 = np.linalg.norm(np.asarray(plain.qpos[ball]) - anchor)
+    r1 = np.linalg.norm(np.asarray(start.data.qpos[ball]) - anchor)
+    np.testing.assert_allclose(r0, env.geometry.rest_length, atol=1e-6)
+    np.testing.assert_allclose(r1 - r0, float(start.model.string_length) - env.geometry.string_length, atol=1e-6)
+    assert abs(r1 - r0) > 1e-3
+    np.testing.assert_allclose(start.data.qpos[:7], plain.qpos[:7])  # the arm's start is the nominal one
+    # the camera's key is that of the perceived task without an uncertain model
+    both = build.start(env, key, task, perceived=True, uncertain=True)
+    np.testing.assert_array_equal(both.camera.key, build.start(env, key, task, perceived=True).camera.key)
+
+
+def edited(env, draw, i, set_const=False):
+    """A copy of the MuJoCo model with draw ``i``'s numbers written by hand, and the constants that follow from the
+    ball's mass: those of the draw, or (``set_const``) MuJoCo's own (mj_setConst)."""
+    m = copy.deepcopy(env.mj_model)
+    L, mass, inv, damping = (np.asarray(x, np.float64)[i] for x in (draw.string_length, draw.ball_mass,
+                                                                     draw.string_invweight, draw.damping))
+    b, base = env.ball_body, env.mj_model
+    scale = mass / base.body_mass[b]
+    m.tendon_range[env.string_tendon, 1] = L
+    m.body_inertia[b] = base.body_inertia[b] * scale
+    m.body_mass[b] = mass
+    m.dof_damping[:7] = damping
+    if set_const:
+        mujoco.mj_setConst(m, mujoco.MjData(m))
+        return m
+    dofs = slice(env.ball_dof, env.ball_dof + 6)
+    m.body_subtreemass[[b, 0]] = base.body_subtreemass[[b, 0]] + (mass - base.body_mass[b])
+    m.body_invweight0[b] = base.body_invweight0[b] / scale
+    m.dof_invweight0[dofs] = base.dof_invweight0[dofs] / scale
+    m.dof_M0[dofs] = base.dof_M0[dofs] * scale
+    m.tendon_invweight0[env.string_tendon] = inv
+    return m
+
+
+def test_each_c_instance_steps_its_drawn_model_as_mujoco_does_that_model(env):
+    """Three instances with three draws in one native call step exactly (bit for bit) what C MuJoCo steps with each
+    model edited by hand; MJX's per-rollout fields are MuJoCo's own copy of those models to MJX."""
+    d = draws(env, WIDE, 3, seed=1)
+    phys = physics.make("c", env, 0.01)
+    d0 = build.start(env, jax.random.key(2), env_lib.noise(1.0))
+    taus = jnp.asarray(np.random.default_rng(0).normal(0, 3.0, (30, 7)), jnp.float32)
+
+    def run(ph):
+        def body(c, tau):
+            c = ph.advance(c, c, tau)
+            return c, c.bits
+        return jax.lax.scan(body, ph.init(d0), taus)[1]
+
+    drawn = np.asarray(jax.jit(jax.vmap(lambda draw: run(phys.with_model(draw))))(d))
+    nominal = np.asarray(jax.jit(lambda: run(phys))())
+    for i in range(3):
+        m = edited(env, d, i)
+        by_hand = np.asarray(jax.jit(lambda m=m: run(c_physics.make(
+            m, env.mjx_model, env.timestep, 0.01, site=env.cup_site, body=env.cup_body, num_arm_dofs=7)))())
+        np.testing.assert_array_equal(drawn[i], by_hand)
+        assert not np.array_equal(drawn[i], nominal)
+        # MuJoCo's own constants for that model (mj_setConst), the drawn ones within float32 rounding
+        full = edited(env, d, i, set_const=True)
+        for f in ("body_subtreemass", "body_invweight0", "dof_invweight0", "dof_M0", "tendon_invweight0"):
+            np.testing.assert_allclose(getattr(m, f), getattr(full, f), rtol=1e-6, err_msg=f)
+        mx = uncertainty.mjx_model(env.mjx_model, jax.tree.map(lambda a, i=i: a[i], d), tendon=env.string_tendon,
+                                   ball_body=env.ball_body)
+        ref = mjx_physics.put_model(m)
+        for f in ("tendon_range", "tendon_invweight0", "body_mass", "body_inertia", "body_subtreemass",
+                  "body_invweight0", "dof_invweight0", "dof_M0", "dof_damping"):
+            np.testing.assert_allclose(getattr(mx, f), getattr(ref, f), rtol=1e-6, err_msg=f)
+
+
+def test_the_controller_keeps_the_nominal_model_and_the_torque_noise_is_added(env):
+    phys = physics.make("c", env, 0.01)
+    d = draws(env, WIDE._replace(torque=0.05), 1, seed=3)
+    one = jax.tree.map(lambda a: a[0], d)
+    rng = np.random.default_rng(1)
+    d0 = env.mjx_data0.replace(qvel=env.mjx_data0.qvel.at[:7].set(jnp.asarray(rng.normal(0, 1.0, 7), jnp.float32)))
+    tau = jnp.asarray(rng.normal(0, 3.0, 7), jnp.float32)
+
+    @jax.jit
+    def go():
+        ph = phys.with_model(one)
+        c_drawn, c_nom = ph.init(d0), phys.init(d0)
+        kin_d, kin_n = ph.kinematics(c_drawn), phys.kinematics(c_nom)
+        quiet = phys.with_model(one._replace(torque_std=jnp.zeros(7)))
+        noisy = ph.advance(c_drawn, c_drawn, tau).bits
+        by_hand = quiet.advance(c_drawn, c_drawn, tau + uncertainty.torque_noise(one, 0)).bits
+        return kin_d, kin_n, noisy, by_hand, quiet.advance(c_drawn, c_drawn, tau).bits
+
+    kin_d, kin_n, noisy, by_hand, quiet = go()
+    # the law's bias: the simulator's with the drawn damping's passive force replaced by the nominal damping's
+    np.testing.assert_allclose(kin_d.bias, kin_n.bias, rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(kin_d.mass, kin_n.mass, rtol=1e-6)
+    np.testing.assert_array_equal(noisy, by_hand)
+    assert not np.array_equal(noisy, quiet)
+
+
+def test_bad_settings_and_the_python_engine_are_named(env):
+    with pytest.raises(config.ConfigError, match="task.damping_std must be in 0 .. 0.3"):
+        config.TaskConfig(damping_std=-0.1)
+    with pytest.raises(config.ConfigError, match="task.string_length_std"):
+        config.TaskConfig(string_length_std=0.5)
+    assert not config.TaskConfig().uncertain and config.TaskConfig(torque_noise=0.0).uncertain
+    assert config.Config(task=config.TaskConfig(ball_mass_std=0.05)).model_params().ball_mass == 0.05
+    assert config.default_config().model_params() is None
+    phys = physics.make("c", env, 0.01, c_engine="python")
+    with pytest.raises(ValueError, match="needs its native engine"):
+        phys.with_model(jax.tree.map(lambda a: a[0], draws(env, WIDE, 1)))
+
+
+@pytest.mark.slow
+def test_evaluate_and_the_step_env_run_the_drawn_models_and_agree():
+    """mb.evaluate on an uncertain task; the step-wise environment replaying the episodic rollouts' targets under
+    the same draws ends each episode as the episodic rollout does."""
+    task = dataclasses.replace(mb.default_config().task, backend="c", string_length_std=0.01, ball_mass_std=0.1,
+                               damping_std=0.3, torque_noise=0.02)
+    rows = mb.evaluate("robust_learned", noise_scales=(4.0,), num=16, task=task, log=None)
+    nominal = mb.evaluate("robust_learned", noise_scales=(4.0,), num=16, log=None)
+    assert rows[0]["n"] == 16 and rows[0]["mean_return"] != nominal[0]["mean_return"]
+    cfg = dataclasses.replace(mb.default_config(), task=task)
+    env = stepenv.make_env(cfg, action="target", noise_scale=4.0)
+    coupled, params = policyfile.load_policy(policyfile.shipped("robust_learned"))[:2]
+    keys = jax.random.split(jax.random.key(11), 4)
+    tp = env_lib.noise(4.0, model=cfg.model_params())
+    rec_task = env_lib.make_task(env.task)
+    rec = rec_task._replace(record=lambda obs, kin, target, tau, d: (rec_task.record(obs, kin, target, tau, d),
+                                                                      target))
+    from mjx_ballcup import coupling
+
+    ro = rollout_lib.make_rollout(physics.make("c", env.task, 0.01), rec,
+                                  coupling.make_policy(coupled, env_lib.external_variable), cfg.rollout)
+
+    @jax.jit
+    def episodic(keys):
+        def one(key):
+            s = build.start(env.task, key, tp, uncertain=True)
+            (traj, target), _ = ro(params, s.data, model=s.model)
+            return traj, target, env_lib.signals(env.task, traj)
+        return jax.vmap(one)(keys)
+
+    traj, target, sig = episodic(keys)
+    acts = jnp.concatenate([target.pos - jnp.asarray(env.task.cup_home_pos), target.vel, target.acc], axis=-1)
+
+    @jax.jit
+    def stepped(keys, acts):
+        def one(key, a):
+            s = env.reset(key)
+            s, pos = jax.lax.scan(lambda s, x: (env.step(s, x), s.pipeline_state.kin.pos), s, a)
+            return pos, s
+        return jax.vmap(one)(keys, acts)
+
+    pos, last = stepped(keys, acts)
+    np.testing.assert_allclose(pos, traj.cup_pos, atol=1e-5)
+    np.testing.assert_array_equal(last.metrics["success"] > 0, np.asarray(sig.success))
+    np.testing.assert_allclose(last.metrics["return"], sig.ret, rtol=1e-3, atol=1e-7)
+
+
+@pytest.mark.slow
+def test_mjx_and_c_agree_under_randomization_as_without_it(env):
+    """The closed loop on drawn models: MJX against C MuJoCo within the bars the nominal model is held to
+    (tests/test_reference.py: cup 1 mm, ball 3 mm over 2 s), the same successes; the draws move the paths by more."""
+    coupled, params, _ = policyfile.load_policy(policyfile.shipped("reproduce_b_best"))
+    rcfg = rollout_lib.RolloutConfig()
+    task = env_lib.noise(1.0, model=uncertainty.ModelParams(string_length=0.005, ball_mass=0.05, damping=0.2,
+                                                            torque=0.01))
+    keys = jax.random.split(jax.random.key(1_000_003), 4)
+    out = {}
+    for be in ("c", "mjx"):
+        ro = build.policy_rollout(env, coupled, rcfg, be, uncertain=True)
+        out[be] = jax.jit(jax.vmap(lambda k, ro=ro: (lambda t: (t, env_lib.signals(env, t)))(
+            ro(params, build.start(env, k, task, uncertain=True))[0])))(keys)
+    plain = build.policy_rollout(env, coupled, rcfg, "c")
+    nom = jax.jit(jax.vmap(lambda k: plain(params, build.start(env, k, task))[0]))(keys)
+    (tc, sc), (tm, sm) = out["c"], out["mjx"]
+    cup = np.abs(np.asarray(tc.cup_pos) - np.asarray(tm.cup_pos)).max()
+    ball = np.abs(np.asarray(tc.ball_pos) - np.asarray(tm.ball_pos)).max()
+    moved = np.abs(np.asarray(tc.ball_pos) - np.asarray(nom.ball_pos)).max(axis=(1, 2))
+    print(f"drawn models, C vs MJX over 2 s: cup {1e3 * cup:.3f} mm, ball {1e3 * ball:.3f} mm; the draws move the "
+          f"ball by {np.round(1e3 * moved, 1)} mm; success C {np.asarray(sc.success)}, MJX {np.asarray(sm.success)}")
+    assert cup < 1e-3 and ball < 3e-3
+    np.testing.assert_array_equal(np.asarray(sc.success), np.asarray(sm.success))
+    assert np.any(np.asarray(sc.success))  # the contacts act: a ball lands in the cup
+    assert np.all(moved > 3e-3)
