@@ -12,8 +12,6 @@ Writes ``<out>/ffi_overlap.json`` and ``.md``. Example (under a minute):
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import sys
 
 
@@ -31,7 +29,7 @@ def main(argv=None):
     import mujoco
     from cstep import models  # benchmarks/cstep.py: the humanoid MJX ships
 
-    from mjx_ballcup.bench import best_of, machine_meta, write_markdown
+    from mjx_ballcup.bench import best_of, machine_meta, write_result
     from mjx_ballcup.physics import cstep
 
     m = models(["humanoid"])["humanoid"]
@@ -60,21 +58,14 @@ def main(argv=None):
             print(f"threads {threads}: physics {1e3 * t['physics']:.1f} ms, jax {1e3 * t['jax']:.1f} ms, both "
                   f"{1e3 * t['both']:.1f} ms (sum {1e3 * row['sum_s']:.1f}, max {1e3 * row['max_s']:.1f}; hidden "
                   f"{100 * row['hidden']:.0f} % of the shorter)", flush=True)
-    os.makedirs(args.out, exist_ok=True)
     res = dict(meta=machine_meta(jax, mujoco, args), command=["python", "benchmarks/ffi_overlap.py"]
                + (argv if argv is not None else sys.argv[1:]), rows=rows)
-    with open(os.path.join(args.out, "ffi_overlap.json"), "w") as f:
-        json.dump(res, f, indent=1)
-    meta = res["meta"]
-    lines = [f"# A native FFI call beside independent JAX work in one program ({meta.get('cpu_model', '?')}, "
-             f"{meta.get('cpu_count')} cores, commit {meta.get('git_commit', '?')})", "",
-             f"humanoid, B = {args.batch}, nstep = {args.nstep}; best of {args.repeats}", "",
+    lines = [f"humanoid, B = {args.batch}, nstep = {args.nstep}; best of {args.repeats}", "",
              "| physics threads | physics ms | JAX ms | both in one program ms | sum | max | hidden |",
              "|---|---|---|---|---|---|---|"]
     lines += [f"| {r['threads']} | {1e3 * r['physics_s']:.1f} | {1e3 * r['jax_s']:.1f} | {1e3 * r['both_s']:.1f} | "
               f"{1e3 * r['sum_s']:.1f} | {1e3 * r['max_s']:.1f} | {100 * r['hidden']:.0f} % |" for r in rows]
-    write_markdown(args.out, "ffi_overlap", lines)
-
+    write_result(args.out, "ffi_overlap", res, "A native FFI call beside independent JAX work in one program", lines)
 
 if __name__ == "__main__":
     main()

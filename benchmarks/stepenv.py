@@ -16,8 +16,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
-import os
 import sys
 
 
@@ -36,7 +34,7 @@ def main(argv=None):
     import mjx_ballcup as mb
     from mjx_ballcup import build, coupling, physics, rollout, stepenv
     from mjx_ballcup import env as env_lib
-    from mjx_ballcup.bench import best_of, machine_meta, write_markdown
+    from mjx_ballcup.bench import best_of, machine_meta, write_result
     from mjx_ballcup.types import EffectorTarget, Policy, Task
 
     cfg = mb.default_config()
@@ -92,21 +90,15 @@ def main(argv=None):
         rows.append(row)
         print(f"B={b}: episodic {steps / t_ep:,.0f} steps/s, replayed {steps / t_rep:,.0f}, step-wise "
               f"{steps / t_env:,.0f} steps/s ({row['ratio_replayed']:.2f}x the replayed loop)", flush=True)
-    os.makedirs(args.out, exist_ok=True)
     res = dict(meta=machine_meta(jax, mujoco, args), command=["python", "benchmarks/stepenv.py"]
                + (argv if argv is not None else sys.argv[1:]), rows=rows)
-    with open(os.path.join(args.out, "stepenv.json"), "w") as f:
-        json.dump(res, f, indent=1)
-    meta = res["meta"]
-    lines = [f"# The step-wise environment against the episodic rollout ({meta.get('cpu_model', '?')}, "
-             f"{meta.get('cpu_count')} cores, {args.backend} physics, commit {meta.get('git_commit', '?')})", "",
-             f"the learned coupling's rollouts at 4x the paper's noise, 200 control steps; best of {args.repeats}", "",
+    lines = [f"the learned coupling's rollouts at 4x the paper's noise, 200 control steps; best of {args.repeats}", "",
              "| B | episodic, the coupling: control steps/s | episodic, replayed | step-wise, replayed | step-wise / "
              "episodic replayed | step-wise / the coupling |", "|---|---|---|---|---|---|"]
     lines += [f"| {r['batch']} | {r['episodic_steps_per_s']:,.0f} | {r['replayed_steps_per_s']:,.0f} | "
               f"{r['env_steps_per_s']:,.0f} | {r['ratio_replayed']:.2f} | {r['ratio']:.2f} |" for r in rows]
-    write_markdown(args.out, "stepenv", lines)
-
+    write_result(args.out, "stepenv", res, "The step-wise environment against the episodic rollout", lines,
+                 f"{args.backend} physics")
 
 if __name__ == "__main__":
     main()

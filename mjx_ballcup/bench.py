@@ -67,6 +67,20 @@ def learn_in_fresh_process(out: str, cache: str, flags: list[str]) -> tuple[floa
     return wall, res.stdout
 
 
+def write_result(out, name, res: dict, title: str, lines, detail: str = "") -> None:
+    """``<out>/<name>.json`` (``res``, with its ``meta``, :func:`machine_meta`) and ``<out>/<name>.md``: a heading,
+    ``title`` with the machine, ``detail`` and the commit of ``res["meta"]``, then ``lines``."""
+    import json
+
+    os.makedirs(out, exist_ok=True)
+    with open(os.path.join(out, f"{name}.json"), "w") as f:
+        json.dump(res, f, indent=1)
+    meta = res["meta"]
+    where = ", ".join(x for x in (meta.get("cpu_model", "?"), f"{meta.get('cpu_count')} cores", detail,
+                                  f"commit {meta.get('git_commit', '?')}") if x)
+    write_markdown(out, name, [f"# {title} ({where})", ""] + list(lines))
+
+
 def write_markdown(out, name, lines) -> None:
     """``<out>/<name>.md`` from table lines, also printed."""
     with open(os.path.join(out, f"{name}.md"), "w") as f:

@@ -31,6 +31,7 @@ SCRIPTS = [
     "benchmarks/cstep.py",
     "benchmarks/ffi_overlap.py",
     "benchmarks/stepenv.py",
+    "benchmarks/uncertainty.py",
     "experiments/ppo.py",
 ]
 
@@ -85,6 +86,7 @@ def test_gpu_script_parses_and_refuses_the_cpu():
         ("experiments/compare_strategies.py", ["few_power_no_history", "--methods", "cem"]),
         ("experiments/paper_protocol.py", ["--studies", "c"]),
         ("experiments/paper_protocol.py", ["--backend", "warp"]),
+        ("benchmarks/uncertainty.py", ["--out", "x", "--batch", "0"]),
     ],
 )
 def test_bad_arguments(script, args):
@@ -488,3 +490,14 @@ def test_stepenv_benchmark_tiny_writes_its_table(tmp_path):
     row, = json.loads((out / "stepenv.json").read_text())["rows"]
     assert row["batch"] == 2 and row["env_steps_per_s"] > 0 and row["replayed_steps_per_s"] > 0
     assert "| 2 |" in (out / "stepenv.md").read_text()
+
+
+@pytest.mark.slow
+def test_uncertainty_benchmark_tiny_writes_its_table(tmp_path):
+    out = tmp_path / "uncertainty"
+    res = subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks/uncertainty.py"), "--out", str(out),
+                          "--batch", "4", "--repeats", "1"], capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-2000:]
+    row, = json.loads((out / "uncertainty.json").read_text())["rows"]
+    assert row["batch"] == 4 and row["nominal_rollouts_per_s"] > 0 and row["drawn_rollouts_per_s"] > 0
+    assert "| 4 |" in (out / "uncertainty.md").read_text()
