@@ -1,6 +1,6 @@
 """A policy under task conditions: held-out success of one policy and its reference couplings for each of named
-conditions (task settings: the perception's, the reward's), no learning, in a study store, its report generated
-from the rows.
+conditions (task settings: the perception's, the model's, the reward's), no learning, in a study store, its report
+generated from the rows.
 
 ``conditions.run(out, policy="robust_learned", conditions={"ideal": {}, "latency 20 ms": {"task.latency": 0.02}},
 couplings=("tuned_pd", "learned"), levels=(4.0, 5.0), num=1000, seed=seeds.TEST_SEED)``
@@ -31,12 +31,14 @@ KEY_FIELDS = ("study", "condition", "coupling", "level", "test_seed", "num")
 KIND = "conditions"
 
 
-def _task(changes: dict, control_dt: float, backend: str) -> config_lib.TaskConfig:
+def task_config(changes: dict, control_dt: float, backend: str) -> config_lib.Config:
+    """The configuration of a condition: dotted ``task.*`` changes (not the physics) on the task, checked as a
+    learn's, at ``control_dt`` on ``backend`` (its ``.task``, ``perception_params()``, ``model_params()``)."""
     bad = [k for k in changes if not k.startswith("task.") or k == "task.backend"]
     if bad:
         raise config_lib.ConfigError(f"a condition changes task settings only (not the physics), got {bad}")
     base = config_lib.Config(rollout=config_lib.RolloutConfig(control_dt=control_dt))
-    return config_lib.override(base, {"task.backend": backend} | dict(changes)).task  # checked as a learn's
+    return config_lib.override(base, {"task.backend": backend} | dict(changes))
 
 
 def definition(name: str, policy: str, horizon: int, backend: str) -> dict:
@@ -63,7 +65,7 @@ def run(out: str, *, policy: str, conditions: dict, couplings=("tuned_pd", "lear
     if not levels or any(not x >= 0 for x in levels) or num < 1:
         raise config_lib.ConfigError(f"give levels >= 0 and num >= 1, got levels {levels}, num {num}")
     coupled = policyfile.load_policy(policyfile.resolve(policy))[0]
-    tasks = {c: _task(ch, coupled.control_dt, backend) for c, ch in conditions.items()}  # all checked first
+    tasks = {c: task_config(ch, coupled.control_dt, backend).task for c, ch in conditions.items()}  # checked first
     fixed = definition(name, policy, horizon, backend)
     with runfolder.folder_lock(out):
         store = store_lib.Store.open(out, KEY_FIELDS, fixed)
@@ -179,9 +181,9 @@ def _alone(t: dict) -> dict:
 
 
 def plot(t: dict, path: str) -> bool:
-    """Success against each setting varied alone (a panel each), per coupling (colour; not the uncoupled one, which
-    perceives nothing) at the lowest, the middle and the highest level (style); False where no setting is varied
-    alone."""
+    """Success against each setting varied alone (a panel each, four a row), per coupling (colour; not the uncoupled
+    one: the report has its rows) at the lowest, the middle and the highest level (style); False where no setting is
+    varied alone."""
     alone = _alone(t)
     if not alone:
         return False
@@ -193,8 +195,12 @@ def plot(t: dict, path: str) -> bool:
     get = {(c["condition"], c["coupling"], c["level"]): c for c in t["cells"]}
     lvs = t["levels"]
     shown = sorted({lvs[0], lvs[len(lvs) // 2], lvs[-1]})
-    fig, axes = plt.subplots(1, len(alone), figsize=(3.6 * len(alone) + 1.6, 3.4), squeeze=False)
-    for ax, (setting, pts) in zip(axes[0], alone.items(), strict=True):
+    ncol = min(4, len(alone))  # four panels a row
+    nrow = -(-len(alone) // ncol)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(3.6 * ncol + 1.6, 3.4 * nrow), squeeze=False)
+    for ax in axes.flat[len(alone):]:
+        ax.set_visible(False)
+    for ax, (setting, pts) in zip(list(axes.flat)[:len(alone)], alone.items(), strict=True):
         for i, c in enumerate(t["couplings"]):
             if c == "none":
                 continue
@@ -213,7 +219,7 @@ def plot(t: dict, path: str) -> bool:
         ax.set_ylabel("success (%)")
         ax.set_ylim(-3, 103)
         ax.grid(alpha=0.3)
-    axes[0][-1].legend(fontsize=7, loc="center left", bbox_to_anchor=(1.02, 0.5))
+    axes[0][ncol - 1].legend(fontsize=7, loc="center left", bbox_to_anchor=(1.02, 0.5))
     fig.suptitle(f"{t['policy']} under task conditions, x the paper's start noise (95 % Wilson intervals)",
                  fontsize=9)
     fig.tight_layout()

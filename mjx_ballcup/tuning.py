@@ -63,11 +63,13 @@ def pd_weights(coupled, primitive, w, gains: PDGains) -> coupling.CoupledWeights
 
 @functools.lru_cache(maxsize=4)
 def make_candidate_evaluator(env, coupled, rollout_cfg=rollout_lib.RolloutConfig(), sharding=None,
-                             chunk_size: int = 256, backend: str = physics.DEFAULT):
-    """jitted (PolicyParams (the base w), thetas (C, 7), starts data (P,)) -> TaskSignals (C, P)."""
+                             chunk_size: int = 256, backend: str = physics.DEFAULT, perceived: bool = False,
+                             uncertain: bool = False):
+    """jitted (PolicyParams (the base w), thetas (C, 7), starts (P,), :func:`mjx_ballcup.build.start`'s for
+    ``perceived`` / ``uncertain``) -> TaskSignals (C, P)."""
     from mjx_ballcup import build
 
-    ro = build.policy_rollout(env, coupled, rollout_cfg, backend)
+    ro = build.policy_rollout(env, coupled, rollout_cfg, backend, perceived=perceived, uncertain=uncertain)
     if not physics.shardable(backend):
         sharding = None  # the C backend runs on one JAX device (mjx_ballcup.physics.shardable)
 
@@ -98,29 +100,34 @@ class SearchResult(NamedTuple):
 def search(env, coupled, params: coupling.PolicyParams, *, noise_scale: float, seed: int, iterations: int = 8,
            candidates: int = 24, starts: int = 96, elite_fraction: float = 0.25, return_weight: float = 100.0,
            start=DEFAULT_START, sigma=DEFAULT_SIGMA, log=print, backend: str = physics.DEFAULT,
-           validate=None) -> SearchResult:
+           validate=None, condition=None) -> SearchResult:
     """CEM over the PD coupling's seven gains on training starts of ``seed`` at ``noise_scale`` x the paper's stds.
 
     ``params`` gives the primitive and its w (the coupling is replaced). Returns the final mean's gains.
     ``validate``: thetas (C, 7) -> success (C, levels) on held-out starts, applied to each iteration's mean (its
-    history's ``validation_success``: the search's convergence, measured on starts it never sees).
+    history's ``validation_success``: the search's convergence, measured on starts it never sees). ``condition``: a
+    :class:`mjx_ballcup.config.Config` whose task's perception and uncertain model the rollouts run under (None:
+    the simulator's ball, the nominal model).
     """
+    from mjx_ballcup import build
+
     n = candidates * starts
     sharding = rollout_lib.sharding_for(n) if physics.shardable(backend) else None
+    perceived, uncertain, task_of = _condition(condition)
     ev = make_candidate_evaluator(env, coupled, rollout_lib.RolloutConfig(control_dt=coupled.control_dt), sharding,
-                                  backend=physics.resolve(backend))
+                                  backend=physics.resolve(backend), perceived=perceived, uncertain=uncertain)
     strat = cem.make(cem.Config(sigma=tuple(sigma), elite_fraction=elite_fraction, smoothing=0.7, std_add=0.05),
                      7, candidates, group=GROUP)
     hp = strat.default_params()
     key = jax.random.key(seed)
     state = strat.init(key, jnp.asarray(start, jnp.float32), hp)
-    task = env_lib.noise(noise_scale)
+    task = task_of(noise_scale)
     history = []
     for it in range(iterations):
         t0 = time.perf_counter()
         key, k_ask, k_start = jax.random.split(key, 3)
         thetas, state = strat.ask(k_ask, state, hp)
-        data = jax.vmap(lambda k: env_lib.reset(k, env, task))(jax.random.split(k_start, starts))
+        data = jax.vmap(lambda k: build.start(env, k, task, perceived, uncertain))(jax.random.split(k_start, starts))
         sig = jax.device_get(ev(*jax.device_get((params, thetas, data))))  # host arrays: placed by the program
         fitness = np.mean(sig.success, axis=1) + return_weight * np.mean(sig.ret, axis=1)
         state, metrics = strat.tell(state, thetas, Evaluation(log_ret=jnp.asarray(fitness, jnp.float32),
@@ -175,18 +182,28 @@ def local_grid(theta) -> np.ndarray:
     return np.stack(out)
 
 
+def _condition(condition):
+    """(perceived, uncertain, noise scale -> TaskParams) of a condition's Config (None: the nominal task)."""
+    if condition is None:
+        return False, False, env_lib.noise
+    p, m = condition.perception_params(), condition.model_params()
+    return condition.task.perceived, condition.task.uncertain, lambda s: env_lib.noise(s, perception=p, model=m)
+
+
 def make_validator(env, coupled, params: coupling.PolicyParams, *, seed: int, num: int, levels,
-                   backend: str = physics.DEFAULT):
+                   backend: str = physics.DEFAULT, condition=None):
     """thetas (C, 7) -> success (C, levels, num) of each gain vector on the ``num`` held-out starts of ``seed`` per
-    level: the starts :func:`mjx_ballcup.evaluation.success_rows` draws for that seed."""
-    from mjx_ballcup import evaluation
+    level: the starts :func:`mjx_ballcup.evaluation.success_rows` draws for that seed (under ``condition``, as
+    :func:`search`)."""
+    from mjx_ballcup import build, evaluation
 
     backend = physics.resolve(backend)
+    perceived, uncertain, task_of = _condition(condition)
     ev = make_candidate_evaluator(env, coupled, rollout_lib.RolloutConfig(control_dt=coupled.control_dt),
                                   rollout_lib.sharding_for(num) if physics.shardable(backend) else None,
-                                  backend=backend)
+                                  backend=backend, perceived=perceived, uncertain=uncertain)
     keys = evaluation.start_keys(num, seed)
-    data = [jax.vmap(lambda k, s=s: env_lib.reset(k, env, env_lib.noise(s)))(keys) for s in levels]
+    data = [jax.vmap(lambda k, s=s: build.start(env, k, task_of(s), perceived, uncertain))(keys) for s in levels]
 
     def validate(thetas) -> np.ndarray:
         thetas = jnp.asarray(thetas, jnp.float32)
@@ -242,7 +259,7 @@ def rollouts_spent(rec: dict) -> dict:
 
 def search_into(out: str, policy: str, *, noise_scale: float, seed: int, iterations: int, candidates: int,
                 starts: int, restarts: int = 1, validation: dict | None = None, incumbent: dict | None = None,
-                backend: str = physics.DEFAULT, log=print, command=None) -> dict:
+                backend: str = physics.DEFAULT, log=print, command=None, task: dict | None = None) -> dict:
     """:func:`search` on the w and primitive of ``policy`` (a file or a shipped name), its record written to
     ``out/pd_search.json`` (gains, history, settings, seconds, rollouts spent, the policy's name; provenance in
     ``out/meta.json``; ``out/report.md``); a rerun with the same settings returns the record without searching, one
@@ -254,7 +271,8 @@ def search_into(out: str, policy: str, *, noise_scale: float, seed: int, iterati
     :func:`as_dict` writes them) on those starts. A rerun with more restarts (all else the same, with validation)
     extends the search: only the new runs run, and the choice over all runs replaces the record's earlier choice
     only if it beats it by more than :data:`MARGIN_SE` paired std errors (the earlier choice is its incumbent; the
-    earlier choices stay in the record)."""
+    earlier choices stay in the record). ``task``: dotted ``task.*`` changes (a perception, an uncertain model:
+    :func:`mjx_ballcup.conditions.task_config`) that every rollout of the search and its validation runs under."""
     import os
 
     from mjx_ballcup import policyfile, provenance, runfolder
@@ -270,10 +288,12 @@ def search_into(out: str, policy: str, *, noise_scale: float, seed: int, iterati
                     physics=physics.resolve(backend))
     if restarts > 1 or val is not None:  # the keys of a one-run search stay as they were: its record opens
         settings |= dict(restarts=int(restarts), validation=val, incumbent=incumbent)
+    if task:  # (a nominal search's record has no such key)
+        settings["task"] = {k: list(v) if isinstance(v, tuple) else v for k, v in task.items()}
     path = os.path.join(out, "pd_search.json")
     held = runfolder.read_json(path, None)
     if held is not None:
-        have = {k: held.get(k) for k in settings}
+        have = {k: held.get(k) for k in settings} | ({"task": held["task"]} if held.get("task") else {})
         if have == settings:
             return held
         extends = (val is not None and held.get("runs") and have | dict(restarts=restarts) == settings
@@ -285,8 +305,14 @@ def search_into(out: str, policy: str, *, noise_scale: float, seed: int, iterati
     provenance.record_invocation(out, ["pd"], physics=settings["physics"], command=command)
     coupled, params, _ = policyfile.load_policy(policyfile.resolve(policy))
     env = env_lib.load()
+    condition = None
+    if task:
+        from mjx_ballcup import conditions
+
+        condition = conditions.task_config(task, coupled.control_dt, settings["physics"])
     validate = None if val is None else make_validator(env, coupled, params, seed=val["seed"], num=val["num"],
-                                                       levels=val["levels"], backend=settings["physics"])
+                                                       levels=val["levels"], backend=settings["physics"],
+                                                       condition=condition)
     score = None if validate is None else (lambda th: validate(th).mean(-1))  # noqa: E731
     t0 = time.perf_counter()
     runs = list(held["runs"]) if held else []
@@ -294,7 +320,7 @@ def search_into(out: str, policy: str, *, noise_scale: float, seed: int, iterati
         log(f"pd search run {r} from {list(RESTARTS[r])}, seed {seed + r}:")
         res = search(env, coupled, params, noise_scale=noise_scale, seed=seed + r, iterations=iterations,
                      candidates=candidates, starts=starts, log=log, backend=settings["physics"], start=RESTARTS[r],
-                     validate=score)
+                     validate=score, condition=condition)
         theta = np.concatenate([np.asarray(res.gains.kp), np.asarray(res.gains.kd), [float(res.gains.t_on)]])
         runs.append(dict(start=list(RESTARTS[r]), seed=seed + r, gains=as_dict(res.gains), history=res.history,
                          theta=[float(x) for x in theta]))

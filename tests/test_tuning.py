@@ -176,3 +176,32 @@ def test_robust_script_tiny_end_to_end_and_a_rerun_that_skips(tmp_path):
     with pytest.raises(ValueError, match="may only add restarts"):
         tuning.search_into(str(root / "robust_pd"), "reproduce_a_hand", **(size | dict(restarts=2)),
                            incumbent=script.EARLIER_PD, backend="c", log=lambda m: None)
+
+
+@pytest.mark.slow
+def test_a_search_under_a_condition_runs_its_rollouts_under_it(tmp_path, env):
+    """search_into with task changes: its record names them (a nominal record has no such key), the validation
+    scores the gains under the condition (as mb.evaluate does on the same starts), and a nominal rerun into the same
+    folder is refused."""
+    import mjx_ballcup as mb
+    from mjx_ballcup import config
+
+    changes = {"task.latency": 0.02, "task.string_length_std": 0.005, "task.damping_std": 0.2}
+    size = dict(noise_scale=4.0, seed=11, iterations=1, candidates=4, starts=4, restarts=1,
+                validation=dict(seed=7, num=8, levels=(4.0,)))
+    rec = tuning.search_into(str(tmp_path / "pd"), "reproduce_a_hand", **size, backend="c", log=lambda m: None,
+                             task=changes)
+    assert rec["task"] == changes and rec["rollouts"]["training"] == 16
+    cfg = config.override(config.default_config(), changes)
+    coupled, params, _ = policyfile.load_policy(policyfile.resolve("reproduce_a_hand"))
+    validate = tuning.make_validator(env, coupled, params, seed=7, num=8, levels=(4.0,), backend="c",
+                                     condition=cfg)
+    theta = np.asarray(rec["runs"][0]["theta"] if "runs" in rec else tuning.RESTARTS[0], np.float32)
+    w = tuning.pd_weights(coupled, params.primitive, params.weights.w, tuning.from_vector(theta))
+    rows = mb.evaluate((coupled, coupling.PolicyParams(w, params.primitive)), noise_scales=(4.0,), num=8, seed=7,
+                       task=cfg.task, log=None)
+    assert validate(theta[None])[0, 0].sum() == rows[0]["successes"]
+    nominal = tuning.make_validator(env, coupled, params, seed=7, num=8, levels=(4.0,), backend="c")
+    assert not np.array_equal(validate(theta[None]), nominal(theta[None]))  # the condition changes the outcomes
+    with pytest.raises(ValueError, match="holds a search"):
+        tuning.search_into(str(tmp_path / "pd"), "reproduce_a_hand", **size, backend="c", log=lambda m: None)
