@@ -1,5 +1,5 @@
-"""The shipped couplings under realistic perception: each perception factor alone at several strengths, and the
-four together, on test starts at 1x-8x the paper's start noise; no learning, no retuning.
+"""The shipped couplings under realistic perception and an uncertain model: each perception and model factor alone
+at several strengths, and together, on test starts at 1x-8x the paper's start noise; no learning, no retuning.
 
 One study of ``mjx_ballcup.conditions`` (``mjx-ballcup report DIR`` regenerates it): the shipped robust policy
 ``robust_learned`` and, on its forcing weights, no coupling, the first-guess PD (kp 20, kd 4) and the tuned PD
@@ -11,6 +11,12 @@ One study of ``mjx_ballcup.conditions`` (``mjx-ballcup report DIR`` regenerates 
   camera          60 and 30 Hz frames, sample and hold (100 Hz: the control rate)
   drop            2-30 % of the frames lost
   realistic       20 ms, 2 mm, 60 Hz and 2 % together
+  string          the string's length drawn per rollout, std 2-10 mm (mjx_ballcup.uncertainty)
+  ball mass       the ball's mass, std 5-20 %
+  damping         each arm joint's damping, std 10-30 %
+  torque noise    each joint's torque plus noise at every control step, std 1-5 % of its limit
+  model           string 5 mm, ball 5 %, damping 20 % together
+  realistic preset  the realistic preset's task: the realistic perception and the model together
 
 the velocity the coupling uses from the tracker (finite differences of the received frames) wherever a camera is in
 the loop. The physics is the configured one (--backend, default auto: C MuJoCo on the CPU). A rerun measures only
@@ -22,15 +28,23 @@ from __future__ import annotations
 import argparse
 import sys
 
+from mjx_ballcup import config, perception
 from mjx_ballcup.physics import CHOICES, DEFAULT
 
-REALISTIC = {"task.latency": 0.02, "task.ball_noise": 0.002, "task.camera_rate": 60.0, "task.frame_drop": 0.02}
+PRESET = {f"task.{k}": v for k, v in config.REALISTIC.items()}  # the realistic preset's task settings
+REALISTIC = {k: v for k, v in PRESET.items() if k.split(".")[1] in perception.SETTINGS}  # its perception
+MODEL = {k: v for k, v in PRESET.items() if k not in REALISTIC}
 CONDITIONS = {"simulator": {}} | {
     f"latency {ms} ms": {"task.latency": ms / 1000} for ms in (0, 2, 5, 10, 20, 30, 40, 60)} | {
     f"noise {mm} mm": {"task.ball_noise": mm / 1000} for mm in (1, 2, 5, 10, 20)} | {
     f"camera {hz} Hz": {"task.camera_rate": float(hz)} for hz in (100, 60, 30)} | {
     f"drop {pc} %": {"task.frame_drop": pc / 100} for pc in (2, 10, 30)} | {
-    "realistic": REALISTIC}
+    "realistic": REALISTIC} | {
+    f"string {mm} mm": {"task.string_length_std": mm / 1000} for mm in (2, 5, 10)} | {
+    f"ball mass {pc} %": {"task.ball_mass_std": pc / 100} for pc in (5, 10, 20)} | {
+    f"damping {pc} %": {"task.damping_std": pc / 100} for pc in (10, 20, 30)} | {
+    f"torque noise {pc} %": {"task.torque_noise": pc / 100} for pc in (1, 2, 5)} | {
+    "model": MODEL, "realistic preset": PRESET}
 COUPLINGS = ("none", "first_guess_pd", "tuned_pd", "learned")
 LEVELS = (1.0, 2.0, 4.0, 5.0, 8.0)
 NUM = 500
