@@ -41,6 +41,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="mjx-ballcup", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     from mjx_ballcup import __version__
+    from mjx_ballcup.config import PRESETS
+
+    presets = f"named configuration: {', '.join(PRESETS)}"
 
     p.add_argument("--version", action="version", version=f"mjx-ballcup {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
@@ -49,7 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
                            formatter_class=HelpFormatter)
     learn.add_argument("--out", required=True, help="run folder")
     learn.add_argument("--config", default=None, help="a config.json to start from (e.g. a run folder's)")
-    learn.add_argument("--preset", default=None, help="named configuration: default, paper or batched")
+    learn.add_argument("--preset", default=None, help=presets)
     learn.add_argument("--phase", choices=["a", "b", "both"], default="both",
                        help="the phases to run (b: from the run folder's phase_a/policy.npz)")
     learn.add_argument("--resume", action="store_true", help="continue from the run folder's checkpoints")
@@ -82,7 +85,7 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--checkpoint-every", type=positive_int, default=10,
                     help="iterations between a program's checkpoints (a rerun after a kill continues from the last)")
     sw.add_argument("--config", default=None, help="a config.json to start from")
-    sw.add_argument("--preset", default=None, help="named configuration: default, paper or batched")
+    sw.add_argument("--preset", default=None, help=presets)
     sw.add_argument("--host-devices", type=positive_int, default=None)
     sw.set_defaults(config_flags=add_config_flags(sw))
 
@@ -122,6 +125,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--seed", type=int, default=seeds.TEST_SEED,
                     help=f"held-out seed (test starts; {seeds.VALIDATION_SEED}: the validation starts)")
     ev.add_argument("--horizon", type=positive_int, default=200)
+    ev.add_argument("--preset", default=None, help=f"the task settings of a {presets} (realistic: a camera and a "
+                    "drawn model); --task.* flags over them")
     add_backend_flag(ev)
     ev.add_argument("--hand-kp", type=finite_float, nargs="+", default=[20.0],
                     help="the hand rows' PD position gain: one for x and y, or three (x y z)")
@@ -177,11 +182,13 @@ def _backend_of(args):
 
 
 def task_from_args(args):
-    """The TaskConfig of an ``evaluate`` command line: its --task.* flags over the defaults, the physics --backend."""
+    """The TaskConfig of an ``evaluate`` command line: its --task.* flags over the defaults (or --preset's task), the
+    physics --backend."""
     from mjx_ballcup import config as config_lib
 
     changes = {path: getattr(args, dest) for dest, path in args.task_flags.items() if hasattr(args, dest)}
-    return config_lib.override(config_lib.Config(), {"task.backend": args.backend} | changes).task
+    base = config_lib.preset(args.preset) if getattr(args, "preset", None) else config_lib.Config()
+    return config_lib.override(base, {"task.backend": args.backend} | changes).task
 
 
 def main(argv=None) -> int:

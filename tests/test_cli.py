@@ -178,6 +178,19 @@ def test_evaluate_the_shipped_learned_policy(tmp_path, capsys):
     assert "learned  noise x2" in capsys.readouterr().out
 
 
+@pytest.mark.slow
+def test_evaluate_takes_a_presets_task_and_flags_over_it(tmp_path):
+    """evaluate --preset realistic: the preset's camera and drawn model, a --task.* flag over them, recorded in
+    eval.json; a preset that does not exist is one line and exit 2."""
+    out = tmp_path / "real"
+    assert cli.main(["evaluate", "--policy", "robust_learned", "--out", str(out), "--num", "4", "--noise-scale", "4",
+                     "--coupling", "learned", "--preset", "realistic", "--task.latency", "0.03"]) == 0
+    task = json.loads((out / "eval.json").read_text())["task"]
+    assert task["latency"] == 0.03 and task["string_length_std"] == config_lib.REALISTIC["string_length_std"]
+    assert task["camera_rate"] == config_lib.REALISTIC["camera_rate"]
+    assert cli.main(["evaluate", "--policy", "robust_learned", "--out", str(tmp_path / "x"), "--preset", "nope"]) == 2
+
+
 @pytest.mark.xdist_group("cli_arguments")  # no program of the pipeline: off its worker
 def test_learn_help_shows_every_default(capsys):
     with pytest.raises(SystemExit):
