@@ -53,6 +53,19 @@ def _cpu_model() -> str:
 
 
 
+def cpu_features() -> str:
+    """The widest vector instructions of the CPU that XLA compiles for ("avx512", "avx2", "sse", or the machine
+    elsewhere): float32 results can differ between CPUs that differ in it (the host's programs round differently)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = next((line.split(":", 1)[1].split() for line in f if line.startswith("flags")), [])
+    except OSError:
+        flags = []
+    for tag, flag in (("avx512", "avx512f"), ("avx2", "avx2"), ("sse", "sse2")):
+        if flag in flags:
+            return tag
+    return platform.machine()
+
 def meta(command: list[str] | None = None) -> dict:
     """Where and with what a result was made."""
     import mujoco
@@ -70,6 +83,7 @@ def meta(command: list[str] | None = None) -> dict:
     return dict(package="mjx_ballcup", version=mjx_ballcup.__version__, git_commit=_git_commit(),
                 jax=jax.__version__, mujoco=mujoco.__version__, mujoco_mjx=mjx_version,
                 python=platform.python_version(), machine=platform.machine(), processor=_cpu_model(),
+                cpu_features=cpu_features(),
                 cpu_count=os.cpu_count(), devices=[str(d) for d in jax.devices()],
                 process=dict(index=jax.process_index(), count=jax.process_count()),
                 xla_flags=os.environ.get("XLA_FLAGS", ""), c_engine=c_physics.engine(),

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from mjx_ballcup import config as config_lib
-from mjx_ballcup import policyfile, seeds
+from mjx_ballcup import policyfile, provenance, seeds
 from mjx_ballcup import store as store_lib
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -73,10 +73,18 @@ def test_the_main_job_prints_and_writes_what_results_main_job_holds(tmp_path):
     res = subprocess.run([sys.executable, "-m", "mjx_ballcup", "learn", "--out", str(tmp_path / "default")],
                          capture_output=True, text=True, timeout=1500)
     assert res.returncode == 0, res.stderr[-3000:]
-    quoted = json.load(open(os.path.join(root, "results", "main_job", "run.json")))["printed"]
-    assert res.stdout.strip().splitlines()[-1] == quoted
+    record = json.load(open(os.path.join(root, "results", "main_job", "run.json")))
     got = json.loads((tmp_path / "default" / "eval.json").read_text())
-    want = json.load(open(os.path.join(root, "results", "main_job", "eval.json")))
-    assert got["rows"] == want["rows"]
+    # XLA compiles for the host CPU: where its vector width differs from the recording machine's, float32 rounding
+    # grows over phase (b) into another policy; such a CPU's line and rows are recorded beside (run.json "elsewhere")
+    other = [e for e in record.get("elsewhere", []) if e["cpu"] == provenance.cpu_features()]
+    if other:
+        assert res.stdout.strip().splitlines()[-1] == other[0]["printed"]
+        digest = hashlib.sha256(json.dumps(got["rows"], sort_keys=True).encode()).hexdigest()
+        assert digest == other[0]["eval_rows_sha256"]
+    else:
+        assert res.stdout.strip().splitlines()[-1] == record["printed"]
+        want = json.load(open(os.path.join(root, "results", "main_job", "eval.json")))
+        assert got["rows"] == want["rows"]
     readme = open(os.path.join(root, "README.md")).read()
-    assert quoted in readme
+    assert record["printed"] in readme  # the README quotes the recording machine's line
