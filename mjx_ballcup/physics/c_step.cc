@@ -334,50 +334,6 @@ ffi::Error RunBatch(const mjModel* m, Host* host, int64_t n, int64_t nthread,
       site_xpos->typed_data(), site_xmat->typed_data(),  cdof->typed_data(),  cdof_dot->typed_data(),            \
       cvel->typed_data(),      subtree_com->typed_data(), mass->typed_data(), bias->typed_data()}
 
-ffi::Error StepImpl(ffi::Buffer<ffi::U32> bits, ffi::Buffer<ffi::F32> tau, MJX_BALLCUP_OUTS, int64_t model,
-                    int64_t substeps, int64_t site, int64_t nthread) {
-  const mjModel* m = ModelFor(model);
-  if (!m) return ffi::Error::InvalidArgument("c_step: no model registered under key " + std::to_string(model));
-  Host* host = HostFor(m);
-  int nstate = host->nstate;
-  if (bits.element_count() % (2 * nstate) != 0 || tau.element_count() % m->nu != 0) {
-    return ffi::Error::InvalidArgument("c_step: the state rows or the torques do not match the model");
-  }
-  int64_t n = bits.element_count() / (2 * nstate);
-  if (static_cast<int64_t>(tau.element_count() / m->nu) != n) {
-    return ffi::Error::InvalidArgument("c_step: as many torque rows as state rows are needed");
-  }
-  if (substeps < 1 || site < 0 || site >= m->nsite) return ffi::Error::InvalidArgument("c_step: bad substeps or site");
-  Out o = MJX_BALLCUP_OUT_STRUCT;
-  std::lock_guard<std::mutex> lock(host->mu);
-  const double* rows = reinterpret_cast<const double*>(bits.typed_data());
-  const float* taus = tau.typed_data();
-  return RunBatch(m, host, n, nthread, [&](int64_t i) {
-    StepOne(m, host->slots[i], nstate, rows + i * nstate, taus + i * m->nu, static_cast<int>(substeps),
-            static_cast<int>(site), o, i);
-  });
-}
-
-ffi::Error StartImpl(ffi::Buffer<ffi::F32> t, ffi::Buffer<ffi::F32> q, ffi::Buffer<ffi::F32> v,
-                     ffi::Buffer<ffi::F32> warm, MJX_BALLCUP_OUTS, int64_t model, int64_t site, int64_t nthread) {
-  const mjModel* m = ModelFor(model);
-  if (!m) return ffi::Error::InvalidArgument("c_start: no model registered under key " + std::to_string(model));
-  Host* host = HostFor(m);
-  int64_t n = t.element_count();
-  if (static_cast<int64_t>(q.element_count()) != n * m->nq || static_cast<int64_t>(v.element_count()) != n * m->nv ||
-      static_cast<int64_t>(warm.element_count()) != n * m->nv) {
-    return ffi::Error::InvalidArgument("c_start: the start states do not match the model");
-  }
-  if (site < 0 || site >= m->nsite) return ffi::Error::InvalidArgument("c_start: bad site");
-  Out o = MJX_BALLCUP_OUT_STRUCT;
-  std::lock_guard<std::mutex> lock(host->mu);
-  const float *ts = t.typed_data(), *qs = q.typed_data(), *vs = v.typed_data(), *ws = warm.typed_data();
-  return RunBatch(m, host, n, nthread, [&](int64_t i) {
-    StartOne(m, host->slots[i], host->nstate, ts[i], qs + i * m->nq, vs + i * m->nv, ws + i * m->nv,
-             static_cast<int>(site), o, i);
-  });
-}
-
 // The drawn model of one instance (mjx_ballcup.uncertainty.values): the string's length (the upper limit of tendon
 // `tendon`), the ball's mass (body `ball`, its inertia scaled with it), the string's invweight0 at that mass and the
 // damping of dofs 0 .. ndamping - 1, written into the slot's own copy of the model with the constants mj_setConst
@@ -421,6 +377,73 @@ const mjModel* ApplyDrawn(const mjModel* base, Slot& s, const float* v, const Dr
   return m;
 }
 
+// Which model instance i steps: the registered one, or (the drawn model's handlers) its slot's own copy.
+using ModelOf = std::function<const mjModel*(int64_t i, Slot& s)>;
+
+// The task's control step of a batch (its inputs checked first), each instance on model_of's model.
+ffi::Error StepBatch(const mjModel* m, Host* host, ffi::Buffer<ffi::U32>& bits, ffi::Buffer<ffi::F32>& tau,
+                     const Out& o, int64_t substeps, int64_t site, int64_t nthread,
+                     const std::function<ffi::Error(int64_t n)>& check, const ModelOf& model_of) {
+  int nstate = host->nstate;
+  if (bits.element_count() % (2 * nstate) != 0 || tau.element_count() % m->nu != 0) {
+    return ffi::Error::InvalidArgument("c_step: the state rows or the torques do not match the model");
+  }
+  int64_t n = bits.element_count() / (2 * nstate);
+  if (static_cast<int64_t>(tau.element_count() / m->nu) != n) {
+    return ffi::Error::InvalidArgument("c_step: as many torque rows as state rows are needed");
+  }
+  if (substeps < 1 || site < 0 || site >= m->nsite) return ffi::Error::InvalidArgument("c_step: bad substeps or site");
+  ffi::Error bad = check(n);
+  if (bad.failure()) return bad;
+  std::lock_guard<std::mutex> lock(host->mu);
+  const double* rows = reinterpret_cast<const double*>(bits.typed_data());
+  const float* taus = tau.typed_data();
+  return RunBatch(m, host, n, nthread, [&](int64_t i) {
+    Slot& s = host->slots[i];
+    StepOne(model_of(i, s), s, nstate, rows + i * nstate, taus + i * m->nu, static_cast<int>(substeps),
+            static_cast<int>(site), o, i);
+  });
+}
+
+// The start of a batch's rollouts (inputs checked first), each instance on model_of's model.
+ffi::Error StartBatch(const mjModel* m, Host* host, ffi::Buffer<ffi::F32>& t, ffi::Buffer<ffi::F32>& q,
+                      ffi::Buffer<ffi::F32>& v, ffi::Buffer<ffi::F32>& warm, const Out& o, int64_t site,
+                      int64_t nthread, const std::function<ffi::Error(int64_t n)>& check, const ModelOf& model_of) {
+  int64_t n = t.element_count();
+  if (static_cast<int64_t>(q.element_count()) != n * m->nq || static_cast<int64_t>(v.element_count()) != n * m->nv ||
+      static_cast<int64_t>(warm.element_count()) != n * m->nv) {
+    return ffi::Error::InvalidArgument("c_start: the start states do not match the model");
+  }
+  if (site < 0 || site >= m->nsite) return ffi::Error::InvalidArgument("c_start: bad site");
+  ffi::Error bad = check(n);
+  if (bad.failure()) return bad;
+  std::lock_guard<std::mutex> lock(host->mu);
+  const float *ts = t.typed_data(), *qs = q.typed_data(), *vs = v.typed_data(), *ws = warm.typed_data();
+  return RunBatch(m, host, n, nthread, [&](int64_t i) {
+    Slot& s = host->slots[i];
+    StartOne(model_of(i, s), s, host->nstate, ts[i], qs + i * m->nq, vs + i * m->nv, ws + i * m->nv,
+             static_cast<int>(site), o, i);
+  });
+}
+
+ffi::Error NoCheck(int64_t) { return ffi::Error::Success(); }
+
+ffi::Error StepImpl(ffi::Buffer<ffi::U32> bits, ffi::Buffer<ffi::F32> tau, MJX_BALLCUP_OUTS, int64_t model,
+                    int64_t substeps, int64_t site, int64_t nthread) {
+  const mjModel* m = ModelFor(model);
+  if (!m) return ffi::Error::InvalidArgument("c_step: no model registered under key " + std::to_string(model));
+  return StepBatch(m, HostFor(m), bits, tau, MJX_BALLCUP_OUT_STRUCT, substeps, site, nthread, NoCheck,
+                   [m](int64_t, Slot&) { return m; });
+}
+
+ffi::Error StartImpl(ffi::Buffer<ffi::F32> t, ffi::Buffer<ffi::F32> q, ffi::Buffer<ffi::F32> v,
+                     ffi::Buffer<ffi::F32> warm, MJX_BALLCUP_OUTS, int64_t model, int64_t site, int64_t nthread) {
+  const mjModel* m = ModelFor(model);
+  if (!m) return ffi::Error::InvalidArgument("c_start: no model registered under key " + std::to_string(model));
+  return StartBatch(m, HostFor(m), t, q, v, warm, MJX_BALLCUP_OUT_STRUCT, site, nthread, NoCheck,
+                    [m](int64_t, Slot&) { return m; });
+}
+
 ffi::Error CheckDrawn(const mjModel* m, ffi::Buffer<ffi::F32>& values, int64_t n, int64_t tendon, int64_t ball,
                       int64_t ndamping) {
   if (tendon < 0 || tendon >= m->ntendon || ball < 0 || ball >= m->nbody || ndamping < 0 || ndamping > m->nv) {
@@ -437,29 +460,11 @@ ffi::Error StepModelImpl(ffi::Buffer<ffi::U32> bits, ffi::Buffer<ffi::F32> tau, 
                          int64_t tendon, int64_t ball, int64_t ndamping) {
   const mjModel* m = ModelFor(model);
   if (!m) return ffi::Error::InvalidArgument("c_step: no model registered under key " + std::to_string(model));
-  Host* host = HostFor(m, kTaskModel);
-  int nstate = host->nstate;
-  if (bits.element_count() % (2 * nstate) != 0 || tau.element_count() % m->nu != 0) {
-    return ffi::Error::InvalidArgument("c_step: the state rows or the torques do not match the model");
-  }
-  int64_t n = bits.element_count() / (2 * nstate);
-  if (static_cast<int64_t>(tau.element_count() / m->nu) != n) {
-    return ffi::Error::InvalidArgument("c_step: as many torque rows as state rows are needed");
-  }
-  if (substeps < 1 || site < 0 || site >= m->nsite) return ffi::Error::InvalidArgument("c_step: bad substeps or site");
-  ffi::Error bad = CheckDrawn(m, values, n, tendon, ball, ndamping);
-  if (bad.failure()) return bad;
-  Out o = MJX_BALLCUP_OUT_STRUCT;
-  std::lock_guard<std::mutex> lock(host->mu);
-  const double* rows = reinterpret_cast<const double*>(bits.typed_data());
-  const float *taus = tau.typed_data(), *vs = values.typed_data();
   Drawn f{static_cast<int>(tendon), static_cast<int>(ball), static_cast<int>(ndamping)};
-  return RunBatch(m, host, n, nthread, [&](int64_t i) {
-    Slot& s = host->slots[i];
-    const mjModel* mi = ApplyDrawn(m, s, vs + i * (3 + ndamping), f);
-    StepOne(mi, s, nstate, rows + i * nstate, taus + i * m->nu, static_cast<int>(substeps), static_cast<int>(site),
-            o, i);
-  });
+  const float* vs = values.typed_data();
+  return StepBatch(m, HostFor(m, kTaskModel), bits, tau, MJX_BALLCUP_OUT_STRUCT, substeps, site, nthread,
+                   [&](int64_t k) { return CheckDrawn(m, values, k, tendon, ball, ndamping); },
+                   [&](int64_t i, Slot& s) { return ApplyDrawn(m, s, vs + i * (3 + ndamping), f); });
 }
 
 ffi::Error StartModelImpl(ffi::Buffer<ffi::F32> t, ffi::Buffer<ffi::F32> q, ffi::Buffer<ffi::F32> v,
@@ -467,26 +472,11 @@ ffi::Error StartModelImpl(ffi::Buffer<ffi::F32> t, ffi::Buffer<ffi::F32> q, ffi:
                           int64_t site, int64_t nthread, int64_t tendon, int64_t ball, int64_t ndamping) {
   const mjModel* m = ModelFor(model);
   if (!m) return ffi::Error::InvalidArgument("c_start: no model registered under key " + std::to_string(model));
-  Host* host = HostFor(m, kTaskModel);
-  int64_t n = t.element_count();
-  if (static_cast<int64_t>(q.element_count()) != n * m->nq || static_cast<int64_t>(v.element_count()) != n * m->nv ||
-      static_cast<int64_t>(warm.element_count()) != n * m->nv) {
-    return ffi::Error::InvalidArgument("c_start: the start states do not match the model");
-  }
-  if (site < 0 || site >= m->nsite) return ffi::Error::InvalidArgument("c_start: bad site");
-  ffi::Error bad = CheckDrawn(m, values, n, tendon, ball, ndamping);
-  if (bad.failure()) return bad;
-  Out o = MJX_BALLCUP_OUT_STRUCT;
-  std::lock_guard<std::mutex> lock(host->mu);
-  const float *ts = t.typed_data(), *qs = q.typed_data(), *vs = v.typed_data(), *ws = warm.typed_data();
-  const float* dv = values.typed_data();
   Drawn f{static_cast<int>(tendon), static_cast<int>(ball), static_cast<int>(ndamping)};
-  return RunBatch(m, host, n, nthread, [&](int64_t i) {
-    Slot& s = host->slots[i];
-    const mjModel* mi = ApplyDrawn(m, s, dv + i * (3 + ndamping), f);
-    StartOne(mi, s, host->nstate, ts[i], qs + i * m->nq, vs + i * m->nv, ws + i * m->nv, static_cast<int>(site), o,
-             i);
-  });
+  const float* vs = values.typed_data();
+  return StartBatch(m, HostFor(m, kTaskModel), t, q, v, warm, MJX_BALLCUP_OUT_STRUCT, site, nthread,
+                    [&](int64_t k) { return CheckDrawn(m, values, k, tendon, ball, ndamping); },
+                    [&](int64_t i, Slot& s) { return ApplyDrawn(m, s, vs + i * (3 + ndamping), f); });
 }
 
 // The generic step of one instance: its row set afresh (no stages are carried between calls: a row holds all that
