@@ -64,7 +64,7 @@ _TABLES = {
     },
 }
 # the values validation chose (results/strategies_batched/choice.json, results/strategies_a/choice.json; the few
-# protocol's from the earlier script's test record, results/compare_few/record.json)
+# protocol's from the earlier script's test record, results/compare_legacy/records.json's few)
 TUNED = {
     "batched": dict(power=1.0, cem=1.0, cmaes=0.5, snes=0.25, pibb=0.5, reinforce=0.03, enac=0.1, rwr=320.0),
     "few": dict(power=0.5, cem=1.0, cmaes=0.125, snes=0.125, pibb=0.25, reinforce=0.03, enac=0.1, rwr=5120.0),

@@ -27,7 +27,7 @@ def test_the_presets_are_the_candidates_and_choices_of_the_committed_studies(pro
 
 def _evidence(protocol):
     """(the method table recorded in meta.json, {method: the chosen value}) of the earlier script's study."""
-    record = json.loads((RESULTS / "compare_few" / "record.json").read_text())  # its meta.json, test.json, ...
+    record = json.loads((RESULTS / "compare_legacy" / "records.json").read_text())["few"]  # its meta.json, ...
     meta, test = record["meta"], record["test"]
     return meta["methods"], {m: v["value"] for m, v in test.items() if m != "tuned_pd"}
 
