@@ -86,15 +86,23 @@ def success_rows(evaluate, params_by_coupling: dict, noise_scales, num: int, see
 
 
 
+def starts_at(level: float, num: int, perception=None, model=None) -> int:
+    """How many starts a noise level is evaluated on: 1 at level 0 where the rollout is then deterministic (the
+    nominal start, the simulator's ball, the nominal model), else ``num`` (a camera's or a model's draws differ per
+    start even there)."""
+    return 1 if level == 0 and perception is None and model is None else num
+
+
 def success_by_level(env, coupled, rollout_cfg, params_list, levels, num: int, seed: int,
                      backend: str = physics_lib.DEFAULT, alpha: float = env_lib.ALPHA, perception=None,
                      model=None) -> list[dict]:
     """:func:`success_rows` of each policy (``policy``: its index) at each noise level on ``num`` held-out starts of
-    ``seed``; level 0 is the nominal start, evaluated once (n = 1). ``perception``: the camera's numbers (None: the
+    ``seed``; level 0 is the nominal start, evaluated once (n = 1) where nothing else is drawn (:func:`starts_at`).
+    ``perception``: the camera's numbers (None: the
     simulator's ball); ``model``: the uncertain model's stds (None: the nominal model)."""
     rows = []
     for level in levels:
-        n = 1 if level == 0 else num
+        n = starts_at(level, num, perception, model)
         ev = make_evaluator(env, coupled, rollout_cfg, sharding=rollout_lib.sharding_for(n + (-n) % len(jax.devices())),
                             chunk_size=256, backend=backend, perceived=perception is not None,
                             uncertain=model is not None)

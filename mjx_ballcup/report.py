@@ -179,11 +179,14 @@ def markdown(t: dict, invocations: list | None = None) -> str:
     label = {v["index"]: v["label"] for v in values}
     comp = {(c["level"], c["value"]): c for c in t["comparisons"]}
     n_starts = sorted({c["n_starts"] for c in t["cells"] if c["level"] != 0})
+    at_zero = sorted({c["n_starts"] for c in t["cells"] if c["level"] == 0})  # 1 unless a camera or model draws
+    zero = "; level 0: the nominal start, n = 1" if at_zero in ([], [1]) else (
+        f"; level 0: the nominal start, {', '.join(map(str, at_zero))} starts, each with its own draws")
     lines = [f"# Study `{t['study']}`", "",
              f"{len(values)} value(s) x {len(t['seeds'])} learning seed(s) ({t['seeds'][0]} .. {t['seeds'][-1]})"
              + (f"; each final policy evaluated on {', '.join(map(str, n_starts)) or 'no'} "
                 f"{seeds_lib.role(t['test_seed'])} starts of seed "
-                f"{t['test_seed']} per noise level (x the paper's start stds; level 0: the nominal start, n = 1)."
+                f"{t['test_seed']} per noise level (x the paper's start stds{zero})."
                 if t["cells"] else "; phase (a) only."), "",
              "Values: " + "; ".join(f"{v['index']}: `{v['label']}`" for v in values) + ".", ""]
     if t.get("start"):

@@ -31,8 +31,8 @@ def _value_config(st: dict, value: int) -> config_lib.Config:
 
 def median_seed(out: str, value: int, *, seed: int, num: int, levels, log=print) -> dict:
     """Each learning seed of value ``value`` of the sweep in ``out`` scored by its mean success over ``levels`` on
-    ``num`` validation starts of ``seed``; the median seed (the lower of the two middle ones for an even count,
-    ties by seed). Returns dict(seed, scores {seed: [per level]}, validation)."""
+    ``num`` validation starts of ``seed`` (under the value's perception and model); the median seed (the lower of
+    the two middle ones for an even count, ties by seed). Returns dict(seed, scores {seed: [per level]}, validation)."""
     st = report.read_study(out)
     cfg = _value_config(st, value)
     env, coupled = build.load_env(cfg), build.coupled_config(cfg)
@@ -44,7 +44,8 @@ def median_seed(out: str, value: int, *, seed: int, num: int, levels, log=print)
             raise policyfile.PolicyFileError(f"{out}: seed {s}'s policy has another structure than the study's")
         params.append(p)
     rows = evaluation.success_by_level(env, coupled, cfg.rollout, params, [float(x) for x in levels], num, seed,
-                                       backend=cfg.task.backend)
+                                       backend=cfg.task.backend, perception=cfg.perception_params(),
+                                       model=cfg.model_params())  # under the study's task, as its test rows
     scores = {s: [r["success_rate"] for r in rows if r["policy"] == i] for i, s in enumerate(seeds)}
     order = sorted(seeds, key=lambda s: (float(np.mean(scores[s])), s))
     chosen = order[(len(order) - 1) // 2]

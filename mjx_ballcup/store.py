@@ -48,8 +48,10 @@ class Store:
         self.dropped = 0  # lines cut short by a kill, dropped on reading
 
     @classmethod
-    def open(cls, folder: str, key_fields, fixed: dict) -> Store:
-        """The store in ``folder``, created when new; StoreError when it holds rows of other fixed settings."""
+    def open(cls, folder: str, key_fields, fixed: dict, growable: tuple[str, ...] = ()) -> Store:
+        """The store in ``folder``, created when new; StoreError when it holds rows of other fixed settings.
+        ``growable``: fixed fields holding lists that a later run may extend by appending (a study's values): the
+        header then holds the longer list (the rows measured so far stay theirs)."""
         fixed = _canon(fixed)
         head_path = os.path.join(folder, HEADER)
         head = runfolder.read_json(head_path)
@@ -59,7 +61,12 @@ class Store:
         else:
             if list(head.get("key_fields", [])) != list(key_fields):
                 raise StoreError(f"{folder} is a store keyed by {head.get('key_fields')}, not {list(key_fields)}")
-            diff = _first_difference(head.get("fixed"), fixed)
+            held = head.get("fixed") or {}
+            grown = [k for k in growable if isinstance(held.get(k), list) and isinstance(fixed.get(k), list)
+                     and len(fixed[k]) > len(held[k]) and fixed[k][:len(held[k])] == held[k]]
+            diff = _first_difference(held | {k: fixed[k] for k in grown}, fixed)
+            if grown and not diff:
+                runfolder.write_json(head_path, dict(key_fields=list(key_fields), fixed=fixed))
             if diff:
                 field, had, asked = diff
                 raise StoreError(f"{folder} holds rows measured with {field} = {json.dumps(had)}; this run asks for "

@@ -174,7 +174,7 @@ def sweep(cfg: config_lib.Config, grid: dict | None = None, *, out: str, values:
         start_params, start = _start_policy(start, build.coupled_config(cfg))
     fixed = study_definition(name, cfg, vals, start=start, phases=phases, points=points)
     with runfolder.folder_lock(out):
-        store = store_lib.Store.open(out, KEY_FIELDS, fixed)
+        store = store_lib.Store.open(out, KEY_FIELDS, fixed, growable=("values",))  # values appended: run them
         if store.rows() and store.dropped:
             log(f"{store.path}: {store.dropped} line cut short by a kill dropped; it is measured again")
         provenance.record_invocation(out, ["sweep"], physics=cfg.task.backend, command=command)
@@ -238,7 +238,9 @@ class _Run:
                 self.log(f"phase (a), group {g}: every row is stored")
             for p, vs in enumerate(programs.values()):
                 if p in todo:
-                    self.phase_b(g, p, vs, params_a)
+                    left = self.unfinished(g, p, vs)
+                    self.phase_b(g, p, left, params_a, "" if left == vs else "_" + "_".join(
+                        str(v.index) for v in left))
                 elif self.phases == "both":
                     self.log(f"phase (b), program {g}.{p}: every row of values {[v.index for v in vs]} is stored")
 
@@ -246,6 +248,15 @@ class _Run:
         n = (v.config.phase_a if phase == "a" else v.config.phase_b).iterations
         return [dict(study=self.name, kind="curve", phase=phase, group=g, value=value, seed=s, coupling=None,
                      level=None, test_seed=None, num=None, iteration=it + 1) for s in self.seed_list for it in range(n)]
+
+    def unfinished(self, g, p, vs) -> list:
+        """The values of program ``p`` to run: all of them, unless some finished and its run folder is not theirs
+        (values appended to the study later, or the folder gone): then those left, as a program of their own."""
+        done = [v for v in vs if self.finished(g, v)]
+        meta = runfolder.read_json(os.path.join(self.out, "runs", f"b{g}_{p}", "meta.json"), {}) or {}
+        if not done or meta.get("values") == [v.index for v in vs]:
+            return vs
+        return [v for v in vs if v not in done]
 
     def finished(self, g, v) -> bool:
         """Whether value ``v`` has every row: its phase-(b) learning curves and its evaluations (at the end and at
@@ -262,7 +273,9 @@ class _Run:
         res = phase_run.run_in_folder(os.path.join(self.out, "runs", f"a{g}"), first, "a", self.env, self.coupled,
                                       w0, prim0, log=self.log, checkpoint_every=self.every,
                                       values=[v.index for v in members])
-        self.store.add(_curve_rows(self.name, "a", g, None, res, self.seed_list, values=[v.index for v in members]))
+        if self.store.missing(self.curve_keys("a", g, None, members[0])):  # (stored: for the values first run)
+            self.store.add(_curve_rows(self.name, "a", g, None, res, self.seed_list,
+                                       values=[v.index for v in members]))
         return res.params
 
     def imitation(self, g, cfg, demo, params) -> None:
@@ -279,10 +292,10 @@ class _Run:
             imitation_miss_m=miss(demo_lib.rim_miss(self.env, traj.cup_pos, traj.ball_pos, traj.cup_rot)),
             teacher_miss_m=miss(demo_lib.rim_miss(self.env, demo.cup, demo.ball)))])
 
-    def phase_b(self, g, p, vs, params_a) -> None:
+    def phase_b(self, g, p, vs, params_a, suffix="") -> None:
         cfg0 = vs[0].config
         weights, prim = build.phase_b_start(self.env, cfg0, self.coupled, params_a, log=self.log)
-        folder = os.path.join(self.out, "runs", f"b{g}_{p}")
+        folder = os.path.join(self.out, "runs", f"b{g}_{p}{suffix}")
         self.log(f"phase (b), program {g}.{p}: values {[v.index for v in vs]} x {self.cfg.seeds} seed(s)")
         args = (self.env, self.coupled, weights, prim)
         tag = dict(values=[v.index for v in vs])  # in the run folder's meta.json (study.policy finds it)
@@ -311,10 +324,12 @@ class _Run:
     def wanted(self, g, v, iteration=None) -> dict:
         """{coupling: [levels]} of the rows value ``v`` lacks (the reference couplings only at the end)."""
         have = self.store.keys()  # the file read once for every coupling and level of this value
+        cam, model = v.config.perception_params(), v.config.model_params()
         couplings = v.config.evaluation.couplings if iteration is None else ["learned"]
         want = {c: [lvl for lvl in self.levels if self.store.missing([dict(
             study=self.name, kind="eval", phase="b", group=g, value=v.index, seed=s if c == "learned" else None,
-            coupling=c, level=lvl, test_seed=self.cfg.evaluation.seed, num=1 if lvl == 0 else self.cfg.evaluation.num,
+            coupling=c, level=lvl, test_seed=self.cfg.evaluation.seed,
+            num=evaluation.starts_at(lvl, self.cfg.evaluation.num, cam, model),
             iteration=iteration) for s in (self.seed_list if c == "learned" else [None])], have)] for c in couplings}
         return {c: lv for c, lv in want.items() if lv}
 

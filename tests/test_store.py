@@ -32,6 +32,24 @@ def test_other_sizes_are_refused_naming_the_field(tmp_path):
         Store.open(str(tmp_path), ("study",), dict(num=100, base=dict(phase_b=dict(iterations=20))))
 
 
+def test_a_growable_list_may_only_be_extended_by_appending(tmp_path):
+    a, b = dict(index=0, label="a"), dict(index=1, label="b")
+    st = Store.open(str(tmp_path), KEY, dict(num=100, values=[a]), growable=("values",))
+    st.add([row(0, 0, 1.0, 0.9)])
+    for other in ([b], [b, a], [dict(a, label="x"), b]):  # replaced, reordered, changed: refused
+        with pytest.raises(StoreError, match="values"):
+            Store.open(str(tmp_path), KEY, dict(num=100, values=other), growable=("values",))
+    with pytest.raises(StoreError, match="values"):  # not growable here
+        Store.open(str(tmp_path), KEY, dict(num=100, values=[a, b]))
+    with pytest.raises(StoreError, match="num"):  # a longer list does not excuse another difference
+        Store.open(str(tmp_path), KEY, dict(num=200, values=[a, b]), growable=("values",))
+    grown = Store.open(str(tmp_path), KEY, dict(num=100, values=[a, b]), growable=("values",))
+    assert [r["success_rate"] for r in grown.rows()] == [0.9]  # the rows measured so far stay
+    assert json.loads((tmp_path / "store.json").read_text())["fixed"]["values"] == [a, b]
+    with pytest.raises(StoreError, match="values"):  # and the held list cannot shrink back
+        Store.open(str(tmp_path), KEY, dict(num=100, values=[a]), growable=("values",))
+
+
 def test_a_measurement_does_not_change_under_its_key(tmp_path):
     st = Store.open(str(tmp_path), KEY, {})
     st.add([row(0, 0, 1.0, 0.9)])

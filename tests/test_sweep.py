@@ -106,6 +106,32 @@ def test_a_rerun_with_one_more_level_measures_only_that_level(swept, capsys, tmp
     shutil.move(tmp_path / "runs", swept / "runs")
 
 
+@pytest.mark.slow  # a phase (b) program more, and a fresh study to compare it with: the long set
+def test_a_value_appended_later_runs_alone_and_as_in_a_study_of_its_own(swept, capsys, tmp_path):
+    import shutil
+
+    out, alone = tmp_path / "sigma", tmp_path / "alone"
+    shutil.copytree(swept, out)
+    before = read_rows(out)
+    capsys.readouterr()
+    assert cli.main(["sweep", "--out", str(out), "--grid", "phase_b.strategy.sigma=0.5,1,2"] + TINY) == 0
+    log = capsys.readouterr().out
+    assert "program 0.0: values [2] x 2 seed(s)" in log and "values [0, 1]" not in log.split("phase (a)")[-1]
+    after = read_rows(out)
+    assert after[:len(before)] == before and {r["value"] for r in after[len(before):]} == {2}
+    assert study.policy(str(out), 2, 0).startswith(str(out / "runs" / "b0_0_2"))
+    assert study.policy(str(out), 0, 0).startswith(str(out / "runs" / "b0_0" / ""))
+    assert cli.main(["sweep", "--out", str(alone), "--grid", "phase_b.strategy.sigma=2"] + TINY) == 0
+    mine = {(r["kind"], r["seed"], r["coupling"], r["level"], r["iteration"]): r.get("success_rate")
+            for r in after if r["value"] == 2}
+    theirs = {(r["kind"], r["seed"], r["coupling"], r["level"], r["iteration"]): r.get("success_rate")
+              for r in read_rows(alone) if r["value"] == 0 and r["phase"] == "b"}
+    assert mine == theirs  # the same numbers as the value run in a study of its own
+    capsys.readouterr()
+    assert cli.main(["sweep", "--out", str(out), "--grid", "phase_b.strategy.sigma=1,2"] + TINY) == 2
+    assert "values" in capsys.readouterr().err  # the list may grow, not change
+
+
 def test_other_sizes_and_bad_grids_are_refused_in_one_line(swept, capsys):
     capsys.readouterr()
     i = TINY.index("--evaluation.num")

@@ -165,6 +165,17 @@ def test_bad_settings_and_the_python_engine_are_named(env):
         phys.with_model(jax.tree.map(lambda a: a[0], draws(env, WIDE, 1)))
 
 
+def test_level_zero_is_one_start_only_where_nothing_is_drawn():
+    """At no start noise the nominal rollout is one rollout, but a camera's or a model's draws still differ per start:
+    every start is evaluated there."""
+    from mjx_ballcup import evaluation
+
+    cfg = config.realistic_config()
+    cam, model = cfg.perception_params(), cfg.model_params()
+    assert evaluation.starts_at(0.0, 200) == 1 and evaluation.starts_at(1.0, 200) == 200
+    assert evaluation.starts_at(0.0, 200, cam, None) == 200 == evaluation.starts_at(0.0, 200, None, model)
+
+
 @pytest.mark.slow
 def test_evaluate_and_the_step_env_run_the_drawn_models_and_agree():
     """mb.evaluate on an uncertain task; the step-wise environment replaying the episodic rollouts' targets under
