@@ -18,7 +18,7 @@ from mjx_ballcup import env as env_lib
 # the policies the package ships (mjx_ballcup/data/policies/NAME.npz, each with NAME.json: where it was made, by
 # which commands and commit, its test rows where the study measured them)
 SHIPPED = ("robust_learned", "robust_tuned_pd", "reproduce_a_hand", "reproduce_b_best", "reproduce_b_robust",
-           "reproduce_b_batched")
+           "reproduce_b_batched", "realistic_learned", "realistic_tuned_pd")
 
 
 def shipped(name: str) -> str:

@@ -80,22 +80,33 @@ def test_readme_headline_table_is_the_final_studys():
     """Every cell of the README's headline table is results/robust_final/table.json's, rounded as printed."""
     import json
 
-    table = json.load(open(os.path.join(os.path.dirname(README), "results", "robust_final", "table.json")))
+    def table_of(study):
+        return json.load(open(os.path.join(os.path.dirname(README), "results", study, "table.json")))
+
+    tables = {"": table_of("robust_final"), "realistic": table_of("realistic_final")}
+    shipped_value = json.load(open(os.path.join(os.path.dirname(README), "results", "realistic_final",
+                                                "shipped.json")))["value"]
     text = open(README).read()
     section = text[text.index("## The headline result"):]
-    rows = re.findall(r"^\| (\d+)x[^|]*\| ([\d.]+) \| ([\d.]+) \[([\d.]+), ([\d.]+)\] \| \*\*([\d.]+)\*\* "
+    rows = re.findall(r"^\| (\d+)x([^|]*)\| ([\d.]+) \| ([\d.]+) \[([\d.]+), ([\d.]+)\] \| \*\*([\d.]+)\*\* "
                       r"\(([\d.]+), ([\d.]+)\) \|$", section, flags=re.M)
     assert len(rows) >= 5, "the README's headline table has no rows"
+    assert sum("realistic" in r[1] for r in rows) >= 2, "the headline table lacks the realistic preset's rows"
     pct = lambda x: f"{100 * x:.1f}"  # noqa: E731
-    for level, *cells in rows:
-        ref = {r["coupling"]: r for r in table["reference"] if r["level"] == float(level)}
-        (learned,) = [c for c in table["cells"] if c["level"] == float(level)]
-        pd = ref["tuned_pd"]
+    for level, label, *cells in rows:
+        realistic = "realistic" in label  # under the realistic preset: the PD retuned for it (the 'hand' rows)
+        table = tables["realistic" if realistic else ""]
+        value = shipped_value if realistic else 0  # the recipe whose policies ship
+        ref = {r["coupling"]: r for r in table["reference"] if r["level"] == float(level) and r["value"] == value}
+        (learned,) = [c for c in table["cells"] if c["level"] == float(level) and c["value"] == value]
+        pd = ref["hand" if realistic else "tuned_pd"]
         assert cells == [pct(ref["none"]["success_rate"]), pct(pd["success_rate"]), *map(pct, pd["ci95"]),
-                         pct(learned["median"]), pct(learned["min"]), pct(learned["max"])], level
+                         pct(learned["median"]), pct(learned["min"]), pct(learned["max"])], (level, label)
     from mjx_ballcup import seeds
 
-    assert table["seeds"] == list(range(100, 110)) and table["test_seed"] == seeds.TEST_SEED
+    assert tables[""]["seeds"] == list(range(100, 110)) and tables[""]["test_seed"] == seeds.TEST_SEED
+    assert tables["realistic"]["seeds"] == list(range(300, 310))  # on its own fresh test seed (its script's)
+    assert tables["realistic"]["test_seed"] not in (seeds.TEST_SEED, seeds.VALIDATION_SEED)
 
 
 def test_the_layout_stays_within_its_limits():

@@ -17,6 +17,7 @@ SCRIPTS = [
     "experiments/compare_strategies.py",
     "experiments/paper_protocol.py",
     "experiments/perception.py",
+    "experiments/realistic.py",
     "benchmarks/rollouts_per_second.py",
     "benchmarks/power_iteration.py",
     "benchmarks/c_backend.py",
@@ -429,6 +430,28 @@ def test_perception_tiny_end_to_end_and_a_rerun_that_measures_nothing(tmp_path):
     assert t["couplings"] == ["tuned_pd", "learned"] and len(t["cells"]) == 6 and (out / "conditions.png").exists()
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0 and "condition '" not in res.stdout  # nothing left to measure
+
+
+@pytest.mark.slow  # a PD search, a phase (b) and evaluators under the preset on the C backend: the long set
+def test_realistic_tiny_retunes_trains_ships_and_a_rerun_measures_nothing(tmp_path):
+    root = tmp_path / "rl"
+    cmd = [sys.executable, os.path.join(ROOT, "experiments/realistic.py"), "--root", str(root), "--quick"]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+    assert res.returncode == 0, res.stderr[-3000:]
+    pd = json.loads((root / "realistic_pd" / "pd_search.json").read_text())
+    assert pd["task"]["task.camera_rate"] == 60.0 and pd["task"]["task.string_length_std"] == 0.005
+    rows = [json.loads(x) for x in (root / "realistic_final" / "rows.jsonl").read_text().splitlines()]
+    ev = [r for r in rows if r["kind"] == "eval"]
+    assert {r["coupling"] for r in ev} == {"none", "first_guess_pd", "tuned_pd", "hand", "learned"}
+    assert {r["num"] for r in ev} == {4}  # level 0 too: the camera and the model draw per start
+    store = json.loads((root / "realistic_final" / "store.json").read_text())
+    assert '"latency": 0.02' in json.dumps(store) and '"damping_std": 0.2' in json.dumps(store)
+    shipped = json.loads((root / "policies" / "realistic_tuned_pd.json").read_text())
+    gains = shipped["policy_meta"]["gains"]
+    assert gains["kp"] == pd["gains"]["kp"] and gains["t_on"] == pd["gains"]["t_on"]
+    assert (root / "policies" / "realistic_learned.npz").exists()
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0 and "compiled in" not in res.stdout and "success % per seed" not in res.stdout
 
 
 @pytest.mark.slow  # a rollout program of its own and offscreen rendering, in a process of its own (mujoco picks

@@ -1,5 +1,6 @@
 """The policies the package ships: each loads, is the file its provenance names (sha256), and the numbers its
-provenance quotes are the study's (results/robust_final: its store's test rows, shipped.json's median seed)."""
+provenance quotes are the study's (results/robust_final, results/realistic_final: their stores' test rows,
+shipped.json's median seed)."""
 
 import hashlib
 import json
@@ -25,27 +26,44 @@ def test_a_shipped_policy_loads_and_is_the_file_its_provenance_names(name):
     assert os.path.isdir(os.path.join(ROOT, prov["study"])), prov["study"]
 
 
-def test_the_quoted_test_rows_are_the_studys():
-    final = os.path.join(ROOT, "results", "robust_final")
+STUDIES = [("robust_final", "robust_learned", "robust_tuned_pd", "tuned_pd"),  # (study, learned, PD, its rows)
+           ("realistic_final", "realistic_learned", "realistic_tuned_pd", "hand")]  # (the PD retuned for it)
+
+
+@pytest.mark.parametrize("study,learned_name,pd_name,pd_coupling", STUDIES)
+def test_the_quoted_test_rows_are_the_studys(study, learned_name, pd_name, pd_coupling):
+    final = os.path.join(ROOT, "results", study)
     rows = [r for r in store_lib.Store.read(final).rows() if r["kind"] == "eval" and r["iteration"] is None]
     shipped = json.load(open(os.path.join(final, "shipped.json")))
-    learned = json.load(open(policyfile.shipped("robust_learned")[:-4] + ".json"))
-    pd = json.load(open(policyfile.shipped("robust_tuned_pd")[:-4] + ".json"))
+    learned = json.load(open(policyfile.shipped(learned_name)[:-4] + ".json"))
+    pd = json.load(open(policyfile.shipped(pd_name)[:-4] + ".json"))
     assert learned["study"] == pd["study"] == os.path.relpath(final, ROOT)
     assert learned["seed"] == shipped["seed"] and learned["validation_scores"] == shipped["scores"]
-    for rec, coupling, seed in ((learned, "learned", shipped["seed"]), (pd, "tuned_pd", None)):
-        mine = sorted((r for r in rows if r["coupling"] == coupling and r["seed"] == seed), key=lambda r: r["level"])
+    test_seed = {r["test_seed"] for r in rows}
+    assert len(test_seed) == 1 and test_seed != {seeds.VALIDATION_SEED}
+    assert (test_seed == {seeds.TEST_SEED}) == (study == "robust_final")  # the realistic study: a fresh seed
+    for rec, coupling, seed in ((learned, "learned", shipped["seed"]), (pd, pd_coupling, None)):
+        mine = sorted((r for r in rows if r["coupling"] == coupling and r["seed"] == seed
+                       and r["value"] == shipped["value"]), key=lambda r: r["level"])
         assert mine, (coupling, seed)
-        assert rec["test"]["test_seed"] == seeds.TEST_SEED and {r["test_seed"] for r in mine} == {seeds.TEST_SEED}
+        assert {rec["test"]["test_seed"]} == test_seed
         assert [(x["noise_scale"], x["n"], x["successes"]) for x in rec["test"]["rows"]] == [
             (r["level"], r["num"], r["successes"]) for r in mine]
 
 
-def test_the_shipped_seed_is_the_median_on_validation_starts():
-    shipped = json.load(open(os.path.join(ROOT, "results", "robust_final", "shipped.json")))
+@pytest.mark.parametrize("study", [s[0] for s in STUDIES])
+def test_the_shipped_seed_is_the_median_on_validation_starts(study):
+    shipped = json.load(open(os.path.join(ROOT, "results", study, "shipped.json")))
     assert shipped["validation"]["seed"] == seeds.VALIDATION_SEED != seeds.TEST_SEED
     means = sorted((float(np.mean(v)), int(s)) for s, v in shipped["scores"].items())
     assert len(means) == 10 and shipped["seed"] == means[(len(means) - 1) // 2][1]
+
+
+def test_the_realistic_pd_carries_the_gains_its_search_chose():
+    rec = json.load(open(os.path.join(ROOT, "results", "realistic_pd", "pd_search.json")))
+    meta = policyfile.load_policy("realistic_tuned_pd")[2]
+    assert meta["gains"] == rec["gains"] and meta["coupling"] == "hand"
+    assert rec["task"] == {f"task.{k}": v for k, v in config_lib.REALISTIC.items()}
 
 
 def test_the_tuned_pd_policy_carries_the_configs_tuned_gains():
