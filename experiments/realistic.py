@@ -4,7 +4,7 @@ baselines retuned for it and the learned coupling trained under it. Studies of t
 ``--root/realistic_STUDY``; ``mjx-ballcup report DIR`` regenerates a study's report from its store:
 
   pd     the PD coupling's seven gains searched again under the preset by the shipped tuned PD's search
-         (experiments/robust.py's PD_SEARCH: CEM from five starts on training starts of seed 11 at 4x, each
+         (mjx_ballcup.tuning.SEARCH: CEM from five starts on training starts of seed 11 at 4x, each
          iteration's mean scored on 200 validation starts at 4x and 5x, a local grid and a plain two-gain grid; every
          rollout of it under the preset), the nominal tuned PD (mjx_ballcup.config.TUNED_PD) its incumbent: it stays
          unless a candidate beats it there by more than 2 paired std errors (mjx_ballcup.tuning.choose)
@@ -35,8 +35,6 @@ from mjx_ballcup.physics import CHOICES, DEFAULT
 START = "reproduce_a_hand"  # the shipped phase (a) policy every PD search and robust study starts from
 TEST_SEED = 20_261_224  # this study's test starts: a seed no other study used
 PRESET = {f"task.{k}": v for k, v in config.REALISTIC.items()}
-INCUMBENT = dict(kp=list(config.TUNED_PD["hand_kp"]), kd=list(config.TUNED_PD["hand_kd"]),
-                 t_on=config.TUNED_PD["hand_t_on"])
 LEVELS = (0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 8.0)
 FINAL = PRESET | {"seed": 300, "seeds": 10, "evaluation.seed": TEST_SEED, "evaluation.num": 1000,
                   "evaluation.noise_scales": LEVELS,
@@ -59,15 +57,12 @@ STUDIES = ("pd", "ablation", "final", "ship")
 
 def pd_search(root: str, backend: str, quick: bool, log, command) -> dict:
     """The retuned PD's record (runs the search where it is missing)."""
-    from mjx_ballcup import tuning
+    from mjx_ballcup import build, tuning
 
-    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-    from robust import PD_SEARCH
-
-    size = dict(iterations=1, candidates=4, starts=4, restarts=2,
-                validation=PD_SEARCH["validation"] | dict(num=4, levels=(3.0,))) if quick else {}
-    return tuning.search_into(os.path.join(root, "realistic_pd"), START, **(PD_SEARCH | size), incumbent=INCUMBENT,
-                              backend=backend, log=log, command=command, task=PRESET)
+    incumbent = tuning.as_dict(tuning.PDGains(**build.tuned_pd_gains()))  # the nominal tuned PD
+    return tuning.search_into(os.path.join(root, "realistic_pd"), START, **(tuning.SEARCH | (
+        tuning.SEARCH_QUICK if quick else {})), incumbent=incumbent, backend=backend, log=log, command=command,
+        task=PRESET)
 
 
 def main(argv=None):

@@ -38,14 +38,12 @@ from mjx_ballcup.physics import CHOICES, DEFAULT
 START = "reproduce_a_hand"  # a shipped policy (mjx_ballcup/data/policies/): phase (a)'s w, ybar refitted
 VALIDATION = {"evaluation.seed": seeds.VALIDATION_SEED, "evaluation.num": 200,
               "evaluation.noise_scales": (3.0, 4.0, 5.0)}
-# five CEM runs from five starts, each iteration's mean scored on validation starts, then a local grid: the
-# incumbent (the shipped TUNED_PD) stays unless beaten on validation by more than 2 paired std errors
-# the incumbent the search was compared with: the gains of the project's earlier one-run CEM search (on MJX physics),
-# which this search replaced (mjx_ballcup.config.TUNED_PD holds its choice; tests/test_config.py ties the two)
+# the PD search (mjx_ballcup.tuning.SEARCH): five CEM runs from five starts, each iteration's mean scored on
+# validation starts, then a local grid; the incumbent it was compared with: the gains of the project's earlier
+# one-run CEM search (on MJX physics), which this search replaced (mjx_ballcup.config.TUNED_PD holds its choice;
+# tests/test_config.py ties the two)
 EARLIER_PD = dict(kp=[194.1826171875, 352.82373046875, 32.778968811035156], kd=[2.79069185256958, 0.0, 0.0],
                   t_on=0.12208212912082672)
-PD_SEARCH = dict(noise_scale=4.0, seed=11, iterations=16, candidates=24, starts=96, restarts=5,
-                 validation=dict(seed=seeds.VALIDATION_SEED, num=200, levels=(4.0, 5.0)))
 # the test table's levels: 0, 0.5, ..., 5 x the paper's stds, then 6x and 8x (twice the 4x training noise: the
 # paper's "double the standard deviations seen in the reinforcement learning process")
 TEST = {"evaluation.seed": seeds.TEST_SEED, "evaluation.num": 1000,
@@ -113,9 +111,8 @@ def main(argv=None):
     log = lambda m: print(m, flush=True)  # noqa: E731
     command = ["python", "experiments/robust.py"] + (argv if argv is not None else sys.argv[1:])
     if "pd" in args.studies:
-        size = dict(iterations=1, candidates=4, starts=4, restarts=2,
-                    validation=PD_SEARCH["validation"] | dict(num=4, levels=(3.0,))) if args.quick else {}
-        rec = tuning.search_into(os.path.join(args.root, "robust_pd"), START, **(PD_SEARCH | size),
+        size = tuning.SEARCH_QUICK if args.quick else {}  # the search: mjx_ballcup.tuning.SEARCH
+        rec = tuning.search_into(os.path.join(args.root, "robust_pd"), START, **(tuning.SEARCH | size),
                                  incumbent=EARLIER_PD, backend=args.backend, log=log, command=command)
         log(f"tuned PD: {rec['gains']}")
     for name in [s for s in args.studies if s in STUDIES]:

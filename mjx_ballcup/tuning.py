@@ -22,11 +22,20 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_ballcup import coupling, physics
+from mjx_ballcup import coupling, physics, seeds
 from mjx_ballcup import env as env_lib
 from mjx_ballcup import rollout as rollout_lib
 from mjx_ballcup.strategies import cem
 from mjx_ballcup.types import Evaluation
+
+# the search that chose the shipped tuned PD (experiments/robust.py pd) and retunes it under a condition
+# (experiments/realistic.py pd): five CEM runs on training starts of seed 11 at 4x the paper's stds, each iteration's
+# mean scored on 200 validation starts at 4x and 5x (both from the shipped phase-(a) policy reproduce_a_hand);
+# SEARCH_QUICK: the scripts' tiny sizes for a smoke test
+SEARCH = dict(noise_scale=4.0, seed=11, iterations=16, candidates=24, starts=96, restarts=5,
+              validation=dict(seed=seeds.VALIDATION_SEED, num=200, levels=(4.0, 5.0)))
+SEARCH_QUICK = dict(iterations=1, candidates=4, starts=4, restarts=2,
+                    validation=dict(SEARCH["validation"], num=4, levels=(3.0,)))
 
 
 class PDGains(NamedTuple):

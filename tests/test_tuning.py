@@ -161,8 +161,7 @@ def test_robust_script_tiny_end_to_end_and_a_rerun_that_skips(tmp_path):
     assert res.returncode == 0 and "compiled in" not in res.stdout, res.stdout[-3000:]  # nothing left to run
     # a third restart extends the record: only the new run runs, the earlier choice is its incumbent and stays in
     # the record, the rollouts add up; asking for fewer runs than the record holds is refused
-    size = dict(script.PD_SEARCH, iterations=1, candidates=4, starts=4, restarts=3,
-                validation=script.PD_SEARCH["validation"] | dict(num=4, levels=(3.0,)))
+    size = dict(tuning.SEARCH, **tuning.SEARCH_QUICK) | dict(restarts=3)
     ext = tuning.search_into(str(root / "robust_pd"), "reproduce_a_hand", **size, incumbent=script.EARLIER_PD,
                              backend="c", log=lambda m: None)
     assert ext["runs"][:2] == pd["runs"] and ext["runs"][2]["seed"] == 13 and ext["restarts"] == 3
