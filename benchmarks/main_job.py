@@ -29,6 +29,8 @@ def one_run(out: str, cache: str, flags: list[str]) -> dict:
     wall, printed = learn_in_fresh_process(out, cache, flags)
     with open(os.path.join(out, "summary.json")) as f:
         summary = json.load(f)
+    # the run folder is a temporary one: its path is printed as OUT (no machine's path in the committed JSON)
+    printed = printed.replace(out, "OUT")
     return dict(process_wall_s=wall, printed=printed.strip().splitlines()[-2:], phase_a=summary["phase_a"],
                 phase_b=summary["phase_b"], evaluation_s=summary["evaluation"]["seconds"])
 

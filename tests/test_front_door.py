@@ -134,7 +134,7 @@ def test_the_layout_stays_within_its_limits():
     # files (report, table, figures, its store, meta.json); at most 150 in all
     assert len(tracked) <= 150, len(tracked)
     assert not [f for f in tracked if "/runs/" in f or "checkpoint" in f]
-    found = subprocess.run(["git", "grep", "-l", "-E", "(/home/|/Users/|/work/|/tmp/pytest)[A-Za-z0-9_.-]+/"],
+    found = subprocess.run(["git", "grep", "-l", "-E", "(/home/|/Users/|/work/|/tmp/)[A-Za-z0-9_.-]+/"],
                            cwd=root, capture_output=True, text=True).stdout.split()
     assert found == [], found
 
