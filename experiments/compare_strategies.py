@@ -37,7 +37,7 @@ TESTED = {"evaluation.num": 1000, "evaluation.noise_scales": (1.0, 2.0, 3.0, 4.0
 SIGMA_B = "phase_b.strategy.sigma"
 STUDIES = {
     "batched": dict(protocol="batched", changes=TESTED),
-    "few": dict(protocol="few", changes=TESTED),
+    "few": dict(protocol="few", changes=TESTED, extend_edges=4),  # the earlier run extended 4 times (sigma to x0.0625)
     "few_power_no_history": dict(protocol="few", methods=("power",), changes=TESTED, extend_edges=4, fix={"power": {
         "phase_b.strategy.reuse_history": False, "phase_b.strategy.buffer_size": 3}}),
     "full": dict(protocol="batched", full=True, changes=TESTED),
