@@ -341,7 +341,8 @@ def cmd_evaluate(args) -> int:
     build.check_evaluation_fits(args.num)  # before the folder is made
     args.backend = physics.resolve(args.backend)  # written into eval.json as the physics it stands for
     args.policy = policyfile.resolve(args.policy)  # a shipped policy's name: its file
-    runfolder.check_writable(args.out, refuse=("config.json", "status.json", "store.json"))  # before the work
+    # before the work; not a run's or a study's folder (a study's store: rows.jsonl, earlier also store.json)
+    runfolder.check_writable(args.out, refuse=("config.json", "status.json", "rows.jsonl", "store.json"))
     gains = dict(kp=_gain(args.hand_kp, "--hand-kp"), kd=_gain(args.hand_kd, "--hand-kd"), t_on=args.hand_t_on)
     task = task_from_args(args)
     rows = evaluation.evaluate(args.policy, noise_scales=args.noise_scale, num=args.num, seed=args.seed,

@@ -103,7 +103,7 @@ def _describe(changes: dict) -> str:
 
 
 def is_conditions(out: str) -> bool:
-    head = runfolder.read_json(os.path.join(out, store_lib.HEADER), {}) or {}
+    head = store_lib.head(out) or {}
     return (head.get("fixed") or {}).get("kind") == KIND
 
 

@@ -313,7 +313,7 @@ def _heldout_lines(t: dict) -> list[str]:
 
 
 def read_study(out: str) -> dict:
-    """The study in ``out``: what every row of its store shares (study.sweep's definition, in store.json); a
+    """The study in ``out``: what every row of its store shares (study.sweep's definition, in its store's header); a
     StoreError when ``out`` holds no study, or one of another kind (a policy under conditions: its own report)."""
     fixed = store_lib.Store.read(out).fixed
     if fixed.get("kind") is not None:

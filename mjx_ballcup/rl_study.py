@@ -116,7 +116,7 @@ def table(out: str) -> dict:
 
 def is_rl_study(out: str) -> bool:
     """Whether ``out`` holds a store of this kind of study (its key fields say so)."""
-    head = runfolder.read_json(os.path.join(out, store_lib.HEADER), {}) or {}
+    head = store_lib.head(out) or {}
     return list(head.get("key_fields") or []) == list(KEY_FIELDS)
 
 

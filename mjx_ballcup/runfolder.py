@@ -45,7 +45,7 @@ def write_json(path: str, obj) -> None:
 
 def check_writable(folder: str, refuse: tuple[str, ...] = ()) -> None:
     """Create ``folder`` and check that files can be written into it, before any work is done there; refuse a
-    folder holding one of ``refuse`` (another command's folder: a run's config.json, a study's store.json)."""
+    folder holding one of ``refuse`` (another command's folder: a run's config.json, a study's rows.jsonl)."""
     if os.path.exists(folder) and not os.path.isdir(folder):
         raise RunFolderError(f"--out {folder!r} is a file, not a folder")
     held = [n for n in refuse if os.path.exists(os.path.join(folder, n))]

@@ -116,7 +116,7 @@ def choice(out: str, candidates: dict, phases: str = "both", before: int | None 
                                                        if before is None or int(d.rsplit("edge", 1)[1]) < before]
     for folder in rounds:
         path = os.path.join(out, folder)
-        if not os.path.exists(os.path.join(path, store_lib.HEADER)):
+        if not store_lib.exists(path):
             continue
         t = report.table(report.read_study(path), store_lib.Store.read(path).rows())  # the rows, not a derived file
         by_label = {v["label"]: v["index"] for v in t["values"]}
@@ -209,7 +209,7 @@ def write_report(out: str, log=print, figures: bool = True) -> dict:
     recomputed from the tune studies' stores and ``out/report.md`` (the choice, then the test study's report) written;
     returns the choice."""
     for d in sorted(os.listdir(out)):
-        if os.path.exists(os.path.join(out, d, store_lib.HEADER)):
+        if store_lib.exists(os.path.join(out, d)):
             report.write(os.path.join(out, d), log=log, figures=figures and d == TEST)
     cands, phases = _candidates_of(out)
     chosen = choice(out, cands, phases)

@@ -1,23 +1,77 @@
 """The study store: measured rows in one append-only file, keyed by what was measured, so a rerun measures only what
 is missing and a report is generated from the rows alone.
 
-A store is a folder with ``store.json`` (its key fields and the settings every row shares, ``fixed``) and
-``rows.jsonl`` (one JSON row a line, written and flushed a row at a time). Each row holds its key fields (for a
-study: study, kind, value, seed, level, test_seed, num, ...) and what was measured. :meth:`Store.open` refuses a
-store whose fixed settings differ from the ones asked for (other sizes, another config: the rows would not be
-comparable), naming the first field that differs. A line cut short by a kill is dropped on reading (and said); the
-rows before it are kept, and the next write cuts it off first.
+A store is a folder's ``rows.jsonl``: its first line the header, ``{"store": {"key_fields": [...], "fixed":
+{...}}}`` (what identifies a row, and the settings every row shares), then one JSON row a line, written and flushed a
+row at a time. Each row holds its key fields (for a study: study, kind, value, seed, level, test_seed, num, ...) and
+what was measured. :meth:`Store.open` refuses a store whose fixed settings differ from the ones asked for (other
+sizes, another config: the rows would not be comparable), naming the first field that differs. A line cut short by a
+kill is dropped on reading (and said); the rows before it are kept, and the next write cuts it off first. A store of
+the earlier two-file layout (the header in ``store.json`` beside the rows) is read as it is, and made one file when
+a run opens it to write.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 
 from mjx_ballcup import runfolder
 
-HEADER = "store.json"
 ROWS = "rows.jsonl"
+LEGACY_HEADER = "store.json"  # the earlier layout's header file
+
+
+def _head_line(key_fields, fixed) -> str:
+    return json.dumps(dict(store=dict(key_fields=list(key_fields), fixed=fixed))) + "\n"  # fixed in its order
+
+
+def _is_head(line: str) -> bool:
+    return line.startswith('{"store": ')
+
+
+def head(folder: str) -> dict | None:
+    """The header of the store in ``folder`` ({key_fields, fixed}), or None where it holds none."""
+    path = os.path.join(folder, ROWS)
+    if os.path.exists(path):
+        with open(path) as f:
+            first = f.readline()
+        if _is_head(first):
+            try:
+                return json.loads(first)["store"]
+            except (ValueError, KeyError):
+                raise StoreError(f"{path}: its first line is not a store header") from None
+    return runfolder.read_json(os.path.join(folder, LEGACY_HEADER))
+
+
+def exists(folder: str) -> bool:
+    """Whether ``folder`` holds a store."""
+    return head(folder) is not None
+
+
+def _rewrite(folder: str, key_fields, fixed) -> None:
+    """The store's file with the header given and the rows it holds (one file also where it was two), replaced
+    atomically (a reader never sees half a file)."""
+    path, legacy = os.path.join(folder, ROWS), os.path.join(folder, LEGACY_HEADER)
+    rows = ""
+    if os.path.exists(path):
+        with open(path) as f:
+            text = f.read()
+        rows = text.split("\n", 1)[1] if _is_head(text) else text
+    tmp = f"{path}.tmp{os.getpid()}"
+    try:
+        with open(tmp, "w") as f:
+            f.write(_head_line(key_fields, fixed) + rows)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.remove(tmp)
+        raise
+    if os.path.exists(legacy):
+        os.remove(legacy)
 
 
 class StoreError(ValueError):
@@ -53,20 +107,20 @@ class Store:
         ``growable``: fixed fields holding lists that a later run may extend by appending (a study's values): the
         header then holds the longer list (the rows measured so far stay theirs)."""
         fixed = _canon(fixed)
-        head_path = os.path.join(folder, HEADER)
-        head = runfolder.read_json(head_path)
-        if head is None:
+        held_head = head(folder)
+        if held_head is None:
             os.makedirs(folder, exist_ok=True)
-            runfolder.write_json(head_path, dict(key_fields=list(key_fields), fixed=fixed))
+            _rewrite(folder, key_fields, fixed)
         else:
-            if list(head.get("key_fields", [])) != list(key_fields):
-                raise StoreError(f"{folder} is a store keyed by {head.get('key_fields')}, not {list(key_fields)}")
-            held = head.get("fixed") or {}
+            if list(held_head.get("key_fields", [])) != list(key_fields):
+                raise StoreError(f"{folder} is a store keyed by {held_head.get('key_fields')}, not "
+                                 f"{list(key_fields)}")
+            held = held_head.get("fixed") or {}
             grown = [k for k in growable if isinstance(held.get(k), list) and isinstance(fixed.get(k), list)
                      and len(fixed[k]) > len(held[k]) and fixed[k][:len(held[k])] == held[k]]
             diff = _first_difference(held | {k: fixed[k] for k in grown}, fixed)
-            if grown and not diff:
-                runfolder.write_json(head_path, dict(key_fields=list(key_fields), fixed=fixed))
+            if not diff and (grown or os.path.exists(os.path.join(folder, LEGACY_HEADER))):
+                _rewrite(folder, key_fields, fixed)  # the longer lists; an earlier layout's store made one file
             if diff:
                 field, had, asked = diff
                 raise StoreError(f"{folder} holds rows measured with {field} = {json.dumps(had)}; this run asks for "
@@ -76,10 +130,10 @@ class Store:
     @classmethod
     def read(cls, folder: str) -> Store:
         """An existing store, as it is (for reports)."""
-        head = runfolder.read_json(os.path.join(folder, HEADER))
-        if head is None:
-            raise StoreError(f"{folder} holds no study store ({HEADER} is missing)")
-        return cls(folder, tuple(head["key_fields"]), head["fixed"])
+        held = head(folder)
+        if held is None:
+            raise StoreError(f"{folder} holds no study store (no {ROWS} with a store header)")
+        return cls(folder, tuple(held["key_fields"]), held["fixed"])
 
     def key(self, row: dict) -> tuple:
         missing = [k for k in self.key_fields if k not in row]
@@ -96,7 +150,7 @@ class Store:
             text = f.read()
         lines = text.split("\n")
         for i, line in enumerate(lines):
-            if not line.strip():
+            if not line.strip() or i == 0 and _is_head(line):
                 continue
             try:
                 row = json.loads(line)

@@ -16,7 +16,7 @@
   nothing that finished and measures only the missing rows (a new noise level: only that level); a rerun with other
   sizes is refused; the report (:mod:`mjx_ballcup.report`) is generated from the rows.
 
-Layout of ``out``: store.json (the study's definition and key fields) and rows.jsonl (the store), meta.json
+Layout of ``out``: rows.jsonl (the store: its header, the study's definition and key fields, then the rows), meta.json
 (provenance and every invocation), report.md, table.json, curves.png, robustness.png (heldout.png with points), and
 runs/ (the run folders: phase a, phase b programs, their checkpoints and policies; not evidence, kept out of git).
 """

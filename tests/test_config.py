@@ -8,6 +8,7 @@ import pytest
 
 from mjx_ballcup import config as config_lib
 from mjx_ballcup import env as env_lib
+from mjx_ballcup.store import Store
 from mjx_ballcup.strategies import cem, power
 
 
@@ -121,7 +122,7 @@ def test_the_tuned_pd_gains_are_the_searchs_choice():
     assert len(rec["runs"]) == rec["restarts"] >= 3  # converged: every run's mean scored on validation each iteration
     # the search's budget is at least the learner's tuning budget, in training rollouts and in all: the robust
     # ablation's phase-(b) trials of every variant and seed, and its validation rollouts (starts x levels x runs)
-    abl = json.load(open(os.path.join(os.path.dirname(path), "..", "robust_ablation", "store.json")))["fixed"]
+    abl = Store.read(os.path.join(os.path.dirname(path), "..", "robust_ablation")).fixed
     base = config_lib.from_dict(config_lib.Config, abl["base"])
     cfgs = [config_lib.override(base, v["changes"]) for v in abl["values"]]
     learner = dict(training=sum(c.phase_b.iterations * c.phase_b.samples * c.phase_b.conditions for c in cfgs)

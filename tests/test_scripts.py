@@ -8,6 +8,8 @@ import sys
 import numpy as np
 import pytest
 
+from mjx_ballcup.store import Store
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPTS = [
     "experiments/make_demonstration.py",
@@ -361,7 +363,7 @@ def test_compare_strategies_tiny_end_to_end_and_a_rerun_that_skips(tmp_path):
     assert res.stdout.count("1 seed(s) x 3 hyper-parameter values") == 2
     choice = json.loads((out / "choice.json").read_text())
     assert set(choice) == {"power", "reinforce"} and all(len(c["tried"]) == 4 for c in choice.values())
-    test = json.loads((out / "test" / "store.json").read_text())["fixed"]
+    test = Store.read(str(out / "test")).fixed
     assert [v["label"] for v in test["values"]] == ["power", "reinforce"] and test["seeds"] == [100, 101]
     assert test["test_seed"] == 20_261_217 and test["start"]["policy"] == "reproduce_a_hand"
     assert json.loads((out / "test" / "meta.json").read_text())["physics"] == "c"  # the default physics, CPU
@@ -440,11 +442,11 @@ def test_realistic_tiny_retunes_trains_ships_and_a_rerun_measures_nothing(tmp_pa
     assert res.returncode == 0, res.stderr[-3000:]
     pd = json.loads((root / "realistic_pd" / "pd_search.json").read_text())
     assert pd["task"]["task.camera_rate"] == 60.0 and pd["task"]["task.string_length_std"] == 0.005
-    rows = [json.loads(x) for x in (root / "realistic_final" / "rows.jsonl").read_text().splitlines()]
+    rows = Store.read(str(root / "realistic_final")).rows()
     ev = [r for r in rows if r["kind"] == "eval"]
     assert {r["coupling"] for r in ev} == {"none", "first_guess_pd", "tuned_pd", "hand", "learned"}
     assert {r["num"] for r in ev} == {4}  # level 0 too: the camera and the model draw per start
-    store = json.loads((root / "realistic_final" / "store.json").read_text())
+    store = Store.read(str(root / "realistic_final")).fixed
     assert '"latency": 0.02' in json.dumps(store) and '"damping_std": 0.2' in json.dumps(store)
     shipped = json.loads((root / "policies" / "realistic_tuned_pd.json").read_text())
     gains = shipped["policy_meta"]["gains"]

@@ -10,6 +10,7 @@ from test_sweep import read_rows
 
 from mjx_ballcup import cli, seeds, selection
 from mjx_ballcup import config as config_lib
+from mjx_ballcup.store import Store
 
 pytestmark = pytest.mark.xdist_group("pipeline")
 
@@ -39,7 +40,7 @@ def _scores(out):
     """{(candidate, value): median over tuning seeds of the mean validation success}, from the rows alone."""
     got = {}
     for folder in ("tune", "tune_edge1"):
-        values = json.loads((out / folder / "store.json").read_text())["fixed"]["values"]
+        values = Store.read(str(out / folder)).fixed["values"]
         labels = {v["index"]: v["label"] for v in values}
         by = {}
         for r in read_rows(out / folder):
@@ -68,8 +69,8 @@ def test_the_choice_recomputes_from_the_tune_rows(chosen):
 
 def test_the_test_learns_the_choice_with_fresh_seeds_on_test_starts(chosen):
     out, res = chosen
-    study = json.loads((out / "test" / "store.json").read_text())["fixed"]
-    tune = json.loads((out / "tune" / "store.json").read_text())["fixed"]
+    study = Store.read(str(out / "test")).fixed
+    tune = Store.read(str(out / "tune")).fixed
     assert study["seeds"] == [100, 101] and tune["seeds"] == [0, 1]
     assert study["test_seed"] == tiny().evaluation.seed != tune["test_seed"] == seeds.VALIDATION_SEED
     base = tiny().phase_b.strategy.sigma

@@ -45,7 +45,7 @@ def test_a_growable_list_may_only_be_extended_by_appending(tmp_path):
         Store.open(str(tmp_path), KEY, dict(num=200, values=[a, b]), growable=("values",))
     grown = Store.open(str(tmp_path), KEY, dict(num=100, values=[a, b]), growable=("values",))
     assert [r["success_rate"] for r in grown.rows()] == [0.9]  # the rows measured so far stay
-    assert json.loads((tmp_path / "store.json").read_text())["fixed"]["values"] == [a, b]
+    assert Store.read(str(tmp_path)).fixed["values"] == [a, b]
     with pytest.raises(StoreError, match="values"):  # and the held list cannot shrink back
         Store.open(str(tmp_path), KEY, dict(num=100, values=[a]), growable=("values",))
 
@@ -69,7 +69,7 @@ def test_a_line_cut_short_by_a_kill_is_dropped_then_cut_off(tmp_path):
     st.add([row(0, 2, 1.0, 0.7)])
     assert [r["seed"] for r in st.rows()] == [0, 1, 2] and st.dropped == 0
     lines = open(st.path).read().splitlines()
-    assert len(lines) == 3 and all(json.loads(x) for x in lines)
+    assert len(lines) == 4 and all(json.loads(x) for x in lines)  # the header and the three rows
 
 
 def test_a_store_that_is_not_one(tmp_path):
@@ -80,3 +80,27 @@ def test_a_store_that_is_not_one(tmp_path):
         f.write("not json\n" + json.dumps(row(0, 0, 1.0, 0.9)) + "\n")
     with pytest.raises(StoreError, match="line 1 is not a JSON row"):
         st.rows()
+
+
+def test_a_store_is_one_file_and_an_earlier_two_file_store_is_read_then_made_one(tmp_path):
+    new = Store.open(str(tmp_path / "new"), KEY, dict(num=100))
+    new.add([row(0, 0, 1.0, 0.9)])
+    assert sorted(p.name for p in (tmp_path / "new").iterdir()) == ["rows.jsonl"]
+    first = json.loads(open(new.path).readline())
+    assert first == {"store": {"key_fields": list(KEY), "fixed": {"num": 100}}}
+    assert [r["seed"] for r in Store.read(str(tmp_path / "new")).rows()] == [0]  # the header is not a row
+    # the earlier layout: the header in store.json beside the rows
+    old = tmp_path / "old"
+    old.mkdir()
+    (old / "store.json").write_text(json.dumps(dict(key_fields=list(KEY), fixed=dict(num=100))))
+    (old / "rows.jsonl").write_text(json.dumps(row(0, 0, 1.0, 0.9)) + "\n" + json.dumps(row(0, 1, 1.0, 0.8)) + "\n")
+    read = Store.read(str(old))  # a report reads it as it is, writing nothing
+    assert read.fixed == {"num": 100} and len(read.rows()) == 2 and (old / "store.json").exists()
+    with pytest.raises(StoreError, match="num = 100"):  # other sizes: refused, the folder left as it was
+        Store.open(str(old), KEY, dict(num=200))
+    assert (old / "store.json").exists()
+    opened = Store.open(str(old), KEY, dict(num=100))  # a run opens it to write: one file, the same rows
+    assert sorted(p.name for p in old.iterdir()) == ["rows.jsonl"]
+    assert [r["success_rate"] for r in opened.rows()] == [0.9, 0.8]
+    assert opened.add([row(0, 1, 1.0, 0.8), row(0, 2, 1.0, 0.7)]) == 1
+    assert [r["seed"] for r in Store.read(str(old)).rows()] == [0, 1, 2]

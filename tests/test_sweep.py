@@ -12,6 +12,8 @@ from test_stats import _exact_two_sided
 
 from mjx_ballcup import cli, seeds, stats, study, study_values
 from mjx_ballcup import config as config_lib
+from mjx_ballcup import store as store_lib
+from mjx_ballcup.store import Store
 
 # one worker runs the pipeline files in order, so phase (a) reuses the program the CLI test compiled
 pytestmark = pytest.mark.xdist_group("pipeline")
@@ -32,7 +34,7 @@ def swept(tmp_path_factory):
 
 
 def read_rows(out):
-    return [json.loads(x) for x in (out / "rows.jsonl").read_text().splitlines()]
+    return Store.read(str(out)).rows()
 
 
 def test_the_table_recomputes_from_the_per_seed_rows(swept):
@@ -174,9 +176,9 @@ def test_a_program_killed_mid_sweep_continues_from_its_checkpoint_to_the_same_nu
         p.unlink()
     status = json.loads((prog / "status.json").read_text())
     (prog / "status.json").write_text(json.dumps(status | dict(state="running")))
-    rows = (cut / "rows.jsonl").read_text().splitlines()
+    header, *rows = (cut / "rows.jsonl").read_text().splitlines()
     kept = [x for x in rows if json.loads(x)["kind"] == "curve" and json.loads(x)["phase"] == "a"]
-    (cut / "rows.jsonl").write_text("\n".join(kept) + "\n")  # only phase (a)'s rows had been stored
+    (cut / "rows.jsonl").write_text("\n".join([header, *kept]) + "\n")  # only phase (a)'s rows had been stored
     capsys.readouterr()
     assert cli.main(["sweep", "--out", str(cut), "--checkpoint-every", "1"] + GRID + TINY) == 0
     log = capsys.readouterr().out
@@ -197,7 +199,7 @@ def test_the_committed_studies_reports_are_their_stores(tmp_path):
 
     root = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "results")
     studies = sorted(os.path.relpath(d, root) for d, sub, files in os.walk(root)
-                     if "store.json" in files and "runs" not in d.split(os.sep))
+                     if store_lib.exists(d) and "runs" not in d.split(os.sep))
     assert {"sweep_sigma", "paper_protocol/a", "paper_protocol/b", "perception", "ppo_tune"} <= set(studies), studies
     for d in studies:
         copy = tmp_path / d

@@ -13,6 +13,7 @@ import pytest
 from mjx_ballcup import coupling, evaluation, policyfile, tuning
 from mjx_ballcup import env as env_lib
 from mjx_ballcup import rollout as rollout_lib
+from mjx_ballcup.store import Store
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 POLICY_A = policyfile.shipped("reproduce_a_hand")
@@ -128,8 +129,7 @@ def test_robust_script_tiny_end_to_end_and_a_rerun_that_skips(tmp_path):
     assert c["incumbent_validation_success"] == [row["success_rate"]]
     assert (c["source"] == "incumbent") == (not c["margin"] > tuning.MARGIN_SE * c["paired_se"])
     assert "## Convergence" in (root / "robust_pd" / "report.md").read_text()
-    fixed = {n: json.loads((root / f"robust_{n}" / "store.json").read_text())["fixed"]
-             for n in ("ablation", "final", "long")}
+    fixed = {n: Store.read(str(root / f"robust_{n}")).fixed for n in ("ablation", "final", "long")}
     assert [v["label"] for v in fixed["ablation"]["values"]] == ["base", "start_zero"]
     assert fixed["ablation"]["test_seed"] == fixed["long"]["test_seed"] == seeds.VALIDATION_SEED
     assert fixed["final"]["test_seed"] == seeds.TEST_SEED
