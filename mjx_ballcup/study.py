@@ -216,13 +216,15 @@ class _Run:
         self.env = build.load_env(cfg)
         self.coupled = build.coupled_config(cfg)
         self.seed_list = [cfg.seed + i for i in range(cfg.seeds)]
-        self.eval_s, self.evaluated, self.to_evaluate = 0.0, 0, None  # seconds evaluating, policy-rows done, planned
+        self.eval_s, self.evaluated, self.to_evaluate = 0.0, 0, 0  # seconds evaluating, policy-rows done, planned
         self.reference = {}  # (coupling, level, start, settings) -> rows of a coupling without learning
 
     def all(self) -> None:
         groups: dict = {}
         for v in self.values:
             groups.setdefault(_phase_a_key(v.config), []).append(v)
+        if self.phases == "both":  # the ETA's plan: the rows still to evaluate (not those stored earlier)
+            self.to_evaluate = sum(self.planned(g, v) for g, members in enumerate(groups.values()) for v in members)
         for g, members in enumerate(groups.values()):
             programs: dict = {}
             for v in members:  # with points every value is a run of its own (extended point by point)
@@ -257,6 +259,11 @@ class _Run:
         if not done or meta.get("values") == [v.index for v in vs]:
             return vs
         return [v for v in vs if v not in done]
+
+    def planned(self, g, v) -> int:
+        """The policy-rows value ``v`` lacks, at the end and at the points (a learned coupling's: one per seed)."""
+        return sum(len(lvls) * (len(self.seed_list) if c == "learned" else 1)
+                   for n in (*self.points, None) for c, lvls in self.wanted(g, v, n).items())
 
     def finished(self, g, v) -> bool:
         """Whether value ``v`` has every row: its phase-(b) learning curves and its evaluations (at the end and at
@@ -336,9 +343,6 @@ class _Run:
     def evaluate(self, g, p, v, res, params_a, weights, prim, iteration=None, trials=None) -> None:
         want = self.wanted(g, v, iteration)
         todo = sum(len(x) for x in want.values())
-        if self.to_evaluate is None:  # an estimate for the ETA, in policy-rows: as many for every value and point
-            rows = sum(len(x) * (len(self.seed_list) if c == "learned" else 1) for c, x in want.items())
-            self.to_evaluate = rows * len(self.values) * (1 + len(self.points))
         at = "" if iteration is None else f" at iteration {iteration}"
         if not todo:
             self.log(f"value {v.index} ({v.label}){at}: every evaluation row is stored")

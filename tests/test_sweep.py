@@ -119,6 +119,8 @@ def test_a_value_appended_later_runs_alone_and_as_in_a_study_of_its_own(swept, c
     assert cli.main(["sweep", "--out", str(out), "--grid", "phase_b.strategy.sigma=0.5,1,2"] + TINY) == 0
     log = capsys.readouterr().out
     assert "program 0.0: values [2] x 2 seed(s)" in log and "values [0, 1]" not in log.split("phase (a)")[-1]
+    etas = [line for line in log.splitlines() if "evaluations left about" in line]
+    assert etas and etas[-1].endswith("evaluations left about 0 s)")  # the stored values' rows are not in the ETA
     after = read_rows(out)
     assert after[:len(before)] == before and {r["value"] for r in after[len(before):]} == {2}
     assert study.policy(str(out), 2, 0).startswith(str(out / "runs" / "b0_0_2"))
