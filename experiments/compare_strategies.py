@@ -3,7 +3,7 @@ method's hyper-parameter searched the same way: tuned on validation starts, then
 
 Studies of the engine's tune-then-test shape (``mjx_ballcup.selection.tune_and_test``) over the methods' presets
 (``mjx_ballcup.method_params``: per protocol each method's fixed settings, its searched setting and grid); each a
-folder ``--root/strategies_STUDY`` with the tune studies (2 learning seeds, 100 validation starts at 4x and 5x),
+folder ``--root/strategies_STUDY`` with the tune study (2 learning seeds, 100 validation starts at 4x and 5x),
 choice.json, the test study (10 other seeds, 1000 test starts of seed 20261217 per level at 1x-5x) and report.md;
 ``mjx-ballcup report DIR`` regenerates them from the stores:
 

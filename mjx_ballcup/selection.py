@@ -12,9 +12,9 @@ validation=Starts(seeds.VALIDATION_SEED, 100, (4.0, 5.0)))``:
   counts as one iteration beyond the budget; fewer is better), then the median final nominal success, then the
   median final log-return of the mean policy (it still orders values whose runs all miss);
 - **edges**: a best value at an edge of the values tried gets the next value beyond it (one step of the grid's
-  ratio), a study of its own (``out/tune_edge1``, ...), up to ``extend_edges`` rounds; one still at an edge is
-  flagged;
-- **choice** (``out/choice.json``, recomputed from the tune studies' stores): per candidate every value tried with
+  ratio), appended to the tune study's values (it runs alone; the values before it stay as measured), up to
+  ``extend_edges`` rounds; one still at an edge is flagged;
+- **choice** (``out/choice.json``, recomputed from the tune study's store): per candidate every value tried with
   its score, the chosen one (the first value tried wins a tie), whether it lies at an edge;
 - **test** (a study in ``out/test``): the chosen values as named values, learning seeds ``test_seed``, ... (none a
   tuning seed), on ``cfg.evaluation``'s test starts (and its reference couplings); its report compares every
@@ -105,26 +105,22 @@ def _score(table: dict, values: list[dict], phases: str) -> dict:
     return out
 
 
-def choice(out: str, candidates: dict, phases: str = "both", before: int | None = None) -> dict:
-    """choice.json's content from the tune studies in ``out``: per candidate the values tried (score, which study),
-    the chosen value, whether it lies at an edge of those tried. ``before``: from the tune study and the edge rounds
-    before that one only (what round ``before`` was chosen from, so a rerun asks each round for what it holds)."""
+def choice(out: str, candidates: dict, phases: str = "both", labels=None) -> dict:
+    """choice.json's content from the tune study in ``out``: per candidate the values tried (with their scores),
+    the chosen value, whether it lies at an edge of those tried. ``labels``: choose among those tune values only
+    (what an edge round chose from, so a rerun asks each round for what it held then); all by default."""
     tried = {name: [] for name in candidates}
-    edges = sorted((d for d in os.listdir(out) if d.startswith(TUNE + "_edge")),
-                   key=lambda d: int(d.rsplit("edge", 1)[1])) if os.path.isdir(out) else []
-    rounds = ([TUNE] if os.path.isdir(out) else []) + [d for d in edges
-                                                       if before is None or int(d.rsplit("edge", 1)[1]) < before]
-    for folder in rounds:
-        path = os.path.join(out, folder)
-        if not store_lib.exists(path):
-            continue
+    path = os.path.join(out, TUNE)
+    if store_lib.exists(path):
         t = report.table(report.read_study(path), store_lib.Store.read(path).rows())  # the rows, not a derived file
         by_label = {v["label"]: v["index"] for v in t["values"]}
         scores = _score(t, t["values"], phases)
         for label, i in by_label.items():
             name, _, setting = label.rpartition(" ")
+            if labels is not None and label not in labels:
+                continue
             if name in candidates and setting.startswith(_short(candidates[name].field) + "=") and i in scores:
-                tried[name].append(dict(value=float(setting.split("=", 1)[1]), score=scores[i], study=folder))
+                tried[name].append(dict(value=float(setting.split("=", 1)[1]), score=scores[i]))
     out_d = {}
     for name, cand in candidates.items():
         vals = tried[name]
@@ -148,6 +144,16 @@ def beyond_edge(tried: list[dict], grid) -> float | None:
     return float(best * ratio) if best == xs[-1] else float(best / ratio)
 
 
+def _tune(tcfg, values: dict, out: str, name: str, kw: dict) -> None:
+    """The tune study with ``values`` (the grid, then each round's values beyond an edge appended), run unless its
+    store holds a longer list that begins with them (a rerun: a round is complete before the next is appended)."""
+    held = (store_lib.head(out) or {}).get("fixed") or {}
+    labels = [v["label"] for v in held.get("values", [])]
+    if len(labels) > len(values) and labels[:len(values)] == list(values):
+        return
+    study.sweep(tcfg, values=values, out=out, name=f"{name}/{TUNE}", figures=False, **kw)
+
+
 def _tune_cfg(cfg, validation: Starts, tune_seed: int, tune_seeds: int):
     ev = dataclasses.replace(cfg.evaluation, seed=int(validation.seed), num=int(validation.num),
                              noise_scales=tuple(float(x) for x in validation.levels), couplings=("learned",))
@@ -164,11 +170,10 @@ def tune_and_test(cfg: config_lib.Config, candidates: dict, *, out: str, validat
     _check(cfg, candidates, tune_seeds, seeds, tune_seed, test_seed, validation, extend_edges)
     tcfg = _tune_cfg(cfg, validation, tune_seed, tune_seeds)
     kw = dict(start=start, phases=phases, log=log, command=command)
-    study.sweep(tcfg, values={_label(n, c, v): c.changes | {c.field: float(v)} for n, c in candidates.items()
-                              for v in c.grid}, out=os.path.join(out, TUNE), name=f"{name}/{TUNE}", figures=False,
-                **kw)
+    values = {_label(n, c, v): c.changes | {c.field: float(v)} for n, c in candidates.items() for v in c.grid}
+    _tune(tcfg, values, os.path.join(out, TUNE), name, kw)
     for k in range(1, extend_edges + 1):
-        chosen = choice(out, candidates, phases, before=k)
+        chosen = choice(out, candidates, phases, labels=set(values))
         more = {n: beyond_edge(chosen[n]["tried"], c.grid) for n, c in candidates.items()}
         more = {n: v for n, v in more.items() if v is not None
                 and v not in [t["value"] for t in chosen[n]["tried"]]}
@@ -176,9 +181,9 @@ def tune_and_test(cfg: config_lib.Config, candidates: dict, *, out: str, validat
             break
         log(f"beyond the edge (round {k}): " + ", ".join(f"{n} {_short(candidates[n].field)}={v:g}"
                                                        for n, v in more.items()))
-        study.sweep(tcfg, values={_label(n, candidates[n], v): candidates[n].changes | {candidates[n].field: v}
-                                  for n, v in more.items()}, out=os.path.join(out, f"{TUNE}_edge{k}"),
-                    name=f"{name}/{TUNE}_edge{k}", figures=False, **kw)
+        values |= {_label(n, candidates[n], v): candidates[n].changes | {candidates[n].field: v}
+                   for n, v in more.items()}
+        _tune(tcfg, values, os.path.join(out, TUNE), name, kw)
     chosen = choice(out, candidates, phases)
     runfolder.write_json(os.path.join(out, CHOICE), chosen)
     table = None
@@ -205,8 +210,8 @@ def is_selection(out: str) -> bool:
 
 def write_report(out: str, log=print, figures: bool = True) -> dict:
     """Every study's report in ``out`` regenerated from its store (the test study's with its figures unless
-    ``figures`` is False; the tune studies' numbers only: their choice is in ``out/report.md``), choice.json
-    recomputed from the tune studies' stores and ``out/report.md`` (the choice, then the test study's report) written;
+    ``figures`` is False; the tune study's numbers only: its choice is in ``out/report.md``), choice.json
+    recomputed from the tune study's store and ``out/report.md`` (the choice, then the test study's report) written;
     returns the choice."""
     for d in sorted(os.listdir(out)):
         if store_lib.exists(os.path.join(out, d)):
@@ -221,8 +226,8 @@ def write_report(out: str, log=print, figures: bool = True) -> dict:
              if phases == "a" else f"{tune['num']} validation starts per level of seed {tune['test_seed']}, learning "
              f"seeds {tune['seeds']}; score: the median over seeds of the mean success at the levels (%)")
     lines = ["# Tuned on validation, then tested on fresh seeds", "",
-             f"Tuning: {where}. A choice at an edge of the values tried was extended beyond it (tune_edge*/); one "
-             "still at an edge is marked.", "",
+             f"Tuning: {where}. A choice at an edge of the values tried was extended beyond it (the next value "
+             "appended to the tune study); one still at an edge is marked.", "",
              "| candidate | searched | values tried: score | chosen |", "|---|---|---|---|"]
     fmt = ((lambda sc: f"{-sc[0]:g} trials, {100 * sc[1]:.0f} %" + (
         f", log R {sc[2]:.4g}" if len(sc) > 2 and np.isfinite(sc[2]) else "")) if phases == "a"

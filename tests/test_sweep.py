@@ -210,7 +210,7 @@ def test_the_committed_studies_reports_are_their_stores(tmp_path):
         write = (conditions.write if conditions.is_conditions(str(copy)) else
                  rl_study.write_report if rl_study.is_rl_study(str(copy)) else report.write)
         write(str(copy), log=None, figures=False)
-        for name in ("report.md", "table.json"):  # a selection's tune studies keep their store only in git
+        for name in ("report.md", "table.json"):  # a selection's tune study keeps its store only in git
             if os.path.exists(os.path.join(root, d, name)):
                 assert (copy / name).read_bytes() == open(os.path.join(root, d, name), "rb").read(), (d, name)
     # a tune-then-test folder: its choice and its report.md regenerate from its studies' stores too
