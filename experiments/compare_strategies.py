@@ -12,7 +12,7 @@ choice.json, the test study (10 other seeds, 1000 test starts of seed 20261217 p
   few_power_no_history  as few, PoWER over each iteration's best 3 without importance sampling
   full                  phase (b) at the main job's sizes (4,800 trials)
   a                     phase (a) from the clear miss, 8 rollouts x 30 iterations: trials to consistent success
-  std                   (tuning only) the std of the methods that search another setting, x0.25 to x4
+  std                   (tuning only) the std of the methods that search another setting, x0.25 to x4 (and x1)
   few_rwr_std           (tuning only) RWR's std in the few-rollouts protocol, x1 to x1/128, and the EM std refit
 
 The physics is the configured one (--backend, default auto: C MuJoCo on the CPU). A rerun measures only what is
@@ -42,9 +42,9 @@ STUDIES = {
         "phase_b.strategy.reuse_history": False, "phase_b.strategy.buffer_size": 3}}),
     "full": dict(protocol="batched", full=True, changes=TESTED),
     "a": dict(protocol="a", phases="a", changes={}),
-    "std": dict(protocol="batched", test=False, extend_edges=4, variants={
-        f"{m} x{s:g}": (m, {SIGMA_B: s}) for m, ss in (("enac", (0.5, 2)), ("reinforce", (0.5, 2, 4)),
-                                                      ("rwr", (0.25, 0.5, 2))) for s in ss}),
+    "std": dict(protocol="batched", test=False, extend_edges=4, variants={  # x1 too: its own reference
+        f"{m} x{s:g}": (m, {SIGMA_B: s}) for m, ss in (("enac", (0.5, 1, 2)), ("reinforce", (0.5, 1, 2, 4)),
+                                                      ("rwr", (0.25, 0.5, 1, 2))) for s in ss}),
     "few_rwr_std": dict(protocol="few", test=False, extend_edges=4, variants={
         f"rwr x{s:g}": ("rwr", {SIGMA_B: s}) for s in (1, 0.125, 0.0625, 0.03125, 0.015625, 0.0078125)} | {
         "rwr em_refit x1": ("rwr", {SIGMA_B: 1.0, "phase_b.strategy.adapt_std": True})}),
