@@ -63,11 +63,11 @@ _TABLES = {
         "rwr": (dict(utility="rank"), "beta", (5.0, 20.0, 80.0)),
     },
 }
-# the values validation chose (results/strategies_batched/choice.json, results/strategies_a/choice.json; the few
-# protocol's from the earlier script's test record, results/compare_legacy/records.json's few)
+# the values validation chose (results/strategies_batched/choice.json, results/strategies_few/choice.json,
+# results/strategies_a/choice.json; PoWER's and CMA-ES's few-protocol std still at an edge: their smallest tried)
 TUNED = {
     "batched": dict(power=1.0, cem=1.0, cmaes=0.5, snes=0.25, pibb=0.5, reinforce=0.03, enac=0.1, rwr=320.0),
-    "few": dict(power=0.5, cem=1.0, cmaes=0.125, snes=0.125, pibb=0.25, reinforce=0.03, enac=0.1, rwr=5120.0),
+    "few": dict(power=0.03125, cem=0.125, cmaes=0.03125, snes=0.125, pibb=0.125, reinforce=0.1, enac=0.1, rwr=1280.0),
     "a": dict(power=4.0, cem=8.0, cmaes=2.0, snes=2.0, pibb=4.0, reinforce=1.0, enac=1.0, rwr=80.0),
 }
 
