@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import shutil
 from typing import NamedTuple
 
 import numpy as np
@@ -109,6 +110,9 @@ def choice(out: str, candidates: dict, phases: str = "both", labels=None) -> dic
     """choice.json's content from the tune study in ``out``: per candidate the values tried (with their scores),
     the chosen value, whether it lies at an edge of those tried. ``labels``: choose among those tune values only
     (what an edge round chose from, so a rerun asks each round for what it held then); all by default."""
+    if _edge_rounds(out):
+        raise store_lib.StoreError(f"{out} holds its edge rounds as studies of their own (the earlier layout: "
+                                   f"{', '.join(_edge_rounds(out))}); selection.convert appends them to its tune study")
     tried = {name: [] for name in candidates}
     path = os.path.join(out, TUNE)
     if store_lib.exists(path):
@@ -168,6 +172,7 @@ def tune_and_test(cfg: config_lib.Config, candidates: dict, *, out: str, validat
     ``{"choice": ..., "test": the test study's table (None with ``test=False``: the tuning alone)}``. ``start`` and
     ``phases`` as :func:`study.sweep`'s."""
     _check(cfg, candidates, tune_seeds, seeds, tune_seed, test_seed, validation, extend_edges)
+    convert(out, log=log)  # a folder of the earlier layout: its rounds appended to the tune study first
     tcfg = _tune_cfg(cfg, validation, tune_seed, tune_seeds)
     kw = dict(start=start, phases=phases, log=log, command=command)
     values = {_label(n, c, v): c.changes | {c.field: float(v)} for n, c in candidates.items() for v in c.grid}
@@ -196,6 +201,52 @@ def tune_and_test(cfg: config_lib.Config, candidates: dict, *, out: str, validat
     return dict(choice=chosen, test=table)
 
 
+def _edge_rounds(out: str) -> list[str]:
+    """The edge rounds of the earlier layout, each a study of its own (``out/tune_edge1``, ...)."""
+    names = [d for d in os.listdir(out) if d.startswith(TUNE + "_edge") and store_lib.exists(os.path.join(out, d))] \
+        if os.path.isdir(out) else []
+    return sorted(names, key=lambda d: int(d.rsplit("edge", 1)[1]))
+
+
+def convert(out: str, log=print) -> int:
+    """A selection of the earlier layout made one tune study: each edge round's values (``out/tune_edgeK``) appended
+    to the tune study's, with their rows (renumbered; with ``phases='a'`` each round's phase-(a) groups after the
+    tune study's), the round folders removed. Returns the number of rounds appended (0: nothing to convert)."""
+    rounds = _edge_rounds(out)
+    if not rounds:
+        return 0
+    path = os.path.join(out, TUNE)
+    tune = store_lib.Store.read(path)
+    fixed, rows = dict(tune.fixed), tune.rows()
+    phases, values = fixed.get("phases", "both"), list(fixed["values"])
+    groups, add = len({r["group"] for r in rows}), []
+    shared = lambda f: {k: v for k, v in f.items() if k not in ("study", "values")}  # noqa: E731
+    for d in rounds:
+        edge = store_lib.Store.read(os.path.join(out, d))
+        diff = store_lib.first_difference(shared(edge.fixed), shared(fixed))
+        erows = edge.rows()
+        if diff or edge.key_fields != tune.key_fields:
+            raise store_lib.StoreError(f"{out}/{d} holds rows of other settings than {path} ({diff and diff[0]}): "
+                                       "it is not one of its edge rounds")
+        if phases != "a" and {r["group"] for r in rows + erows} != {0}:
+            raise store_lib.StoreError(f"{out}: its values differ in phase (a); convert its edge rounds by hand")
+        off = len(values)
+        values += [dict(v, index=v["index"] + off) for v in edge.fixed["values"]]
+        for r in erows:
+            r = dict(r, study=fixed["study"], value=None if r["value"] is None else r["value"] + off,
+                     group=r["group"] + (groups if phases == "a" else 0))
+            if "values" in r:
+                r["values"] = [i + off for i in r["values"]]
+            add.append(r)
+        groups += len({r["group"] for r in erows}) if phases == "a" else 0
+    store_lib.Store.open(path, tune.key_fields, fixed | {"values": values}, growable=("values",)).add(add)
+    for d in rounds:
+        shutil.rmtree(os.path.join(out, d))
+    if log:
+        log(f"{out}: the edge rounds {', '.join(rounds)} appended to its tune study (the earlier layout converted)")
+    return len(rounds)
+
+
 def _candidates_of(out: str) -> tuple[dict, str]:
     """The candidates and phases of the selection in ``out``, from its tune study's definition."""
     tune = report.read_study(os.path.join(out, TUNE))
@@ -212,7 +263,8 @@ def write_report(out: str, log=print, figures: bool = True) -> dict:
     """Every study's report in ``out`` regenerated from its store (the test study's with its figures unless
     ``figures`` is False; the tune study's numbers only: its choice is in ``out/report.md``), choice.json
     recomputed from the tune study's store and ``out/report.md`` (the choice, then the test study's report) written;
-    returns the choice."""
+    returns the choice. A folder of the earlier layout (a study per edge round) is converted first (:func:`convert`)."""
+    convert(out, log=log)
     for d in sorted(os.listdir(out)):
         if store_lib.exists(os.path.join(out, d)):
             report.write(os.path.join(out, d), log=log, figures=figures and d == TEST)
@@ -248,4 +300,4 @@ def write_report(out: str, log=print, figures: bool = True) -> dict:
     return chosen
 
 
-__all__ = ["Candidate", "Starts", "tune_and_test", "choice", "beyond_edge", "write_report", "is_selection"]
+__all__ = ["Candidate", "Starts", "tune_and_test", "choice", "beyond_edge", "write_report", "is_selection", "convert"]

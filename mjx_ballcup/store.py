@@ -83,10 +83,11 @@ def _canon(x):
     return json.loads(json.dumps(x))
 
 
-def _first_difference(a, b, prefix=""):
+def first_difference(a, b, prefix=""):
+    """(dotted field, a's, b's) of the first field in which two settings dicts differ; None where they agree."""
     if isinstance(a, dict) and isinstance(b, dict):
         for k in sorted(set(a) | set(b)):
-            d = _first_difference(a.get(k), b.get(k), f"{prefix}{k}.")
+            d = first_difference(a.get(k), b.get(k), f"{prefix}{k}.")
             if d:
                 return d
         return None
@@ -118,7 +119,7 @@ class Store:
             held = held_head.get("fixed") or {}
             grown = [k for k in growable if isinstance(held.get(k), list) and isinstance(fixed.get(k), list)
                      and len(fixed[k]) > len(held[k]) and fixed[k][:len(held[k])] == held[k]]
-            diff = _first_difference(held | {k: fixed[k] for k in grown}, fixed)
+            diff = first_difference(held | {k: fixed[k] for k in grown}, fixed)
             if not diff and (grown or os.path.exists(os.path.join(folder, LEGACY_HEADER))):
                 _rewrite(folder, key_fields, fixed)  # the longer lists; an earlier layout's store made one file
             if diff:
@@ -184,7 +185,7 @@ class Store:
             if k in held:
                 # a field the stored row lacks (one a later version records beside the measurement) is no change
                 if held[k] != {f: x for f, x in r.items() if f in held[k]} or set(held[k]) - set(r):
-                    diff = _first_difference(held[k], r)
+                    diff = first_difference(held[k], r)
                     raise StoreError(f"{self.path} already holds {({f: r[f] for f in self.key_fields})} with "
                                      f"{diff[0]} = {diff[1]!r}, and this row says {diff[2]!r}")
                 continue

@@ -119,6 +119,39 @@ def test_a_rerun_with_more_extension_rounds_asks_each_round_for_what_it_holds(ch
     assert all(3 <= len(c["tried"]) <= 4 for c in res["choice"].values())
 
 
+def test_a_selection_of_the_earlier_layout_is_converted_to_one_tune_study(chosen, tmp_path):
+    """A folder where each edge round was a study of its own (tune_edge1/, its store in store.json beside its rows):
+    choosing from it is refused in one line; its report (or a rerun) appends the round to the tune study first, the
+    same store as one written so, the same report."""
+    import shutil
+
+    from mjx_ballcup.store import StoreError
+
+    out, _ = chosen
+    copy = tmp_path / "sel"
+    shutil.copytree(out, copy, ignore=shutil.ignore_patterns("runs"))
+    tune = Store.read(str(copy / "tune"))
+    vals, rows, grid = tune.fixed["values"], tune.rows(), 4  # the grid's four values, then the round's
+    edge = dict(tune.fixed, study=tune.fixed["study"] + "_edge1",
+                values=[dict(v, index=v["index"] - grid) for v in vals[grid:]])
+    old = copy / "tune_edge1"
+    old.mkdir()
+    (old / "store.json").write_text(json.dumps(dict(key_fields=list(tune.key_fields), fixed=edge)))
+    (old / "rows.jsonl").write_text("".join(json.dumps(dict(r, study=edge["study"], value=r["value"] - grid),
+                                                       sort_keys=True) + "\n" for r in rows if r["value"] >= grid))
+    head = {"store": {"key_fields": list(tune.key_fields), "fixed": dict(tune.fixed, values=vals[:grid])}}
+    (copy / "tune" / "rows.jsonl").write_text(json.dumps(head) + "\n" + "".join(
+        json.dumps(r, sort_keys=True) + "\n" for r in rows if r["value"] < grid))
+    with pytest.raises(StoreError, match="earlier layout: tune_edge1"):
+        selection.choice(str(copy), CANDIDATES)
+    assert cli.main(["report", str(copy)]) == 0
+    assert not old.exists()
+    again = Store.read(str(copy / "tune"))
+    assert again.fixed == tune.fixed and sorted(map(json.dumps, again.rows())) == sorted(map(json.dumps, rows))
+    for name in ("report.md", "choice.json"):
+        assert (copy / name).read_bytes() == (out / name).read_bytes(), name
+
+
 def test_beyond_the_edge_by_hand():
     t = lambda *vs: [dict(value=v, score=[s]) for v, s in vs]  # noqa: E731
     assert selection.beyond_edge(t((1.0, 0.5), (2.0, 0.7)), (1.0, 2.0)) == 4.0
