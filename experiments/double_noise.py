@@ -33,7 +33,7 @@ ABLATION = {"base": {}, "noise_6x": {f"{B}.noise_scale": 6.0}, "noise_8x": {f"{B
             "delta_x2": {SIGMA: (0.0, 300.0, 30.0)}, "noise_6x_40": {f"{B}.noise_scale": 6.0, f"{B}.iterations": 40}}
 ABLATE = {"seed": 320, "seeds": 3, "evaluation.seed": seeds.VALIDATION_SEED, "evaluation.num": 200,
           "evaluation.noise_scales": (4.0, 6.0, 8.0), "evaluation.couplings": ("tuned_pd", "learned")}
-CHOSEN = None  # the ablation's best median at 8x on validation starts (results/double_noise_ablation)
+CHOSEN = "iterations_40"  # the ablation's best median at 8x on validation starts (results/double_noise_ablation)
 FINAL = {"seed": 330, "seeds": 10, "evaluation.seed": TEST_SEED, "evaluation.num": 1000,
          "evaluation.noise_scales": (1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 8.0),
          "evaluation.couplings": ("none", "first_guess_pd", "tuned_pd", "learned")}

@@ -20,6 +20,7 @@ SCRIPTS = [
     "experiments/paper_protocol.py",
     "experiments/perception.py",
     "experiments/realistic.py",
+    "experiments/double_noise.py",
     "benchmarks/rollouts_per_second.py",
     "benchmarks/power_iteration.py",
     "benchmarks/c_backend.py",
@@ -452,6 +453,20 @@ def test_realistic_tiny_retunes_trains_ships_and_a_rerun_measures_nothing(tmp_pa
     gains = shipped["policy_meta"]["gains"]
     assert gains["kp"] == pd["gains"]["kp"] and gains["t_on"] == pd["gains"]["t_on"]
     assert (root / "policies" / "realistic_learned.npz").exists()
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0 and "compiled in" not in res.stdout and "success % per seed" not in res.stdout
+
+
+@pytest.mark.slow  # two phase-(b) programs and evaluators on the C backend: the long set
+def test_double_noise_tiny_ablation_and_final_and_a_rerun_measures_nothing(tmp_path):
+    root = tmp_path / "dn"
+    cmd = [sys.executable, os.path.join(ROOT, "experiments/double_noise.py"), "--root", str(root), "--quick"]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+    assert res.returncode == 0, res.stderr[-3000:]
+    abl, final = Store.read(str(root / "double_noise_ablation")), Store.read(str(root / "double_noise_final"))
+    assert [v["label"] for v in abl.fixed["values"]] == ["base", "noise_6x"] and abl.fixed["seeds"] == [320, 321]
+    assert final.fixed["seeds"] == [330, 331] and final.fixed["test_seed"] != abl.fixed["test_seed"]
+    assert {r["level"] for r in final.rows() if r["kind"] == "eval"} == {8.0}
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0 and "compiled in" not in res.stdout and "success % per seed" not in res.stdout
 
