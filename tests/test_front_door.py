@@ -160,3 +160,25 @@ def test_the_seed_counts_and_margins_quoted_with_the_headline_table_are_the_stud
     rows = re.findall(r"^\| ([\d.]+)x[^|]*\|(?:[^|]*\|){4} (\d+) \|$", doc, flags=re.M)
     assert len(rows) == len(above)
     assert {float(lv): int(k) for lv, k in rows} == above
+
+
+def test_the_twice_the_noise_table_is_the_studys():
+    """docs/robustness.md's table of the double-noise test: every cell from results/double_noise_final/table.json."""
+    import json
+
+    root = os.path.dirname(README)
+    t = json.load(open(os.path.join(root, "results", "double_noise_final", "table.json")))
+    doc = open(os.path.join(root, "docs", "robustness.md")).read()
+    pct = lambda x: f"{100 * x:.1f}"  # noqa: E731
+    pd = {r["level"]: r for r in t["reference"] if r["coupling"] == "tuned_pd"}
+    row = " | ".join(f"{pct(pd[lv]['success_rate'])} [{pct(pd[lv]['ci95'][0])}, {pct(pd[lv]['ci95'][1])}]"
+                     for lv in (4.0, 5.0, 6.0, 8.0))
+    assert f"| tuned PD | {row} | |" in doc
+    for value, name in ((0, "the main job's recipe"), (1, "40 iterations")):
+        cells = {c["level"]: c for c in t["cells"] if c["value"] == value}
+        got = [f"{pct(c['median'])} ({pct(c['min'])}, {pct(c['max'])})" for c in (cells[lv] for lv in (4.0, 5.0, 6.0,
+                                                                                                      8.0))]
+        c8 = cells[8.0]
+        line = next(x for x in doc.splitlines() if x.startswith(f"| learned, {name} |"))
+        assert line.replace("**", "") == (f"| learned, {name} | {' | '.join(got)} | {pct(c8['iqm'])} "
+                                          f"[{pct(c8['iqm_ci95'][0])}, {pct(c8['iqm_ci95'][1])}] |"), line
