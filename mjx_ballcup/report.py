@@ -173,7 +173,7 @@ def _first_match(heldout: list[dict], value: int, level: float, ref: dict) -> li
             for s in range(len(pts[0]["per_seed"]))] if pts else []
 
 
-def markdown(t: dict, invocations: list | None = None) -> str:
+def markdown(t: dict, invocations: list | None = None, figures: bool = True) -> str:
     """report.md of a table."""
     values = t["values"]
     label = {v["index"]: v["label"] for v in values}
@@ -194,7 +194,7 @@ def markdown(t: dict, invocations: list | None = None) -> str:
                   "ybar refitted); phase (a) is not run.", ""]
     lines += _phase_a_lines(t)
     if not t["cells"]:
-        return "\n".join(lines + _footer(t, invocations)) + "\n"
+        return "\n".join(lines + _footer(t, invocations, figures)) + "\n"
     lines += ["## Held-out success of the learned coupling (%)", "",
              f"| noise | value | median (min, max) | IQM [95 % CI] | P(improves on value {values[0]['index']}) "
              "[95 % CI] | permutation p | Holm p |", "|---|---|---|---|---|---|---|"]
@@ -220,14 +220,15 @@ def markdown(t: dict, invocations: list | None = None) -> str:
     s = t["statistics"]
     lines += ["", "Statistics: IQM, the " + s["iqm"] + "; its interval, the " + s["iqm_ci95"] + ". P(improves): "
               + s["prob_improvement"] + ". Permutation p: " + s["permutation_p"] + "; Holm p: " + s["holm_p"] + "."]
-    return "\n".join(lines + _footer(t, invocations)) + "\n"
+    return "\n".join(lines + _footer(t, invocations, figures)) + "\n"
 
 
-def _footer(t: dict, invocations) -> list[str]:
+def _footer(t: dict, invocations, figures: bool = True) -> list[str]:
     figs = ["curves.png"] + (["robustness.png"] if t["cells"] else []) + (["heldout.png"] if t.get("heldout") else [])
     drawn = f"{', '.join(f'`{f}`' for f in figs[:-1])} and `{figs[-1]}` are" if len(figs) > 1 else "`curves.png` is"
     lines = ["", "Every number here is in `table.json`, computed from the rows of `rows.jsonl` by "
-             f"`mjx-ballcup report FOLDER`; {drawn} drawn from the same rows."]
+             + (f"`mjx-ballcup report FOLDER`; {drawn} drawn from the same rows." if figures else
+                "`mjx-ballcup report FOLDER`, which draws the figures from the same rows (none kept in this folder).")]
     if invocations:
         lines += ["", "Commands that measured these rows (a rerun measures only the missing ones):", ""]
         lines += [f"- `{' '.join([os.path.basename(inv['command'][0])] + inv['command'][1:])}`"
@@ -330,8 +331,9 @@ def write(out: str, log=print, figures: bool = True) -> dict:
     t = table(study, rows)
     runfolder.write_json(os.path.join(out, "table.json"), t)
     invocations = (runfolder.read_json(os.path.join(out, "meta.json"), {}) or {}).get("invocations", [])
+    drawn = figures or os.path.exists(os.path.join(out, "curves.png"))  # (a folder regenerated without its figures)
     with open(os.path.join(out, "report.md"), "w") as f:
-        f.write(markdown(t, invocations))
+        f.write(markdown(t, invocations, figures=drawn))
     files = ["table.json", "report.md"]
     if figures:
         study_figures.plot_curves(t, rows, os.path.join(out, "curves.png"))

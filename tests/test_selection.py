@@ -94,6 +94,8 @@ def test_the_report_regenerates_from_the_stores(chosen):
     assert cli.main(["report", str(out)]) == 0
     assert {p: (out / p).read_bytes() for p in before} == before
     assert not list(out.glob("tune*/*.png"))
+    assert "none kept in this folder" in (out / "tune" / "report.md").read_text()  # it names no figure it lacks
+    assert "`curves.png` and `robustness.png` are drawn" in (out / "test" / "report.md").read_text()
     text = before["report.md"].decode()
     assert "| power | sigma |" in text and "## Test" in text
 
