@@ -30,11 +30,17 @@ import numpy as np
 
 def write_json(path: str, obj) -> None:
     """Write JSON atomically (a reader never sees half a file)."""
+    write_text(path, json.dumps(obj, indent=1) + "\n")
+
+
+def write_text(path: str, text: str) -> None:
+    """Write ``text`` atomically (a reader never sees half a file)."""
     tmp = f"{path}.tmp{os.getpid()}"
     try:
         with open(tmp, "w") as f:
-            json.dump(obj, f, indent=1)
-            f.write("\n")
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:  # a full disk, an interrupt: no half-written temporary left behind
         with contextlib.suppress(OSError):

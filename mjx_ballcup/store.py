@@ -13,7 +13,6 @@ a run opens it to write.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 
@@ -59,17 +58,7 @@ def _rewrite(folder: str, key_fields, fixed) -> None:
         with open(path) as f:
             text = f.read()
         rows = text.split("\n", 1)[1] if _is_head(text) else text
-    tmp = f"{path}.tmp{os.getpid()}"
-    try:
-        with open(tmp, "w") as f:
-            f.write(_head_line(key_fields, fixed) + rows)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.remove(tmp)
-        raise
+    runfolder.write_text(path, _head_line(key_fields, fixed) + rows)
     if os.path.exists(legacy):
         os.remove(legacy)
 
