@@ -48,7 +48,6 @@ def write_text(path: str, text: str) -> None:
         raise
 
 
-
 def check_writable(folder: str, refuse: tuple[str, ...] = ()) -> None:
     """Create ``folder`` and check that files can be written into it, before any work is done there; refuse a
     folder holding one of ``refuse`` (another command's folder: a run's config.json, a study's rows.jsonl)."""

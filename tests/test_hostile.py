@@ -169,7 +169,7 @@ def test_a_full_disk_is_one_line_and_leaves_no_half_written_file(tmp_path, capsy
     def full(*a, **k):
         raise OSError(errno.ENOSPC, "No space left on device", str(path))
 
-    monkeypatch.setattr(json, "dump", full)
+    monkeypatch.setattr(os, "fsync", full)  # the disk fills while the temporary file is being written
     with pytest.raises(OSError):
         runfolder.write_json(str(path), {"new": 2})
     with pytest.raises(OSError):
