@@ -315,14 +315,58 @@ def test_optimisations_table_ratios_against_the_nearest_baseline_and_agreement_s
     assert res.returncode == 2 and "task-level settings" in res.stderr
 
 
-@pytest.mark.slow  # compiles every benchmark's programs (about 3.5 min on a 2-core AMD EPYC): the long set
+# run on their own at tiny sizes by the tests of this file; run_all's long-set test leaves them out
+_OWN_TESTS = ("c_breakdown", "main_job", "cstep", "stepenv", "uncertainty", "strategy_update")
+
+
+def _run_all():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("run_all", os.path.join(ROOT, "benchmarks/run_all.py"))
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_run_all_knows_every_benchmark_and_sums_up_only_what_this_run_measured(tmp_path):
+    """Every script under benchmarks/ that writes results is run by run_all (into the folder its committed results
+    have); the summary's end-to-end rows, computed from the committed JSONs, are those files' numbers."""
+    import shutil
+
+    ra = _run_all()
+    scripts = {v[0] for v in ra.BENCHMARKS.values()}
+    checks = {"run_all.py", "jax_39103.py", "callback_shard_map_hang.py", "warm_start.py"}  # no results / main_job's
+    assert scripts | checks == {f for f in os.listdir(os.path.join(ROOT, "benchmarks")) if f.endswith(".py")}
+    for name, (script, sub, _, _) in ra.BENCHMARKS.items():  # committed where run_all would write them
+        assert os.path.exists(os.path.join(ROOT, "benchmarks/results", sub, script.replace(".py", ".json"))), name
+    for sub, f in (("main_job", "main_job.json"), ("c_backend", "c_backend.json"),
+                   ("c_backend", "power_iteration.json")):
+        os.makedirs(tmp_path / sub, exist_ok=True)
+        shutil.copy(os.path.join(ROOT, "benchmarks/results", sub, f), tmp_path / sub / f)
+    assert ra.end_to_end(str(tmp_path), {}) == []  # nothing ran now: no row from older files
+    rows = {q: m for q, m, _ in ra.end_to_end(str(tmp_path), dict(main_job=1, c_backend=1, c_iteration=1))}
+    mj = json.loads((tmp_path / "main_job/main_job.json").read_text())
+    whole = next(r for r in mj["table"] if r["run"] == "cold" and r["part"] == "whole job (process)")
+    job = next(m for q, m in rows.items() if q.startswith("the main job (a fresh process)"))
+    assert job.startswith(f"**{whole['ratio']:.2f}x** ({whole['wall_s']:.1f} / {whole['floor_s']:.1f} s)")
+    ev = mj["parts"]["evaluation"]["rollouts"] / mj["runs"]["cold"]["evaluation_s"]
+    tr = mj["parts"]["phase_b"]["rollouts"] / mj["runs"]["cold"]["phase_b"]["wall_s"]
+    assert rows["evaluation against phase (b) rollouts per second (the cold run)"].startswith(f"**{ev / tr:.2f}x**")
+    cb = json.loads((tmp_path / "c_backend/c_backend.json").read_text())["rows"]
+    it, = [r for r in json.loads((tmp_path / "c_backend/power_iteration.json").read_text())["rows"]
+           if r["backend"] == "c"]
+    opened = next(r for r in cb if r["kind"] == "open_loop" and r["batch"] == it["batch"])
+    sec = it["seconds_median"]
+    physics = it["batch"] * it["horizon"] * 5 / opened["env_steps_per_s"]  # its rollouts' steps at the open loop
+    ratio = next(m for q, m in rows.items() if q.startswith("one PoWER iteration on the C backend"))
+    assert ratio.startswith(f"**{sec / physics:.2f}x**")
+
+
+@pytest.mark.slow  # compiles the benchmarks' programs but those of _OWN_TESTS (about 4 min on 2 cores): the long set
 def test_benchmarks_run_all_quick(tmp_path):
     res = subprocess.run(
-        [sys.executable, os.path.join(ROOT, "benchmarks/run_all.py"), "--out", str(tmp_path), "--quick"],
-        capture_output=True,
-        text=True,
-        timeout=900,
-    )
+        [sys.executable, os.path.join(ROOT, "benchmarks/run_all.py"), "--out", str(tmp_path), "--quick", "--skip",
+         *_OWN_TESTS], capture_output=True, text=True, timeout=900)
     assert res.returncode == 0, res.stderr[-3000:]
     rps = json.loads((tmp_path / "rollouts_per_second.json").read_text())
     kinds = {r["kind"] for r in rps["rows"]}
@@ -338,15 +382,17 @@ def test_benchmarks_run_all_quick(tmp_path):
     assert len(op[1]["task_success"]) == 4  # the agreement is the share of starts with the reference's outcome
     same = [a == b for a, b in zip(op[1]["task_success"], op[0]["task_success"], strict=True)]
     assert op[1]["task_agreement"] == sum(same) / 4
-    for f in (
-        "rollouts_per_second.md",
-        "rollouts_per_second.png",
-        "power_iteration.md",
-        "optimisations.md",
-        "summary.md",
-        "meta.json",
-    ):
+    cit, = json.loads((tmp_path / "c_backend/power_iteration.json").read_text())["rows"]  # the C iteration, its folder
+    assert cit["backend"] == "c" and cit["batch"] == 4
+    for f in ("rollouts_per_second.md", "rollouts_per_second.png", "power_iteration.md", "optimisations.md",
+              "c_backend/c_backend.md", "osc_law/osc_law.md", "ffi_overlap/ffi_overlap.md", "summary.md",
+              "meta.json"):
         assert (tmp_path / f).exists(), f
+    summary = (tmp_path / "summary.md").read_text()
+    assert "the C closed loop against the open loop" in summary and "one PoWER iteration on the C backend" in summary
+    assert "the main job" not in summary  # not run now: no row from anywhere else
+    for name in _OWN_TESTS:
+        assert f" {name} " not in summary.split("Wall time of each benchmark:")[1] + " "
 
 
 @pytest.mark.slow  # compiles a phase-(b) program per method and round (about 10 s each here): the long set
