@@ -67,10 +67,11 @@ def objective(cfg: config_lib.Config | None = None, phase: str = "b", *, start: 
     else:
         coupled, params, _ = policyfile.load_policy(start or PHASE_B_START)
         weights, prim = build.phase_b_start(env, cfg, coupled, params, log=log or (lambda s: None))
-    problem, theta0, unravel = build.make_problem(env, coupled, prim, weights, cfg.rollout, backend,
-                                                  perceived=cfg.task.perceived, uncertain=cfg.task.uncertain)
     ph = getattr(cfg, f"phase_{phase}")
-    task = env_lib.noise(ph.noise_scale if noise_scale is None else noise_scale, cfg.task.alpha,
+    problem, theta0, unravel = build.make_problem(env, coupled, prim, weights, cfg.rollout, backend,
+                                                  perceived=cfg.task.perceived, uncertain=cfg.task.uncertain,
+                                                  noise_low=build.noise_low(ph) if noise_scale is None else 1.0)
+    task = env_lib.noise(ph.noise_range[1] if noise_scale is None else noise_scale, cfg.task.alpha,
                          cfg.perception_params(), cfg.model_params())
     rollouts = train.evaluate_fn(problem)
     group = np.asarray(problem.group)

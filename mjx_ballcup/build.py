@@ -205,14 +205,35 @@ def nominal_rollout(env, coupled, params, rollout_cfg=rollout_lib.RolloutConfig(
 
 
 
+_SPREAD_TAG = 0x73707264  # "sprd": a start's share of its phase's top noise scale, folded into the start's key
+
+
+def noise_low(phase: config_lib.PhaseConfig) -> float:
+    """The smallest share of ``phase``'s top noise scale a start draws: LOW / HIGH of its range (1: one scale)."""
+    lo, hi = phase.noise_range
+    return lo / hi if hi > 0 else 1.0
+
+
+def spread_noise(task: env_lib.TaskParams, key, low: float) -> env_lib.TaskParams:
+    """``task`` (at a phase's top noise scale) with its start stds times a share drawn uniformly in [``low``, 1]
+    from ``key``: a phase whose noise_scale is a range (LOW, HIGH) draws each start's scale uniformly between them.
+    The share is folded into the key, so a start's offsets are the ones the top scale draws, times its share."""
+    f = low + (1.0 - low) * jax.random.uniform(jax.random.fold_in(key, _SPREAD_TAG))
+    return task._replace(pos_std=task.pos_std * f, vel_std=task.vel_std * f)
+
+
 def make_problem(env, coupled: coupling.CoupledConfig, primitive: coupling.Primitive,
                  weights: coupling.CoupledWeights, rollout_cfg: rollout_lib.RolloutConfig,
-                 backend: str = physics_lib.DEFAULT, perceived: bool = False, uncertain: bool = False):
-    """The learning problem over the flat vector of ``weights``: (train.Problem, theta0 (D,), unravel)."""
+                 backend: str = physics_lib.DEFAULT, perceived: bool = False, uncertain: bool = False,
+                 noise_low: float = 1.0):
+    """The learning problem over the flat vector of ``weights``: (train.Problem, theta0 (D,), unravel). With
+    ``noise_low`` < 1 each start's noise is drawn between that share of the task's and the task's
+    (:func:`spread_noise`; static: the programs of one noise scale are those of a task without it)."""
     vec, unravel, group = coupling.flatten(weights)
     ro = policy_rollout(env, coupled, rollout_cfg, backend, perceived=perceived, uncertain=uncertain)
+    spread = (lambda task, key: task) if noise_low >= 1 else (lambda task, key: spread_noise(task, key, noise_low))
     problem = train.Problem(
-        reset=lambda key, task: start(env, key, task, perceived, uncertain),
+        reset=lambda key, task: start(env, key, spread(task, key), perceived, uncertain),
         rollout=lambda theta, d: ro(coupling.PolicyParams(unravel(theta), primitive), d),
         signals=lambda traj, task: env_lib.signals(env, traj, task.alpha),
         group=group, log_basis=coupling.parameter_log_basis(coupled, primitive, rollout_cfg.horizon))
@@ -235,7 +256,7 @@ def make_strategy(phase: config_lib.PhaseConfig, problem: train.Problem, num_dim
 def hyper_params(strategy, phase: config_lib.PhaseConfig, alpha: float, perception_params=None,
                  model_params=None) -> train.HyperParams:
     return train.HyperParams(strategy=strategy.default_params(),
-                             task=env_lib.noise(phase.noise_scale, alpha, perception_params, model_params))
+                             task=env_lib.noise(phase.noise_range[1], alpha, perception_params, model_params))
 
 
 

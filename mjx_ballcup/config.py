@@ -8,9 +8,8 @@
       phase_a, phase_b       PhaseConfig: iterations, samples, starts per sample, noise, and the strategy
       evaluation             held-out starts of the final policy: how many, which noise levels, which seed
 
-Noise levels are multiples of the paper's training stds (:data:`mjx_ballcup.paper.PAPER_POS_STD`, ``PAPER_VEL_STD``);
-the reward sharpness is :data:`mjx_ballcup.paper.ALPHA`. ``to_dict`` / ``from_dict`` (and ``save`` / ``load``)
-round-trip through JSON exactly; ``from_dict`` names any unknown or ill-typed field. Presets: :data:`PRESETS`.
+Noise levels: multiples of the paper's training stds (:mod:`mjx_ballcup.paper`). ``to_dict`` / ``from_dict`` (``save``
+/ ``load``) round-trip through JSON exactly, naming any unknown or ill-typed field. Presets: :data:`PRESETS`.
 """
 
 from __future__ import annotations
@@ -37,7 +36,7 @@ class TaskConfig:
     xml: str | None = None  # MJCF file; None: the shipped assets/ballcup.xml
     demonstration: str | None = None  # demonstration .npz; None: the shipped data/demonstration.npz
     alpha: float = paper.ALPHA  # reward sharpness, 1/m^2
-    backend: str = physics.DEFAULT  # physics backend (mjx_ballcup.physics.CHOICES; "auto": C MuJoCo on the CPU, else MJX)
+    backend: str = physics.DEFAULT  # physics backend (physics.CHOICES; "auto": C MuJoCo on the CPU, else MJX)
     # what the coupling perceives of the ball (mjx_ballcup.perception); every one None: the simulator's exact ball
     # state each control step. Any one given (even 0) puts a camera and a tracker in the loop
     latency: float | None = None  # s, from a frame's sample time to its use (0 .. perception.MAX_LATENCY)
@@ -109,7 +108,9 @@ class PhaseConfig:
     samples: int = 1  # S strategy samples per iteration (1 with importance sampling: the paper's protocol)
     conditions: int = 1  # P perturbed starts per sample
     eval_conditions: int = 0  # E > 0: the mean policy runs on E fresh starts per iteration (not trials)
-    noise_scale: float = 0.0  # the ball's start perturbation, x the paper's training stds (0: the nominal start)
+    # the ball's start perturbation, x the paper's training stds (0: the nominal start); two numbers LOW, HIGH: each
+    # start's scale drawn uniformly between them (a mixture of start noises: mjx_ballcup.build.spread_noise)
+    noise_scale: float | tuple[float, ...] = 0.0
     chunk_size: int = 256  # per-device rollouts vmapped at once
     common_starts: bool = True  # all samples of an iteration on the same P starts (common random numbers)
     strategy: Any = power.Config()  # one of the registered strategies' Config (mjx_ballcup.strategies)
@@ -120,20 +121,26 @@ class PhaseConfig:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.eval_conditions < 0:
             raise ConfigError(f"eval_conditions must be >= 0, got {self.eval_conditions}")
-        if not self.noise_scale >= 0:
-            raise ConfigError(f"noise_scale must be >= 0, got {self.noise_scale}")
+        if isinstance(ns := self.noise_scale, tuple) and len(ns) == 1:  # one number given as a list (a CLI flag)
+            object.__setattr__(self, "noise_scale", ns := float(ns[0]))
+        if isinstance(ns, tuple) and len(ns) != 2 or not 0 <= self.noise_range[0] <= self.noise_range[1]:
+            raise ConfigError(f"noise_scale must be a number >= 0, or two (LOW HIGH, 0 <= LOW <= HIGH: each start's "
+                              f"scale drawn uniformly between them), got {list(ns) if isinstance(ns, tuple) else ns}")
         if getattr(self.strategy, "adapt_variance", False) and self.samples < 2:
             raise ConfigError("strategy.adapt_variance needs samples >= 2 (with one rollout per iteration the "
                               "adapted std is a random walk)")
+
+    @property
+    def noise_range(self) -> tuple[float, float]:  # (LOW, HIGH) of the starts' noise scale; LOW = HIGH: one scale
+        return tuple(map(float, (ns[0], ns[-1]) if isinstance(ns := self.noise_scale, tuple) else (ns, ns)))
 
     @property
     def trials_per_iteration(self) -> int:
         return self.samples * self.conditions
 
 
-# what the held-out evaluation measures (build.coupling_variant), each PD row named by where its gains come from: no
-# coupling, the PD with this configuration's primitive.hand_* gains (where phase (b) starts), the PD with the
-# first-guess gains (PrimitiveConfig's kp 20, kd 4), the tuned PD (TUNED_PD), the learned coupling
+# what the held-out evaluation measures (build.coupling_variant): no coupling, the PD with this configuration's
+# primitive.hand_* gains (where phase (b) starts), the first-guess PD (kp 20, kd 4), TUNED_PD, the learned coupling
 COUPLINGS = ("none", "hand", "first_guess_pd", "tuned_pd", "learned")
 
 
@@ -200,11 +207,9 @@ class Config:
             if self.task.uncertain else None
 
 
-# The tuned PD coupling: the gains experiments/robust.py's PD search chose (results/robust_pd/pd_search.json): CEM on
-# training starts at 4x the paper's noise for the reproduction's phase (a) policy, from three starts, then a local
-# grid, all scored on validation starts. It replaced the earlier one-run search's kp (194, 353, 33), kd (2.8, 0, 0),
-# onset 0.122 s, beating them by 10.5 points on average (98.0 / 95.0 against 91.0 / 81.0 % at 4x / 5x).
-# kp, kd per axis (x, y, z); t_on in s.
+# The tuned PD coupling (kp, kd per axis x, y, z; t_on in s): experiments/robust.py's PD search (results/robust_pd/):
+# CEM on training starts at 4x the paper's noise from three starts, then a local grid, scored on validation starts;
+# 98.0 / 95.0 % at 4x / 5x against the earlier one-run search's kp (194, 353, 33), kd (2.8, 0, 0), onset 0.122 s.
 TUNED_PD = dict(hand_kp=(158.83352661132812, 56.56906509399414, 29.79288101196289), hand_kd=(0.0, 0.0, 0.0),
                 hand_t_on=0.31692174077033997)
 
@@ -345,10 +350,8 @@ def from_dict(cls, data: dict, where: str = "config"):
             kwargs[f.name] = _coerce(sub, hints[f.name], value)
     try:
         return cls(**kwargs)
-    except ConfigError:
-        raise
-    except ValueError as exc:
-        raise ConfigError(f"{where}: {exc}") from None
+    except ValueError as exc:  # a ConfigError names its field already
+        raise exc if isinstance(exc, ConfigError) else ConfigError(f"{where}: {exc}") from None
 
 
 def save(cfg: Config, path: str) -> None:
@@ -385,9 +388,6 @@ def diff(a, b, prefix: str = "") -> dict:
         return out
 
     return walk(da, db, prefix)
-
-
-# ------------------------------------------------------------------------------------------ overrides
 
 
 def leaves(cfg, prefix: str = "") -> dict:

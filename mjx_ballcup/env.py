@@ -65,7 +65,11 @@ def noise(scale, alpha=ALPHA, perception: perception_lib.PerceptionParams | None
 
 
 def describe_noise(scale) -> str:
-    """Human-readable std of a noise scale, e.g. 'x2 (0.02 m, 0.2 m/s)'."""
+    """Human-readable std of a noise scale, e.g. 'x2 (0.02 m, 0.2 m/s)'; of a range (LOW, HIGH) of scales, each
+    start's drawn uniformly between them, e.g. 'x0-8 per start (up to 0.08 m, 0.8 m/s)'."""
+    if isinstance(scale, tuple):
+        lo, hi = scale
+        return f"x{lo:g}-{hi:g} per start (up to {PAPER_POS_STD * hi:g} m, {PAPER_VEL_STD * hi:g} m/s)"
     return f"x{scale:g} ({PAPER_POS_STD * scale:g} m, {PAPER_VEL_STD * scale:g} m/s)"
 
 

@@ -100,7 +100,8 @@ def run_phase(name: str, out: str, cfg: config_lib.Config, phase: config_lib.Pha
     cached = _PROGRAMS.get(program_key)
     if cached is None:
         problem, theta0, unravel = build.make_problem(env, coupled, primitive, weights, cfg.rollout, cfg.task.backend,
-                                                      perceived=cfg.task.perceived, uncertain=cfg.task.uncertain)
+                                                      perceived=cfg.task.perceived, uncertain=cfg.task.uncertain,
+                                                      noise_low=build.noise_low(phase))
         strategy = build.make_strategy(phase, problem, theta0.size)
     else:
         problem, theta0, unravel, strategy, step = cached

@@ -169,6 +169,9 @@ def make_env(cfg: config_lib.Config | None = None, env_config: EnvConfig | None 
     home = jnp.asarray(task.cup_home_pos)
     geom = task.geometry
     perceived, uncertain = cfg.task.perceived, cfg.task.uncertain
+    if ec.noise_scale is None and isinstance(cfg.phase_b.noise_scale, tuple):
+        raise ValueError(f"phase_b.noise_scale is a range {list(cfg.phase_b.noise_scale)}: the step-wise environment "
+                         "draws its starts at one scale; give its noise_scale")
     params = env_lib.noise(cfg.phase_b.noise_scale if ec.noise_scale is None else ec.noise_scale, cfg.task.alpha,
                            cfg.perception_params(), cfg.model_params())
     action_size = 3 if ec.action == "acceleration" else 9
