@@ -5,8 +5,9 @@ study's report from its store:
 
   ablation  the main job's phase (b) (mjx_ballcup.config.robust_phase_b, trained at 4x) from the tuned PD on the
             shipped phase-(a) policy, and one change at a time (ABLATION: the training noise, a longer budget, more
-            starts per iteration, a wider velocity-gain std), learning seeds 320-322, on 200 VALIDATION starts per
-            level at 4x, 6x and 8x (more coupling kernels change the primitive, which phase (a) made: not here)
+            starts per iteration, a wider velocity-gain std, a mixture of training noises), learning seeds 320-322,
+            on 200 VALIDATION starts per level at 4x, 6x and 8x (more coupling kernels change the primitive, which
+            phase (a) made: not here)
   final     the main job's recipe and the ablation's choice (CHOSEN), learning seeds 330-339 (shared with no other
             run), on 1000 test starts of a fresh seed (TEST_SEED here, used by no other study) per level at 1x-8x,
             with no coupling, the first-guess PD and the tuned PD on the same starts
@@ -30,7 +31,9 @@ SIGMA, B = "phase_b.strategy.sigma", "phase_b"
 # the main job's recipe and one change at a time (its sigma: (0, 300, 15), w frozen; 20 iterations of 60 x 4)
 ABLATION = {"base": {}, "noise_6x": {f"{B}.noise_scale": 6.0}, "noise_8x": {f"{B}.noise_scale": 8.0},
             "iterations_40": {f"{B}.iterations": 40}, "starts_16": {f"{B}.conditions": 16, f"{B}.samples": 15},
-            "delta_x2": {SIGMA: (0.0, 300.0, 30.0)}, "noise_6x_40": {f"{B}.noise_scale": 6.0, f"{B}.iterations": 40}}
+            "delta_x2": {SIGMA: (0.0, 300.0, 30.0)}, "noise_6x_40": {f"{B}.noise_scale": 6.0, f"{B}.iterations": 40},
+            # a mixture: each training start's scale drawn uniformly between the two (added after the first seven)
+            **{f"mix_{lo:g}_8x": {f"{B}.noise_scale": (lo, 8.0)} for lo in (0.0, 2.0, 4.0)}}
 ABLATE = {"seed": 320, "seeds": 3, "evaluation.seed": seeds.VALIDATION_SEED, "evaluation.num": 200,
           "evaluation.noise_scales": (4.0, 6.0, 8.0), "evaluation.couplings": ("tuned_pd", "learned")}
 CHOSEN = "iterations_40"  # the ablation's best median at 8x on validation starts (results/double_noise_ablation)
