@@ -18,7 +18,7 @@ place its committed results have under ``benchmarks/results`` (BENCHMARKS: name,
 Then writes <out>/summary.md: the end-to-end ratios of this run (the main job against its physics floor, evaluation
 against training rollouts per second, the closed loop against the open loop per batch, one C iteration against its
 physics, the main job's compile cold and warm) and the MJX headline numbers. Example:
-  python benchmarks/run_all.py --out benchmarks/results            # about an hour on 2 cores, nothing else running
+  python benchmarks/run_all.py --out benchmarks/results            # nothing else on the cores while it runs
   python benchmarks/run_all.py --out runs/b --quick                 # tiny sizes (a smoke test)
   python benchmarks/run_all.py --out runs/b --only main_job c_backend c_iteration   # a part, and its summary rows
 """
