@@ -234,8 +234,7 @@ def write(out: str, log=print, figures: bool = True) -> dict:
     t = table(st.fixed, st.rows())
     runfolder.write_json(os.path.join(out, "table.json"), t)
     invocations = (runfolder.read_json(os.path.join(out, "meta.json"), {}) or {}).get("invocations", [])
-    with open(os.path.join(out, "report.md"), "w") as f:
-        f.write(markdown(t, invocations))
+    runfolder.write_text(os.path.join(out, "report.md"), markdown(t, invocations))
     drawn = figures and plot(t, os.path.join(out, "conditions.png"))
     if log:
         log(f"wrote {out}/table.json, {out}/report.md" + (f", {out}/conditions.png" if drawn else ""))

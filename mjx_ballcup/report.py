@@ -332,8 +332,7 @@ def write(out: str, log=print, figures: bool = True) -> dict:
     runfolder.write_json(os.path.join(out, "table.json"), t)
     invocations = (runfolder.read_json(os.path.join(out, "meta.json"), {}) or {}).get("invocations", [])
     drawn = figures or os.path.exists(os.path.join(out, "curves.png"))  # (a folder regenerated without its figures)
-    with open(os.path.join(out, "report.md"), "w") as f:
-        f.write(markdown(t, invocations, figures=drawn))
+    runfolder.write_text(os.path.join(out, "report.md"), markdown(t, invocations, figures=drawn))
     files = ["table.json", "report.md"]
     if figures:
         study_figures.plot_curves(t, rows, os.path.join(out, "curves.png"))

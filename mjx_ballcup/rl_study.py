@@ -148,8 +148,7 @@ def write_report(out: str, log=print, figures: bool = True) -> dict:
     lines += ["", "![success against env steps](curves.png)", "",
               "Generated from this folder's `rows.jsonl` by `python experiments/ppo.py report --out FOLDER`; the runs: "
               "`meta.json`."]
-    with open(os.path.join(out, "report.md"), "w") as fh:
-        fh.write("\n".join(lines) + "\n")
+    runfolder.write_text(os.path.join(out, "report.md"), "\n".join(lines) + "\n")
     if figures:
         plot(t, os.path.join(out, "curves.png"))
     if log:

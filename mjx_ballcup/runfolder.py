@@ -230,11 +230,8 @@ def archive_metrics(study: str, pattern: str = "*") -> int:
                 table = list(csv.reader(f))
             if table:
                 entries[os.path.relpath(path, study)] = dict(header=table[0], rows=table[1:])
-    tmp = os.path.join(study, f"{METRICS_ARCHIVE}.tmp{os.getpid()}")
-    with open(tmp, "w") as f:
-        for rel in sorted(entries):
-            f.write(json.dumps(dict(path=rel, **entries[rel])) + "\n")
-    os.replace(tmp, os.path.join(study, METRICS_ARCHIVE))
+    write_text(os.path.join(study, METRICS_ARCHIVE),
+               "".join(json.dumps(dict(path=rel, **entries[rel])) + "\n" for rel in sorted(entries)))
     return len(entries)
 
 

@@ -293,8 +293,7 @@ def write_report(out: str, log=print, figures: bool = True) -> dict:
         with open(test_md) as f:
             lines += ["", "## Test (test/report.md)", "", *("#" + x if x.startswith("#") else x
                                                             for x in f.read().splitlines())]
-    with open(os.path.join(out, "report.md"), "w") as f:
-        f.write("\n".join(lines) + "\n")
+    runfolder.write_text(os.path.join(out, "report.md"), "\n".join(lines) + "\n")
     if log:
         log(f"wrote {os.path.join(out, 'report.md')} and {os.path.join(out, CHOICE)}")
     return chosen

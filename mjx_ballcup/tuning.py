@@ -358,6 +358,8 @@ def write_report(out: str) -> str:
     import json
     import os
 
+    from mjx_ballcup import runfolder
+
     rec = json.load(open(os.path.join(out, "pd_search.json")))
     spent = rollouts_spent(rec)
     g = lambda d: (f"kp {' '.join(f'{x:.0f}' for x in d['kp'])}, kd {' '.join(f'{x:.1f}' for x in d['kd'])}, "  # noqa: E731
@@ -394,6 +396,5 @@ def write_report(out: str) -> str:
             lines += ["", f"Earlier, from the first {e['restarts']} runs: {e['choice']['source']} "
                       f"({pct(e['choice']['validation_success'])} %), {g(e['gains'])}."]
     text = "\n".join(lines) + "\n"
-    with open(os.path.join(out, "report.md"), "w") as f:
-        f.write(text)
+    runfolder.write_text(os.path.join(out, "report.md"), text)
     return text
