@@ -202,9 +202,9 @@ class Config:
         return perception.params_of(self.task, self.rollout.control_dt) if self.task.perceived else None
 
     def model_params(self) -> uncertainty.ModelParams | None:
-        """The uncertain model's traced stds; None for the nominal model."""
-        return uncertainty.ModelParams(*(getattr(self.task, n) or 0.0 for n in uncertainty.SETTINGS)) \
-            if self.task.uncertain else None
+        """The uncertain model's traced stds (an unset torque noise None: none compiled); None: the nominal model."""
+        return uncertainty.ModelParams(*(getattr(self.task, n) or 0.0 for n in uncertainty.SETTINGS[:3]),
+                                       self.task.torque_noise) if self.task.uncertain else None
 
 
 # The tuned PD coupling (kp, kd per axis x, y, z; t_on in s): experiments/robust.py's PD search (results/robust_pd/):

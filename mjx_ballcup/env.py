@@ -61,7 +61,7 @@ def noise(scale, alpha=ALPHA, perception: perception_lib.PerceptionParams | None
     return TaskParams(alpha=jnp.float32(alpha), pos_std=jnp.float32(PAPER_POS_STD * scale),
                       vel_std=jnp.float32(PAPER_VEL_STD * scale),
                       perception=perception_lib.PerceptionParams(*(jnp.float32(x) for x in p)),
-                      model=uncertainty.ModelParams(*(jnp.float32(x) for x in u)))
+                      model=uncertainty.ModelParams(*(None if x is None else jnp.float32(x) for x in u)))
 
 
 def describe_noise(scale) -> str:

@@ -50,12 +50,13 @@ _TORQUE_TAG = 0x74617571  # "tauq": its torque noise's key
 
 
 class ModelParams(NamedTuple):
-    """Traced stds of the uncertain model (a change never recompiles)."""
+    """Traced stds of the uncertain model (a change never recompiles; ``torque`` None, its default, compiles no
+    torque noise at all, where a number, 0 too, draws it every control step)."""
 
     string_length: jax.Array | float = 0.0  # () m
     ball_mass: jax.Array | float = 0.0  # () relative
     damping: jax.Array | float = 0.0  # () relative, per arm joint
-    torque: jax.Array | float = 0.0  # () share of each joint's torque limit, per control step
+    torque: jax.Array | float | None = None  # () share of each joint's torque limit, per control step
 
 
 class Nominal(NamedTuple):
@@ -75,7 +76,7 @@ class ModelDraw(NamedTuple):
     string_length: jax.Array  # () m
     ball_mass: jax.Array  # () kg
     damping: jax.Array  # (n,) N m s / rad, the arm's joints
-    torque_std: jax.Array  # (n,) N m, per control step
+    torque_std: jax.Array | None  # (n,) N m, per control step; None: no torque noise
     string_invweight: jax.Array  # () the string's invweight0 at the drawn mass (as mj_setConst computes it)
     key: jax.Array  # raw key data, uint32 (2,): the torque noise's
 
@@ -116,7 +117,7 @@ def draw(start_key: jax.Array, params: ModelParams, nom: Nominal) -> ModelDraw:
     return ModelDraw(string_length=nom.string_length + params.string_length * z(kl), ball_mass=nom.ball_mass * scale,
                      string_invweight=nom.string_invweight[0] + nom.string_invweight[1] / scale,
                      damping=jnp.asarray(nom.damping) * (1.0 + params.damping * z(kd, (n,))),
-                     torque_std=params.torque * jnp.asarray(nom.torque_limit),
+                     torque_std=None if params.torque is None else params.torque * jnp.asarray(nom.torque_limit),
                      key=jax.random.key_data(jax.random.fold_in(key, _TORQUE_TAG)))
 
 
@@ -140,14 +141,15 @@ def nominal_law(kin, model: ModelDraw, nom: Nominal):
 
 def perturbed(phys, model: ModelDraw, nom: Nominal, control_dt: float):
     """``phys`` (a :class:`mjx_ballcup.types.Physics` stepping the drawn model) under the controller's nominal law
-    (:func:`nominal_law`), each control step's torques plus the draw's torque noise."""
+    (:func:`nominal_law`), each control step's torques plus the draw's torque noise (where it has one)."""
     def kinematics(dk):
         return nominal_law(phys.kinematics(dk), model, nom)
 
     def advance(d, dk, tau):
         return phys.advance(d, dk, tau + torque_noise(model, step_index(d.time, nom, control_dt)))
 
-    return phys._replace(kinematics=kinematics, advance=advance, with_model=None)
+    return phys._replace(kinematics=kinematics, advance=phys.advance if model.torque_std is None else advance,
+                         with_model=None)
 
 
 def values(model: ModelDraw) -> jax.Array:

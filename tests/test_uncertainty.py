@@ -152,6 +152,30 @@ def test_the_controller_keeps_the_nominal_model_and_the_torque_noise_is_added(en
     assert not np.array_equal(noisy, quiet)
 
 
+def test_an_unset_torque_noise_draws_none_and_steps_as_a_zero_one(env):
+    """torque None (the config's unset torque_noise) compiles no draw per control step; the step is that of a
+    torque noise of 0, bit for bit."""
+    phys = physics.make("c", env, 0.01)
+    d0, tau = env.mjx_data0, jnp.full(7, 0.5, jnp.float32)
+    steps = {}
+    for torque in (None, 0.0):
+        one = jax.tree.map(lambda a: a[0], draws(env, WIDE._replace(torque=torque), 1, seed=3))
+        assert (one.torque_std is None) == (torque is None)
+
+        def go(one=one):
+            ph = phys.with_model(one)
+            c = ph.init(d0)
+            return ph.advance(c, c, tau).bits
+
+        steps[torque] = (np.asarray(jax.jit(go)()), str(jax.make_jaxpr(go)()).count("random_bits"))
+    np.testing.assert_array_equal(steps[None][0], steps[0.0][0])
+    assert steps[None][1] == 0 < steps[0.0][1]
+    cfg = dataclasses.replace(config.default_config(), task=config.TaskConfig(damping_std=0.1))
+    assert cfg.model_params() == uncertainty.ModelParams(0.0, 0.0, 0.1, None)
+    with_noise = dataclasses.replace(cfg, task=dataclasses.replace(cfg.task, torque_noise=0.0))
+    assert with_noise.model_params().torque == 0.0
+
+
 def test_bad_settings_and_the_python_engine_are_named(env):
     with pytest.raises(config.ConfigError, match="task.damping_std must be in 0 .. 0.3"):
         config.TaskConfig(damping_std=-0.1)
