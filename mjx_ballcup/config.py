@@ -49,6 +49,7 @@ class TaskConfig:
     ball_mass_std: float | None = None  # relative std of the ball's mass
     damping_std: float | None = None  # relative std of each arm joint's damping
     torque_noise: float | None = None  # std of each joint's torque noise per control step, a share of its limit
+    friction_std: float | None = None  # each arm joint's dry friction: |normal| of this std, a share of its limit
 
     def __post_init__(self):
         if self.backend not in physics.CHOICES:
@@ -204,12 +205,11 @@ class Config:
     def model_params(self) -> uncertainty.ModelParams | None:
         """The uncertain model's traced stds (an unset torque noise None: none compiled); None: the nominal model."""
         return uncertainty.ModelParams(*(getattr(self.task, n) or 0.0 for n in uncertainty.SETTINGS[:3]),
-                                       self.task.torque_noise) if self.task.uncertain else None
+                                       self.task.torque_noise, self.task.friction_std) if self.task.uncertain else None
 
 
 # The tuned PD coupling (kp, kd per axis x, y, z; t_on in s): experiments/robust.py's PD search (results/robust_pd/):
-# CEM on training starts at 4x the paper's noise from three starts, then a local grid, scored on validation starts;
-# 98.0 / 95.0 % at 4x / 5x against the earlier one-run search's kp (194, 353, 33), kd (2.8, 0, 0), onset 0.122 s.
+# CEM on training starts at 4x the paper's noise from three starts, then a local grid, scored on validation starts.
 TUNED_PD = dict(hand_kp=(158.83352661132812, 56.56906509399414, 29.79288101196289), hand_kd=(0.0, 0.0, 0.0),
                 hand_t_on=0.31692174077033997)
 

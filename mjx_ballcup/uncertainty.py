@@ -1,5 +1,5 @@
-"""An uncertain model: the string's length, the ball's mass, the arm's joint damping and torque noise drawn per
-rollout, the same draws under either physics backend.
+"""An uncertain model: the string's length, the ball's mass, the arm's joint damping and dry friction and torque
+noise drawn per rollout, the same draws under either physics backend.
 
 Every std at 0 (the default) is the nominal model, and no part of this is compiled at all (the programs are those
 of a task without it). Otherwise each rollout draws its own model from its start's key (:func:`draw`, folded with
@@ -8,6 +8,8 @@ its own tag, so the start and the camera's draws stay what they were):
 - the string's length ``L + std * z`` (m);
 - the ball's mass ``m (1 + std * z)`` (its inertia scaled with it: a uniform sphere of the same radius);
 - each arm joint's damping ``b_j (1 + std * z_j)``, independently per joint;
+- each arm joint's dry friction (MuJoCo's ``frictionloss``, nominally none): ``std * limit_j * |z_j|`` (N m, a
+  share of the joint's torque limit ``limit_j``; the magnitude of a normal, as a friction is never negative);
 - torque noise: at every control step, each joint's commanded torque plus ``std * limit_j * z`` (``limit_j`` the
   joint's torque limit, so one std is a share of each joint's range), held over the control step's physics steps
   with the torque; MuJoCo then clips to the limits as it does the commanded torque.
@@ -30,8 +32,9 @@ ball's ``invweight0`` and ``dof_M0`` (scaled with its mass) and the string's ``i
 the ball's, which scales with one over its mass; the constraint's softness follows it). The string's length and
 the damping enter no constant.
 
-Not drawn (yet): the cup's inner radius and the joints' dry friction (MJX compiles friction rows only for joints
-whose nominal friction is not zero).
+The torque noise and the friction are static switches where the others are not: unset (None) neither is compiled
+(no draw per control step; no friction rows in MJX's solver, which sizes them from its model's static mask of
+joints with friction, set for the arm's joints where the friction is drawn). Not drawn (yet): the cup's inner radius.
 """
 
 from __future__ import annotations
@@ -42,11 +45,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-SETTINGS = ("string_length_std", "ball_mass_std", "damping_std", "torque_noise")  # their names in the task config
-LIMITS = dict(string_length_std=0.02, ball_mass_std=0.3, damping_std=0.3, torque_noise=0.2)  # the largest accepted
+SETTINGS = ("string_length_std", "ball_mass_std", "damping_std", "torque_noise", "friction_std")  # task config's
+LIMITS = dict(string_length_std=0.02, ball_mass_std=0.3, damping_std=0.3, torque_noise=0.2, friction_std=0.05)
 TRUNCATION = 3.0  # each draw's standard normal is truncated at +-TRUNCATION
 _TAG = 0x6D6F646C  # "modl": the model key of a rollout, folded into the key of its start
 _TORQUE_TAG = 0x74617571  # "tauq": its torque noise's key
+_FRICTION_TAG = 0x66726963  # "fric": its joints' friction's key
 
 
 class ModelParams(NamedTuple):
@@ -57,6 +61,7 @@ class ModelParams(NamedTuple):
     ball_mass: jax.Array | float = 0.0  # () relative
     damping: jax.Array | float = 0.0  # () relative, per arm joint
     torque: jax.Array | float | None = None  # () share of each joint's torque limit, per control step
+    friction: jax.Array | float | None = None  # () share of each joint's torque limit
 
 
 class Nominal(NamedTuple):
@@ -78,6 +83,7 @@ class ModelDraw(NamedTuple):
     damping: jax.Array  # (n,) N m s / rad, the arm's joints
     torque_std: jax.Array | None  # (n,) N m, per control step; None: no torque noise
     string_invweight: jax.Array  # () the string's invweight0 at the drawn mass (as mj_setConst computes it)
+    friction: jax.Array | None  # (n,) N m, the arm's joints' dry friction; None: none
     key: jax.Array  # raw key data, uint32 (2,): the torque noise's
 
 
@@ -114,10 +120,13 @@ def draw(start_key: jax.Array, params: ModelParams, nom: Nominal) -> ModelDraw:
     z = lambda k, shape=(): jax.random.truncated_normal(k, -TRUNCATION, TRUNCATION, shape, jnp.float32)  # noqa: E731
     n = nom.damping.shape[0]
     scale = 1.0 + params.ball_mass * z(km)
+    friction = None if params.friction is None else params.friction * jnp.asarray(nom.torque_limit) * jnp.abs(
+        z(jax.random.fold_in(key, _FRICTION_TAG), (n,)))
     return ModelDraw(string_length=nom.string_length + params.string_length * z(kl), ball_mass=nom.ball_mass * scale,
                      string_invweight=nom.string_invweight[0] + nom.string_invweight[1] / scale,
                      damping=jnp.asarray(nom.damping) * (1.0 + params.damping * z(kd, (n,))),
                      torque_std=None if params.torque is None else params.torque * jnp.asarray(nom.torque_limit),
+                     friction=friction,
                      key=jax.random.key_data(jax.random.fold_in(key, _TORQUE_TAG)))
 
 
@@ -154,9 +163,9 @@ def perturbed(phys, model: ModelDraw, nom: Nominal, control_dt: float):
 
 def values(model: ModelDraw) -> jax.Array:
     """(3 + n,) float32, what the C backend's native engine writes into its instance's model: the string's length,
-    the ball's mass, the string's invweight0, the arm's damping."""
+    the ball's mass, the string's invweight0, the arm's damping; (3 + 2 n,) with its friction after them."""
     return jnp.concatenate([model.string_length[None], model.ball_mass[None], model.string_invweight[None],
-                            model.damping]).astype(jnp.float32)
+                            model.damping] + ([] if model.friction is None else [model.friction])).astype(jnp.float32)
 
 
 def mjx_model(m, model: ModelDraw, *, tendon: int, ball_body: int):
@@ -168,7 +177,7 @@ def mjx_model(m, model: ModelDraw, *, tendon: int, ball_body: int):
         chain.append(int(m.body_parentid[chain[-1]]))
     dofs = np.arange(m.body_dofadr[ball_body], m.body_dofadr[ball_body] + m.body_dofnum[ball_body])
     added = model.ball_mass - m.body_mass[ball_body]
-    return m.replace(tendon_range=m.tendon_range.at[tendon, 1].set(model.string_length),
+    out = m.replace(tendon_range=m.tendon_range.at[tendon, 1].set(model.string_length),
                      tendon_invweight0=m.tendon_invweight0.at[tendon].set(model.string_invweight),
                      body_mass=m.body_mass.at[ball_body].set(model.ball_mass),
                      body_subtreemass=m.body_subtreemass.at[np.asarray(chain)].add(added),
@@ -177,3 +186,9 @@ def mjx_model(m, model: ModelDraw, *, tendon: int, ball_body: int):
                      dof_M0=m.dof_M0.at[dofs].multiply(scale),
                      body_inertia=m.body_inertia.at[ball_body].multiply(scale),
                      dof_damping=m.dof_damping.at[:n].set(model.damping))
+    if model.friction is None:
+        return out
+    mask = np.asarray(m._impl.dof_hasfrictionloss).copy()  # static: the solver's friction rows are sized from it
+    mask[:n] = True
+    return out.replace(dof_frictionloss=out.dof_frictionloss.at[:n].set(model.friction)).tree_replace(
+        {"_impl.dof_hasfrictionloss": mask})

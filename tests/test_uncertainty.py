@@ -18,8 +18,9 @@ from mjx_ballcup import rollout as rollout_lib
 from mjx_ballcup.physics import c as c_physics
 from mjx_ballcup.physics import mjx as mjx_physics
 
-WIDE = uncertainty.ModelParams(string_length=0.02, ball_mass=0.3, damping=0.3, torque=0.0)
+WIDE = uncertainty.ModelParams(string_length=0.02, ball_mass=0.3, damping=0.3, torque=0.0, friction=0.05)
 TRUNC_STD = 0.9866  # the std of a standard normal truncated at +-3
+TRUNC_ABS_MEAN = 0.7912  # the mean of its magnitude: sqrt(2 / pi) (1 - exp(-4.5)) / erf(3 / sqrt(2))
 
 
 def draws(env, params, n, seed=0):
@@ -29,7 +30,7 @@ def draws(env, params, n, seed=0):
 
 def test_the_draws_have_the_stated_stds_and_zero_is_the_nominal_model(env):
     nom = uncertainty.nominal(env)
-    p = uncertainty.ModelParams(string_length=0.005, ball_mass=0.05, damping=0.2, torque=0.01)
+    p = uncertainty.ModelParams(string_length=0.005, ball_mass=0.05, damping=0.2, torque=0.01, friction=0.02)
     d = draws(env, p, 20_000)
     for value, base, std in [(d.string_length, nom.string_length, 0.005),
                              (d.ball_mass / nom.ball_mass, 1.0, 0.05),
@@ -45,7 +46,12 @@ def test_the_draws_have_the_stated_stds_and_zero_is_the_nominal_model(env):
         jax.tree.map(lambda a: a[:2000], d)))
     np.testing.assert_allclose(tau.std(axis=(0, 1)) / (0.01 * nom.torque_limit), 1.0, atol=0.05)
     assert not np.allclose(tau[:, 0], tau[:, 1])
+    # each joint's friction the magnitude of a truncated normal, a share of its torque limit
+    f = np.asarray(d.friction) / (0.02 * nom.torque_limit)
+    assert f.min() >= 0 and f.max() <= 3 * (1 + 1e-5) and abs(np.corrcoef(f[:, 0], f[:, 1])[0, 1]) < 0.03
+    np.testing.assert_allclose(f.mean(axis=0), TRUNC_ABS_MEAN, atol=4 * 0.6 / np.sqrt(f.shape[0]))
     zero = draws(env, uncertainty.ModelParams(), 3)
+    assert zero.friction is None and zero.torque_std is None
     np.testing.assert_array_equal(zero.string_length, np.float32(nom.string_length))
     np.testing.assert_array_equal(zero.ball_mass, np.float32(nom.ball_mass))
     np.testing.assert_array_equal(zero.damping, np.broadcast_to(nom.damping, (3, 7)))
@@ -80,6 +86,8 @@ def edited(env, draw, i, set_const=False):
     m.body_inertia[b] = base.body_inertia[b] * scale
     m.body_mass[b] = mass
     m.dof_damping[:7] = damping
+    if draw.friction is not None:
+        m.dof_frictionloss[:7] = np.asarray(draw.friction, np.float64)[i]
     if set_const:
         mujoco.mj_setConst(m, mujoco.MjData(m))
         return m
@@ -93,8 +101,9 @@ def edited(env, draw, i, set_const=False):
 
 
 def test_each_c_instance_steps_its_drawn_model_as_mujoco_does_that_model(env):
-    """Three instances with three draws in one native call step exactly (bit for bit) what C MuJoCo steps with each
-    model edited by hand; MJX's per-rollout fields are MuJoCo's own copy of those models to MJX."""
+    """Three instances with three draws (friction too) in one native call step exactly (bit for bit) what C MuJoCo
+    steps with each model edited by hand, and so do draws without friction after them on the same instances; MJX's
+    per-rollout fields are MuJoCo's own copy of those models to MJX."""
     d = draws(env, WIDE, 3, seed=1)
     phys = physics.make("c", env, 0.01)
     d0 = build.start(env, jax.random.key(2), env_lib.noise(1.0))
@@ -106,13 +115,19 @@ def test_each_c_instance_steps_its_drawn_model_as_mujoco_does_that_model(env):
             return c, c.bits
         return jax.lax.scan(body, ph.init(d0), taus)[1]
 
+    def by_hand(m):  # C MuJoCo stepping the model m
+        return np.asarray(jax.jit(lambda: run(c_physics.make(
+            m, env.mjx_model, env.timestep, 0.01, site=env.cup_site, body=env.cup_body, num_arm_dofs=7)))())
+
     drawn = np.asarray(jax.jit(jax.vmap(lambda draw: run(phys.with_model(draw))))(d))
     nominal = np.asarray(jax.jit(lambda: run(phys))())
+    smooth = d._replace(friction=None)  # the same instances' copies of the model: their friction put back
+    after = np.asarray(jax.jit(jax.vmap(lambda draw: run(phys.with_model(draw))))(smooth))
     for i in range(3):
+        np.testing.assert_array_equal(after[i], by_hand(edited(env, smooth, i)))
+        assert not np.array_equal(after[i], drawn[i])
         m = edited(env, d, i)
-        by_hand = np.asarray(jax.jit(lambda m=m: run(c_physics.make(
-            m, env.mjx_model, env.timestep, 0.01, site=env.cup_site, body=env.cup_body, num_arm_dofs=7)))())
-        np.testing.assert_array_equal(drawn[i], by_hand)
+        np.testing.assert_array_equal(drawn[i], by_hand(m))
         assert not np.array_equal(drawn[i], nominal)
         # MuJoCo's own constants for that model (mj_setConst), the drawn ones within float32 rounding
         full = edited(env, d, i, set_const=True)
@@ -122,8 +137,10 @@ def test_each_c_instance_steps_its_drawn_model_as_mujoco_does_that_model(env):
                                    ball_body=env.ball_body)
         ref = mjx_physics.put_model(m)
         for f in ("tendon_range", "tendon_invweight0", "body_mass", "body_inertia", "body_subtreemass",
-                  "body_invweight0", "dof_invweight0", "dof_M0", "dof_damping"):
+                  "body_invweight0", "dof_invweight0", "dof_M0", "dof_damping", "dof_frictionloss"):
             np.testing.assert_allclose(getattr(mx, f), getattr(ref, f), rtol=1e-6, err_msg=f)
+        np.testing.assert_array_equal(mx._impl.dof_hasfrictionloss, ref._impl.dof_hasfrictionloss)
+        assert mx._impl.dof_hasfrictionloss[:7].all() and not env.mjx_model._impl.dof_hasfrictionloss.any()
 
 
 def test_the_controller_keeps_the_nominal_model_and_the_torque_noise_is_added(env):
@@ -181,6 +198,8 @@ def test_bad_settings_and_the_python_engine_are_named(env):
         config.TaskConfig(damping_std=-0.1)
     with pytest.raises(config.ConfigError, match="task.string_length_std"):
         config.TaskConfig(string_length_std=0.5)
+    with pytest.raises(config.ConfigError, match="task.friction_std must be in 0 .. 0.05"):
+        config.TaskConfig(friction_std=0.1)
     assert not config.TaskConfig().uncertain and config.TaskConfig(torque_noise=0.0).uncertain
     assert config.Config(task=config.TaskConfig(ball_mass_std=0.05)).model_params().ball_mass == 0.05
     assert config.default_config().model_params() is None
@@ -273,3 +292,48 @@ def test_mjx_and_c_agree_under_randomization_as_without_it(env):
     np.testing.assert_array_equal(np.asarray(sc.success), np.asarray(sm.success))
     assert np.any(np.asarray(sc.success))  # the contacts act: a ball lands in the cup
     assert np.all(moved > 3e-3)
+
+
+@pytest.mark.slow
+def test_mjx_and_c_step_the_same_dry_friction(env):
+    """A drawn friction: one control step of MJX and of C MuJoCo from the same states, sliding and sticking (held
+    against gravity, net torques below the friction), agree to float32 rounding; over 2 s of the closed loop the same
+    successes. The paths agree less than without friction (measured at std 1 %: cup 1.7 mm, ball 7.1 mm against
+    0.07 / 0.25 mm): which side of a stick-slip switch a joint takes turns on float32 rounding in MJX (about 1e-5 m
+    jumps before the catch, where the nominal model's paths agree to 1e-7 m), which the ball's contact with the cup
+    then amplifies; C MuJoCo is not itself that sensitive (its paths move by 0.003 mm with every joint's start
+    velocity changed by 1e-6 rad/s)."""
+    mp = uncertainty.ModelParams(0.0, 0.0, 0.0, None, 0.01)
+    one = jax.tree.map(lambda a: a[0], draws(env, mp, 1))
+    rng = np.random.default_rng(4)
+    cases = [(jnp.asarray(rng.normal(0, 0.3, 7), jnp.float32), jnp.asarray(rng.normal(0, 2.0, 7), jnp.float32), False),
+             (jnp.zeros(7, jnp.float32), 0.3 * one.friction * jnp.sin(jnp.arange(7.0)), True)]
+    for qv, tau, hold in cases:
+        out = {}
+        for be in ("c", "mjx"):
+            ph = physics.make(be, env, 0.01).with_model(one)
+
+            def go(qv, tau, ph=ph, hold=hold):
+                d0 = env.mjx_data0.replace(qvel=env.mjx_data0.qvel.at[:7].set(qv))
+                d = d0 if ph.init is None else ph.init(d0)
+                dk = ph.prepare(d)
+                d = ph.advance(d, dk, tau + (ph.kinematics(dk).bias if hold else 0.0))
+                return ph.kinematics(ph.prepare(d)).qd
+            out[be] = np.asarray(jax.jit(go)(qv, tau))
+        scale = max(np.abs(out["c"]).max(), 1.0)  # float32 rounding, as tests/test_physics_c.py holds the C path to
+        np.testing.assert_allclose(out["mjx"], out["c"], rtol=0, atol=2e-6 * scale)
+        assert np.abs(out["c"]).max() < 0.05 if hold else np.abs(out["c"]).max() > 0.1
+    coupled, params, _ = policyfile.load_policy(policyfile.shipped("reproduce_b_best"))
+    task = env_lib.noise(1.0, model=mp)
+    keys = jax.random.split(jax.random.key(1_000_003), 4)
+    out = {}
+    for be in ("c", "mjx"):
+        ro = build.policy_rollout(env, coupled, rollout_lib.RolloutConfig(), be, uncertain=True)
+        out[be] = jax.jit(jax.vmap(lambda k, ro=ro: (lambda t: (t, env_lib.signals(env, t)))(
+            ro(params, build.start(env, k, task, uncertain=True))[0])))(keys)
+    (tc, sc), (tm, sm) = out["c"], out["mjx"]
+    cup = np.abs(np.asarray(tc.cup_pos) - np.asarray(tm.cup_pos)).max()
+    ball = np.abs(np.asarray(tc.ball_pos) - np.asarray(tm.ball_pos)).max()
+    print(f"drawn friction, C vs MJX over 2 s: cup {1e3 * cup:.3f} mm, ball {1e3 * ball:.3f} mm")
+    np.testing.assert_array_equal(np.asarray(sc.success), np.asarray(sm.success))
+    assert cup < 5e-3 and ball < 2e-2  # (not the nominal model's bars: above)

@@ -336,15 +336,17 @@ ffi::Error RunBatch(const mjModel* m, Host* host, int64_t n, int64_t nthread,
 
 // The drawn model of one instance (mjx_ballcup.uncertainty.values): the string's length (the upper limit of tendon
 // `tendon`), the ball's mass (body `ball`, its inertia scaled with it), the string's invweight0 at that mass and the
-// damping of dofs 0 .. ndamping - 1, written into the slot's own copy of the model with the constants mj_setConst
-// derives from the ball's mass (subtree masses, the ball's invweight0 and dof_M0). A slot whose numbers change
-// forgets its row, so its stages are computed afresh under the new model.
+// damping of dofs 0 .. ndamping - 1 and (nfriction > 0) the dry friction (frictionloss) of dofs 0 .. nfriction - 1,
+// written into the slot's own copy of the model with the constants mj_setConst derives from the ball's mass (subtree
+// masses, the ball's invweight0 and dof_M0). A slot whose numbers change forgets its row, so its stages are computed
+// afresh under the new model.
 struct Drawn {
-  int tendon, ball, ndamping;
+  int tendon, ball, ndamping, nfriction;
+  int count() const { return 3 + ndamping + nfriction; }
 };
 
 const mjModel* ApplyDrawn(const mjModel* base, Slot& s, const float* v, const Drawn& f) {
-  int nv = 3 + f.ndamping;
+  int nv = f.count();
   if (!s.own) {
     s.own = mj_copyModel(nullptr, base);
     if (!s.own) throw MujocoError("mj_copyModel failed");
@@ -372,6 +374,9 @@ const mjModel* ApplyDrawn(const mjModel* base, Slot& s, const float* v, const Dr
   }
   m->tendon_invweight0[f.tendon] = static_cast<double>(v[2]);
   for (int j = 0; j < f.ndamping; ++j) m->dof_damping[j] = static_cast<double>(v[3 + j]);
+  for (int j = 0; j < m->nv; ++j) {  // the rest the base model's (a slot's copy may hold an earlier call's draws)
+    m->dof_frictionloss[j] = j < f.nfriction ? static_cast<double>(v[3 + f.ndamping + j]) : base->dof_frictionloss[j];
+  }
   s.values.assign(v, v + nv);
   s.row.clear();
   return m;
@@ -444,39 +449,42 @@ ffi::Error StartImpl(ffi::Buffer<ffi::F32> t, ffi::Buffer<ffi::F32> q, ffi::Buff
                     [m](int64_t, Slot&) { return m; });
 }
 
-ffi::Error CheckDrawn(const mjModel* m, ffi::Buffer<ffi::F32>& values, int64_t n, int64_t tendon, int64_t ball,
-                      int64_t ndamping) {
-  if (tendon < 0 || tendon >= m->ntendon || ball < 0 || ball >= m->nbody || ndamping < 0 || ndamping > m->nv) {
-    return ffi::Error::InvalidArgument("c_step: the drawn model's tendon, body or damping count is not the model's");
+ffi::Error CheckDrawn(const mjModel* m, ffi::Buffer<ffi::F32>& values, int64_t n, const Drawn& f) {
+  if (f.tendon < 0 || f.tendon >= m->ntendon || f.ball < 0 || f.ball >= m->nbody || f.ndamping < 0 ||
+      f.ndamping > m->nv || f.nfriction < 0 || f.nfriction > m->nv) {
+    return ffi::Error::InvalidArgument(
+        "c_step: the drawn model's tendon, body, damping or friction count is not the model's");
   }
-  if (static_cast<int64_t>(values.element_count()) != n * (3 + ndamping)) {
-    return ffi::Error::InvalidArgument("c_step: one row of 3 + ndamping drawn numbers per instance is needed");
+  if (static_cast<int64_t>(values.element_count()) != n * f.count()) {
+    return ffi::Error::InvalidArgument(
+        "c_step: one row of 3 + ndamping + nfriction drawn numbers per instance is needed");
   }
   return ffi::Error::Success();
 }
 
 ffi::Error StepModelImpl(ffi::Buffer<ffi::U32> bits, ffi::Buffer<ffi::F32> tau, ffi::Buffer<ffi::F32> values,
                          MJX_BALLCUP_OUTS, int64_t model, int64_t substeps, int64_t site, int64_t nthread,
-                         int64_t tendon, int64_t ball, int64_t ndamping) {
+                         int64_t tendon, int64_t ball, int64_t ndamping, int64_t nfriction) {
   const mjModel* m = ModelFor(model);
   if (!m) return ffi::Error::InvalidArgument("c_step: no model registered under key " + std::to_string(model));
-  Drawn f{static_cast<int>(tendon), static_cast<int>(ball), static_cast<int>(ndamping)};
+  Drawn f{static_cast<int>(tendon), static_cast<int>(ball), static_cast<int>(ndamping), static_cast<int>(nfriction)};
   const float* vs = values.typed_data();
   return StepBatch(m, HostFor(m, kTaskModel), bits, tau, MJX_BALLCUP_OUT_STRUCT, substeps, site, nthread,
-                   [&](int64_t k) { return CheckDrawn(m, values, k, tendon, ball, ndamping); },
-                   [&](int64_t i, Slot& s) { return ApplyDrawn(m, s, vs + i * (3 + ndamping), f); });
+                   [&](int64_t k) { return CheckDrawn(m, values, k, f); },
+                   [&](int64_t i, Slot& s) { return ApplyDrawn(m, s, vs + i * f.count(), f); });
 }
 
 ffi::Error StartModelImpl(ffi::Buffer<ffi::F32> t, ffi::Buffer<ffi::F32> q, ffi::Buffer<ffi::F32> v,
                           ffi::Buffer<ffi::F32> warm, ffi::Buffer<ffi::F32> values, MJX_BALLCUP_OUTS, int64_t model,
-                          int64_t site, int64_t nthread, int64_t tendon, int64_t ball, int64_t ndamping) {
+                          int64_t site, int64_t nthread, int64_t tendon, int64_t ball, int64_t ndamping,
+                          int64_t nfriction) {
   const mjModel* m = ModelFor(model);
   if (!m) return ffi::Error::InvalidArgument("c_start: no model registered under key " + std::to_string(model));
-  Drawn f{static_cast<int>(tendon), static_cast<int>(ball), static_cast<int>(ndamping)};
+  Drawn f{static_cast<int>(tendon), static_cast<int>(ball), static_cast<int>(ndamping), static_cast<int>(nfriction)};
   const float* vs = values.typed_data();
   return StartBatch(m, HostFor(m, kTaskModel), t, q, v, warm, MJX_BALLCUP_OUT_STRUCT, site, nthread,
-                    [&](int64_t k) { return CheckDrawn(m, values, k, tendon, ball, ndamping); },
-                    [&](int64_t i, Slot& s) { return ApplyDrawn(m, s, vs + i * (3 + ndamping), f); });
+                    [&](int64_t k) { return CheckDrawn(m, values, k, f); },
+                    [&](int64_t i, Slot& s) { return ApplyDrawn(m, s, vs + i * f.count(), f); });
 }
 
 // The generic step of one instance: its row set afresh (no stages are carried between calls: a row holds all that
@@ -552,7 +560,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(MjxBallcupCStepModel, StepModelImpl,
                               ffi::Ffi::Bind()
                                   .Arg<ffi::Buffer<ffi::U32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // the drawn model's numbers (B, 3 + ndamping)
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // the drawn model's numbers (B, 3 + ndamping + nfriction)
                                   .MJX_BALLCUP_RETS
                                   .Attr<int64_t>("model")
                                   .Attr<int64_t>("substeps")
@@ -560,7 +568,8 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(MjxBallcupCStepModel, StepModelImpl,
                                   .Attr<int64_t>("nthread")
                                   .Attr<int64_t>("tendon")
                                   .Attr<int64_t>("ball")
-                                  .Attr<int64_t>("ndamping"));
+                                  .Attr<int64_t>("ndamping")
+                                  .Attr<int64_t>("nfriction"));
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(MjxBallcupCStartModel, StartModelImpl,
                               ffi::Ffi::Bind()
@@ -568,14 +577,15 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(MjxBallcupCStartModel, StartModelImpl,
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // the drawn model's numbers (B, 3 + ndamping)
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // the drawn model's numbers (B, 3 + ndamping + nfriction)
                                   .MJX_BALLCUP_RETS
                                   .Attr<int64_t>("model")
                                   .Attr<int64_t>("site")
                                   .Attr<int64_t>("nthread")
                                   .Attr<int64_t>("tendon")
                                   .Attr<int64_t>("ball")
-                                  .Attr<int64_t>("ndamping"));
+                                  .Attr<int64_t>("ndamping")
+                                  .Attr<int64_t>("nfriction"));
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(MjxBallcupCGenericStep, GenericImpl,
                               ffi::Ffi::Bind()

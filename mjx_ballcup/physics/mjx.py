@@ -24,6 +24,7 @@ import sys
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from mjx_ballcup.types import ArmKinematics, Physics
 
@@ -152,7 +153,28 @@ def make(m, timestep: float, control_dt: float, *, site: int, body: int, num_arm
             d = jax.lax.fori_loop(0, substeps - 1, lambda _, x: mjx.step(m, x), d)
         return d
 
-    with_model = None if drawn_model is None else (
-        lambda draw: make(drawn_model(m, draw), timestep, control_dt, **kwargs))
+    def with_model(draw):
+        md = drawn_model(m, draw)
+        phys = make(md, timestep, control_dt, **kwargs)
+        mask = md._impl.dof_hasfrictionloss
+        if np.array_equal(mask, m._impl.dof_hasfrictionloss):
+            return phys
+        # a drawn friction: constraint rows the nominal model has not, the start's constraint arrays sized for them
+        impl = _data_with_friction(m, mask)._impl
+        return phys._replace(init=lambda d: d.replace(_impl=impl))
+
     return Physics(prepare=prepare, kinematics=kinematics, advance=advance, substeps=substeps, timestep=timestep,
-                   with_model=with_model)
+                   with_model=None if drawn_model is None else with_model)
+
+
+_FRICTION_DATA: dict = {}
+
+
+def _data_with_friction(m, mask):
+    """MJX data of the model ``m`` (concrete) with friction rows for the joints of ``mask``: the layout of its
+    constraint arrays (their values are each step's own)."""
+    key = (id(m), mask.tobytes())
+    if key not in _FRICTION_DATA:
+        with jax.ensure_compile_time_eval():  # (made inside a trace: concrete numbers, never its tracers)
+            _FRICTION_DATA[key] = (m, mjx.make_data(m.tree_replace({"_impl.dof_hasfrictionloss": mask})))
+    return _FRICTION_DATA[key][1]
