@@ -586,4 +586,5 @@ def test_uncertainty_benchmark_tiny_writes_its_table(tmp_path):
     assert res.returncode == 0, res.stderr[-2000:]
     row, = json.loads((out / "uncertainty.json").read_text())["rows"]
     assert row["batch"] == 4 and row["nominal_rollouts_per_s"] > 0 and row["drawn_rollouts_per_s"] > 0
+    assert row["drawn_torque0_rollouts_per_s"] > 0 and row["ratio_torque0"] == row["nominal_s"] / row["drawn_torque0_s"]
     assert "| 4 |" in (out / "uncertainty.md").read_text()
