@@ -55,8 +55,10 @@ def main(argv=None):
 
     rows = {}
     fns = {}
-    for method in method_params.METHODS:  # the batched protocol's fixed settings, sigma at 1x
-        st_cfg = config_lib.override(cfg, method_params.candidate("batched", method).changes).phase_b.strategy
+    for method in method_params.METHODS:  # the batched protocol's fixed settings, sigma at 1x (RWR's x0.25 too:
+        fixed = method_params.candidate("batched", method).changes  # an update's cost does not depend on it)
+        fixed = {f: v for f, v in fixed.items() if f != "phase_b.strategy.sigma"}
+        st_cfg = config_lib.override(cfg, fixed).phase_b.strategy
         assert tuple(st_cfg.sigma) == sigma
         strat = strategies.make(st_cfg, dims, S, group=group,
                                 log_basis=coupling.parameter_log_basis(coupled, params_a.primitive, T))

@@ -10,7 +10,7 @@ choice.json, the test study (10 other seeds, 1000 test starts of seed 20261217 p
   batched               phase (b), 10 iterations x 24 samples x 4 starts (960 trials)
   few                   phase (b), 120 iterations x 8 samples x 1 start (the same 960 trials)
   few_power_no_history  as few, PoWER over each iteration's best 3 without importance sampling
-  full                  phase (b) at the main job's sizes (4,800 trials); RWR at std x0.25 (the std study's)
+  full                  phase (b) at the main job's sizes (4,800 trials)
   a                     phase (a) from the clear miss, 8 rollouts x 30 iterations: trials to consistent success
   std                   (tuning only) the std of the methods that search another setting, x0.25 to x4 (and x1)
   few_rwr_std           (tuning only) RWR's std in the few-rollouts protocol, x1 to x1/128, and the EM std refit
@@ -40,8 +40,7 @@ STUDIES = {
     "few": dict(protocol="few", changes=TESTED, extend_edges=4),  # the earlier run extended 4 times (sigma to x0.0625)
     "few_power_no_history": dict(protocol="few", methods=("power",), changes=TESTED, extend_edges=4, fix={"power": {
         "phase_b.strategy.reuse_history": False, "phase_b.strategy.buffer_size": 3}}),
-    "full": dict(protocol="batched", full=True, changes=TESTED,  # RWR's std: the std study's best from this PD
-                 fix={"rwr": {SIGMA_B: 0.25}}),
+    "full": dict(protocol="batched", full=True, changes=TESTED),
     "a": dict(protocol="a", phases="a", changes={}),
     "std": dict(protocol="batched", test=False, extend_edges=4, variants={  # x1 too: its own reference
         f"{m} x{s:g}": (m, {SIGMA_B: s}) for m, ss in (("enac", (0.5, 1, 2)), ("reinforce", (0.5, 1, 2, 4)),

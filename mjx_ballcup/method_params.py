@@ -39,7 +39,8 @@ _TABLES = {
         "pibb": (dict(eliteness=10.0), "sigma", (0.25, 0.5, 1.0)),
         "reinforce": (dict(optimizer="adam", utility="rank"), "learning_rate", (0.01, 0.03, 0.1)),
         "enac": (dict(optimizer="adam", utility="rank", ridge=0.1), "learning_rate", (0.01, 0.03, 0.1)),
-        "rwr": (dict(utility="return"), "beta", (20.0, 80.0, 320.0)),
+        # its std x0.25, fixed (beta searched): chosen on validation over x0.25 ... x2 (results/strategies_std/)
+        "rwr": (dict(utility="return", sigma=0.25), "beta", (20.0, 80.0, 320.0)),
     },
     "few": {
         "power": (dict(buffer_size=10, reuse_history=True), "sigma", (0.5, 1.0, 2.0)),
@@ -66,7 +67,7 @@ _TABLES = {
 # the values validation chose (results/strategies_batched/choice.json, results/strategies_few/choice.json,
 # results/strategies_a/choice.json; PoWER's and CMA-ES's few-protocol std still at an edge: their smallest tried)
 TUNED = {
-    "batched": dict(power=1.0, cem=1.0, cmaes=0.5, snes=0.25, pibb=0.5, reinforce=0.03, enac=0.1, rwr=320.0),
+    "batched": dict(power=0.25, cem=0.5, cmaes=0.5, snes=0.5, pibb=0.25, reinforce=0.03, enac=0.03, rwr=1280.0),
     "few": dict(power=0.03125, cem=0.125, cmaes=0.03125, snes=0.125, pibb=0.125, reinforce=0.1, enac=0.1, rwr=1280.0),
     "a": dict(power=4.0, cem=8.0, cmaes=2.0, snes=2.0, pibb=4.0, reinforce=1.0, enac=1.0, rwr=80.0),
 }

@@ -29,10 +29,13 @@ def test_a_tuned_config_holds_the_chosen_value():
     assert (base.phase_b.iterations, base.phase_b.samples, base.phase_b.conditions) == (10, 24, 4)
     cem = mp.tuned_config("cem", "batched").phase_b.strategy
     assert cem.name == "cem" and cem.elite_fraction == 0.1
-    np.testing.assert_allclose(cem.sigma, [1.0 * s for s in base.phase_b.strategy.sigma])
+    np.testing.assert_allclose(cem.sigma, [0.5 * s for s in base.phase_b.strategy.sigma])
     rwr = mp.tuned_config("rwr", "few").phase_b.strategy  # a fixed std scale and the searched beta
     assert rwr.beta == 1280.0 and rwr.utility == "return"
     np.testing.assert_allclose(rwr.sigma, [0.0625 * s for s in base.phase_b.strategy.sigma])
+    rwr = mp.tuned_config("rwr", "batched").phase_b.strategy  # (the std study's x0.25)
+    assert rwr.beta == 1280.0
+    np.testing.assert_allclose(rwr.sigma, [0.25 * s for s in base.phase_b.strategy.sigma])
     a = mp.tuned_config("reinforce", "a")
     assert a.phase_a.strategy.learning_rate == 1.0 and a.phase_a.samples == 8
     assert a.task.demonstration == "demonstration_far"
