@@ -139,6 +139,16 @@ def test_the_layout_stays_within_its_limits():
     assert found == [], found
 
 
+def test_each_doc_page_opens_with_a_summary_of_at_most_five_lines():
+    import glob
+
+    for f in glob.glob(os.path.join(os.path.dirname(README), "docs", "*.md")):
+        title, blank, *rest = open(f).read().split("\n")
+        assert title.startswith("# ") and blank == "" and rest[0], f
+        first = rest[:rest.index("")] if "" in rest else rest
+        assert len(first) <= 5, (f, len(first))
+
+
 def test_the_seed_counts_and_margins_quoted_with_the_headline_table_are_the_studys():
     """The README's "+2.6 points at 4x, +4.5 at 5x", "every seed above it from 2x to 4x (9 of 10 at 5x, 6 of 10 at
     8x)" and docs/robustness.md's "seeds above the tuned PD" column, from results/robust_final/table.json."""
