@@ -203,9 +203,8 @@ class Config:
         return perception.params_of(self.task, self.rollout.control_dt) if self.task.perceived else None
 
     def model_params(self) -> uncertainty.ModelParams | None:
-        """The uncertain model's traced stds (an unset torque noise None: none compiled); None: the nominal model."""
-        return uncertainty.ModelParams(*(getattr(self.task, n) or 0.0 for n in uncertainty.SETTINGS[:3]),
-                                       self.task.torque_noise, self.task.friction_std) if self.task.uncertain else None
+        """The uncertain model's traced stds (:func:`mjx_ballcup.uncertainty.params_of`); None: the nominal model."""
+        return uncertainty.params_of(self.task) if self.task.uncertain else None
 
 
 # The tuned PD coupling (kp, kd per axis x, y, z; t_on in s): experiments/robust.py's PD search (results/robust_pd/):

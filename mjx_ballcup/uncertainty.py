@@ -54,8 +54,8 @@ _FRICTION_TAG = 0x66726963  # "fric": its joints' friction's key
 
 
 class ModelParams(NamedTuple):
-    """Traced stds of the uncertain model (a change never recompiles; ``torque`` None, its default, compiles no
-    torque noise at all, where a number, 0 too, draws it every control step)."""
+    """Traced stds of the uncertain model (a change never recompiles; ``torque`` and ``friction`` None, their
+    default, compile no torque noise and no friction at all, where a number, 0 too, draws them)."""
 
     string_length: jax.Array | float = 0.0  # () m
     ball_mass: jax.Array | float = 0.0  # () relative
@@ -85,6 +85,13 @@ class ModelDraw(NamedTuple):
     string_invweight: jax.Array  # () the string's invweight0 at the drawn mass (as mj_setConst computes it)
     friction: jax.Array | None  # (n,) N m, the arm's joints' dry friction; None: none
     key: jax.Array  # raw key data, uint32 (2,): the torque noise's
+
+
+def params_of(task) -> ModelParams:
+    """The traced stds of a task config's (:class:`mjx_ballcup.config.TaskConfig`) uncertain model: each std not
+    given at 0, the torque noise and the friction, static switches, None where not given."""
+    return ModelParams(string_length=task.string_length_std or 0.0, ball_mass=task.ball_mass_std or 0.0,
+                       damping=task.damping_std or 0.0, torque=task.torque_noise, friction=task.friction_std)
 
 
 def nominal(env) -> Nominal:

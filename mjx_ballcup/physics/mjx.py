@@ -153,6 +153,8 @@ def make(m, timestep: float, control_dt: float, *, site: int, body: int, num_arm
             d = jax.lax.fori_loop(0, substeps - 1, lambda _, x: mjx.step(m, x), d)
         return d
 
+    friction_impl = {}  # friction mask -> the data layout of its constraint rows
+
     def with_model(draw):
         md = drawn_model(m, draw)
         phys = make(md, timestep, control_dt, **kwargs)
@@ -160,21 +162,14 @@ def make(m, timestep: float, control_dt: float, *, site: int, body: int, num_arm
         if np.array_equal(mask, m._impl.dof_hasfrictionloss):
             return phys
         # a drawn friction: constraint rows the nominal model has not, the start's constraint arrays sized for them
-        impl = _data_with_friction(m, mask)._impl
+        # (MJX data of m with that mask, made once per mask; concrete numbers even when made inside a trace)
+        if mask.tobytes() not in friction_impl:
+            with jax.ensure_compile_time_eval():
+                friction_impl[mask.tobytes()] = mjx.make_data(
+                    m.tree_replace({"_impl.dof_hasfrictionloss": mask}))._impl
+        impl = friction_impl[mask.tobytes()]
         return phys._replace(init=lambda d: d.replace(_impl=impl))
 
     return Physics(prepare=prepare, kinematics=kinematics, advance=advance, substeps=substeps, timestep=timestep,
                    with_model=None if drawn_model is None else with_model)
 
-
-_FRICTION_DATA: dict = {}
-
-
-def _data_with_friction(m, mask):
-    """MJX data of the model ``m`` (concrete) with friction rows for the joints of ``mask``: the layout of its
-    constraint arrays (their values are each step's own)."""
-    key = (id(m), mask.tobytes())
-    if key not in _FRICTION_DATA:
-        with jax.ensure_compile_time_eval():  # (made inside a trace: concrete numbers, never its tracers)
-            _FRICTION_DATA[key] = (m, mjx.make_data(m.tree_replace({"_impl.dof_hasfrictionloss": mask})))
-    return _FRICTION_DATA[key][1]
