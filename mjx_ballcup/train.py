@@ -15,9 +15,12 @@ iteration k always draws from ``fold_in(key, k)``. Seeds and numeric hyper-param
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
 import shutil
+import signal
+import threading
 import time
 from collections.abc import Callable
 from typing import Any, NamedTuple
@@ -250,9 +253,33 @@ def save_checkpoint(directory: str, step: int, state: LearnerState, metrics_so_f
     tree = _to_tree(state, metrics_so_far)
     if distributed.process_index() != 0:
         return
-    with ocp.CheckpointManager(directory, options=_manager_options(max_to_keep=2)) as mgr:
+    with signals_deferred(), ocp.CheckpointManager(directory, options=_manager_options(max_to_keep=2)) as mgr:
         mgr.save(step, args=ocp.args.StandardSave(tree))
         mgr.wait_until_finished()
+
+
+@contextlib.contextmanager
+def signals_deferred(signums=(signal.SIGINT, signal.SIGTERM)):
+    """SIGINT and SIGTERM arriving inside the block are handled when it ends, by the handlers that were in place.
+    A checkpoint save is one: orbax runs it as coroutines on its own threads, and an interrupt raised between
+    creating and awaiting them leaves them unawaited (warnings at exit) and the step half written. Outside the main
+    thread (where Python delivers signals) it does nothing."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught: list = []
+    previous = {s: signal.signal(s, lambda signum, frame: caught.append((signum, frame))) for s in signums}
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        for signum, frame in caught[:1]:  # the first one, as it would have been handled
+            handler = previous[signum]
+            if callable(handler):
+                handler(signum, frame)
+            elif handler == signal.SIG_DFL:
+                os.kill(os.getpid(), signum)
 
 
 def _short(exc: BaseException, limit: int = 200) -> str:

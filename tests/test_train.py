@@ -2,6 +2,8 @@
 sharded), checkpoints and resume, strategies behind one interface."""
 
 import os
+import signal
+import time
 from typing import NamedTuple
 
 import chex
@@ -201,6 +203,38 @@ def test_a_strategy_added_without_touching_the_iteration():
         assert np.all(np.diff(np.asarray(m.strategy.best_fitness)) >= 0)
     finally:
         del strategies.REGISTRY["random_search"]
+
+
+def test_a_signal_during_a_checkpoint_save_is_handled_once_the_step_is_written(tmp_path, monkeypatch):
+    """SIGTERM (the CLI raises KeyboardInterrupt for it) sent as orbax starts writing: the step is written whole
+    and restores, then the interrupt is raised, once; the handlers in place before are back."""
+    import orbax.checkpoint as ocp
+
+    strategy = strategies.make(strategies.config_class("power")(sigma=(0.3,)), D, 4)
+    state = train.init_learner(strategy, jnp.ones(D), jax.random.key(3))
+    state = state._replace(iteration=jnp.asarray(7, state.iteration.dtype))
+    save = ocp.CheckpointManager.save
+
+    def save_interrupted(self, *a, **kw):
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(0.05)  # the signal is pending: without the deferral it is raised here, before orbax writes
+        return save(self, *a, **kw)
+
+    def terminate(signum, frame):
+        raise KeyboardInterrupt(signal.Signals(signum).name)
+
+    monkeypatch.setattr(ocp.CheckpointManager, "save", save_interrupted)
+    previous = signal.signal(signal.SIGTERM, terminate)
+    try:
+        with pytest.raises(KeyboardInterrupt, match="SIGTERM"):
+            train.save_checkpoint(str(tmp_path / "ck"), 7, state, {"x": np.arange(3)})
+        assert signal.getsignal(signal.SIGTERM) is terminate
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    step, back, metrics = train.load_checkpoint(str(tmp_path / "ck"), state, log=None)
+    assert step == 7
+    chex.assert_trees_all_equal(back.strategy, state.strategy)
+    np.testing.assert_array_equal(metrics["x"], np.arange(3))
 
 
 # power and cem in the README's test command; every other registered strategy in the long set (-m slow)
