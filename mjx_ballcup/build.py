@@ -166,8 +166,9 @@ def policy_rollout(env, coupled, rollout_cfg: rollout_lib.RolloutConfig, backend
         return ro
 
     def rollout(params, start: Start, *args):
-        return ro(perception.Sensed(params, start.camera) if perceived else params, start.data, *args,
-                  model=start.model if uncertain else None)
+        model = start.model if uncertain else None
+        traj, d = ro(perception.Sensed(params, start.camera) if perceived else params, start.data, *args, model=model)
+        return env_lib.with_cup_radius(traj, model), d
 
     return rollout
 

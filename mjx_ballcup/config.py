@@ -50,6 +50,7 @@ class TaskConfig:
     damping_std: float | None = None  # relative std of each arm joint's damping
     torque_noise: float | None = None  # std of each joint's torque noise per control step, a share of its limit
     friction_std: float | None = None  # each arm joint's dry friction: |normal| of this std, a share of its limit
+    cup_radius_std: float | None = None  # m, std of the cup's inner radius (its walls move, its inertia follows)
 
     def __post_init__(self):
         if self.backend not in physics.CHOICES:

@@ -275,7 +275,7 @@ def ball_in_cup_frame(cup_pos: jax.Array, cup_rot: jax.Array, ball_pos: jax.Arra
 
 
 def task_signals(env: BallCup, cup_pos, cup_rot, ball_pos, ball_vel, alpha=ALPHA, target_pos=None,
-                 torque=None) -> TaskSignals:
+                 torque=None, cup_radius=None) -> TaskSignals:
     """Reward, return, success and divergence of one rollout; NaN-safe.
 
     Args:
@@ -285,8 +285,11 @@ def task_signals(env: BallCup, cup_pos, cup_rot, ball_pos, ball_vel, alpha=ALPHA
       alpha: reward sharpness (1/m^2).
       target_pos, torque: optional (T, 3) commanded cup positions and (T, 7) applied torques: with them an
         absurd rollout (see MAX_TARGET_DISTANCE, MAX_SATURATED_SHARE) is flagged and counts as diverged.
+      cup_radius: optional (T,) the cup's inner radius (a drawn model's, :mod:`mjx_ballcup.uncertainty`); None: the
+        model's.
     """
     g = env.geometry
+    radius = g.cup_inner_radius if cup_radius is None else cup_radius
     finite = (jnp.all(jnp.isfinite(cup_pos)) & jnp.all(jnp.isfinite(cup_rot))
               & jnp.all(jnp.isfinite(ball_pos)) & jnp.all(jnp.isfinite(ball_vel)))
     cup_pos = jnp.nan_to_num(cup_pos)
@@ -300,7 +303,7 @@ def task_signals(env: BallCup, cup_pos, cup_rot, ball_pos, ball_vel, alpha=ALPHA
     crossed = jnp.concatenate([jnp.zeros((1,), bool), crossed])
     dist2 = jnp.sum((cup_pos[:, :2] - ball_pos[:, :2]) ** 2, axis=-1)
     rewards = jnp.where(crossed, jnp.exp(-alpha * dist2), 0.0)
-    in_wall = (radial > g.cup_inner_radius) & (radial < g.cup_inner_radius + g.cup_wall_thickness) & (
+    in_wall = (radial > radius) & (radial < radius + g.cup_wall_thickness) & (
         local[:, 2] > 0) & (height < 0)
     too_fast = jnp.any(jnp.linalg.norm(ball_vel, axis=-1) > 50.0)
     absurd = jnp.zeros((), bool)
@@ -312,7 +315,8 @@ def task_signals(env: BallCup, cup_pos, cup_rot, ball_pos, ball_vel, alpha=ALPHA
         absurd = absurd | (jnp.mean(at_limit) > MAX_SATURATED_SHARE)
     diverged = (~finite) | jnp.any(in_wall) | too_fast | absurd
     final = local[-1]
-    inside = (final[2] > 0) & (final[2] < g.cup_depth) & (jnp.linalg.norm(final[:2]) < g.cup_inner_radius)
+    inside = (final[2] > 0) & (final[2] < g.cup_depth) & (jnp.linalg.norm(final[:2]) < (
+        radius if cup_radius is None else cup_radius[-1]))
     rewards = jnp.where(diverged, 0.0, rewards)
     ret = jnp.mean(rewards)
     log_r = jnp.where(crossed & ~diverged, -alpha * dist2, -jnp.inf)
@@ -348,6 +352,15 @@ class Trajectory(NamedTuple):
     target_pos: jax.Array  # (T, 3) the policy's desired cup position
     torque: jax.Array  # (T, 7) applied joint torques
     qpos: jax.Array | None  # (T, nq) after the step, if the task was made with record_qpos
+    cup_radius: jax.Array | None = None  # (T,) the cup's inner radius where the model draws it (with_cup_radius)
+
+
+def with_cup_radius(traj: Trajectory, model) -> Trajectory:
+    """``traj`` carrying its rollout's drawn cup radius (``model``: a :class:`mjx_ballcup.uncertainty.ModelDraw`,
+    or None) for the success test; unchanged where the radius is not drawn."""
+    if model is None or model.cup_radius is None:
+        return traj
+    return traj._replace(cup_radius=jnp.broadcast_to(model.cup_radius, traj.time.shape))
 
 
 def perceived(policy: Policy, control_dt: float) -> Policy:
@@ -381,7 +394,7 @@ def make_task(env: BallCup, *, record_qpos: bool = False) -> Task:
 def signals(env: BallCup, traj: Trajectory, alpha=ALPHA) -> TaskSignals:
     """Task signals of one trajectory (vmap for a batch)."""
     return task_signals(env, traj.cup_pos, traj.cup_rot, traj.ball_pos, traj.ball_vel, alpha, traj.target_pos,
-                        traj.torque)
+                        traj.torque, traj.cup_radius)
 
 
 def hold_policy(env: BallCup):

@@ -234,8 +234,11 @@ def make_env(cfg: config_lib.Config | None = None, env_config: EnvConfig | None 
             return EffectorTarget(x, xd, acc), jnp.stack([x + dt * xd_next, xd_next])
         return EffectorTarget(home + action[:3], action[3:6], action[6:9]), ps.ref
 
-    def inside(local):
-        return (local[2] > 0) & (local[2] < geom.cup_depth) & (jnp.linalg.norm(local[:2]) < geom.cup_inner_radius)
+    def cup_radius(model):  # the episode's drawn radius, or the model's
+        return geom.cup_inner_radius if not uncertain or model.cup_radius is None else model.cup_radius
+
+    def inside(local, radius):
+        return (local[2] > 0) & (local[2] < geom.cup_depth) & (jnp.linalg.norm(local[:2]) < radius)
 
     def step(state: State, action: jax.Array) -> State:
         action = jnp.asarray(action, jnp.float32)
@@ -260,8 +263,8 @@ def make_env(cfg: config_lib.Config | None = None, env_config: EnvConfig | None 
                   & jnp.all(jnp.isfinite(vel)))
         local_z = jnp.nan_to_num(local)
         height, height_before = local_z[2] - geom.cup_depth, ps.local[2] - geom.cup_depth
-        radial = jnp.linalg.norm(local_z[:2])
-        in_wall = ((radial > geom.cup_inner_radius) & (radial < geom.cup_inner_radius + geom.cup_wall_thickness)
+        radial, radius = jnp.linalg.norm(local_z[:2]), cup_radius(ps.model)
+        in_wall = ((radial > radius) & (radial < radius + geom.cup_wall_thickness)
                    & (local_z[2] > 0) & (height < 0))
         broken = ~last & (~finite | in_wall | (jnp.linalg.norm(jnp.nan_to_num(vel)) > MAX_BALL_SPEED))
         diverged = absurd | broken
@@ -271,11 +274,11 @@ def make_env(cfg: config_lib.Config | None = None, env_config: EnvConfig | None 
         if ec.reward == "shaped":
             rim = jnp.nan_to_num(kin.pos + geom.cup_depth * kin.rot[:, 2])
             near = jnp.exp(-jnp.sum((jnp.nan_to_num(pos) - rim) ** 2) / (2 * ec.shaping_width**2))
-            gain = gain + (jnp.where(last, 0.0, ec.shaping_weight * near + ec.inside_weight * inside(local_z))
+            gain = gain + (jnp.where(last, 0.0, ec.shaping_weight * near + ec.inside_weight * inside(local_z, radius))
                            - ec.saturation_weight * at_limit) * inv_t
         reward = jnp.where(diverged, -ps.total, gain).astype(jnp.float32)
         done = diverged | last
-        success = last & ~diverged & inside(ps.local)
+        success = last & ~diverged & inside(ps.local, radius)
         ret = jnp.where(last & ~diverged, ps.paper, 0.0)  # (no crossing counts at the last step)
         new = EnvState(data=dk, kin=kin, ball=ball, tracker=tracker, camera=ps.camera, model=ps.model, ref=ref,
                        local=local_z, step=k, total=(ps.total + reward).astype(jnp.float32),

@@ -18,7 +18,8 @@ from mjx_ballcup import rollout as rollout_lib
 from mjx_ballcup.physics import c as c_physics
 from mjx_ballcup.physics import mjx as mjx_physics
 
-WIDE = uncertainty.ModelParams(string_length=0.02, ball_mass=0.3, damping=0.3, torque=0.0, friction=0.05)
+WIDE = uncertainty.ModelParams(string_length=0.02, ball_mass=0.3, damping=0.3, torque=0.0, friction=0.05,
+                               cup_radius=0.002)
 TRUNC_STD = 0.9866  # the std of a standard normal truncated at +-3
 TRUNC_ABS_MEAN = 0.7912  # the mean of its magnitude: sqrt(2 / pi) (1 - exp(-4.5)) / erf(3 / sqrt(2))
 
@@ -30,9 +31,10 @@ def draws(env, params, n, seed=0):
 
 def test_the_draws_have_the_stated_stds_and_zero_is_the_nominal_model(env):
     nom = uncertainty.nominal(env)
-    p = uncertainty.ModelParams(string_length=0.005, ball_mass=0.05, damping=0.2, torque=0.01, friction=0.02)
+    p = uncertainty.ModelParams(string_length=0.005, ball_mass=0.05, damping=0.2, torque=0.01, friction=0.02,
+                                cup_radius=0.001)
     d = draws(env, p, 20_000)
-    for value, base, std in [(d.string_length, nom.string_length, 0.005),
+    for value, base, std in [(d.string_length, nom.string_length, 0.005), (d.cup_radius, nom.cup_radius, 0.001),
                              (d.ball_mass / nom.ball_mass, 1.0, 0.05),
                              (np.asarray(d.damping) / nom.damping, 1.0, 0.2)]:
         value = np.asarray(value)
@@ -51,7 +53,8 @@ def test_the_draws_have_the_stated_stds_and_zero_is_the_nominal_model(env):
     assert f.min() >= 0 and f.max() <= 3 * (1 + 1e-5) and abs(np.corrcoef(f[:, 0], f[:, 1])[0, 1]) < 0.03
     np.testing.assert_allclose(f.mean(axis=0), TRUNC_ABS_MEAN, atol=4 * 0.6 / np.sqrt(f.shape[0]))
     zero = draws(env, uncertainty.ModelParams(), 3)
-    assert zero.friction is None and zero.torque_std is None
+    assert zero.friction is None and zero.torque_std is None and zero.cup_radius is None and zero.cup_inertia is None
+    assert abs(np.corrcoef(np.asarray(d.cup_radius), np.asarray(d.string_length))[0, 1]) < 0.03  # its own key
     np.testing.assert_array_equal(zero.string_length, np.float32(nom.string_length))
     np.testing.assert_array_equal(zero.ball_mass, np.float32(nom.ball_mass))
     np.testing.assert_array_equal(zero.damping, np.broadcast_to(nom.damping, (3, 7)))
@@ -88,6 +91,10 @@ def edited(env, draw, i, set_const=False):
     m.dof_damping[:7] = damping
     if draw.friction is not None:
         m.dof_frictionloss[:7] = np.asarray(draw.friction, np.float64)[i]
+    if draw.cup_scale is not None:
+        walls = list(uncertainty.nominal(env).cup_walls)
+        m.geom_pos[walls, :2] = base.geom_pos[walls, :2] * np.float64(np.asarray(draw.cup_scale)[i])
+        m.body_inertia[env.cup_body] = np.asarray(draw.cup_inertia, np.float64)[i]
     if set_const:
         mujoco.mj_setConst(m, mujoco.MjData(m))
         return m
@@ -101,9 +108,9 @@ def edited(env, draw, i, set_const=False):
 
 
 def test_each_c_instance_steps_its_drawn_model_as_mujoco_does_that_model(env):
-    """Three instances with three draws (friction too) in one native call step exactly (bit for bit) what C MuJoCo
-    steps with each model edited by hand, and so do draws without friction after them on the same instances; MJX's
-    per-rollout fields are MuJoCo's own copy of those models to MJX."""
+    """Three instances with three draws (friction and the cup's radius too) in one native call step exactly (bit for
+    bit) what C MuJoCo steps with each model edited by hand, and so do draws without friction or a drawn radius after
+    them on the same instances; MJX's per-rollout fields are MuJoCo's own copy of those models to MJX."""
     d = draws(env, WIDE, 3, seed=1)
     phys = physics.make("c", env, 0.01)
     d0 = build.start(env, jax.random.key(2), env_lib.noise(1.0))
@@ -121,7 +128,8 @@ def test_each_c_instance_steps_its_drawn_model_as_mujoco_does_that_model(env):
 
     drawn = np.asarray(jax.jit(jax.vmap(lambda draw: run(phys.with_model(draw))))(d))
     nominal = np.asarray(jax.jit(lambda: run(phys))())
-    smooth = d._replace(friction=None)  # the same instances' copies of the model: their friction put back
+    # the same instances' copies of the model: their friction, walls and cup inertia put back
+    smooth = d._replace(friction=None, cup_radius=None, cup_scale=None, cup_inertia=None)
     after = np.asarray(jax.jit(jax.vmap(lambda draw: run(phys.with_model(draw))))(smooth))
     for i in range(3):
         np.testing.assert_array_equal(after[i], by_hand(edited(env, smooth, i)))
@@ -129,18 +137,87 @@ def test_each_c_instance_steps_its_drawn_model_as_mujoco_does_that_model(env):
         m = edited(env, d, i)
         np.testing.assert_array_equal(drawn[i], by_hand(m))
         assert not np.array_equal(drawn[i], nominal)
-        # MuJoCo's own constants for that model (mj_setConst), the drawn ones within float32 rounding
+        # MuJoCo's own constants for that model (mj_setConst): the ball's within float32 rounding; the arm's, which
+        # the cup's drawn inertia moves and the draw does not write, within 0.5 % (the string's within 1e-4)
         full = edited(env, d, i, set_const=True)
-        for f in ("body_subtreemass", "body_invweight0", "dof_invweight0", "dof_M0", "tendon_invweight0"):
-            np.testing.assert_allclose(getattr(m, f), getattr(full, f), rtol=1e-6, err_msg=f)
+        b, dofs = env.ball_body, slice(env.ball_dof, env.ball_dof + 6)
+        every = slice(None)
+        for f, at, rtol in [("body_subtreemass", every, 1e-6), ("body_invweight0", b, 1e-6),
+                            ("dof_invweight0", dofs, 1e-6), ("dof_M0", dofs, 1e-6), ("tendon_invweight0", every, 1e-4)]:
+            np.testing.assert_allclose(getattr(m, f)[at], getattr(full, f)[at], rtol=rtol, err_msg=f)
+            np.testing.assert_allclose(getattr(m, f), getattr(full, f), rtol=5e-3, err_msg=f)
         mx = uncertainty.mjx_model(env.mjx_model, jax.tree.map(lambda a, i=i: a[i], d), tendon=env.string_tendon,
-                                   ball_body=env.ball_body)
+                                   ball_body=env.ball_body, cup=(env.cup_body, uncertainty.nominal(env).cup_walls))
         ref = mjx_physics.put_model(m)
-        for f in ("tendon_range", "tendon_invweight0", "body_mass", "body_inertia", "body_subtreemass",
+        for f in ("tendon_range", "tendon_invweight0", "body_mass", "body_inertia", "body_subtreemass", "geom_pos",
                   "body_invweight0", "dof_invweight0", "dof_M0", "dof_damping", "dof_frictionloss"):
             np.testing.assert_allclose(getattr(mx, f), getattr(ref, f), rtol=1e-6, err_msg=f)
         np.testing.assert_array_equal(mx._impl.dof_hasfrictionloss, ref._impl.dof_hasfrictionloss)
         assert mx._impl.dof_hasfrictionloss[:7].all() and not env.mjx_model._impl.dof_hasfrictionloss.any()
+
+
+def test_a_drawn_cup_radius_moves_the_walls_closed_its_inertia_is_mujocos_and_the_success_test_reads_it(env):
+    """The cup's walls at the smallest and largest draws (3 stds of the largest std): the walls' centre line is the
+    drawn radius plus half their thickness, and each end of a wall's inner face lies inside its neighbour (no gap); the
+    cup's inertia is MuJoCo's own compile of the model with the walls moved; a ball resting at a radius between the
+    nominal and a larger drawn radius is in the cup for the drawn model and in the wall for the nominal one; a
+    rollout of a drawn model carries its radius."""
+    nom, m = uncertainty.nominal(env), env.mj_model
+    walls, t = list(nom.cup_walls), env.geometry.cup_wall_thickness
+    for z in (-3.0, 3.0):
+        radius = nom.cup_radius + z * uncertainty.LIMITS["cup_radius_std"]
+        scale = (radius + t / 2) / nom.cup_wall_centre
+        pos = m.geom_pos[walls].copy()
+        pos[:, :2] *= scale
+        centre = np.linalg.norm(pos[:, :2], axis=1)  # (the file's positions have five decimals)
+        np.testing.assert_allclose(centre.mean(), radius + t / 2, rtol=1e-9)
+        np.testing.assert_allclose(centre, radius + t / 2, atol=2e-6)
+        rots = []
+        for g in walls:
+            rot = np.zeros(9)
+            mujoco.mju_quat2Mat(rot, m.geom_quat[g])
+            rots.append(rot.reshape(3, 3))
+        hx, hy = m.geom_size[walls[0]][:2]  # each wall a box: x its thickness (radial), y its width
+        for i, (p, rot) in enumerate(zip(pos, rots, strict=True)):
+            for side in (-1, 1):  # each end of its inner face lies inside a neighbouring wall: the ring is closed
+                corner = p + rot @ np.array([-hx, side * hy, 0.0])
+                inside = [np.all(np.abs((rot_j.T @ (corner - p_j))[:2]) <= [hx, hy])
+                          for j, (p_j, rot_j) in enumerate(zip(pos, rots, strict=True)) if j != i]
+                assert any(inside), f"wall {i} leaves a gap at radius {radius}"
+        spec = mujoco.MjSpec.from_file(env.xml_path)
+        for g in walls:
+            spec.geom(m.geom(g).name).pos[:2] = spec.geom(m.geom(g).name).pos[:2] * scale
+        compiled = spec.compile()
+        drawn = nom.cup_inertia + (scale**2 - 1) * nom.cup_inertia_change  # in the nominal principal axes
+
+        def tensor(model, principal):  # the cup's inertia tensor in its body frame
+            rot = np.zeros(9)
+            mujoco.mju_quat2Mat(rot, model.body_iquat[env.cup_body])
+            return rot.reshape(3, 3) @ np.diag(principal) @ rot.reshape(3, 3).T
+
+        np.testing.assert_allclose(tensor(m, drawn), tensor(compiled, compiled.body_inertia[env.cup_body]), rtol=1e-5,
+                                   atol=1e-6 * drawn.max())
+        assert abs(drawn[0] / nom.cup_inertia[0] - 1) > 0.05
+    # the success test: the ball at rest on the bottom, 1 mm inside a cup 4 mm wider than the nominal one
+    T, r = 5, env.geometry.cup_inner_radius + 0.003
+    local = jnp.tile(jnp.array([r, 0.0, env.geometry.ball_radius]), (T, 1))
+    args = (jnp.zeros((T, 3)), jnp.tile(jnp.eye(3), (T, 1, 1)), local, jnp.zeros((T, 3)))
+    wide = env_lib.task_signals(env, *args, cup_radius=jnp.full(T, r + 0.001))
+    plain = env_lib.task_signals(env, *args)
+    assert bool(wide.success) and not bool(wide.diverged)
+    assert not bool(plain.success) and bool(plain.diverged)  # in the nominal cup's wall
+    # a rollout of a drawn model carries its radius; one without it does not
+    task = env_lib.noise(1.0, model=uncertainty.ModelParams(cup_radius=0.002))
+    start = build.start(env, jax.random.key(0), task, uncertain=True)
+    ro = build.policy_rollout(env, *policyfile.load_policy(policyfile.shipped("robust_learned"))[:1],
+                              rollout_lib.RolloutConfig(horizon=3), "c", uncertain=True)
+    params = policyfile.load_policy(policyfile.shipped("robust_learned"))[1]
+    traj, _ = jax.jit(ro)(params, start)
+    np.testing.assert_array_equal(traj.cup_radius, np.full(3, np.float32(start.model.cup_radius)))
+    assert abs(float(start.model.cup_radius) - nom.cup_radius) > 1e-5
+    plain_start = build.start(env, jax.random.key(0), env_lib.noise(1.0, model=uncertainty.ModelParams(
+        string_length=0.001)), uncertain=True)
+    assert plain_start.model.cup_radius is None and jax.jit(ro)(params, plain_start)[0].cup_radius is None
 
 
 def test_the_controller_keeps_the_nominal_model_and_the_torque_noise_is_added(env):
@@ -159,12 +236,24 @@ def test_the_controller_keeps_the_nominal_model_and_the_torque_noise_is_added(en
         quiet = phys.with_model(one._replace(torque_std=jnp.zeros(7)))
         noisy = ph.advance(c_drawn, c_drawn, tau).bits
         by_hand = quiet.advance(c_drawn, c_drawn, tau + uncertainty.torque_noise(one, 0)).bits
-        return kin_d, kin_n, noisy, by_hand, quiet.advance(c_drawn, c_drawn, tau).bits
+        raw = c_physics.make(env.mj_model, env.mjx_model, env.timestep, 0.01, site=env.cup_site, body=env.cup_body,
+                             num_arm_dofs=7, model_fields=(env.string_tendon, env.ball_body)).with_model(one)
+        kin_raw = raw.kinematics(raw.init(d0))  # the drawn model's own, the damping's passive term put back
+        kin_raw = kin_raw._replace(bias=kin_raw.bias + (jnp.asarray(env.mj_model.dof_damping[:7]) - one.damping)
+                                   * kin_raw.qd)
+        return kin_d, kin_n, kin_raw, noisy, by_hand, quiet.advance(c_drawn, c_drawn, tau).bits
 
-    kin_d, kin_n, noisy, by_hand, quiet = go()
-    # the law's bias: the simulator's with the drawn damping's passive force replaced by the nominal damping's
+    kin_d, kin_n, kin_raw, noisy, by_hand, quiet = go()
+    # the law's bias and inertia: the simulator's with the drawn damping's passive force replaced by the nominal
+    # damping's and the drawn cup's rotational inertia by the nominal cup's; that inertia moves them by far more
     np.testing.assert_allclose(kin_d.bias, kin_n.bias, rtol=1e-5, atol=1e-4)
-    np.testing.assert_allclose(kin_d.mass, kin_n.mass, rtol=1e-6)
+    bar = 1e-7 * np.abs(kin_n.mass).max()  # float32 rounding
+    np.testing.assert_allclose(kin_d.mass, kin_n.mass, rtol=1e-6, atol=bar)
+    print("cup inertia's share of M, of the bias:", np.abs(kin_raw.mass - kin_n.mass).max(),
+          np.abs(kin_raw.bias - kin_n.bias).max(), "left after the law:", np.abs(kin_d.mass - kin_n.mass).max(),
+          np.abs(kin_d.bias - kin_n.bias).max())
+    assert np.abs(kin_raw.mass - kin_n.mass).max() > 100 * bar
+    assert np.abs(kin_d.bias - kin_n.bias).max() < 0.05 * np.abs(kin_raw.bias - kin_n.bias).max()  # its Euler terms
     np.testing.assert_array_equal(noisy, by_hand)
     assert not np.array_equal(noisy, quiet)
 
@@ -200,6 +289,8 @@ def test_bad_settings_and_the_python_engine_are_named(env):
         config.TaskConfig(string_length_std=0.5)
     with pytest.raises(config.ConfigError, match="task.friction_std must be in 0 .. 0.05"):
         config.TaskConfig(friction_std=0.1)
+    with pytest.raises(config.ConfigError, match="task.cup_radius_std must be in 0 .. 0.002"):
+        config.TaskConfig(cup_radius_std=0.005)
     assert not config.TaskConfig().uncertain and config.TaskConfig(torque_noise=0.0).uncertain
     assert config.Config(task=config.TaskConfig(ball_mass_std=0.05)).model_params().ball_mass == 0.05
     assert config.default_config().model_params() is None
@@ -224,7 +315,7 @@ def test_evaluate_and_the_step_env_run_the_drawn_models_and_agree():
     """mb.evaluate on an uncertain task; the step-wise environment replaying the episodic rollouts' targets under
     the same draws ends each episode as the episodic rollout does."""
     task = dataclasses.replace(mb.default_config().task, backend="c", string_length_std=0.01, ball_mass_std=0.1,
-                               damping_std=0.3, torque_noise=0.02)
+                               damping_std=0.3, torque_noise=0.02, cup_radius_std=0.002)
     rows = mb.evaluate("robust_learned", noise_scales=(4.0,), num=16, task=task, log=None)
     nominal = mb.evaluate("robust_learned", noise_scales=(4.0,), num=16, log=None)
     assert rows[0]["n"] == 16 and rows[0]["mean_return"] != nominal[0]["mean_return"]
@@ -246,6 +337,7 @@ def test_evaluate_and_the_step_env_run_the_drawn_models_and_agree():
         def one(key):
             s = build.start(env.task, key, tp, uncertain=True)
             (traj, target), _ = ro(params, s.data, model=s.model)
+            traj = env_lib.with_cup_radius(traj, s.model)
             return traj, target, env_lib.signals(env.task, traj)
         return jax.vmap(one)(keys)
 
@@ -273,7 +365,7 @@ def test_mjx_and_c_agree_under_randomization_as_without_it(env):
     coupled, params, _ = policyfile.load_policy(policyfile.shipped("reproduce_b_best"))
     rcfg = rollout_lib.RolloutConfig()
     task = env_lib.noise(1.0, model=uncertainty.ModelParams(string_length=0.005, ball_mass=0.05, damping=0.2,
-                                                            torque=0.01))
+                                                            torque=0.01, cup_radius=0.002))
     keys = jax.random.split(jax.random.key(1_000_003), 4)
     out = {}
     for be in ("c", "mjx"):

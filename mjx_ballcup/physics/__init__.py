@@ -58,8 +58,9 @@ def make(name: str, env, control_dt: float, *, reuse_kinematics: bool = True, c_
     if name == "mjx":
         from mjx_ballcup.physics import mjx as mjx_physics
 
+        cup = (env.cup_body, uncertainty.nominal(env).cup_walls)
         drawn = lambda m, draw: uncertainty.mjx_model(m, draw, tendon=env.string_tendon,  # noqa: E731
-                                                      ball_body=env.ball_body)
+                                                      ball_body=env.ball_body, cup=cup)
         phys = mjx_physics.make(env.mjx_model, env.timestep, control_dt, site=env.cup_site, body=env.cup_body,
                                 num_arm_dofs=env.num_arm_dofs, reuse_kinematics=reuse_kinematics, drawn_model=drawn)
     elif name == "c":

@@ -236,7 +236,7 @@ def make(mj_model, mjx_model, timestep: float, control_dt: float, *, site: int, 
     def callback(fn, *args):
         return CData(*jax.pure_callback(fn, tuple(shapes), *args, vmap_method="broadcast_all"))
 
-    def init(d, drawn=None, nfriction=0):
+    def init(d, drawn=None, nfriction=0, ncup=0):
         if isinstance(d, CData):
             return d
         if native:  # no Python in the program: JAX's persistent cache keeps it
@@ -246,27 +246,28 @@ def make(mj_model, mjx_model, timestep: float, control_dt: float, *, site: int, 
                 return CData(*jax.ffi.ffi_call(c_ffi.START_TARGET, tuple(shapes), vmap_method="broadcast_all")(
                     *start, **attrs))
             return CData(*jax.ffi.ffi_call(c_ffi.START_MODEL_TARGET, tuple(shapes), vmap_method="broadcast_all")(
-                *start, drawn, **attrs, **fields, nfriction=np.int64(nfriction)))
+                *start, drawn, **attrs, **fields, nfriction=np.int64(nfriction), ncup=np.int64(ncup)))
         return callback(host_init, d.time, d.qpos, d.qvel, d.qacc_warmstart)
 
     def kinematics(d: CData) -> ArmKinematics:
         mass = jnp.concatenate([d.mass_csr, jnp.zeros((1,), d.mass_csr.dtype)])[arm_index]
         return effector_kinematics(mjx_model, d, d.site_xpos[site], d.site_xmat, body, n, mass, d.bias[:n])
 
-    def native_step(bits, tau, drawn=None, nfriction=0):
+    def native_step(bits, tau, drawn=None, nfriction=0, ncup=0):
         attrs = dict(model=np.int64(model_key), substeps=np.int64(substeps), site=np.int64(site),
                      nthread=np.int64(host.threads))
         if drawn is None:
             call = jax.ffi.ffi_call(c_ffi.TARGET, tuple(shapes), vmap_method="broadcast_all")
             return CData(*call(bits, tau.astype(jnp.float32), **attrs))
         call = jax.ffi.ffi_call(c_ffi.STEP_MODEL_TARGET, tuple(shapes), vmap_method="broadcast_all")
-        return CData(*call(bits, tau.astype(jnp.float32), drawn, **attrs, **fields, nfriction=np.int64(nfriction)))
+        return CData(*call(bits, tau.astype(jnp.float32), drawn, **attrs, **fields, nfriction=np.int64(nfriction),
+                           ncup=np.int64(ncup)))
 
     def advance(d, dk, tau):
         return native_step(dk.bits, tau) if native else callback(host_step, dk.bits, tau)
 
     fields = None if model_fields is None else dict(tendon=np.int64(model_fields[0]), ball=np.int64(model_fields[1]),
-                                                     ndamping=np.int64(n))
+                                                     ndamping=np.int64(n), cup=np.int64(body))
 
     def with_model(draw):
         if not native:
@@ -274,10 +275,11 @@ def make(mj_model, mjx_model, timestep: float, control_dt: float, *, site: int, 
                              f"engine (ffi; {ENGINE_ENV} or the caller chose python), or the MJX backend")
         from mjx_ballcup import uncertainty
 
-        drawn, nf = uncertainty.values(draw), 0 if draw.friction is None else n  # (the friction after the damping)
-        init_drawn = lambda d: init(d, drawn, nf)  # noqa: E731
+        # (the friction after the damping, the cup after them)
+        drawn, nf, nc = uncertainty.values(draw), 0 if draw.friction is None else n, 0 if draw.cup_scale is None else 4
+        init_drawn = lambda d: init(d, drawn, nf, nc)  # noqa: E731
         return Physics(prepare=init_drawn, kinematics=kinematics,
-                       advance=lambda d, dk, tau: native_step(dk.bits, tau, drawn, nf), substeps=substeps,
+                       advance=lambda d, dk, tau: native_step(dk.bits, tau, drawn, nf, nc), substeps=substeps,
                        timestep=timestep, init=init_drawn)
 
     return Physics(prepare=init, kinematics=kinematics, advance=advance, substeps=substeps, timestep=timestep,

@@ -336,14 +336,20 @@ ffi::Error RunBatch(const mjModel* m, Host* host, int64_t n, int64_t nthread,
 
 // The drawn model of one instance (mjx_ballcup.uncertainty.values): the string's length (the upper limit of tendon
 // `tendon`), the ball's mass (body `ball`, its inertia scaled with it), the string's invweight0 at that mass and the
-// damping of dofs 0 .. ndamping - 1 and (nfriction > 0) the dry friction (frictionloss) of dofs 0 .. nfriction - 1,
-// written into the slot's own copy of the model with the constants mj_setConst derives from the ball's mass (subtree
+// damping of dofs 0 .. ndamping - 1, (nfriction > 0) the dry friction (frictionloss) of dofs 0 .. nfriction - 1 and
+// (ncup = 4) the cup's radius: the factor of its walls' radial positions (the geoms of body `cup` named cup_wall*)
+// and the cup body's principal inertia, written into the slot's own copy of the model with the constants mj_setConst derives from the ball's mass (subtree
 // masses, the ball's invweight0 and dof_M0). A slot whose numbers change forgets its row, so its stages are computed
 // afresh under the new model.
 struct Drawn {
-  int tendon, ball, ndamping, nfriction;
-  int count() const { return 3 + ndamping + nfriction; }
+  int tendon, ball, ndamping, nfriction, cup, ncup;
+  int count() const { return 3 + ndamping + nfriction + ncup; }
 };
+
+bool IsCupWall(const mjModel* m, int g, int cup) {
+  const char* name = mj_id2name(m, mjOBJ_GEOM, g);
+  return m->geom_bodyid[g] == cup && name && std::strncmp(name, "cup_wall", 8) == 0;
+}
 
 const mjModel* ApplyDrawn(const mjModel* base, Slot& s, const float* v, const Drawn& f) {
   int nv = f.count();
@@ -376,6 +382,14 @@ const mjModel* ApplyDrawn(const mjModel* base, Slot& s, const float* v, const Dr
   for (int j = 0; j < f.ndamping; ++j) m->dof_damping[j] = static_cast<double>(v[3 + j]);
   for (int j = 0; j < m->nv; ++j) {  // the rest the base model's (a slot's copy may hold an earlier call's draws)
     m->dof_frictionloss[j] = j < f.nfriction ? static_cast<double>(v[3 + f.ndamping + j]) : base->dof_frictionloss[j];
+  }
+  const float* cup = v + 3 + f.ndamping + f.nfriction;  // the walls' factor and the inertia, or the base model's
+  for (int g = 0; g < m->ngeom; ++g) {
+    if (!IsCupWall(base, g, f.cup)) continue;
+    for (int k = 0; k < 2; ++k) m->geom_pos[3 * g + k] = base->geom_pos[3 * g + k] * (f.ncup ? cup[0] : 1.0);
+  }
+  for (int k = 0; k < 3; ++k) {
+    m->body_inertia[3 * f.cup + k] = f.ncup ? static_cast<double>(cup[1 + k]) : base->body_inertia[3 * f.cup + k];
   }
   s.values.assign(v, v + nv);
   s.row.clear();
@@ -451,23 +465,26 @@ ffi::Error StartImpl(ffi::Buffer<ffi::F32> t, ffi::Buffer<ffi::F32> q, ffi::Buff
 
 ffi::Error CheckDrawn(const mjModel* m, ffi::Buffer<ffi::F32>& values, int64_t n, const Drawn& f) {
   if (f.tendon < 0 || f.tendon >= m->ntendon || f.ball < 0 || f.ball >= m->nbody || f.ndamping < 0 ||
-      f.ndamping > m->nv || f.nfriction < 0 || f.nfriction > m->nv) {
+      f.ndamping > m->nv || f.nfriction < 0 || f.nfriction > m->nv || f.cup < 0 || f.cup >= m->nbody ||
+      (f.ncup != 0 && f.ncup != 4)) {
     return ffi::Error::InvalidArgument(
-        "c_step: the drawn model's tendon, body, damping or friction count is not the model's");
+        "c_step: the drawn model's tendon, bodies, damping, friction or cup count is not the model's");
   }
   if (static_cast<int64_t>(values.element_count()) != n * f.count()) {
     return ffi::Error::InvalidArgument(
-        "c_step: one row of 3 + ndamping + nfriction drawn numbers per instance is needed");
+        "c_step: one row of 3 + ndamping + nfriction + ncup drawn numbers per instance is needed");
   }
   return ffi::Error::Success();
 }
 
 ffi::Error StepModelImpl(ffi::Buffer<ffi::U32> bits, ffi::Buffer<ffi::F32> tau, ffi::Buffer<ffi::F32> values,
                          MJX_BALLCUP_OUTS, int64_t model, int64_t substeps, int64_t site, int64_t nthread,
-                         int64_t tendon, int64_t ball, int64_t ndamping, int64_t nfriction) {
+                         int64_t tendon, int64_t ball, int64_t ndamping, int64_t nfriction, int64_t cup,
+                         int64_t ncup) {
   const mjModel* m = ModelFor(model);
   if (!m) return ffi::Error::InvalidArgument("c_step: no model registered under key " + std::to_string(model));
-  Drawn f{static_cast<int>(tendon), static_cast<int>(ball), static_cast<int>(ndamping), static_cast<int>(nfriction)};
+  Drawn f{static_cast<int>(tendon),    static_cast<int>(ball), static_cast<int>(ndamping),
+          static_cast<int>(nfriction), static_cast<int>(cup),  static_cast<int>(ncup)};
   const float* vs = values.typed_data();
   return StepBatch(m, HostFor(m, kTaskModel), bits, tau, MJX_BALLCUP_OUT_STRUCT, substeps, site, nthread,
                    [&](int64_t k) { return CheckDrawn(m, values, k, f); },
@@ -477,10 +494,11 @@ ffi::Error StepModelImpl(ffi::Buffer<ffi::U32> bits, ffi::Buffer<ffi::F32> tau, 
 ffi::Error StartModelImpl(ffi::Buffer<ffi::F32> t, ffi::Buffer<ffi::F32> q, ffi::Buffer<ffi::F32> v,
                           ffi::Buffer<ffi::F32> warm, ffi::Buffer<ffi::F32> values, MJX_BALLCUP_OUTS, int64_t model,
                           int64_t site, int64_t nthread, int64_t tendon, int64_t ball, int64_t ndamping,
-                          int64_t nfriction) {
+                          int64_t nfriction, int64_t cup, int64_t ncup) {
   const mjModel* m = ModelFor(model);
   if (!m) return ffi::Error::InvalidArgument("c_start: no model registered under key " + std::to_string(model));
-  Drawn f{static_cast<int>(tendon), static_cast<int>(ball), static_cast<int>(ndamping), static_cast<int>(nfriction)};
+  Drawn f{static_cast<int>(tendon),    static_cast<int>(ball), static_cast<int>(ndamping),
+          static_cast<int>(nfriction), static_cast<int>(cup),  static_cast<int>(ncup)};
   const float* vs = values.typed_data();
   return StartBatch(m, HostFor(m, kTaskModel), t, q, v, warm, MJX_BALLCUP_OUT_STRUCT, site, nthread,
                     [&](int64_t k) { return CheckDrawn(m, values, k, f); },
@@ -560,7 +578,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(MjxBallcupCStepModel, StepModelImpl,
                               ffi::Ffi::Bind()
                                   .Arg<ffi::Buffer<ffi::U32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // the drawn model's numbers (B, 3 + ndamping + nfriction)
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // the drawn model's numbers (B, 3 + ndamping + nfriction + ncup)
                                   .MJX_BALLCUP_RETS
                                   .Attr<int64_t>("model")
                                   .Attr<int64_t>("substeps")
@@ -569,7 +587,9 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(MjxBallcupCStepModel, StepModelImpl,
                                   .Attr<int64_t>("tendon")
                                   .Attr<int64_t>("ball")
                                   .Attr<int64_t>("ndamping")
-                                  .Attr<int64_t>("nfriction"));
+                                  .Attr<int64_t>("nfriction")
+                                  .Attr<int64_t>("cup")
+                                  .Attr<int64_t>("ncup"));
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(MjxBallcupCStartModel, StartModelImpl,
                               ffi::Ffi::Bind()
@@ -577,7 +597,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(MjxBallcupCStartModel, StartModelImpl,
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // the drawn model's numbers (B, 3 + ndamping + nfriction)
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // the drawn model's numbers (B, 3 + ndamping + nfriction + ncup)
                                   .MJX_BALLCUP_RETS
                                   .Attr<int64_t>("model")
                                   .Attr<int64_t>("site")
@@ -585,7 +605,9 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(MjxBallcupCStartModel, StartModelImpl,
                                   .Attr<int64_t>("tendon")
                                   .Attr<int64_t>("ball")
                                   .Attr<int64_t>("ndamping")
-                                  .Attr<int64_t>("nfriction"));
+                                  .Attr<int64_t>("nfriction")
+                                  .Attr<int64_t>("cup")
+                                  .Attr<int64_t>("ncup"));
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(MjxBallcupCGenericStep, GenericImpl,
                               ffi::Ffi::Bind()
