@@ -15,6 +15,8 @@ One study of ``mjx_ballcup.conditions`` (``mjx-ballcup report DIR`` regenerates 
   ball mass       the ball's mass, std 5-20 %
   damping         each arm joint's damping, std 10-30 %
   torque noise    each joint's torque plus noise at every control step, std 1-5 % of its limit
+  friction        each arm joint's dry friction, |normal| of std 1-5 % of its torque limit
+  cup radius      the cup's inner radius, std 1-2 mm
   model           string 5 mm, ball 5 %, damping 20 % together
   realistic preset  the realistic preset's task: the realistic perception and the model together
 
@@ -44,6 +46,8 @@ CONDITIONS = {"simulator": {}} | {
     f"ball mass {pc} %": {"task.ball_mass_std": pc / 100} for pc in (5, 10, 20)} | {
     f"damping {pc} %": {"task.damping_std": pc / 100} for pc in (10, 20, 30)} | {
     f"torque noise {pc} %": {"task.torque_noise": pc / 100} for pc in (1, 2, 5)} | {
+    f"friction {pc} %": {"task.friction_std": pc / 100} for pc in (1, 2, 5)} | {
+    f"cup radius {mm} mm": {"task.cup_radius_std": mm / 1000} for mm in (1, 2)} | {
     "model": MODEL, "realistic preset": PRESET}
 COUPLINGS = ("none", "first_guess_pd", "tuned_pd", "learned")
 LEVELS = (1.0, 2.0, 4.0, 5.0, 8.0)
