@@ -36,6 +36,7 @@ SCRIPTS = [
     "benchmarks/ffi_overlap.py",
     "benchmarks/stepenv.py",
     "benchmarks/uncertainty.py",
+    "benchmarks/settled.py",
     "experiments/ppo.py",
 ]
 
@@ -46,6 +47,16 @@ def test_help(script):
         [sys.executable, os.path.join(ROOT, script), "--help"], capture_output=True, text=True, timeout=120
     )
     assert out.returncode == 0 and "usage" in out.stdout.lower()
+
+
+def test_the_settled_rollouts_count_regenerates_from_the_committed_stores(tmp_path):
+    """benchmarks/results/settled/ is what benchmarks/settled.py counts in results/ now."""
+    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    import settled
+
+    settled.main(["--out", str(tmp_path), "--results", os.path.join(ROOT, "results")])
+    with open(tmp_path / "settled.json") as f, open(os.path.join(ROOT, "benchmarks/results/settled/settled.json")) as g:
+        assert json.load(f)["rows"] == json.load(g)["rows"]
 
 
 def test_gpu_script_parses_and_refuses_the_cpu():
