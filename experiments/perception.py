@@ -30,25 +30,10 @@ from __future__ import annotations
 import argparse
 import sys
 
-from mjx_ballcup import config, perception
+from mjx_ballcup import conditions
 from mjx_ballcup.physics import CHOICES, DEFAULT
 
-PRESET = {f"task.{k}": v for k, v in config.REALISTIC.items()}  # the realistic preset's task settings
-REALISTIC = {k: v for k, v in PRESET.items() if k.split(".")[1] in perception.SETTINGS}  # its perception
-MODEL = {k: v for k, v in PRESET.items() if k not in REALISTIC}
-CONDITIONS = {"simulator": {}} | {
-    f"latency {ms} ms": {"task.latency": ms / 1000} for ms in (0, 2, 5, 10, 20, 30, 40, 60)} | {
-    f"noise {mm} mm": {"task.ball_noise": mm / 1000} for mm in (1, 2, 5, 10, 20)} | {
-    f"camera {hz} Hz": {"task.camera_rate": float(hz)} for hz in (100, 60, 30)} | {
-    f"drop {pc} %": {"task.frame_drop": pc / 100} for pc in (2, 10, 30)} | {
-    "realistic": REALISTIC} | {
-    f"string {mm} mm": {"task.string_length_std": mm / 1000} for mm in (2, 5, 10)} | {
-    f"ball mass {pc} %": {"task.ball_mass_std": pc / 100} for pc in (5, 10, 20)} | {
-    f"damping {pc} %": {"task.damping_std": pc / 100} for pc in (10, 20, 30)} | {
-    f"torque noise {pc} %": {"task.torque_noise": pc / 100} for pc in (1, 2, 5)} | {
-    f"friction {pc} %": {"task.friction_std": pc / 100} for pc in (1, 2, 5)} | {
-    f"cup radius {mm} mm": {"task.cup_radius_std": mm / 1000} for mm in (1, 2)} | {
-    "model": MODEL, "realistic preset": PRESET}
+CONDITIONS = conditions.NAMED  # every factor alone at several strengths, and together (mjx_ballcup.conditions)
 COUPLINGS = ("none", "first_guess_pd", "tuned_pd", "learned")
 LEVELS = (1.0, 2.0, 4.0, 5.0, 8.0)
 NUM = 500
@@ -63,8 +48,6 @@ def main(argv=None):
     import mjx_ballcup as mb
 
     mb.setup_host_devices()
-    from mjx_ballcup import conditions
-
     quick = args.quick
     conditions.run(args.out, policy="robust_learned",
                    conditions=dict(list(CONDITIONS.items())[:3]) if quick else CONDITIONS,

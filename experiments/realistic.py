@@ -29,12 +29,12 @@ import argparse
 import os
 import sys
 
-from mjx_ballcup import config, seeds
+from mjx_ballcup import conditions, config, seeds
 from mjx_ballcup.physics import CHOICES, DEFAULT
 
 START = "reproduce_a_hand"  # the shipped phase (a) policy every PD search and robust study starts from
 TEST_SEED = 20_261_224  # this study's test starts: a seed no other study used
-PRESET = {f"task.{k}": v for k, v in config.REALISTIC.items()}
+PRESET = conditions.PRESET  # the realistic preset's task settings
 LEVELS = (0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 8.0)
 FINAL = PRESET | {"seed": 300, "seeds": 10, "evaluation.seed": TEST_SEED, "evaluation.num": 1000,
                   "evaluation.noise_scales": LEVELS,
@@ -77,12 +77,11 @@ def main(argv=None):
     mb.setup_host_devices()
     log = lambda m: print(m, flush=True)  # noqa: E731
     command = ["python", "experiments/realistic.py"] + (argv if argv is not None else sys.argv[1:])
-    from mjx_ballcup import ship
+    from mjx_ballcup import ship, tuning
 
     rec = pd_search(args.root, args.backend, args.quick, log, command)  # (the final study starts from its gains)
     log(f"retuned PD: {rec['gains']}")
-    gains = {"primitive.hand_kp": tuple(rec["gains"]["kp"]), "primitive.hand_kd": tuple(rec["gains"]["kd"]),
-             "primitive.hand_t_on": rec["gains"]["t_on"]}
+    gains = tuning.overrides(rec["gains"])
     final = os.path.join(args.root, "realistic_final")
     changes = FINAL | gains | {"task.backend": args.backend} | (QUICK if args.quick else {})
     cfg = config.override(config.default_config(), changes)

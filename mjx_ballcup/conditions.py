@@ -24,11 +24,36 @@ import numpy as np
 
 from mjx_ballcup import config as config_lib
 from mjx_ballcup import evaluation, policyfile, provenance, runfolder, seeds
+from mjx_ballcup import perception as perception_lib
 from mjx_ballcup import physics as physics_lib
 from mjx_ballcup import store as store_lib
 
 KEY_FIELDS = ("study", "condition", "coupling", "level", "test_seed", "num")
 KIND = "conditions"
+
+# named conditions (dotted task changes): each perception and model factor alone at several strengths, and together
+PRESET = {f"task.{k}": v for k, v in config_lib.REALISTIC.items()}  # the realistic preset's task settings
+REALISTIC = {k: v for k, v in PRESET.items() if k.split(".")[1] in perception_lib.SETTINGS}  # its perception
+MODEL = {k: v for k, v in PRESET.items() if k not in REALISTIC}  # its uncertain model
+NAMED = {"simulator": {}} | {
+    f"latency {ms} ms": {"task.latency": ms / 1000} for ms in (0, 2, 5, 10, 20, 30, 40, 60)} | {
+    f"noise {mm} mm": {"task.ball_noise": mm / 1000} for mm in (1, 2, 5, 10, 20)} | {
+    f"camera {hz} Hz": {"task.camera_rate": float(hz)} for hz in (100, 60, 30)} | {
+    f"drop {pc} %": {"task.frame_drop": pc / 100} for pc in (2, 10, 30)} | {
+    "realistic": REALISTIC} | {
+    f"string {mm} mm": {"task.string_length_std": mm / 1000} for mm in (2, 5, 10)} | {
+    f"ball mass {pc} %": {"task.ball_mass_std": pc / 100} for pc in (5, 10, 20)} | {
+    f"damping {pc} %": {"task.damping_std": pc / 100} for pc in (10, 20, 30)} | {
+    f"torque noise {pc} %": {"task.torque_noise": pc / 100} for pc in (1, 2, 5)} | {
+    f"friction {pc} %": {"task.friction_std": pc / 100} for pc in (1, 2, 5)} | {
+    f"cup radius {mm} mm": {"task.cup_radius_std": mm / 1000} for mm in (1, 2)} | {
+    "model": MODEL, "realistic preset": PRESET}
+
+
+def slug(name: str) -> str:
+    """A condition's name as a folder name: ``latency 20 ms`` -> ``latency_20_ms``, ``drop 2 %`` -> ``drop_2_pc``."""
+    out = "".join(c if c.isalnum() else "_" for c in name.replace("%", "pc")).strip("_")
+    return "_".join(p for p in out.split("_") if p)
 
 
 def task_config(changes: dict, control_dt: float, backend: str) -> config_lib.Config:

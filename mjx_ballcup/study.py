@@ -59,6 +59,15 @@ def _phase_a_key(cfg: config_lib.Config):
                                                   primitive=prim)).__repr__()
 
 
+def _without_conditions(cfg: config_lib.Config) -> config_lib.Config:
+    """``cfg`` without its task's perception and uncertain model: from a start policy they act on phase (b) and the
+    evaluation alone (values may differ in them, as a study of conditions does)."""
+    from mjx_ballcup import perception, uncertainty
+
+    plain = {n: None for n in (*perception.SETTINGS, *uncertainty.SETTINGS)}
+    return dataclasses.replace(cfg, task=dataclasses.replace(cfg.task, **plain))
+
+
 def _program_key(cfg: config_lib.Config):
     """Values with the same key run as one program (their phase (b) differs only in the strategy's traced numbers)."""
     rest = dataclasses.replace(cfg, phase_b=dataclasses.replace(cfg.phase_b, strategy=None))
@@ -87,7 +96,7 @@ def _check(cfg, values, start, phases, points) -> None:
         raise config_lib.ConfigError(f"phases must be 'a' or 'both', got {phases!r}")
     if start is not None and phases == "a":
         raise config_lib.ConfigError("a study from a start policy runs phase (b): give phases='both'")
-    if start is not None and len({_phase_a_key(v.config) for v in values}) > 1:
+    if start is not None and len({_phase_a_key(_without_conditions(v.config)) for v in values}) > 1:
         raise config_lib.ConfigError("the values differ in a phase (a) setting, but phase (a) is not run: phase (b) "
                                      f"starts from {start!r}")
     if list(points) != sorted(set(points)) or any(int(p) != p or p < 1 for p in points):

@@ -66,6 +66,13 @@ def from_dict(d: dict) -> PDGains:
                    t_on=jnp.float32(d["t_on"]))
 
 
+def overrides(gains: dict) -> dict:
+    """The config overrides (``primitive.hand_*``) that start phase (b) from ``gains`` (as :func:`as_dict` writes
+    them: a search record's ``gains``)."""
+    return {"primitive.hand_kp": tuple(gains["kp"]), "primitive.hand_kd": tuple(gains["kd"]),
+            "primitive.hand_t_on": gains["t_on"]}
+
+
 def pd_weights(coupled, primitive, w, gains: PDGains) -> coupling.CoupledWeights:
     return coupling.hand_tuned(coupled, primitive, w, kp=gains.kp, kd=gains.kd, t_on=gains.t_on)
 

@@ -210,3 +210,18 @@ def test_conditions_are_reported_by_kind_then_value():
         ("all", {"task.latency": 0.02, "task.ball_noise": 2e-3}), ("l2", {"task.latency": 0.002}),
         ("n10", {"task.ball_noise": 0.01})]]
     assert [x["name"] for x in _ordered(c)] == ["sim", "l0", "l2", "l10", "n1", "n10", "all"]
+
+
+def test_the_named_conditions_are_valid_task_settings_with_distinct_folder_names():
+    """mjx_ballcup.conditions.NAMED (the perception study's and the per-factor studies' conditions): every one a
+    valid task config, each a distinct folder name; the preset's parts add up to the preset."""
+    from mjx_ballcup import conditions
+
+    for changes in conditions.NAMED.values():
+        conditions.task_config(changes, 0.01, "c")  # refused if not a task setting or out of its limits
+    slugs = [conditions.slug(n) for n in conditions.NAMED]
+    assert len(set(slugs)) == len(slugs) and all(s.replace("_", "").isalnum() for s in slugs)
+    assert conditions.slug("drop 2 %") == "drop_2_pc" and conditions.slug("latency 20 ms") == "latency_20_ms"
+    assert conditions.REALISTIC | conditions.MODEL == conditions.PRESET
+    assert conditions.PRESET == {f"task.{k}": v for k, v in config_lib.REALISTIC.items()}
+

@@ -20,6 +20,7 @@ SCRIPTS = [
     "experiments/paper_protocol.py",
     "experiments/perception.py",
     "experiments/realistic.py",
+    "experiments/factors.py",
     "experiments/double_noise.py",
     "benchmarks/rollouts_per_second.py",
     "benchmarks/power_iteration.py",
@@ -512,6 +513,29 @@ def test_realistic_tiny_retunes_trains_ships_and_a_rerun_measures_nothing(tmp_pa
     assert (root / "policies" / "realistic_learned.npz").exists()
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0 and "compiled in" not in res.stdout and "success % per seed" not in res.stdout
+
+
+@pytest.mark.slow  # a PD search, a phase (b) and evaluators under a condition on the C backend: the long set
+def test_factors_tiny_retunes_and_trains_under_each_condition_and_a_rerun_measures_only_a_new_one(tmp_path):
+    root = tmp_path / "f"
+    cmd = [sys.executable, os.path.join(ROOT, "experiments/factors.py"), "--root", str(root), "--quick",
+           "--conditions", "camera 30 Hz"]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+    assert res.returncode == 0, res.stderr[-3000:]
+    pd = json.loads((root / "factors_pd" / "camera_30_Hz" / "pd_search.json").read_text())
+    assert pd["task"] == {"task.camera_rate": 30.0}
+    store = Store.read(str(root / "factors_final"))
+    ev = [r for r in store.rows() if r["kind"] == "eval"]
+    assert {r["coupling"] for r in ev} == {"none", "first_guess_pd", "tuned_pd", "hand", "learned"}
+    assert {r["test_seed"] for r in ev} == {20_261_226}
+    (value,) = store.fixed["values"]
+    assert value["changes"]["task.camera_rate"] == 30.0 and value["changes"]["primitive.hand_kp"] == pd["gains"]["kp"]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0 and "compiled in" not in res.stdout and "success % per seed" not in res.stdout
+    res = subprocess.run(cmd[:-1] + ["camera 30 Hz", "string 5 mm"], capture_output=True, text=True, timeout=900)
+    assert res.returncode == 0, res.stderr[-3000:]
+    ev2 = [r for r in Store.read(str(root / "factors_final")).rows() if r["kind"] == "eval"]
+    assert ev2[:len(ev)] == ev and {r["value"] for r in ev2[len(ev):]} == {1}  # only the new condition measured
 
 
 @pytest.mark.slow  # two phase-(b) programs and evaluators on the C backend: the long set

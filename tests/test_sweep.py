@@ -165,6 +165,19 @@ def test_grid_values_their_labels_and_programs():
         study_values.values_of(cfg, {"phase_b.samples": [60, 60]})
 
 
+def test_from_a_start_values_may_differ_in_the_tasks_conditions_but_not_in_a_phase_a_setting():
+    """A study of conditions (the values differ in the task's perception or uncertain model) runs phase (b) from a
+    start policy; values differing in what phase (a) alone uses are refused there (phase (a) does not run)."""
+    cfg = config_lib.default_config()
+    conds = study_values.values_from(cfg, {"late": {"task.latency": 0.02}, "string": {"task.string_length_std": 0.005},
+                                           "cup": {"task.cup_radius_std": 0.001}})
+    study._check(cfg, conds, "reproduce_a_hand", "both", ())
+    assert len({study._program_key(v.config) for v in conds}) == 3  # each its own program
+    other = study_values.values_from(cfg, {"a": {"phase_a.iterations": 10}, "b": {"phase_a.iterations": 20}})
+    with pytest.raises(config_lib.ConfigError, match="phase \\(a\\) is not run"):
+        study._check(cfg, other, "reproduce_a_hand", "both", ())
+
+
 def test_a_program_killed_mid_sweep_continues_from_its_checkpoint_to_the_same_numbers(tmp_path, capsys):
     import shutil
 

@@ -1,0 +1,80 @@
+"""The couplings retuned and trained for one perception or model factor at a time, as experiments/realistic.py does
+for the whole realistic preset. For the conditions named (mjx_ballcup.conditions.NAMED, the conditions of
+experiments/perception.py), two studies of the engine:
+
+  pd     ``--root/factors_pd/SLUG``: per condition, the PD coupling's seven gains searched again under it by the
+         shipped tuned PD's search (mjx_ballcup.tuning.SEARCH: CEM from five starts on training starts of seed 11
+         at 4x, each iteration's mean scored on 200 validation starts at 4x and 5x, a local grid and a plain
+         two-gain grid; every rollout of it under the condition), the nominal tuned PD (config.TUNED_PD) its
+         incumbent
+  final  ``--root/factors_final``, one sweep whose values are the conditions: the main job's phase (b)
+         (mjx_ballcup.config.robust_phase_b) under each condition from its retuned PD, learning seeds 400-409
+         (shared with no run that chose the recipe), on 1000 test starts of a fresh seed (TEST_SEED here, used by
+         no other study) per level at 0x-8x under the condition, with no coupling, the first-guess PD, the nominal
+         tuned PD and the retuned PD ('hand', the gains phase (b) starts from) on the same starts (the nominal
+         learned coupling under each condition: results/perception); a rerun with a condition more measures only it
+
+Default conditions: the strongest of each factor that cost the shipped couplings in results/perception (latency
+20 ms, a 30 Hz camera, the string's length at std 5 mm); about 70 min each on this 2-core machine (the PD search
+about 33 min). The physics is the configured one (--backend, default auto: C MuJoCo on the CPU). A rerun measures
+only what is missing; tiny sizes for a smoke test:
+``python experiments/factors.py --root runs/factors --quick --conditions "latency 20 ms"``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+from mjx_ballcup import conditions, config
+from mjx_ballcup.physics import CHOICES, DEFAULT
+
+START = "reproduce_a_hand"  # the shipped phase (a) policy every PD search and robust study starts from
+TEST_SEED = 20_261_226  # these studies' test starts: a seed no other study used
+DEFAULT_CONDITIONS = ("latency 20 ms", "camera 30 Hz", "string 5 mm")
+LEVELS = (0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 8.0)
+FINAL = {"seed": 400, "seeds": 10, "evaluation.seed": TEST_SEED, "evaluation.num": 1000,
+         "evaluation.noise_scales": LEVELS,
+         "evaluation.couplings": ("none", "first_guess_pd", "tuned_pd", "hand", "learned")}
+QUICK = {"seeds": 2, "phase_b.iterations": 3, "phase_b.samples": 2, "phase_b.conditions": 2, "evaluation.num": 4,
+         "evaluation.noise_scales": (0.0, 4.0)}
+STUDIES = ("pd", "final")
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--root", default="results", help="the studies' folders: ROOT/factors_pd, ROOT/factors_final")
+    p.add_argument("--conditions", nargs="+", choices=[c for c in conditions.NAMED if c != "simulator"],
+                   default=list(DEFAULT_CONDITIONS), metavar="NAME", help="conditions of mjx_ballcup.conditions.NAMED")
+    p.add_argument("--studies", nargs="+", choices=STUDIES, default=list(STUDIES))
+    p.add_argument("--backend", choices=CHOICES, default=DEFAULT, help="physics (auto: C MuJoCo on the CPU)")
+    p.add_argument("--quick", action="store_true", help="tiny sizes (smoke test)")
+    args = p.parse_args(argv)
+    import mjx_ballcup as mb
+
+    mb.setup_host_devices()
+    from mjx_ballcup import build, tuning
+
+    log = lambda m: print(m, flush=True)  # noqa: E731
+    command = ["python", "experiments/factors.py"] + (argv if argv is not None else sys.argv[1:])
+    incumbent = tuning.as_dict(tuning.PDGains(**build.tuned_pd_gains()))  # the nominal tuned PD
+    values = {}
+    for name in args.conditions:
+        task = conditions.NAMED[name]
+        log(f"condition {name!r}: {task}")
+        rec = tuning.search_into(os.path.join(args.root, "factors_pd", conditions.slug(name)), START, **(
+            tuning.SEARCH | (tuning.SEARCH_QUICK if args.quick else {})), incumbent=incumbent, backend=args.backend,
+            log=log, command=command, task=task)
+        log(f"retuned PD under {name!r}: {rec['gains']}")
+        values[name] = task | tuning.overrides(rec["gains"])
+    if "final" in args.studies:
+        cfg = config.override(config.default_config(), FINAL | {"task.backend": args.backend} | (
+            QUICK if args.quick else {}))
+        mb.sweep(cfg, values=values, out=os.path.join(args.root, "factors_final"), name="factors_final", start=START,
+                 log=log, command=command)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
