@@ -14,6 +14,7 @@ place its committed results have under ``benchmarks/results`` (BENCHMARKS: name,
   stepenv               the step-wise environment against the episodic rollout
   uncertainty           rollouts of a drawn (uncertain) model against the nominal one
   strategy_update       each policy-search method's update without the rollouts
+  settled               the diverged held-out rollouts of the final studies (what stopping them could save)
 
 Then writes <out>/summary.md: the end-to-end ratios of this run (the main job against its physics floor, evaluation
 against training rollouts per second, the closed loop against the open loop per batch, one C iteration against its
@@ -61,6 +62,7 @@ BENCHMARKS = {
     "uncertainty": ("uncertainty.py", "uncertainty", [], ["--batch", "4", "--repeats", "1"]),
     "strategy_update": ("strategy_update.py", "strategy_update", [], [
         "--samples", "2", "--conditions", "2", "--horizon", "10", "--seeds", "2", "--calls", "2", "--repeats", "1"]),
+    "settled": ("settled.py", "settled", [], []),  # counts in the committed stores: no rollouts, no quick sizes
 }
 
 

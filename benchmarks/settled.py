@@ -39,7 +39,8 @@ def count(folder: str) -> dict:
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", required=True)
-    p.add_argument("--results", default="results", help="the folder holding the studies")
+    p.add_argument("--results", default=os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                                                      "results"), help="the folder holding the studies")
     args = p.parse_args(argv)
     rows = []
     for study in STUDIES:

@@ -328,7 +328,7 @@ def test_optimisations_table_ratios_against_the_nearest_baseline_and_agreement_s
 
 
 # run on their own at tiny sizes by the tests of this file; run_all's long-set test leaves them out
-_OWN_TESTS = ("c_breakdown", "main_job", "cstep", "stepenv", "uncertainty", "strategy_update")
+_OWN_TESTS = ("c_breakdown", "main_job", "cstep", "stepenv", "uncertainty", "strategy_update", "settled")
 
 
 def _run_all():
