@@ -54,18 +54,16 @@ def main(argv=None):
     import mjx_ballcup as mb
 
     mb.setup_host_devices()
-    from mjx_ballcup import build, tuning
+    from mjx_ballcup import tuning
 
     log = lambda m: print(m, flush=True)  # noqa: E731
     command = ["python", "experiments/factors.py"] + (argv if argv is not None else sys.argv[1:])
-    incumbent = tuning.as_dict(tuning.PDGains(**build.tuned_pd_gains()))  # the nominal tuned PD
     values = {}
     for name in args.conditions:
         task = conditions.NAMED[name]
         log(f"condition {name!r}: {task}")
-        rec = tuning.search_into(os.path.join(args.root, "factors_pd", conditions.slug(name)), START, **(
-            tuning.SEARCH | (tuning.SEARCH_QUICK if args.quick else {})), incumbent=incumbent, backend=args.backend,
-            log=log, command=command, task=task)
+        rec = tuning.retune_into(os.path.join(args.root, "factors_pd", conditions.slug(name)), START, task,
+                                 quick=args.quick, backend=args.backend, log=log, command=command)
         log(f"retuned PD under {name!r}: {rec['gains']}")
         values[name] = task | tuning.overrides(rec["gains"])
     if "final" in args.studies:

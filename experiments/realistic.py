@@ -57,12 +57,10 @@ STUDIES = ("pd", "ablation", "final", "ship")
 
 def pd_search(root: str, backend: str, quick: bool, log, command) -> dict:
     """The retuned PD's record (runs the search where it is missing)."""
-    from mjx_ballcup import build, tuning
+    from mjx_ballcup import tuning
 
-    incumbent = tuning.as_dict(tuning.PDGains(**build.tuned_pd_gains()))  # the nominal tuned PD
-    return tuning.search_into(os.path.join(root, "realistic_pd"), START, **(tuning.SEARCH | (
-        tuning.SEARCH_QUICK if quick else {})), incumbent=incumbent, backend=backend, log=log, command=command,
-        task=PRESET)
+    return tuning.retune_into(os.path.join(root, "realistic_pd"), START, PRESET, quick=quick, backend=backend,
+                              log=log, command=command)
 
 
 def main(argv=None):

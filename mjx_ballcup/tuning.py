@@ -405,3 +405,17 @@ def write_report(out: str) -> str:
     text = "\n".join(lines) + "\n"
     runfolder.write_text(os.path.join(out, "report.md"), text)
     return text
+
+
+def retune_into(out: str, policy: str, task: dict, *, quick: bool = False, backend: str = physics.DEFAULT, log=print,
+                command=None) -> dict:
+    """The PD coupling retuned under ``task`` (dotted ``task.*`` changes: a perception, an uncertain model): the
+    shipped tuned PD's search (:data:`SEARCH`; :data:`SEARCH_QUICK` sizes with ``quick``) by :func:`search_into`
+    into ``out``, every rollout under ``task``, the nominal tuned PD (:data:`mjx_ballcup.config.TUNED_PD`) its
+    incumbent. Returns the record (a rerun returns it without searching)."""
+    from mjx_ballcup import build
+
+    incumbent = as_dict(PDGains(**build.tuned_pd_gains()))
+    return search_into(out, policy, **(SEARCH | (SEARCH_QUICK if quick else {})), incumbent=incumbent,
+                       backend=backend, log=log, command=command, task=task)
+

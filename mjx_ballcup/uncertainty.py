@@ -167,11 +167,14 @@ def _cup_inertia_change(env, walls, scale: float = 1.1):
     import mujoco
 
     m, c = env.mj_model, env.cup_body
-    spec = mujoco.MjSpec.from_file(env.xml_path)
-    for i in walls:
-        geom = spec.geom(m.geom(i).name)
-        geom.pos[:2] = np.asarray(geom.pos[:2]) * scale
-    moved = spec.compile()
+    try:  # (what cannot be read here refuses the radius's draw alone, not the task's other draws)
+        spec = mujoco.MjSpec.from_file(env.xml_path)
+        for i in walls:
+            geom = spec.geom(m.geom(i).name)
+            geom.pos[:2] = np.asarray(geom.pos[:2]) * scale
+        moved = spec.compile()
+    except Exception as exc:  # noqa: BLE001
+        return f"the cup's walls of {env.xml_path!r} cannot be moved and recompiled ({type(exc).__name__}: {exc})"
     r0, r1 = _mat(m.body_iquat[c]), _mat(moved.body_iquat[c])
     tensor = r0.T @ r1 @ np.diag(moved.body_inertia[c]) @ r1.T @ r0  # in the nominal principal axes
     off = np.abs(tensor - np.diag(np.diag(tensor))).max()
