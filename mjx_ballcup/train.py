@@ -262,8 +262,8 @@ def save_checkpoint(directory: str, step: int, state: LearnerState, metrics_so_f
 def signals_deferred(signums=(signal.SIGINT, signal.SIGTERM)):
     """SIGINT and SIGTERM arriving inside the block are handled when it ends, by the handlers that were in place.
     A checkpoint save is one: orbax runs it as coroutines on its own threads, and an interrupt raised between
-    creating and awaiting them leaves them unawaited (warnings at exit) and the step half written. Outside the main
-    thread (where Python delivers signals) it does nothing."""
+    creating and awaiting them leaves them unawaited (warnings at exit) and the step half written; a restore is
+    another (it only reads). Outside the main thread (where Python delivers signals) it does nothing."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -330,7 +330,8 @@ def load_checkpoint_here(directory: str, template: LearnerState, log: Callable[[
     try:
         for step in steps:
             try:
-                raw = mgr.restore(step)
+                with signals_deferred():  # as a save: an interrupt in orbax's restore leaves coroutines unawaited
+                    raw = mgr.restore(step)
                 step, state, metrics = _from_raw(raw, step, directory, template)
             except CheckpointMismatch:
                 raise

@@ -237,6 +237,35 @@ def test_a_signal_during_a_checkpoint_save_is_handled_once_the_step_is_written(t
     np.testing.assert_array_equal(metrics["x"], np.arange(3))
 
 
+def test_a_signal_during_a_checkpoint_restore_is_handled_once_the_step_is_read(tmp_path, monkeypatch):
+    """SIGTERM sent as orbax starts reading a step: the restore completes, then the interrupt is raised, once,
+    and the handler in place before is back."""
+    import orbax.checkpoint as ocp
+
+    strategy = strategies.make(strategies.config_class("power")(sigma=(0.3,)), D, 4)
+    state = train.init_learner(strategy, jnp.ones(D), jax.random.key(3))
+    train.save_checkpoint(str(tmp_path / "ck"), 5, state, {"x": np.arange(2)})
+    restore, read = ocp.CheckpointManager.restore, []
+
+    def restore_interrupted(self, *a, **kw):
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(0.05)  # the signal is pending: without the deferral it is raised here, inside the restore
+        read.append(restore(self, *a, **kw))
+        return read[-1]
+
+    def terminate(signum, frame):
+        raise KeyboardInterrupt(signal.Signals(signum).name)
+
+    monkeypatch.setattr(ocp.CheckpointManager, "restore", restore_interrupted)
+    previous = signal.signal(signal.SIGTERM, terminate)
+    try:
+        with pytest.raises(KeyboardInterrupt, match="SIGTERM"):
+            train.load_checkpoint(str(tmp_path / "ck"), state, log=None)
+        assert len(read) == 1 and signal.getsignal(signal.SIGTERM) is terminate
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 # power and cem in the README's test command; every other registered strategy in the long set (-m slow)
 @pytest.mark.parametrize("name", [n if n in ("power", "cem") else pytest.param(n, marks=pytest.mark.slow)
                                   for n in strategies.REGISTRY])
