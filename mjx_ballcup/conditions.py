@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import shlex
 
 import numpy as np
 
@@ -189,7 +190,7 @@ def markdown(t: dict, invocations: list) -> str:
     lines += ["", f"{', '.join(map(str, n))} starts per cell. Every number here is in `table.json`, computed from the "
               "rows of `rows.jsonl` by `mjx-ballcup report FOLDER`; `conditions.png` is drawn from the same rows.", "",
               "Commands that measured these rows (a rerun measures only the missing ones):", ""]
-    lines += [f"- `{' '.join(i['command'])}`" for i in invocations if i.get("command")]
+    lines += [f"- `{shlex.join(i['command'])}`" for i in invocations if i.get("command")]  # quoted as typed
     return "\n".join(lines) + "\n"
 
 

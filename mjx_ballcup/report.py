@@ -11,6 +11,7 @@ the means and Holm's adjustment over every comparison of the table (:mod:`mjx_ba
 from __future__ import annotations
 
 import os
+import shlex
 
 import numpy as np
 
@@ -231,7 +232,7 @@ def _footer(t: dict, invocations, figures: bool = True) -> list[str]:
                 "`mjx-ballcup report FOLDER`, which draws the figures from the same rows (none kept in this folder).")]
     if invocations:
         lines += ["", "Commands that measured these rows (a rerun measures only the missing ones):", ""]
-        lines += [f"- `{' '.join([os.path.basename(inv['command'][0])] + inv['command'][1:])}`"
+        lines += [f"- `{shlex.join([os.path.basename(inv['command'][0])] + inv['command'][1:])}`"  # as typed
                   for inv in invocations if inv.get("command")]
     return lines
 

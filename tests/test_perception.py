@@ -225,3 +225,19 @@ def test_the_named_conditions_are_valid_task_settings_with_distinct_folder_names
     assert conditions.REALISTIC | conditions.MODEL == conditions.PRESET
     assert conditions.PRESET == {f"task.{k}": v for k, v in config_lib.REALISTIC.items()}
 
+
+
+def test_reports_quote_the_commands_as_typed():
+    """A command with an argument of several words is written so that pasting it runs it again (a condition's
+    name has spaces): both the sweep's report and the conditions' report."""
+    from mjx_ballcup import conditions, report
+
+    inv = [dict(command=["experiments/factors.py", "--conditions", "latency 20 ms", "camera 30 Hz"])]
+    typed = "`factors.py --conditions 'latency 20 ms' 'camera 30 Hz'`"
+    assert report._footer(dict(cells=[]), inv)[-1] == f"- {typed}"
+    row = dict(condition="latency 20 ms", changes={"task.latency": 0.02}, coupling="learned", level=4.0, num=10,
+               successes=9, success_rate=0.9, ci95=[0.6, 0.98], diverged=0, test_seed=1)
+    fixed = dict(study="s", policy="p", sha256="0" * 16, backend="c", horizon=200)
+    inv = [dict(command=["python", *inv[0]["command"]])]
+    md = conditions.markdown(conditions.table(fixed, [row]), inv)
+    assert md.rstrip().splitlines()[-1] == f"- `python experiments/{typed[1:]}"
