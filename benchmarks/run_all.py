@@ -80,7 +80,8 @@ def main(argv=None):
     for name, (script, sub, full, quick) in BENCHMARKS.items():
         if name not in args.only or name in args.skip:
             continue
-        cmd = [sys.executable, os.path.join(HERE, script), "--out", os.path.join(args.out, sub),
+        # the script's path relative to the working folder, as meta.json records it (no machine's absolute path)
+        cmd = [sys.executable, os.path.relpath(os.path.join(HERE, script)), "--out", os.path.join(args.out, sub),
                *(quick if args.quick else full)]
         print(f"== {name}: {' '.join(cmd[1:])}", flush=True)
         t0 = time.perf_counter()
