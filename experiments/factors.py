@@ -15,8 +15,8 @@ experiments/perception.py), two studies of the engine:
          learned coupling under each condition: results/perception); a rerun with a condition more measures only it
 
 Default conditions: the strongest of each factor that cost the shipped couplings in results/perception (latency
-20 ms, a 30 Hz camera, the string's length at std 5 mm); about 70 min each on this 2-core machine (the PD search
-about 33 min). The physics is the configured one (--backend, default auto: C MuJoCo on the CPU). A rerun measures
+20 ms, a 30 Hz camera, the string's length at std 5 mm); about 50 min each on this 2-core machine (the PD search
+about 29 min). The physics is the configured one (--backend, default auto: C MuJoCo on the CPU). A rerun measures
 only what is missing; tiny sizes for a smoke test:
 ``python experiments/factors.py --root runs/factors --quick --conditions "latency 20 ms"``.
 """

@@ -131,8 +131,8 @@ def test_the_layout_stays_within_its_limits():
     tracked = subprocess.run(["git", "ls-files", "results"], cwd=root, capture_output=True, text=True,
                              check=True).stdout.split()
     # a guard against run folders and dumps (results/ once held 2,293 files): each study's evidence is a handful of
-    # files (report, table, figures, its store, meta.json); at most 150 in all
-    assert len(tracked) <= 150, len(tracked)
+    # files (report, table, figures, its store, meta.json); at most 200 in all (about 30 studies' evidence)
+    assert len(tracked) <= 200, len(tracked)
     assert not [f for f in tracked if "/runs/" in f or "checkpoint" in f]
     found = subprocess.run(["git", "grep", "-l", "-E", "(/home/|/Users/|/work/|/tmp/)[A-Za-z0-9_.-]+/"],
                            cwd=root, capture_output=True, text=True).stdout.split()
