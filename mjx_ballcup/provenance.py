@@ -103,7 +103,9 @@ def write_meta(folder: str, command: list[str] | None = None, **extra) -> dict:
 def record_invocation(out: str, stages, *, physics: str | None = None, command: list[str] | None = None,
                       damaged=None, **extra) -> None:
     """``out/meta.json`` of a multi-stage experiment folder: the machine and versions of :func:`meta`, ``extra``, and
-    every invocation so far in order (date, commit, command (default: sys.argv), stages). ``physics`` (a resolved
+    every invocation so far in order (date, commit, the CPU's model and vector features, command (default:
+    sys.argv), stages: a study resumed on another host mixes rows whose float32 rounding differs, and the top-level
+    machine fields are only the last invocation's). ``physics`` (a resolved
     backend) is recorded, and a folder whose results were computed on another physics is refused
     (:class:`mjx_ballcup.runfolder.RunFolderError` naming both); ``damaged``: as :func:`runfolder.read_json`'s."""
     before = runfolder.read_json(os.path.join(out, "meta.json"), {}, damaged=damaged) or {}
@@ -115,6 +117,7 @@ def record_invocation(out: str, stages, *, physics: str | None = None, command: 
         extra["physics"] = physics
     history = before.get("invocations", [])
     m = meta(command)
-    history.append(dict(date=m["date"], git_commit=m["git_commit"], command=m["command"], stages=list(stages)))
+    history.append(dict(date=m["date"], git_commit=m["git_commit"], processor=m["processor"],
+                        cpu_features=m["cpu_features"], command=m["command"], stages=list(stages)))
     write_meta(out, command, invocations=history, **extra)
 

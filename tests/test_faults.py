@@ -267,6 +267,20 @@ def test_an_experiment_folder_refuses_results_of_another_physics(tmp_path):
     assert meta["physics"] == "c" and len(meta["invocations"]) == 2
 
 
+def test_each_invocation_of_an_experiment_folder_names_its_host(tmp_path, monkeypatch):
+    """A study resumed on another host: the top-level machine fields are the last host's, and each invocation keeps
+    the CPU it ran on (float32 results round differently with other vector instructions)."""
+    out = str(tmp_path)
+    for cpu, features in (("CPU one", "avx2"), ("CPU two", "avx512")):
+        monkeypatch.setattr(provenance, "_cpu_model", lambda cpu=cpu: cpu)
+        monkeypatch.setattr(provenance, "cpu_features", lambda features=features: features)
+        provenance.record_invocation(out, ["sweep"], physics="c")
+    meta = runfolder.read_json(os.path.join(out, "meta.json"))
+    assert [(i["processor"], i["cpu_features"]) for i in meta["invocations"]] == [("CPU one", "avx2"),
+                                                                                  ("CPU two", "avx512")]
+    assert (meta["processor"], meta["cpu_features"]) == ("CPU two", "avx512")
+
+
 @pytest.mark.slow  # in the long set: the README's test command stays within 5 minutes
 def test_a_hyper_parameter_sweep_is_one_program_whose_runs_equal_separate_programs(tmp_path, env):
     """run_sweep: 2 values x 2 seeds as ONE vmapped program (the hyper-parameters batched with the states) give,
