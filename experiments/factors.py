@@ -15,9 +15,9 @@ experiments/perception.py), two studies of the engine:
          learned coupling under each condition: results/perception); a rerun with a condition more measures only it
 
 Default conditions: the strongest of each factor that cost the shipped couplings in results/perception (latency
-20 ms, a 30 Hz camera, the string's length at std 5 mm); about 50 min each on this 2-core machine (the PD search
-about 29 min). The physics is the configured one (--backend, default auto: C MuJoCo on the CPU). A rerun measures
-only what is missing; tiny sizes for a smoke test:
+20 ms, a 30 Hz camera, the string's length at std 5 mm) and a latency of 40 ms; about 40-50 min each on this 2-core
+machine (the PD search 23-29 min). The physics is the configured one (--backend, default auto: C MuJoCo on the
+CPU). A rerun measures only what is missing; tiny sizes for a smoke test:
 ``python experiments/factors.py --root runs/factors --quick --conditions "latency 20 ms"``.
 """
 
@@ -32,7 +32,7 @@ from mjx_ballcup.physics import CHOICES, DEFAULT
 
 START = "reproduce_a_hand"  # the shipped phase (a) policy every PD search and robust study starts from
 TEST_SEED = 20_261_226  # these studies' test starts: a seed no other study used
-DEFAULT_CONDITIONS = ("latency 20 ms", "camera 30 Hz", "string 5 mm")
+DEFAULT_CONDITIONS = ("latency 20 ms", "camera 30 Hz", "string 5 mm", "latency 40 ms")
 LEVELS = (0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 8.0)
 FINAL = {"seed": 400, "seeds": 10, "evaluation.seed": TEST_SEED, "evaluation.num": 1000,
          "evaluation.noise_scales": LEVELS,
