@@ -90,10 +90,16 @@ def replayed(s, k, acts):
     return acts[k], acts
 
 
-def check_same_episode(env, traj, sig, pos, total, last, first, atol):
+def check_same_episode(env, traj, sig, pos, total, last, first, atol, nudged=()):
+    """``nudged``: the replay's returns with every target moved by one float32 step (up, down): the return moves
+    by that much from a rounding of the targets alone (up to 1.2e-4 of it measured on MJX with AVX-512), so the
+    replay's return may differ from the episode's by twice that spread where it exceeds the 1e-4 bar."""
     np.testing.assert_allclose(pos, traj.cup_pos, atol=atol)
-    np.testing.assert_allclose(total, sig.ret, rtol=1e-4, atol=1e-8)  # the rewards sum to the task's return
-    np.testing.assert_allclose(last.metrics["return"], sig.ret, rtol=1e-4, atol=1e-8)
+    ret, total = np.asarray(sig.ret), np.asarray(total)
+    spread = np.max([np.abs(np.asarray(n) - total) for n in nudged], axis=0) if nudged else 0.0
+    bar = np.maximum(1e-4 * np.abs(ret), 2 * spread) + 1e-8
+    for got in (total, np.asarray(last.metrics["return"])):  # the rewards sum to the task's return
+        assert np.all(np.abs(got - ret) <= bar), (got, ret, bar)
     np.testing.assert_array_equal(last.metrics["success"] > 0, np.asarray(sig.success))
     np.testing.assert_array_equal(first, np.where(sig.diverged, first, env.episode_length - 1))
 
@@ -123,9 +129,11 @@ def test_target_actions_replay_the_episodic_rollout_and_its_signals(backend):
     coupled, params = learned()
     keys = jax.random.split(jax.random.key(11), 6)
     traj, target, sig = episodic(cfg, coupling.make_policy(coupled, env_lib.external_variable), params, keys)
-    pos, total, last, first = run_episodes(env, keys, target_actions(env, target), replayed)
+    acts = target_actions(env, target)
+    pos, total, last, first = run_episodes(env, keys, acts, replayed)
     # the targets differ from the episodic ones only by the rounding of (pos - home) + home
-    check_same_episode(env, traj, sig, pos, total, last, first, atol=1e-6)
+    nudged = [run_episodes(env, keys, jnp.nextafter(acts, d), replayed)[1] for d in (jnp.inf, -jnp.inf)]
+    check_same_episode(env, traj, sig, pos, total, last, first, atol=1e-6, nudged=nudged)
     assert np.all(np.asarray(sig.success))  # the learned coupling's catches, replayed
 
 
