@@ -85,6 +85,21 @@ def zero_coupling(config: CoupledConfig, w) -> CoupledWeights:
                           delta=jnp.zeros(shape, jnp.float32))
 
 
+def with_kernels(config: CoupledConfig, weights: CoupledWeights) -> CoupledWeights:
+    """``weights`` on ``config``'s number of coupling kernels M. A coupling equal on all of its kernels (the PD
+    coupling without an onset, or none) is the same function of the phase for any M, the kernels being normalised
+    (up to float32 rounding of their sum): it is repeated on M kernels. Any other coupling raises ValueError."""
+    m = config.num_coupling_kernels
+    if weights.kappa.shape[0] == m:
+        return weights
+    kappa, delta = np.asarray(weights.kappa), np.asarray(weights.delta)
+    if not (np.all(kappa == kappa[:1]) and np.all(delta == delta[:1])):
+        raise ValueError(f"a coupling on {kappa.shape[0]} kernels that differs between them has no equal on {m}: "
+                         "only one equal on all of its kernels (as the PD coupling without an onset) carries over")
+    rep = lambda g: jnp.broadcast_to(jnp.asarray(g[:1], jnp.float32), (m, *g.shape[1:]))  # noqa: E731
+    return weights._replace(kappa=rep(kappa), delta=rep(delta))
+
+
 def coupling_term(config: CoupledConfig, weights: CoupledWeights, z, y, ybar, ydot, ybardot):
     """sum_j psihat_j(z) (kappa_jk . (y - ybar) + delta_jk . (ydot - ybardot)), shape (K,)."""
     psi = config.coupling_kernels(z)  # (M,)

@@ -49,12 +49,14 @@ class SweepResult(NamedTuple):
     table: dict  # table.json
 
 
-def _phase_a_key(cfg: config_lib.Config):
-    """What phase (a) depends on: everything but phase (b), the evaluation and the PD coupling phase (b) starts from."""
+def _phase_a_key(cfg: config_lib.Config, kernels: bool = True):
+    """What phase (a) depends on: everything but phase (b), the evaluation and the PD coupling phase (b) starts from
+    (``kernels`` False: nor the number of coupling kernels, which a start policy's coupling carries over to)."""
     base = config_lib.Config()
     prim = dataclasses.replace(cfg.primitive, coupling_init=base.primitive.coupling_init,
                                hand_kp=base.primitive.hand_kp, hand_kd=base.primitive.hand_kd,
-                               hand_t_on=base.primitive.hand_t_on)
+                               hand_t_on=base.primitive.hand_t_on, **({} if kernels else dict(
+                                   num_coupling_kernels=base.primitive.num_coupling_kernels)))
     return config_lib.to_dict(dataclasses.replace(cfg, phase_b=base.phase_b, evaluation=base.evaluation,
                                                   primitive=prim)).__repr__()
 
@@ -96,7 +98,7 @@ def _check(cfg, values, start, phases, points) -> None:
         raise config_lib.ConfigError(f"phases must be 'a' or 'both', got {phases!r}")
     if start is not None and phases == "a":
         raise config_lib.ConfigError("a study from a start policy runs phase (b): give phases='both'")
-    if start is not None and len({_phase_a_key(_without_conditions(v.config)) for v in values}) > 1:
+    if start is not None and len({_phase_a_key(_without_conditions(v.config), kernels=False) for v in values}) > 1:
         raise config_lib.ConfigError("the values differ in a phase (a) setting, but phase (a) is not run: phase (b) "
                                      f"starts from {start!r}")
     if list(points) != sorted(set(points)) or any(int(p) != p or p < 1 for p in points):
@@ -107,15 +109,23 @@ def _check(cfg, values, start, phases, points) -> None:
                                          f"phase_b.iterations ({v.config.phase_b.iterations}), its last evaluation")
 
 
-def _start_policy(start: str, coupled) -> tuple[coupling.PolicyParams, dict]:
-    """The policy phase (b) starts from (a file or a shipped name) and what the study records of it."""
+def _start_policy(start: str, coupled, values) -> tuple[coupling.PolicyParams, dict]:
+    """The policy phase (b) starts from (a file or a shipped name) and what the study records of it; its coupling
+    must carry over to each value's coupling kernels (phase (b) starts from primitive.coupling_init's coupling, the
+    nominal rollout that refits ybar from the file's on them)."""
     import hashlib
 
     path = policyfile.resolve(start)
     coupled_file, params, _ = policyfile.load_policy(path)
-    if coupled_file != coupled:
+    if dataclasses.replace(coupled_file, num_coupling_kernels=coupled.num_coupling_kernels) != coupled:
         raise config_lib.ConfigError(f"the start policy {start!r} was made with another primitive or timing than "
                                      f"the study's config: {coupled_file} against {coupled}")
+    for m in sorted({v.config.primitive.num_coupling_kernels for v in values}):
+        try:
+            coupling.with_kernels(dataclasses.replace(coupled, num_coupling_kernels=m), params.weights)
+        except ValueError as e:
+            raise config_lib.ConfigError(f"the start policy {start!r} has {coupled_file.num_coupling_kernels} "
+                                         f"coupling kernels, the study {m}: {e}") from None
     with open(path, "rb") as f:
         digest = hashlib.sha256(f.read()).hexdigest()[:16]
     # a shipped policy by its name; a file by its base name (no machine's path in the evidence)
@@ -180,7 +190,7 @@ def sweep(cfg: config_lib.Config, grid: dict | None = None, *, out: str, values:
     _check(cfg, vals, start, phases, points)
     start_params = None
     if start is not None:
-        start_params, start = _start_policy(start, build.coupled_config(cfg))
+        start_params, start = _start_policy(start, build.coupled_config(cfg), vals)
     fixed = study_definition(name, cfg, vals, start=start, phases=phases, points=points)
     with runfolder.folder_lock(out):
         store = store_lib.Store.open(out, KEY_FIELDS, fixed, growable=("values",))  # values appended: run them
@@ -235,6 +245,7 @@ class _Run:
         if self.phases == "both":  # the ETA's plan: the rows still to evaluate (not those stored earlier)
             self.to_evaluate = sum(self.planned(g, v) for g, members in enumerate(groups.values()) for v in members)
         for g, members in enumerate(groups.values()):
+            self.coupled = build.coupled_config(members[0].config)  # (a group's values share their primitive)
             programs: dict = {}
             for v in members:  # with points every value is a run of its own (extended point by point)
                 programs.setdefault(_program_key(v.config) if not self.points else v.index, []).append(v)
@@ -242,7 +253,8 @@ class _Run:
             todo = {p: vs for p, vs in enumerate(programs.values())
                     if self.phases == "both" and not all(self.finished(g, v) for v in vs)}
             if self.start_params is not None:
-                params_a = self.start_params
+                params_a = self.start_params._replace(weights=coupling.with_kernels(self.coupled,
+                                                                                   self.start_params.weights))
             elif todo or self.phases == "a" and self.store.missing(self.curve_keys("a", g, None, members[0]), None):
                 params_a = self.phase_a(g, members)
             else:

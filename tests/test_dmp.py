@@ -145,6 +145,29 @@ def test_hand_tuned_coupling_gives_the_stated_gains():
     np.testing.assert_allclose(np.asarray(t.acc - base.acc), [20 * 0.01 + 4 * 0.1, 20 * -0.02, 0.0], atol=1e-5)
 
 
+def test_a_coupling_equal_on_its_kernels_carries_over_to_any_number_of_them():
+    import dataclasses
+
+    cfg, prim, w, rng = _coupled_setup()
+    weights = coupling.hand_tuned(cfg, prim, w, kp=(150.0, 60.0, -5.0), kd=(0.0, 1.0, 5.0))
+    for m in (1, 12, 25):
+        other = dataclasses.replace(cfg, num_coupling_kernels=m)
+        moved = coupling.with_kernels(other, weights)
+        assert moved.kappa.shape == (m, 3, 3)
+        for x, y in zip(moved, coupling.hand_tuned(other, prim, w, kp=(150.0, 60.0, -5.0), kd=(0.0, 1.0, 5.0)),
+                        strict=True):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))  # the PD coupling on m kernels itself
+        for z in (1.0, 0.5, 0.05, 1e-3):  # the same correction at every phase
+            y, ybar, yd, ybd = (jnp.asarray(rng.normal(0, 0.1, 3), jnp.float32) for _ in range(4))
+            np.testing.assert_allclose(np.asarray(coupling.coupling_term(other, moved, z, y, ybar, yd, ybd)),
+                                       np.asarray(coupling.coupling_term(cfg, weights, z, y, ybar, yd, ybd)),
+                                       rtol=1e-5, atol=1e-6)
+    assert coupling.with_kernels(cfg, weights) is weights
+    with pytest.raises(ValueError, match="differs between them"):  # an onset: not the same function on 12
+        coupling.with_kernels(dataclasses.replace(cfg, num_coupling_kernels=12),
+                              coupling.hand_tuned(cfg, prim, w, kp=150.0, t_on=0.3))
+
+
 def test_flat_view_round_trips_with_groups():
     cfg, prim, w, _ = _coupled_setup()
     weights = coupling.hand_tuned(cfg, prim, w)

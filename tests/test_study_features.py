@@ -149,3 +149,28 @@ def test_an_unknown_start_policy_is_named(tmp_path, capsys):
     argv[argv.index("reproduce_a_hand")] = "no_such_policy"
     assert cli.main(argv) == 2
     assert "no_such_policy" in capsys.readouterr().err
+
+
+def test_a_study_from_a_start_policy_may_give_its_coupling_more_kernels(tmp_path):
+    out = tmp_path / "kernels"
+    assert cli.main(["sweep", "--out", str(out), "--value", "m11", "--value", "m22",
+                     "primitive.num_coupling_kernels=22"] + START) == 0
+    rows = [r for r in read_rows(out) if r["kind"] == "eval"]
+    assert {(r["group"], r["value"], r["coupling"]) for r in rows} == {
+        (0, 0, "tuned_pd"), (0, 0, "learned"), (1, 1, "tuned_pd"), (1, 1, "learned")}
+    coupled, params, _ = policyfile.load_policy(phase_run.policy_path(str(out / "runs" / "b1_0" / "phase_b"), 0, 0))
+    assert coupled.num_coupling_kernels == 22 and params.weights.kappa.shape == (22, 3, 3)
+
+
+def test_a_start_policy_whose_coupling_has_an_onset_is_refused_more_kernels(tmp_path, capsys):
+    from mjx_ballcup import coupling
+
+    coupled, params, _ = policyfile.load_policy(policyfile.resolve("reproduce_a_hand"))
+    onset = coupling.hand_tuned(coupled, params.primitive, params.weights.w, kp=150.0, t_on=0.3)
+    policyfile.save_policy(str(tmp_path / "onset.npz"), coupled, params._replace(weights=onset))
+    argv = ["sweep", "--out", str(tmp_path / "bad")] + START + ["--value", "m22", "primitive.num_coupling_kernels=22"]
+    argv[argv.index("reproduce_a_hand")] = str(tmp_path / "onset.npz")
+    capsys.readouterr()
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "11 coupling kernels, the study 22" in err[0], err
