@@ -13,6 +13,10 @@ experiments/perception.py), two studies of the engine:
          no other study) per level at 0x-8x under the condition, with no coupling, the first-guess PD, the nominal
          tuned PD and the retuned PD ('hand', the gains phase (b) starts from) on the same starts (the nominal
          learned coupling under each condition: results/perception); a rerun with a condition more measures only it
+  ablation  ``--root/factors_ablation``: under DELAYED (latency 40 ms, where phase (b) ended below its retuned PD)
+         from its retuned PD, the main job's phase (b) and one change at a time (ABLATION: a smaller exploration
+         std, a longer budget), learning seeds 410-412, on 200 VALIDATION starts per level at 3x, 4x, 5x; the
+         choice (CHOSEN) joins the final study as one value more, 'DELAYED, CHOSEN', learning seeds 400-409
 
 Default conditions: the strongest of each factor that cost the shipped couplings in results/perception (latency
 20 ms, a 30 Hz camera, the string's length at std 5 mm) and a latency of 40 ms; about 40-50 min each on this 2-core
@@ -27,7 +31,7 @@ import argparse
 import os
 import sys
 
-from mjx_ballcup import conditions, config
+from mjx_ballcup import conditions, config, seeds
 from mjx_ballcup.physics import CHOICES, DEFAULT
 
 START = "reproduce_a_hand"  # the shipped phase (a) policy every PD search and robust study starts from
@@ -39,7 +43,17 @@ FINAL = {"seed": 400, "seeds": 10, "evaluation.seed": TEST_SEED, "evaluation.num
          "evaluation.couplings": ("none", "first_guess_pd", "tuned_pd", "hand", "learned")}
 QUICK = {"seeds": 2, "phase_b.iterations": 3, "phase_b.samples": 2, "phase_b.conditions": 2, "evaluation.num": 4,
          "evaluation.noise_scales": (0.0, 4.0)}
-STUDIES = ("pd", "final")
+DELAYED = "latency 40 ms"  # the condition under which phase (b) of the main job's recipe ended below the PD
+SIGMA, B = "phase_b.strategy.sigma", "phase_b"
+ABLATION = {"base": {}, "sigma_half": {SIGMA: (0.0, 150.0, 7.5)}, "sigma_quarter": {SIGMA: (0.0, 75.0, 3.75)},
+            "iterations_40": {f"{B}.iterations": 40},
+            # added after the first four (a smaller std did better at each halving)
+            "sigma_eighth": {SIGMA: (0.0, 37.5, 1.875)}, "sigma_quarter_40": {SIGMA: (0.0, 75.0, 3.75),
+                                                                              f"{B}.iterations": 40}}
+ABLATE = {"seed": 410, "seeds": 3, "evaluation.seed": seeds.VALIDATION_SEED, "evaluation.num": 200,
+          "evaluation.noise_scales": (3.0, 4.0, 5.0), "evaluation.couplings": ("hand", "learned")}
+CHOSEN = "sigma_quarter"  # the ablation's best mean on validation starts at 3x-5x (results/factors_ablation)
+STUDIES = ("pd", "ablation", "final")
 
 
 def main(argv=None):
@@ -66,6 +80,14 @@ def main(argv=None):
                                  quick=args.quick, backend=args.backend, log=log, command=command)
         log(f"retuned PD under {name!r}: {rec['gains']}")
         values[name] = task | tuning.overrides(rec["gains"])
+    base = config.override(config.default_config(), {"task.backend": args.backend} | (QUICK if args.quick else {}))
+    if "ablation" in args.studies and DELAYED in values:  # (no figures: its tables are what it is read for)
+        ablation = dict(list(ABLATION.items())[:2]) if args.quick else ABLATION
+        mb.sweep(config.override(base, values[DELAYED] | ABLATE | (QUICK if args.quick else {})),
+                 values=ablation, out=os.path.join(args.root, "factors_ablation"), name="factors_ablation",
+                 start=START, log=log, command=command, figures=False)
+    if CHOSEN is not None and DELAYED in values:
+        values[f"{DELAYED}, {CHOSEN}"] = values[DELAYED] | ABLATION[CHOSEN]
     if "final" in args.studies:
         cfg = config.override(config.default_config(), FINAL | {"task.backend": args.backend} | (
             QUICK if args.quick else {}))

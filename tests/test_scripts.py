@@ -538,6 +538,24 @@ def test_factors_tiny_retunes_and_trains_under_each_condition_and_a_rerun_measur
     assert ev2[:len(ev)] == ev and {r["value"] for r in ev2[len(ev):]} == {1}  # only the new condition measured
 
 
+@pytest.mark.slow  # a PD search, two phase (b) values and evaluators under the delay on the C backend: the long set
+def test_factors_tiny_ablation_learns_under_the_delay_from_its_retuned_pd_on_validation_starts(tmp_path):
+    root = tmp_path / "f"
+    cmd = [sys.executable, os.path.join(ROOT, "experiments/factors.py"), "--root", str(root), "--quick",
+           "--conditions", "latency 40 ms", "--studies", "pd", "ablation"]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+    assert res.returncode == 0, res.stderr[-3000:]
+    pd = json.loads((root / "factors_pd" / "latency_40_ms" / "pd_search.json").read_text())
+    store = Store.read(str(root / "factors_ablation"))
+    ev = [r for r in store.rows() if r["kind"] == "eval"]
+    assert {r["coupling"] for r in ev} == {"hand", "learned"} and {r["test_seed"] for r in ev} == {1_000_003}
+    fixed = store.fixed  # every value under the delay, from the gains retuned for it
+    assert fixed["base"]["task"]["latency"] == 0.04 and fixed["base"]["primitive"]["hand_kp"] == pd["gains"]["kp"]
+    assert [(v["label"], v["changes"]) for v in fixed["values"]] == [
+        ("base", {}), ("sigma_half", {"phase_b.strategy.sigma": [0.0, 150.0, 7.5]})]
+    assert not (root / "factors_final").exists()
+
+
 @pytest.mark.slow  # two phase-(b) programs and evaluators on the C backend: the long set
 def test_double_noise_tiny_ablation_and_final_and_a_rerun_measures_nothing(tmp_path):
     root = tmp_path / "dn"
