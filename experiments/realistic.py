@@ -46,7 +46,10 @@ SIGMA, B = "phase_b.strategy.sigma", "phase_b"
 # the main job's recipe under the preset and one change at a time, on validation starts (seeds 310-312)
 ABLATION = {"base": {}, "iterations_40": {f"{B}.iterations": 40}, "sigma_half": {SIGMA: (0.0, 150.0, 7.5)},
             "starts_16": {f"{B}.conditions": 16, f"{B}.samples": 15},  # the same trials per iteration, 16 draws
-            "starts_16_40": {f"{B}.conditions": 16, f"{B}.samples": 15, f"{B}.iterations": 40}}
+            "starts_16_40": {f"{B}.conditions": 16, f"{B}.samples": 15, f"{B}.iterations": 40},
+            # added later (a quarter of the std mended learning under a 40 ms delay: experiments/factors.py)
+            "sigma_quarter": {SIGMA: (0.0, 75.0, 3.75)}, "sigma_quarter_40": {SIGMA: (0.0, 75.0, 3.75),
+                                                                                f"{B}.iterations": 40}}
 ABLATE = {"seed": 310, "seeds": 3, "evaluation.seed": VALIDATION["seed"], "evaluation.num": VALIDATION["num"],
           "evaluation.noise_scales": VALIDATION["levels"], "evaluation.couplings": ("hand", "learned")}
 CHOSEN = "iterations_40"  # the ablation's best mean on validation starts at 3x-5x (results/realistic_ablation)
