@@ -5,11 +5,12 @@ study's report from its store:
 
   ablation  the main job's phase (b) (mjx_ballcup.config.robust_phase_b, trained at 4x) from the tuned PD on the
             shipped phase-(a) policy, and one change at a time (ABLATION: the training noise, a longer budget, more
-            starts per iteration, a wider velocity-gain std, a mixture of training noises), learning seeds 320-322,
-            on 200 VALIDATION starts per level at 4x, 6x and 8x (more coupling kernels change the primitive, which
-            phase (a) made: not here)
-  final     the main job's recipe and the ablation's choice (CHOSEN), learning seeds 330-339 (shared with no other
-            run), on 1000 test starts of a fresh seed (TEST_SEED here, used by no other study) per level at 1x-8x,
+            starts per iteration, a wider velocity-gain std, a mixture of training noises, more coupling kernels
+            M: 22, 45 and the forcing term's 91 instead of 11), learning seeds 320-322, on 200 VALIDATION starts
+            per level at 4x, 6x and 8x
+  final     the main job's recipe and the ablation's choice (CHOSEN; then LATER, the best of the values added
+            later), learning seeds 330-339 (shared with no other run), on 1000 test starts of a fresh seed
+            (TEST_SEED here, used by no other study) per level at 1x-8x,
             with no coupling, the first-guess PD and the tuned PD on the same starts
 
 The physics is the configured one (--backend, default auto: C MuJoCo on the CPU). A rerun measures only what is
@@ -33,10 +34,16 @@ ABLATION = {"base": {}, "noise_6x": {f"{B}.noise_scale": 6.0}, "noise_8x": {f"{B
             "iterations_40": {f"{B}.iterations": 40}, "starts_16": {f"{B}.conditions": 16, f"{B}.samples": 15},
             "delta_x2": {SIGMA: (0.0, 300.0, 30.0)}, "noise_6x_40": {f"{B}.noise_scale": 6.0, f"{B}.iterations": 40},
             # a mixture: each training start's scale drawn uniformly between the two (added after the first seven)
-            **{f"mix_{lo:g}_8x": {f"{B}.noise_scale": (lo, 8.0)} for lo in (0.0, 2.0, 4.0)}}
+            **{f"mix_{lo:g}_8x": {f"{B}.noise_scale": (lo, 8.0)} for lo in (0.0, 2.0, 4.0)},
+            # more coupling kernels (added after the mixtures): the start's coupling carries over to them
+            **{f"kernels_{m}": {"primitive.num_coupling_kernels": m} for m in (22, 45, 91)},
+            # then (their best, 22, with 40 iterations, and a count between 11 and 22)
+            "kernels_22_40": {"primitive.num_coupling_kernels": 22, f"{B}.iterations": 40},
+            "kernels_16": {"primitive.num_coupling_kernels": 16}}
 ABLATE = {"seed": 320, "seeds": 3, "evaluation.seed": seeds.VALIDATION_SEED, "evaluation.num": 200,
           "evaluation.noise_scales": (4.0, 6.0, 8.0), "evaluation.couplings": ("tuned_pd", "learned")}
 CHOSEN = "iterations_40"  # the ablation's best median at 8x on validation starts (results/double_noise_ablation)
+LATER = ("kernels_22",)  # the best median at 8x of the values added later (the kernels), tested as a third value
 FINAL = {"seed": 330, "seeds": 10, "evaluation.seed": TEST_SEED, "evaluation.num": 1000,
          "evaluation.noise_scales": (1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 8.0),
          "evaluation.couplings": ("none", "first_guess_pd", "tuned_pd", "learned")}
@@ -68,7 +75,8 @@ def main(argv=None):
     if "final" in args.studies:
         if CHOSEN is None:
             p.error("the final study needs CHOSEN: the ablation's choice, read from its report")
-        mb.sweep(config.override(base, FINAL | quick), values={"main_job": {}, CHOSEN: ABLATION[CHOSEN]},
+        values = {"main_job": {}, CHOSEN: ABLATION[CHOSEN], **{k: ABLATION[k] for k in LATER}}
+        mb.sweep(config.override(base, FINAL | quick), values=values,
                  out=os.path.join(args.root, "double_noise_final"), name="double_noise_final", start=START, log=log,
                  command=command)
     return 0

@@ -565,6 +565,7 @@ def test_double_noise_tiny_ablation_and_final_and_a_rerun_measures_nothing(tmp_p
     abl, final = Store.read(str(root / "double_noise_ablation")), Store.read(str(root / "double_noise_final"))
     assert [v["label"] for v in abl.fixed["values"]] == ["base", "noise_6x"] and abl.fixed["seeds"] == [320, 321]
     assert final.fixed["seeds"] == [330, 331] and final.fixed["test_seed"] != abl.fixed["test_seed"]
+    assert [v["label"] for v in final.fixed["values"]] == ["main_job", "iterations_40", "kernels_22"]
     assert {r["level"] for r in final.rows() if r["kind"] == "eval"} == {8.0}
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0 and "compiled in" not in res.stdout and "success % per seed" not in res.stdout
