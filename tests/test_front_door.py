@@ -180,11 +180,12 @@ def test_the_twice_the_noise_table_is_the_studys():
     t = json.load(open(os.path.join(root, "results", "double_noise_final", "table.json")))
     doc = open(os.path.join(root, "docs", "robustness.md")).read()
     pct = lambda x: f"{100 * x:.1f}"  # noqa: E731
-    pd = {r["level"]: r for r in t["reference"] if r["coupling"] == "tuned_pd"}
-    row = " | ".join(f"{pct(pd[lv]['success_rate'])} [{pct(pd[lv]['ci95'][0])}, {pct(pd[lv]['ci95'][1])}]"
-                     for lv in (4.0, 5.0, 6.0, 8.0))
-    assert f"| tuned PD | {row} | |" in doc
-    for value, name in ((0, "the main job's recipe"), (1, "40 iterations")):
+    for value, name in ((0, "tuned PD"), (2, "tuned PD on 22 coupling kernels (the same gains)")):
+        pd = {r["level"]: r for r in t["reference"] if r["coupling"] == "tuned_pd" and r["value"] == value}
+        row = " | ".join(f"{pct(pd[lv]['success_rate'])} [{pct(pd[lv]['ci95'][0])}, {pct(pd[lv]['ci95'][1])}]"
+                         for lv in (4.0, 5.0, 6.0, 8.0))
+        assert f"| {name} | {row} | |" in doc
+    for value, name in ((0, "the main job's recipe"), (1, "40 iterations"), (2, "22 coupling kernels")):
         cells = {c["level"]: c for c in t["cells"] if c["value"] == value}
         got = [f"{pct(c['median'])} ({pct(c['min'])}, {pct(c['max'])})" for c in (cells[lv] for lv in (4.0, 5.0, 6.0,
                                                                                                       8.0))]
