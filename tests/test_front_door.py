@@ -193,3 +193,33 @@ def test_the_twice_the_noise_table_is_the_studys():
         line = next(x for x in doc.splitlines() if x.startswith(f"| learned, {name} |"))
         assert line.replace("**", "") == (f"| learned, {name} | {' | '.join(got)} | {pct(c8['iqm'])} "
                                           f"[{pct(c8['iqm_ci95'][0])}, {pct(c8['iqm_ci95'][1])}] |"), line
+
+
+def test_the_per_factor_table_is_the_studys():
+    """docs/perception.md's table of the per-factor study: every PD and learned cell from
+    results/factors_final/table.json, block by block in the order of the study's values."""
+    import json
+
+    root = os.path.dirname(README)
+    t = json.load(open(os.path.join(root, "results", "factors_final", "table.json")))
+    doc = open(os.path.join(root, "docs", "perception.md")).read()
+    section = doc.split("## Retuned and trained for one factor at a time")[1].split("\n## ")[0]
+    pct = lambda x: f"{100 * x:.1f}"  # noqa: E731
+    value, checked = -1, 0
+    for line in [x for x in section.splitlines() if x.startswith("| ")][1:]:  # after the header
+        cells = [c.strip().replace("**", "") for c in line.strip().strip("|").split("|")]
+        if cells[0].startswith("*"):  # a block: the next value of the study
+            value += 1
+            assert cells[0].strip("*").startswith(t["values"][value]["label"].split(",")[0]), (cells[0], value)
+            continue
+        level = float(cells[0].split("x")[0])
+        ref = {r["coupling"]: r for r in t["reference"] if r["value"] == value and r["level"] == level}
+        for cell, coupling in zip(cells[1:5], ("none", "first_guess_pd", "tuned_pd", "hand"), strict=True):
+            if cell:
+                r = ref[coupling]
+                assert cell in (pct(r["success_rate"]), f"{pct(r['success_rate'])} [{pct(r['ci95'][0])}, "
+                                f"{pct(r['ci95'][1])}]"), (value, level, coupling, cell)
+        c = next(c for c in t["cells"] if c["value"] == value and c["level"] == level)
+        assert cells[5] == f"{pct(c['median'])} ({pct(c['min'])}, {pct(c['max'])})", (value, level, cells[5])
+        checked += 1
+    assert value == len(t["values"]) - 1 and checked == 8 * (len(t["values"]) - 1) + 5
