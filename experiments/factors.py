@@ -80,19 +80,17 @@ def main(argv=None):
                                  quick=args.quick, backend=args.backend, log=log, command=command)
         log(f"retuned PD under {name!r}: {rec['gains']}")
         values[name] = task | tuning.overrides(rec["gains"])
-    base = config.override(config.default_config(), {"task.backend": args.backend} | (QUICK if args.quick else {}))
+    base, quick = config.override(config.default_config(), {"task.backend": args.backend}), QUICK if args.quick else {}
     if "ablation" in args.studies and DELAYED in values:  # (no figures: its tables are what it is read for)
         ablation = dict(list(ABLATION.items())[:2]) if args.quick else ABLATION
-        mb.sweep(config.override(base, values[DELAYED] | ABLATE | (QUICK if args.quick else {})),
-                 values=ablation, out=os.path.join(args.root, "factors_ablation"), name="factors_ablation",
-                 start=START, log=log, command=command, figures=False)
+        mb.sweep(config.override(base, values[DELAYED] | ABLATE | quick), values=ablation,
+                 out=os.path.join(args.root, "factors_ablation"), name="factors_ablation", start=START, log=log,
+                 command=command, figures=False)
     if CHOSEN is not None and DELAYED in values:
         values[f"{DELAYED}, {CHOSEN}"] = values[DELAYED] | ABLATION[CHOSEN]
     if "final" in args.studies:
-        cfg = config.override(config.default_config(), FINAL | {"task.backend": args.backend} | (
-            QUICK if args.quick else {}))
-        mb.sweep(cfg, values=values, out=os.path.join(args.root, "factors_final"), name="factors_final", start=START,
-                 log=log, command=command)
+        mb.sweep(config.override(base, FINAL | quick), values=values, out=os.path.join(args.root, "factors_final"),
+                 name="factors_final", start=START, log=log, command=command)
     return 0
 
 
