@@ -12,6 +12,9 @@ shipped learned coupling:
   cached        the Python engine's program with its host side answering every control step from a cache (no
                 physics): the JAX side and the callback's round trip alone (the law runs on one state, so its
                 arithmetic is the closed loop's)
+  open_loop_timed, closed_loop_timed   open_loop and closed_loop with the wall-clock timer callback the mujoco
+                wheel installs on import put back (mjcb_time; the package switches it off with the C physics,
+                mjx_ballcup.physics.c.quiet_timers): what MuJoCo's timers cost (the same torques, checked)
 Each row: the best of --repeats warm runs after a first one, in each of --rounds rounds that take the rows in turn
 (this VM's speed drifts by up to 1.4x within minutes: a row's number is its best round's, and every row had the
 same rounds). What the Python engine's closed loop adds to the open loop splits into host_calls - open_loop (the
@@ -103,9 +106,22 @@ def main(argv=None):
         finally:
             del host.run
 
+    def timed(fn):  # fn with MuJoCo's timers as the wheel has them
+        def run():
+            c_physics.restore_timers()
+            try:
+                return fn()
+            finally:
+                c_physics.quiet_timers()
+        return run
+
+    if not np.array_equal(torque, np.asarray(timed(lambda: fns["closed_loop"](d0))())):
+        raise AssertionError("MuJoCo's timers changed the closed loop")
     work = dict(open_loop=lambda: pool.rollout(m, datas, init, ctrl), host_calls=host_loop,
                 closed_loop=lambda: jax.block_until_ready(fns["closed_loop"](d0)),
-                closed_loop_python=lambda: jax.block_until_ready(fns["closed_loop_python"](d0)), cached=cached_loop)
+                closed_loop_python=lambda: jax.block_until_ready(fns["closed_loop_python"](d0)), cached=cached_loop,
+                open_loop_timed=timed(lambda: pool.rollout(m, datas, init, ctrl)),
+                closed_loop_timed=timed(lambda: jax.block_until_ready(fns["closed_loop"](d0))))
     t = {k: float("inf") for k in work}
     for r in range(args.rounds):
         for k, fn in work.items():

@@ -37,9 +37,15 @@ def best_of(fn, repeats):
 
 def open_loop_inputs(m, d0, torque, substeps: int):
     """``mujoco.rollout``'s initial states (full physics rows) from the batch of starts ``d0`` and its controls:
-    ``torque`` (B, T, nu) per control step held for ``substeps`` physics steps, float64."""
+    ``torque`` (B, T, nu) per control step held for ``substeps`` physics steps, float64. MuJoCo's timers are
+    switched off as the C backend runs (:func:`mjx_ballcup.physics.c.quiet_timers`), so the floor's physics is
+    the backend's."""
     import mujoco
     import numpy as np
+
+    from mjx_ballcup.physics import c as c_physics
+
+    c_physics.quiet_timers()
 
     full = int(mujoco.mjtState.mjSTATE_FULLPHYSICS)
     init = np.zeros((len(d0.qpos), mujoco.mj_stateSize(m, full)))

@@ -1,8 +1,9 @@
 """The C MuJoCo backend (mjx_ballcup.physics.c) inside the compiled rollout: its kinematics against C MuJoCo's own
 functions, its two engines (the native FFI step and the Python host) against each other bit for bit, the engine's
-choice and its failures, an unstable simulation reported as diverged by both, a MuJoCo error raised by both; in
-the long set determinism whatever the batch or the devices, the one-device guard, the pipeline resumed bit for bit.
-(Its closed loop against the NumPy/C reference loop and against the MJX backend: tests/test_reference.py.)"""
+choice and its failures, MuJoCo's timers off without a changed number, an unstable simulation reported as diverged
+by both, a MuJoCo error raised by both; in the long set determinism whatever the batch or the devices, the
+one-device guard, the pipeline resumed bit for bit. (Its closed loop against the NumPy/C reference loop and
+against the MJX backend: tests/test_reference.py.)"""
 
 import json
 import os
@@ -118,6 +119,41 @@ def test_the_native_step_equals_the_python_host_bit_for_bit(env):
     two = jax.tree.map(lambda a: a.reshape((2, 3) + a.shape[1:]), d0)
     nested = jax.jit(jax.vmap(runs["ffi"]))(two)
     np.testing.assert_array_equal(np.asarray(nested[1].bits).reshape(6, -1), np.asarray(la.bits))
+
+
+def test_mujocos_timers_are_off_and_change_no_number(env, monkeypatch):
+    """Building the C physics takes away the timer callback the mujoco wheel installs (MuJoCo's timers stop
+    accumulating: an mj_step adds no duration); with it put back the same closed loop (the native engine, 2 s at 4x
+    the noise, the ball caught) gives the same trajectories and final states bit for bit; with
+    $MJX_BALLCUP_MUJOCO_TIMERS=1 the callback stays."""
+    from mjx_ballcup import coupling, policyfile
+
+    coupled, params, _ = policyfile.load_policy(policyfile.shipped("robust_learned"))
+    ro = _c_rollout(env, coupling.make_policy(coupled, env_lib.external_variable), rollout_lib.RolloutConfig(), "ffi")
+    run = jax.jit(jax.vmap(lambda d: ro(params, d)))
+    d0 = jax.vmap(lambda k: env_lib.reset(k, env, env_lib.noise(4.0)))(jax.random.split(jax.random.key(11), 6))
+    m = env.mj_model
+    d = mujoco.MjData(m)
+
+    def timed():
+        before = d.timer[int(mujoco.mjtTimer.mjTIMER_STEP)].duration
+        mujoco.mj_step(m, d)
+        return d.timer[int(mujoco.mjtTimer.mjTIMER_STEP)].duration > before
+
+    assert c_physics.quiet_timers() and not timed()
+    quiet = jax.tree.leaves(run(d0))
+    c_physics.restore_timers()
+    try:
+        assert timed()  # the wheel's callback is back
+        monkeypatch.setenv(c_physics.TIMERS_ENV, "1")
+        assert not c_physics.quiet_timers() and timed()
+        timed_run = jax.tree.leaves(run(d0))
+    finally:
+        monkeypatch.delenv(c_physics.TIMERS_ENV)
+        assert c_physics.quiet_timers()
+    assert int(np.asarray(jax.vmap(lambda t: env_lib.signals(env, t))(run(d0)[0]).success).sum()) > 0
+    for x, y in zip(quiet, timed_run, strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
 @pytest.mark.parametrize("engine", ["ffi", "python"])

@@ -6,7 +6,8 @@ One callback per control step takes the batch's states and torques and, per inst
 ``substeps`` calls of ``mj_step``, then computes the position and velocity stages at the new state (``mj_step1``'s
 stages, ``mjSTAGE_VEL``). A persistent batch continues the next call's first step from those stages, so the
 control law's kinematics cost nothing extra: this is the split step (``mj_step1`` -> law -> ``mj_step2``) of the
-NumPy/C reference loop (:mod:`mjx_ballcup.reference`), batched.
+NumPy/C reference loop (:mod:`mjx_ballcup.reference`), batched. Building it switches off the wall-clock timer
+callback the mujoco wheel installs (:func:`quiet_timers`; about 15 % of the step, no effect on the numbers).
 
 What the control law reads comes back from the same call: the sites' poses, the bias and passive forces, the
 inertia (MuJoCo's CSR ``M``, scattered into the dense arm block in JAX) and the motion subspaces ``cdof``,
@@ -72,6 +73,7 @@ class CData(NamedTuple):
 ENGINES = ("auto", "ffi", "python")
 ENGINE_ENV = "MJX_BALLCUP_C_ENGINE"
 _ENGINE: dict = {}
+_LOCK = threading.Lock()
 
 
 def engine(name: str | None = None) -> str:
@@ -101,6 +103,42 @@ def engine(name: str | None = None) -> str:
                           f"slower): {e}", RuntimeWarning, stacklevel=2)
             _ENGINE["auto"] = "python"
     return _ENGINE["auto"]
+
+
+TIMERS_ENV = "MJX_BALLCUP_MUJOCO_TIMERS"
+_TIMERS: dict = {}
+
+
+def _mjcb_time():
+    import ctypes
+
+    from mjx_ballcup.physics import c_ffi
+
+    return ctypes.c_void_p.in_dll(ctypes.CDLL(c_ffi.mujoco_paths()[2]), "mjcb_time")
+
+
+def quiet_timers() -> bool:
+    """Switch MuJoCo's internal timers (``mjData.timer``, profiling only) off in this process, as the C library has
+    them by default, unless ``$MJX_BALLCUP_MUJOCO_TIMERS`` is 1; returns whether they are off. The mujoco wheel's
+    Python bindings install a wall-clock timer callback on import (``mjcb_time``, mujoco#2354), which every
+    ``mj_step`` calls at each of its stages: on this model about 15 % of C MuJoCo's time on this CPU, in every
+    engine, ``mujoco.rollout`` included (``benchmarks/c_breakdown.py``). The timers feed ``mjData.timer`` only,
+    never the simulation: every state is the same bit for bit (``tests/test_physics_c.py``). Idempotent;
+    :func:`restore_timers` puts the callback back."""
+    if os.environ.get(TIMERS_ENV) == "1":
+        return False
+    with _LOCK:
+        if "callback" not in _TIMERS:
+            ptr = _mjcb_time()
+            _TIMERS["callback"], ptr.value = ptr.value, None
+    return True
+
+
+def restore_timers() -> None:
+    """Put back the timer callback :func:`quiet_timers` took (no-op where it took none)."""
+    with _LOCK:
+        if "callback" in _TIMERS:
+            _mjcb_time().value = _TIMERS.pop("callback")
 
 
 def default_threads() -> int:
@@ -197,6 +235,7 @@ def make(mj_model, mjx_model, timestep: float, control_dt: float, *, site: int, 
     from mjx_ballcup.physics.mjx import effector_kinematics, substeps_for
 
     substeps = substeps_for(timestep, control_dt)
+    quiet_timers()
     host = host_for(mj_model, site, substeps, threads)
     native = engine(engine_name) == "ffi"
     if native:

@@ -39,7 +39,8 @@ class BuildError(RuntimeError):
     """The native handler could not be built or loaded."""
 
 
-def _mujoco_paths():
+def mujoco_paths():
+    """The mujoco package's folder, its C headers' folder and its shared library (libmujoco.so*)."""
     import mujoco
 
     root = os.path.dirname(mujoco.__file__)
@@ -54,7 +55,7 @@ def build_command(out: str) -> list[str]:
     """The compiler command that builds the handler into ``out``."""
     import jax
 
-    root, include, lib = _mujoco_paths()
+    root, include, lib = mujoco_paths()
     cxx = shlex.split(os.environ.get("CXX", "g++"))
     return [*cxx, "-O2", "-std=c++17", "-shared", "-fPIC", "-pthread", f"-I{jax.ffi.include_dir()}", f"-I{include}",
             SOURCE, "-o", out, f"-L{root}", f"-l:{os.path.basename(lib)}", f"-Wl,-rpath,{root}"]
