@@ -11,9 +11,9 @@ The flags must be in the environment before jax initialises its CPU backend, whi
 the flags do).
 
 :func:`configure` also turns on JAX's persistent compilation cache in a user cache folder
-(``$XDG_CACHE_HOME/mjx_ballcup/jax`` or ``~/.cache/mjx_ballcup/jax``), so a second run of the same program
-loads it instead of compiling again; ``JAX_COMPILATION_CACHE_DIR`` set by the user wins, and
-``MJX_BALLCUP_NO_CACHE=1`` turns the cache off.
+(``$XDG_CACHE_HOME/mjx_ballcup/jax`` or ``~/.cache/mjx_ballcup/jax``) for every program, however short its
+compile, so a second run of the same program loads it instead of compiling again; ``JAX_COMPILATION_CACHE_DIR``
+set by the user wins, and ``MJX_BALLCUP_NO_CACHE=1`` turns the cache off.
 """
 
 from __future__ import annotations
@@ -68,7 +68,9 @@ def configure_cache() -> None:
                           RuntimeWarning, stacklevel=2)
             return
     os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", cache_dir())
-    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
+    # every program, however quickly it compiles: the main job's 190-odd small ones (start states, imitation, the
+    # bookkeeping) cost about 3 s to compile again in each process, about 2 MB to keep
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
     if "jax" in sys.modules:  # jax read its environment already: set the options directly
         import jax
 

@@ -274,6 +274,21 @@ def test_c_evaluations_run_on_one_device_even_when_asked_to_shard(env):
     assert sig.diverged.shape == (512,) and not bool(np.asarray(sig.diverged).any())
 
 
+def test_the_persistent_cache_keeps_programs_that_compile_quickly(tmp_path):
+    """A program that compiles in milliseconds (as the main job's start states and bookkeeping do) is written to
+    the cache folder (JAX's default keeps only those of 1 s and more), and a second process reads it back."""
+    import subprocess
+    import sys
+
+    code = "import mjx_ballcup, jax\nprint(float(jax.jit(lambda x: x * 3.0 + 1.0)(2.0)))\n"
+    env_vars = {k: v for k, v in os.environ.items() if k != "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"}
+    env_vars["JAX_COMPILATION_CACHE_DIR"] = str(tmp_path / "jax")
+    runs = [subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env_vars, timeout=300)
+            for _ in range(2)]
+    assert [r.stdout for r in runs] == ["7.0\n", "7.0\n"], runs[0].stderr[-2000:]
+    assert len(list((tmp_path / "jax").glob("jit__lambda-*"))) == 1
+
+
 @pytest.mark.slow  # two processes compiling a rollout program each: the long set
 @pytest.mark.parametrize("engine, cached", [("ffi", True), ("python", False)])
 def test_a_program_with_the_native_engine_is_kept_by_the_persistent_cache(tmp_path, engine, cached):
