@@ -134,7 +134,8 @@ def test_c_breakdown_tiny_writes_its_rows(tmp_path):
     assert "round 2/2" in res.stdout
     out = json.loads((tmp_path / "c_breakdown.json").read_text())
     rows = out["rows"]
-    assert [r["kind"] for r in rows] == ["open_loop", "host_calls", "closed_loop", "closed_loop_python", "cached"]
+    assert [r["kind"] for r in rows] == ["open_loop", "host_calls", "closed_loop", "closed_loop_python", "cached",
+                                         "open_loop_timed", "closed_loop_timed"]
     assert out["meta"]["engine"] == "ffi"
     assert rows[0]["vs_open_loop"] == 1.0 and all(r["env_steps_per_s"] > 0 and r["batch"] == 4 for r in rows)
     assert (tmp_path / "c_breakdown.md").exists()
