@@ -141,7 +141,7 @@ def test_mujocos_timers_are_off_and_change_no_number(env, monkeypatch):
         return d.timer[int(mujoco.mjtTimer.mjTIMER_STEP)].duration > before
 
     assert c_physics.quiet_timers() and not timed()
-    quiet = jax.tree.leaves(run(d0))
+    traj, final = run(d0)
     c_physics.restore_timers()
     try:
         assert timed()  # the wheel's callback is back
@@ -151,8 +151,8 @@ def test_mujocos_timers_are_off_and_change_no_number(env, monkeypatch):
     finally:
         monkeypatch.delenv(c_physics.TIMERS_ENV)
         assert c_physics.quiet_timers()
-    assert int(np.asarray(jax.vmap(lambda t: env_lib.signals(env, t))(run(d0)[0]).success).sum()) > 0
-    for x, y in zip(quiet, timed_run, strict=True):
+    assert int(np.asarray(jax.vmap(lambda t: env_lib.signals(env, t))(traj).success).sum()) > 0
+    for x, y in zip(jax.tree.leaves((traj, final)), timed_run, strict=True):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 

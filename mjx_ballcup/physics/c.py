@@ -7,7 +7,8 @@ One callback per control step takes the batch's states and torques and, per inst
 stages, ``mjSTAGE_VEL``). A persistent batch continues the next call's first step from those stages, so the
 control law's kinematics cost nothing extra: this is the split step (``mj_step1`` -> law -> ``mj_step2``) of the
 NumPy/C reference loop (:mod:`mjx_ballcup.reference`), batched. Building it switches off the wall-clock timer
-callback the mujoco wheel installs (:func:`quiet_timers`; about 15 % of the step, no effect on the numbers).
+callback the mujoco wheel installs (:func:`quiet_timers`: a large share of this model's step, no effect on the
+numbers).
 
 What the control law reads comes back from the same call: the sites' poses, the bias and passive forces, the
 inertia (MuJoCo's CSR ``M``, scattered into the dense arm block in JAX) and the motion subspaces ``cdof``,
@@ -121,10 +122,10 @@ def quiet_timers() -> bool:
     """Switch MuJoCo's internal timers (``mjData.timer``, profiling only) off in this process, as the C library has
     them by default, unless ``$MJX_BALLCUP_MUJOCO_TIMERS`` is 1; returns whether they are off. The mujoco wheel's
     Python bindings install a wall-clock timer callback on import (``mjcb_time``, mujoco#2354), which every
-    ``mj_step`` calls at each of its stages: on this model about 15 % of C MuJoCo's time on this CPU, in every
-    engine, ``mujoco.rollout`` included (``benchmarks/c_breakdown.py``). The timers feed ``mjData.timer`` only,
-    never the simulation: every state is the same bit for bit (``tests/test_physics_c.py``). Idempotent;
-    :func:`restore_timers` puts the callback back."""
+    ``mj_step`` calls at each of its stages, in every engine, ``mujoco.rollout`` included: this model's open loop
+    took 0.822 s with it, 0.691 s without (``benchmarks/results/end_to_end/c_breakdown/``). The timers feed
+    ``mjData.timer`` only, never the simulation: every state is the same bit for bit (``tests/test_physics_c.py``).
+    Idempotent; :func:`restore_timers` puts the callback back."""
     if os.environ.get(TIMERS_ENV) == "1":
         return False
     with _LOCK:

@@ -22,8 +22,8 @@ resets the data) comes back as NaN everywhere instead of silently reset.
 ``make_step`` copies the model: later changes to ``mj_model`` do not reach a step made before them (make another).
 The step has no derivative. float64 is required (the rows are MuJoCo's own numbers; float32 would lose the state
 between calls): without ``jax_enable_x64`` a float32 row is refused with a message saying so. MuJoCo's profiling
-timers stay as the process has them: the mujoco wheel's wall-clock timer callback costs 10-20 % of a small model's
-step (:func:`mjx_ballcup.physics.c.quiet_timers` switches it off, as the task's C physics does).
+timers stay as the process has them: the mujoco wheel's wall-clock timer callback is a large share of a small
+model's step (:func:`mjx_ballcup.physics.c.quiet_timers` switches it off, as the task's C physics does).
 """
 
 from __future__ import annotations
