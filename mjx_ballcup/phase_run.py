@@ -259,24 +259,25 @@ def run_in_folder(folder: str, cfg: config_lib.Config, phase_name: str, env, cou
     return res
 
 
+def take_runs(res: PhaseResult, runs) -> PhaseResult:
+    """The runs ``runs`` (indices) of a program's result as a program of ``len(runs)`` seeds would return it
+    (metrics (iterations, seeds), or (iterations,) with one seed; per-run info lists likewise)."""
+    runs, total = [int(r) for r in runs], len(res.all_params)
+    pick = (lambda x: [x[r] for r in runs]) if len(runs) > 1 else (lambda x: x[runs[0]])
+    metrics = {}
+    for k, a in res.metrics.items():
+        a2 = np.asarray(a).reshape(len(a), -1)
+        # one number per iteration for all runs (wall_s) stays as it is
+        metrics[k] = np.asarray(a) if a2.shape[1] != total else a2[:, runs] if len(runs) > 1 else a2[:, runs[0]]
+    info = {k: pick(x) if isinstance(x, list) and len(x) == total else x for k, x in res.info.items()}
+    params = [res.all_params[r] for r in runs]
+    return PhaseResult(params[0], params, info, metrics)
+
+
 def split_sweep(res: PhaseResult, values: int, seeds: int) -> list[PhaseResult]:
     """A sweep's result (:func:`run_phase` with ``sweep``) cut per value: each as a program of ``seeds`` seeds
-    would return it (metrics (iterations, seeds), or (iterations,) with one seed; per-run info lists likewise)."""
-    out = []
-    for v in range(values):
-        sl = slice(v * seeds, (v + 1) * seeds)
-        metrics = {}
-        for k, a in res.metrics.items():
-            a2 = np.asarray(a).reshape(len(a), -1)
-            if a2.shape[1] != values * seeds:  # one number per iteration for all runs (wall_s)
-                metrics[k] = np.asarray(a)
-            else:
-                metrics[k] = a2[:, sl] if seeds > 1 else a2[:, sl.start]
-        info = {k: (x[sl] if seeds > 1 else x[sl.start]) if isinstance(x, list) and len(x) == values * seeds else x
-                for k, x in res.info.items()}
-        params = res.all_params[sl]
-        out.append(PhaseResult(params[0], params, info, metrics))
-    return out
+    would return it (:func:`take_runs`)."""
+    return [take_runs(res, range(v * seeds, (v + 1) * seeds)) for v in range(values)]
 
 
 
