@@ -116,9 +116,11 @@ class PhaseConfig:
     chunk_size: int = 256  # per-device rollouts vmapped at once
     common_starts: bool = True  # all samples of an iteration on the same P starts (common random numbers)
     strategy: Any = power.Config()  # one of the registered strategies' Config (mjx_ballcup.strategies)
+    restarts: int = 1  # K > 1 (phase b): K runs per seed, the best on validation starts kept (mjx_ballcup.restarts)
+    restart_starts: int = 1000  # the validation starts at the training noise that choose among a seed's K runs
 
     def __post_init__(self):
-        for name in ("iterations", "samples", "conditions", "chunk_size"):
+        for name in ("iterations", "samples", "conditions", "chunk_size", "restarts", "restart_starts"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.eval_conditions < 0:
@@ -183,18 +185,23 @@ class Config:
     def __post_init__(self):
         if self.seeds < 1:
             raise ConfigError(f"seeds must be >= 1, got {self.seeds}")
-        if not 0 <= self.seed <= MAX_SEED - self.seeds + 1:
-            raise ConfigError(f"seed must be in 0 .. {MAX_SEED - self.seeds + 1} (seeds seed .. seed + seeds - 1 "
+        runs = self.seeds * self.phase_b.restarts  # learning seeds seed .. seed + runs - 1 (mjx_ballcup.restarts)
+        if not 0 <= self.seed <= MAX_SEED - runs + 1:
+            raise ConfigError(f"seed must be in 0 .. {MAX_SEED - runs + 1} (learning seeds seed .. seed + {runs - 1} "
                               f"are 31-bit), got {self.seed}")
         if not 0 <= self.evaluation.seed <= MAX_SEED:
             raise ConfigError(f"evaluation.seed must be in 0 .. {MAX_SEED}, got {self.evaluation.seed}")
+        if self.phase_a.restarts != 1:
+            raise ConfigError(f"phase_a.restarts must be 1 (restarts are phase (b)'s), got {self.phase_a.restarts}")
+        if self.phase_b.restarts > 1 and self.phase_b.noise_range[0] != self.phase_b.noise_range[1]:
+            raise ConfigError("phase_b.restarts > 1 chooses each seed's run at its one training noise: give one "
+                              f"phase_b.noise_scale, not a mixture {list(self.phase_b.noise_scale)}")
         for phase in ("phase_a", "phase_b"):
             sigma = getattr(getattr(self, phase).strategy, "sigma", None)
             if isinstance(sigma, (tuple, list)) and len(sigma) != len(PARAMETER_GROUPS):
                 raise ConfigError(f"{phase}.strategy.sigma takes {len(PARAMETER_GROUPS)} numbers, one per parameter "
                                   f"group ({', '.join(PARAMETER_GROUPS)}), got {len(sigma)}: {list(sigma)}")
-        rate = self.task.camera_rate
-        if rate is not None and rate > 1.0 / self.rollout.control_dt * (1 + 1e-6):
+        if (rate := self.task.camera_rate) is not None and rate > 1.0 / self.rollout.control_dt * (1 + 1e-6):
             raise ConfigError(f"task.camera_rate {rate:g} Hz is faster than the control rate "
                               f"({1.0 / self.rollout.control_dt:g} Hz, rollout.control_dt): at most one frame per "
                               "control step")
@@ -321,19 +328,15 @@ def from_dict(cls, data: dict, where: str = "config"):
     defaults, unknown or ill-typed ones raise a :class:`ConfigError` naming them."""
     if not isinstance(data, dict):
         raise ConfigError(f"{where} must be a JSON object, got {type(data).__name__}")
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
+    hints, names = typing.get_type_hints(cls), {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - names)
     if unknown:
         raise ConfigError(f"{where}: unknown field(s) {', '.join(unknown)}; known: {', '.join(sorted(names))}")
-    kwargs = {}
-    defaults = cls()
+    kwargs, defaults = {}, cls()
     for f in dataclasses.fields(cls):
         if f.name not in data:
             continue
-        sub = f"{where}.{f.name}"
-        default = getattr(defaults, f.name)
-        value = data[f.name]
+        sub, default, value = f"{where}.{f.name}", getattr(defaults, f.name), data[f.name]
         if f.name == "strategy":
             if not isinstance(value, dict):
                 raise ConfigError(f"{sub} must be a JSON object with a name, got {value!r}")
@@ -357,7 +360,6 @@ def from_dict(cls, data: dict, where: str = "config"):
 def save(cfg: Config, path: str) -> None:
     """``cfg`` as JSON at ``path``, written atomically (a reader, a kill midway, never leaves half a file)."""
     from mjx_ballcup import runfolder
-
     runfolder.write_json(path, to_dict(cfg))
 
 
@@ -375,8 +377,6 @@ def load(path: str) -> Config:
 
 def diff(a, b, prefix: str = "") -> dict:
     """{dotted field: (a's value, b's value)} where two configs differ."""
-    da, db = to_dict(a), to_dict(b)
-
     def walk(x, y, p):
         out = {}
         for k in sorted(set(x) | set(y)):
@@ -387,7 +387,7 @@ def diff(a, b, prefix: str = "") -> dict:
                 out[f"{p}{k}"] = (xv, yv)
         return out
 
-    return walk(da, db, prefix)
+    return walk(to_dict(a), to_dict(b), prefix)
 
 
 def leaves(cfg, prefix: str = "") -> dict:
@@ -396,8 +396,7 @@ def leaves(cfg, prefix: str = "") -> dict:
     out = {}
     hints = typing.get_type_hints(type(cfg))
     for f in dataclasses.fields(cfg):
-        v = getattr(cfg, f.name)
-        path = f"{prefix}{f.name}"
+        v, path = getattr(cfg, f.name), f"{prefix}{f.name}"
         if f.name == "strategy":
             out[f"{path}.name"] = (v.name, str)
             for mod in strategies.REGISTRY.values():

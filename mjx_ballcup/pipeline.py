@@ -101,6 +101,10 @@ def run(cfg: config_lib.Config | None = None, out: str = "runs/default", *, phas
     if phases not in ("a", "b", "both"):
         raise ValueError(f"phases must be a, b or both, got {phases!r}")
     build.check_fits(cfg)
+    if cfg.phase_b.restarts > 1:
+        raise config_lib.ConfigError(f"phase_b.restarts {cfg.phase_b.restarts}: the best of several runs per seed is a "
+                                     "study's (mjx-ballcup sweep, mb.sweep: it keeps every run and the choice); learn "
+                                     "runs one per seed")
     distributed.check_same({k: v for k, (v, _) in config_lib.leaves(cfg).items()} | dict(
         phases=phases, resume=resume, checkpoint_every=checkpoint_every), "configs")
     out = distributed.run_folder(out)  # over several processes: process k > 0 writes out/process_k

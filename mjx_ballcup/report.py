@@ -67,6 +67,8 @@ def table(study: dict, rows: list[dict]) -> dict:
         extra["phase_a"] = phase_a
         if len(phase_a) > 1 and len(seeds) > 1:
             extra["phase_a_comparisons"] = _phase_a_comparisons(phase_a)
+    if any(r["kind"] == "restart" for r in rows):
+        extra["restarts"] = _restarts(rows)
     if study.get("points"):
         extra["points"] = study["points"]
         extra["heldout"] = _heldout(rows, values, seeds, reference)
@@ -85,6 +87,37 @@ def table(study: dict, rows: list[dict]) -> dict:
                                 permutation_p="two-sided permutation test of the difference of the means, exact "
                                               "(scipy.stats.permutation_test)",
                                 holm_p=f"Holm's step-down adjustment over the table's {len(comparisons)} comparisons"))
+
+
+def _restarts(rows: list[dict]) -> list[dict]:
+    """Per value and learning seed: its restarts' validation success (mjx_ballcup.restarts) and the one kept."""
+    out = {}
+    for r in sorted((r for r in rows if r["kind"] == "restart"), key=lambda r: (r["value"], r["for_seed"],
+                                                                                  r["restart"])):
+        e = out.setdefault((r["value"], r["for_seed"]), dict(value=r["value"], seed=r["for_seed"], level=r["level"],
+                                                             n_starts=r["num"], starts_seed=r["test_seed"], runs=[]))
+        e["runs"].append(dict(restart=r["restart"], seed=r["seed"], success_rate=r["success_rate"],
+                              mean_return=r["mean_return"]))
+        if r["chosen"]:
+            e["kept"] = r["restart"]
+    return list(out.values())
+
+
+def _restart_lines(t: dict) -> list[str]:
+    if not t.get("restarts"):
+        return []
+    k = max(len(e["runs"]) for e in t["restarts"])
+    e0 = t["restarts"][0]
+    lines = ["", "## Restarts: each seed's policy the best of its runs on validation starts (%)", "",
+             f"Each run's final policy on {e0['n_starts']} {seeds_lib.role(e0['starts_seed'])} starts of seed "
+             f"{e0['starts_seed']} at x{e0['level']:g} (the training noise); the kept run in bold (ties: the higher "
+             "mean return, then the first restart). The held-out table above is the kept runs'.", "",
+             "| value | seed | " + " | ".join(f"restart {i}" for i in range(k)) + " |", "|---|---|" + "---|" * k]
+    for e in t["restarts"]:
+        cells = [(f"**{pct(x['success_rate'])}**" if x["restart"] == e["kept"] else pct(x["success_rate"]))
+                 + f" (seed {x['seed']})" for x in e["runs"]]
+        lines.append(f"| {e['value']} | {e['seed']} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def _phase_a(rows: list[dict], values: list[dict], seeds: list[int]) -> list[dict]:
@@ -217,7 +250,7 @@ def markdown(t: dict, invocations: list | None = None, figures: bool = True) -> 
         for (lvl, c, rate, ci, n), vals in same.items():
             lines.append(f"| x{lvl:g} | {', '.join(map(str, vals))} | {c} | {pct(rate)} [{pct(ci[0])}, {pct(ci[1])}] "
                          f"of {n} |")
-    lines += _heldout_lines(t)
+    lines += _heldout_lines(t) + _restart_lines(t)
     s = t["statistics"]
     lines += ["", "Statistics: IQM, the " + s["iqm"] + "; its interval, the " + s["iqm_ci95"] + ". P(improves): "
               + s["prob_improvement"] + ". Permutation p: " + s["permutation_p"] + "; Holm p: " + s["holm_p"] + "."]

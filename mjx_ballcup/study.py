@@ -11,7 +11,8 @@
   (``phase_run.sweep_in_folder``); values that change shapes run as one program each;
 - every value's and seed's final policy is evaluated at each noise level of ``cfg.evaluation.noise_scales`` on
   ``cfg.evaluation.num`` test starts of ``cfg.evaluation.seed`` (with the couplings of ``cfg.evaluation.couplings``:
-  'none' and 'hand' once per value, on the policy phase (b) starts from);
+  'none' and 'hand' once per value, on the policy phase (b) starts from); with ``phase_b.restarts`` K > 1 a seed's
+  final policy is the best of its K runs on validation starts (:mod:`mjx_ballcup.restarts`; rows ``kind`` 'restart');
 - every measurement is a row of the study's store (:mod:`mjx_ballcup.store`): a rerun with the same study runs
   nothing that finished and measures only the missing rows (a new noise level: only that level); a rerun with other
   sizes is refused; the report (:mod:`mjx_ballcup.report`) is generated from the rows.
@@ -34,6 +35,8 @@ from mjx_ballcup import build, coupling, evaluation, phase_run, policyfile, prov
 from mjx_ballcup import config as config_lib
 from mjx_ballcup import demonstration as demo_lib
 from mjx_ballcup import physics as physics_lib
+from mjx_ballcup import restarts as restarts_lib
+from mjx_ballcup import seeds as seeds_lib
 from mjx_ballcup import store as store_lib
 from mjx_ballcup.study_values import Value, values_from, values_of
 
@@ -104,6 +107,9 @@ def _check(cfg, values, start, phases, points) -> None:
     if list(points) != sorted(set(points)) or any(int(p) != p or p < 1 for p in points):
         raise config_lib.ConfigError(f"points must be rising whole numbers >= 1, got {list(points)}")
     for v in values:
+        if points and v.config.phase_b.restarts > 1:
+            raise config_lib.ConfigError(f"value {v.index} has phase_b.restarts {v.config.phase_b.restarts}: a study "
+                                         "with points evaluates one run per seed (give restarts 1, or no points)")
         if points and points[-1] >= v.config.phase_b.iterations:
             raise config_lib.ConfigError(f"points {list(points)}: each must be below value {v.index}'s "
                                          f"phase_b.iterations ({v.config.phase_b.iterations}), its last evaluation")
@@ -213,14 +219,19 @@ def policy(out: str, value: int, seed: int, phase: str = "b") -> str:
     seeds = study["seeds"]
     if seed not in seeds:
         raise policyfile.PolicyFileError(f"{out}: seed {seed} is not a learning seed of the study ({seeds})")
+    # with restarts (mjx_ballcup.restarts) a seed's policy is its chosen run, of a program of K x the seeds
+    tried = [r for r in store_lib.Store.read(out).rows() if phase == "b" and r["kind"] == "restart"
+             and r["value"] == value]
+    n = len(seeds) * max(1, len(tried) // len(seeds))
+    run = next((r["seed"] for r in tried if r["for_seed"] == seed and r["chosen"]), seed) - seeds[0]
     runs = os.path.join(out, "runs")
     for name in sorted(os.listdir(runs)) if os.path.isdir(runs) else []:
         meta = runfolder.read_json(os.path.join(runs, name, "meta.json"), {}) or {}
         if name.startswith(phase) and value in meta.get("values", []):
             folder = os.path.join(runs, name, f"phase_{phase}")
             swept = phase == "b" and len(meta["values"]) > 1  # values x seeds in one program
-            i = meta["values"].index(value) * len(seeds) + seeds.index(seed) if swept else seeds.index(seed)
-            return phase_run.policy_path(folder, i, seeds[0], len(seeds) if swept else None)
+            i = meta["values"].index(value) * n + run if swept else run
+            return phase_run.policy_path(folder, i, seeds[0], n if swept else None)
     raise policyfile.PolicyFileError(f"{out}: no run folder of value {value}'s phase ({phase}) (run folders are not "
                                      "kept in git: rerun the study to make them)")
 
@@ -321,7 +332,7 @@ class _Run:
             teacher_miss_m=miss(demo_lib.rim_miss(self.env, demo.cup, demo.ball)))])
 
     def phase_b(self, g, p, vs, params_a, suffix="") -> None:
-        cfg0 = vs[0].config
+        cfg0 = restarts_lib.program_config(vs[0].config)  # (with restarts: K x the seeds, each a plain run)
         weights, prim = build.phase_b_start(self.env, cfg0, self.coupled, params_a, log=self.log)
         folder = os.path.join(self.out, "runs", f"b{g}_{p}{suffix}")
         self.log(f"phase (b), program {g}.{p}: values {[v.index for v in vs]} x {self.cfg.seeds} seed(s)")
@@ -340,14 +351,45 @@ class _Run:
                        if phase_run.is_finished_folder(folder, cfg0) else
                        [phase_run.extend_in_folder(folder, cfg0, *args, log=self.log, checkpoint_every=n_end, **tag)])
         elif len(vs) > 1:
-            results = phase_run.sweep_in_folder(folder, cfg0, "b", [v.config.phase_b for v in vs], *args,
+            results = phase_run.sweep_in_folder(folder, cfg0, "b", [restarts_lib.program_config(v.config).phase_b
+                                                                     for v in vs], *args,
                                                 log=self.log, checkpoint_every=self.every, **tag)
         else:
             results = [phase_run.run_in_folder(folder, cfg0, "b", *args, log=self.log, checkpoint_every=self.every,
                                                **tag)]
         for v, res in zip(vs, results, strict=True):
+            if v.config.phase_b.restarts > 1:
+                res = self.choose(g, v, res)
             self.store.add(_curve_rows(self.name, "b", g, v.index, res, self.seed_list))
             self.evaluate(g, p, v, res, params_a, weights, prim)
+
+    def choose(self, g, v, res) -> phase_run.PhaseResult:
+        """Each seed's best of the value's restarts (:mod:`mjx_ballcup.restarts`), scored on the validation starts
+        once (the rows ``kind`` 'restart' of every run, the chosen ones marked) and read back from the store."""
+        cfg, lvl = v.config, restarts_lib.level(v.config)
+        runs = [s for seed_runs in restarts_lib.run_seeds(cfg) for s in seed_runs]
+        key = lambda s: dict(study=self.name, kind="restart", phase="b", group=g, value=v.index, seed=s,  # noqa: E731
+                             coupling="learned", level=lvl, test_seed=seeds_lib.VALIDATION_SEED,
+                             num=evaluation.starts_at(lvl, cfg.phase_b.restart_starts, cfg.perception_params(),
+                                                      cfg.model_params()), iteration=None)
+        if self.store.missing([key(s) for s in runs]):
+            self.log(f"value {v.index} ({v.label}): {len(runs)} runs scored on {cfg.phase_b.restart_starts} "
+                     f"validation starts at x{lvl:g} (the best of {cfg.phase_b.restarts} per seed kept)")
+            rows = restarts_lib.score(self.env, self.coupled, cfg, res)
+            by_run = {cfg.seed + r["policy"]: r for r in rows}
+            chosen = restarts_lib.choose(cfg, [by_run[s]["success_rate"] for s in sorted(by_run)],
+                                     [by_run[s]["mean_return"] for s in sorted(by_run)])
+            self.store.add([_eval_row(self.name, g, v.index, s, "learned", by_run[s], seeds_lib.VALIDATION_SEED)
+                            | dict(key(s), restart=k, for_seed=self.seed_list[j], chosen=s - cfg.seed in chosen)
+                            for j, seed_runs in enumerate(restarts_lib.run_seeds(cfg))
+                            for k, s in enumerate(seed_runs)])
+        stored = {r["seed"]: r for r in self.store.rows() if r["kind"] == "restart" and r["value"] == v.index
+                  and r["group"] == g}
+        picked = [stored[s]["seed"] - cfg.seed for s in runs if stored[s]["chosen"]]
+        picked.sort(key=lambda r: r % cfg.seeds)  # seed by seed
+        self.log(f"value {v.index} ({v.label}): restarts kept " + ", ".join(
+            f"{cfg.seed + r % cfg.seeds}: {r // cfg.seeds}" for r in picked))
+        return phase_run.take_runs(res, picked)
 
     def wanted(self, g, v, iteration=None) -> dict:
         """{coupling: [levels]} of the rows value ``v`` lacks (the reference couplings only at the end)."""
