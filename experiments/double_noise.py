@@ -12,6 +12,11 @@ study's report from its store:
             later), learning seeds 330-339 (shared with no other run), on 1000 test starts of a fresh seed
             (TEST_SEED here, used by no other study) per level at 1x-8x,
             with no coupling, the first-guess PD and the tuned PD on the same starts
+  restarts  22 coupling kernels, each seed's policy the best of 4 runs on 1000 VALIDATION starts at the training
+            noise (4x; mjx_ballcup.restarts), learning seeds 340-349 (their runs 340-379, shared with no other run),
+            on 1000 test starts of another fresh seed (RESTARTS_TEST_SEED) per level at 1x-8x, as final; then
+            (appended) 22 kernels without restarts, seeds 340-349 (restart 0's keys in a program of 10 runs:
+            other runs, by float32 rounding), on the same starts
 
 The physics is the configured one (--backend, default auto: C MuJoCo on the CPU). A rerun measures only what is
 missing; tiny sizes for a smoke test: ``python experiments/double_noise.py --root runs/dn --quick``.
@@ -49,7 +54,11 @@ FINAL = {"seed": 330, "seeds": 10, "evaluation.seed": TEST_SEED, "evaluation.num
          "evaluation.couplings": ("none", "first_guess_pd", "tuned_pd", "learned")}
 QUICK = {"seeds": 2, f"{B}.iterations": 3, f"{B}.samples": 2, f"{B}.conditions": 2, "evaluation.num": 4,
          "evaluation.noise_scales": (8.0,)}
-STUDIES = ("ablation", "final")
+RESTARTS_TEST_SEED = 20_261_227  # the restarts study's test starts: a seed no other study used
+RESTARTS = FINAL | {"seed": 340, "evaluation.seed": RESTARTS_TEST_SEED}
+# then (after its test) the recipe without restarts on the same test starts (seeds 340-349, restart 0's keys)
+BEST_OF = {"kernels_22_best_of_4": ABLATION["kernels_22"] | {f"{B}.restarts": 4}, "kernels_22": ABLATION["kernels_22"]}
+STUDIES = ("ablation", "final", "restarts")
 
 
 def main(argv=None):
@@ -79,6 +88,11 @@ def main(argv=None):
         mb.sweep(config.override(base, FINAL | quick), values=values,
                  out=os.path.join(args.root, "double_noise_final"), name="double_noise_final", start=START, log=log,
                  command=command)
+    if "restarts" in args.studies:
+        quick_restarts = quick | ({f"{B}.restart_starts": 4} if args.quick else {})
+        mb.sweep(config.override(base, RESTARTS | quick_restarts), values=BEST_OF,
+                 out=os.path.join(args.root, "double_noise_restarts"), name="double_noise_restarts", start=START,
+                 log=log, command=command)
     return 0
 
 

@@ -557,8 +557,8 @@ def test_factors_tiny_ablation_learns_under_the_delay_from_its_retuned_pd_on_val
     assert not (root / "factors_final").exists()
 
 
-@pytest.mark.slow  # two phase-(b) programs and evaluators on the C backend: the long set
-def test_double_noise_tiny_ablation_and_final_and_a_rerun_measures_nothing(tmp_path):
+@pytest.mark.slow  # three phase-(b) programs and evaluators on the C backend: the long set
+def test_double_noise_tiny_studies_and_a_rerun_measures_nothing(tmp_path):
     root = tmp_path / "dn"
     cmd = [sys.executable, os.path.join(ROOT, "experiments/double_noise.py"), "--root", str(root), "--quick"]
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
@@ -568,6 +568,11 @@ def test_double_noise_tiny_ablation_and_final_and_a_rerun_measures_nothing(tmp_p
     assert final.fixed["seeds"] == [330, 331] and final.fixed["test_seed"] != abl.fixed["test_seed"]
     assert [v["label"] for v in final.fixed["values"]] == ["main_job", "iterations_40", "kernels_22"]
     assert {r["level"] for r in final.rows() if r["kind"] == "eval"} == {8.0}
+    best = Store.read(str(root / "double_noise_restarts"))  # 2 seeds x the best of 4 runs, on other test starts
+    assert best.fixed["seeds"] == [340, 341] and best.fixed["test_seed"] not in (final.fixed["test_seed"],
+                                                                                  abl.fixed["test_seed"])
+    assert sorted(r["seed"] for r in best.rows() if r["kind"] == "restart") == list(range(340, 348))
+    assert sum(r["chosen"] for r in best.rows() if r["kind"] == "restart") == 2
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0 and "compiled in" not in res.stdout and "success % per seed" not in res.stdout
 
