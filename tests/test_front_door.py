@@ -195,6 +195,30 @@ def test_the_twice_the_noise_table_is_the_studys():
                                           f"[{pct(c8['iqm_ci95'][0])}, {pct(c8['iqm_ci95'][1])}] |"), line
 
 
+def test_the_best_of_restarts_table_is_the_studys():
+    """docs/robustness.md's table of the best of 4 runs per seed: every cell from
+    results/double_noise_restarts/table.json (its two values and the tuned PD on the same starts)."""
+    import json
+
+    root = os.path.dirname(README)
+    t = json.load(open(os.path.join(root, "results", "double_noise_restarts", "table.json")))
+    doc = open(os.path.join(root, "docs", "robustness.md")).read()
+    pct = lambda x: f"{100 * x:.1f}"  # noqa: E731
+    lv = (4.0, 5.0, 6.0, 8.0)
+    pd = {r["level"]: r for r in t["reference"] if r["coupling"] == "tuned_pd" and r["value"] == 0}
+    row = " | ".join(f"{pct(pd[x]['success_rate'])} [{pct(pd[x]['ci95'][0])}, {pct(pd[x]['ci95'][1])}]" for x in lv)
+    assert f"| tuned PD on 22 coupling kernels | {row} | |" in doc
+    assert t["test_seed"] == 20_261_227 and f"| coupling (test seed {t['test_seed']}) |" in doc
+    for value, name in ((1, "22 coupling kernels, one run"), (0, "22 coupling kernels, the best of 4 runs")):
+        cells = {c["level"]: c for c in t["cells"] if c["value"] == value}
+        got = [f"{pct(cells[x]['median'])} ({pct(cells[x]['min'])}, {pct(cells[x]['max'])})" for x in lv]
+        c8 = cells[8.0]
+        line = next(x for x in doc.splitlines() if x.startswith(f"| learned, {name} |"))
+        assert line.replace("**", "") == (f"| learned, {name} | {' | '.join(got)} | {pct(c8['iqm'])} "
+                                          f"[{pct(c8['iqm_ci95'][0])}, {pct(c8['iqm_ci95'][1])}] |"), line
+    assert [e["kept"] for e in t["restarts"]] == [3, 0, 1, 0, 2, 3, 0, 0, 0, 3]  # as the report's bold cells
+
+
 def test_the_per_factor_table_is_the_studys():
     """docs/perception.md's table of the per-factor study: every PD and learned cell from
     results/factors_final/table.json, block by block in the order of the study's values."""
