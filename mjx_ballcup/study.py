@@ -352,7 +352,7 @@ class _Run:
                        [phase_run.extend_in_folder(folder, cfg0, *args, log=self.log, checkpoint_every=n_end, **tag)])
         elif len(vs) > 1:
             results = phase_run.sweep_in_folder(folder, cfg0, "b", [restarts_lib.program_config(v.config).phase_b
-                                                                     for v in vs], *args,
+                                                                    for v in vs], *args,
                                                 log=self.log, checkpoint_every=self.every, **tag)
         else:
             results = [phase_run.run_in_folder(folder, cfg0, "b", *args, log=self.log, checkpoint_every=self.every,
@@ -378,7 +378,7 @@ class _Run:
             rows = restarts_lib.score(self.env, self.coupled, cfg, res)
             by_run = {cfg.seed + r["policy"]: r for r in rows}
             chosen = restarts_lib.choose(cfg, [by_run[s]["success_rate"] for s in sorted(by_run)],
-                                     [by_run[s]["mean_return"] for s in sorted(by_run)])
+                                         [by_run[s]["mean_return"] for s in sorted(by_run)])
             self.store.add([_eval_row(self.name, g, v.index, s, "learned", by_run[s], seeds_lib.VALIDATION_SEED)
                             | dict(key(s), restart=k, for_seed=self.seed_list[j], chosen=s - cfg.seed in chosen)
                             for j, seed_runs in enumerate(restarts_lib.run_seeds(cfg))

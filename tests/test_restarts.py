@@ -3,13 +3,14 @@ and a tiny study whose runs are plain runs of their seeds, its kept runs those a
 evaluated and returned by study.policy as they are."""
 
 import dataclasses
+import os
 import re
 
 import numpy as np
 import pytest
 from test_sweep import read_rows
 
-from mjx_ballcup import cli, policyfile, restarts, seeds, study
+from mjx_ballcup import cli, phase_run, policyfile, restarts, seeds, study
 from mjx_ballcup import config as config_lib
 
 pytestmark = pytest.mark.xdist_group("pipeline")
@@ -91,3 +92,26 @@ def test_a_study_keeps_the_best_run_per_seed_and_evaluates_it(tmp_path):
             plain_eval[kept[s]]["successes"], plain_eval[kept[s]]["mean_return"])
     report = (best / "report.md").read_text()
     assert "## Restarts" in report and "6 validation starts of seed 1000003 at x1" in report
+
+
+@pytest.mark.slow
+def test_values_swept_as_one_program_keep_their_own_best_runs(tmp_path):
+    best, plain = tmp_path / "best", tmp_path / "plain"
+    half = ["phase_b.strategy.sigma=0.5"]  # two values that differ in a traced number only: one vmapped program
+    assert cli.main(["sweep", "--out", str(best), "--seeds", "2", "--value", "a", "phase_b.restarts=2",
+                     "phase_b.restart_starts=6", "--value", "b", "phase_b.restarts=2", "phase_b.restart_starts=6",
+                     *half] + SIZES) == 0
+    assert cli.main(["sweep", "--out", str(plain), "--seeds", "4", "--value", "a", "--value", "b", *half]
+                    + SIZES) == 0
+    assert len(os.listdir(best / "runs")) == 1 and (best / "runs" / "b0_0" / "sweep.json").exists()
+    rows = read_rows(best)
+    for value in (0, 1):
+        kept = {r["for_seed"]: r["seed"] for r in rows if r["kind"] == "restart" and r["value"] == value
+                and r["chosen"]}
+        assert set(kept) == {0, 1}
+        for s in (0, 1):  # the value's kept run is the same run of the plain sweep of 2 values x 4 seeds
+            a = policyfile.load_policy(study.policy(str(best), value, s))[1]
+            folder = str(plain / "runs" / "b0_0" / "phase_b")  # run r of the plain sweep: value r // 4, seed r % 4
+            b = policyfile.load_policy(phase_run.policy_path(folder, value * 4 + kept[s], 0, 4))[1]
+            for x, y in zip(a.weights, b.weights, strict=True):
+                np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
