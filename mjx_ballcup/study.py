@@ -366,8 +366,8 @@ class _Run:
     def choose(self, g, v, res) -> phase_run.PhaseResult:
         """Each seed's best of the value's restarts (:mod:`mjx_ballcup.restarts`), scored on the validation starts
         once (the rows ``kind`` 'restart' of every run, the chosen ones marked) and read back from the store."""
-        cfg, lvl = v.config, restarts_lib.level(v.config)
-        runs = [s for seed_runs in restarts_lib.run_seeds(cfg) for s in seed_runs]
+        cfg, lvl, per_seed = v.config, restarts_lib.level(v.config), restarts_lib.run_seeds(v.config)
+        runs = [s for seed_runs in per_seed for s in seed_runs]
         key = lambda s: dict(study=self.name, kind="restart", phase="b", group=g, value=v.index, seed=s,  # noqa: E731
                              coupling="learned", level=lvl, test_seed=seeds_lib.VALIDATION_SEED,
                              num=evaluation.starts_at(lvl, cfg.phase_b.restart_starts, cfg.perception_params(),
@@ -381,15 +381,15 @@ class _Run:
                                          [by_run[s]["mean_return"] for s in sorted(by_run)])
             self.store.add([_eval_row(self.name, g, v.index, s, "learned", by_run[s], seeds_lib.VALIDATION_SEED)
                             | dict(key(s), restart=k, for_seed=self.seed_list[j], chosen=s - cfg.seed in chosen)
-                            for j, seed_runs in enumerate(restarts_lib.run_seeds(cfg))
+                            for j, seed_runs in enumerate(per_seed)
                             for k, s in enumerate(seed_runs)])
         stored = {r["seed"]: r for r in self.store.rows() if r["kind"] == "restart" and r["value"] == v.index
                   and r["group"] == g}
-        picked = [stored[s]["seed"] - cfg.seed for s in runs if stored[s]["chosen"]]
-        picked.sort(key=lambda r: r % cfg.seeds)  # seed by seed
+        kept = [next(k for k, s in enumerate(seed_runs) if stored[s]["chosen"]) for seed_runs in per_seed]
         self.log(f"value {v.index} ({v.label}): restarts kept " + ", ".join(
-            f"{cfg.seed + r % cfg.seeds}: {r // cfg.seeds}" for r in picked))
-        return phase_run.take_runs(res, picked)
+            f"{seed}: {k}" for seed, k in zip(self.seed_list, kept, strict=True)))
+        return phase_run.take_runs(res, [seed_runs[k] - cfg.seed for seed_runs, k in zip(per_seed, kept,
+                                                                                         strict=True)])
 
     def wanted(self, g, v, iteration=None) -> dict:
         """{coupling: [levels]} of the rows value ``v`` lacks (the reference couplings only at the end)."""
